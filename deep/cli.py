@@ -36,15 +36,18 @@ def _command_line(**kw: Any) -> str:
         args += ["--dataset", str(kw["dataset"])]
     else:
         args += ["--preset", kw["preset"]]
-    defaults = {"epochs": None, "seed": 0, "split": DEFAULT_SPLIT, "rotation": "euler-vector",
-                "anchor": "none", "head_skip": False, "time_budget": None, "hidden": 200,
-                "threads": None}
+    defaults = {"variant": "paper", "epochs": None, "seed": 0, "split": DEFAULT_SPLIT,
+                "rotation": None, "anchor": None, "head_skip": None, "mag_to_core": None,
+                "sequence_windows": None, "time_budget": None, "hidden": 200, "threads": None}
     for key, default in defaults.items():
         value = kw[key]
         if value == default:
             continue
         flag = "--" + key.replace("_", "-")
-        args += [flag] if value is True else [flag, str(value)]
+        if isinstance(value, bool):
+            args += [flag if value else "--no-" + key.replace("_", "-")]
+        else:
+            args += [flag, str(value)]
     args += ["--out", str(kw["out"])]
     return shlex.join(args)
 
@@ -62,12 +65,20 @@ def train_command(
         help="train on this HDF5 dataset instead of simulating --preset")] = None,
     split: Annotated[str, typer.Option(help="split whose train/validation parts are used")
                      ] = DEFAULT_SPLIT,
-    rotation: Annotated[str, typer.Option(help="euler-vector (paper), quaternion or 6d")
-                        ] = "euler-vector",
-    anchor: Annotated[str, typer.Option(
-        help="none (paper), input or residual (use initial_pose)")] = "none",
-    head_skip: Annotated[bool, typer.Option(help="linear skip of the inputs into the head")
-                         ] = False,
+    variant: Annotated[str, typer.Option(
+        help="paper (the paper's configuration) or anchored (endo-vmfusenet-anchored: "
+             "deep.config.ANCHORED_CONFIG); the options below override single settings")
+                       ] = "paper",
+    rotation: Annotated[str | None, typer.Option(
+        help="euler-vector (paper), quaternion or 6d")] = None,
+    anchor: Annotated[str | None, typer.Option(
+        help="none (paper), input, residual or residual-rotation (use initial_pose)")] = None,
+    head_skip: Annotated[bool | None, typer.Option(
+        help="linear skip of the inputs into the head")] = None,
+    mag_to_core: Annotated[bool | None, typer.Option(
+        help="the core LSTM also reads the magnetic sample")] = None,
+    sequence_windows: Annotated[int | None, typer.Option(
+        help="100-frame windows per training sequence (state carried across them)")] = None,
     time_budget: Annotated[float | None, typer.Option(
         help="stop after this many seconds of training")] = None,
     hidden: Annotated[int, typer.Option(help="hidden units of each LSTM (paper: 200)")] = 200,
@@ -85,19 +96,28 @@ def train_command(
         TimeElapsedColumn,
     )
 
-    from .config import DeepConfig, resolve_device
+    from fusionlab.errors import ConfigError
+
+    from .config import ANCHORED_CONFIG, DeepConfig, resolve_device
     from .train import EpochLog, train_model
 
     device = resolve_device(device)  # a bad device fails before minutes of simulation
+    variants = {"paper": DeepConfig(), "anchored": ANCHORED_CONFIG}
+    if variant not in variants:
+        raise ConfigError(f"unknown --variant '{variant}' (paper or anchored)")
 
     out = out or Path(f"endo-vmfusenet-{preset if dataset is None else dataset.stem}.pt")
     console = Console(stderr=True)
     kw = dict(preset=preset, epochs=epochs, out=out, seed=seed, dataset=dataset, split=split,
-              rotation=rotation, anchor=anchor, head_skip=head_skip, time_budget=time_budget,
-              hidden=hidden, threads=threads)
-    config = DeepConfig(hidden_size=hidden, rotation=rotation, anchor=anchor, head_skip=head_skip,
-                        seed=seed, time_budget_s=time_budget, num_threads=threads,
-                        **({} if epochs is None else {"max_epochs": epochs}))
+              variant=variant, rotation=rotation, anchor=anchor, head_skip=head_skip,
+              mag_to_core=mag_to_core, sequence_windows=sequence_windows,
+              time_budget=time_budget, hidden=hidden, threads=threads)
+    overrides = {"rotation": rotation, "anchor": anchor, "head_skip": head_skip,
+                 "mag_to_core": mag_to_core, "chunks_per_sequence": sequence_windows,
+                 "max_epochs": epochs}
+    config = variants[variant].with_(
+        hidden_size=hidden, seed=seed, time_budget_s=time_budget, num_threads=threads,
+        **{k: v for k, v in overrides.items() if v is not None})
     console.print(f"loading {'dataset ' + str(dataset) if dataset else 'preset ' + preset} ...")
     ds = _load(preset, dataset, seed)
     train, val = ds.parts(split, "train"), ds.parts(split, "validation")

@@ -23,7 +23,8 @@ from typing import Any
 from fusionlab.errors import ConfigError
 from fusionlab.options import parse_enum
 
-__all__ = ["RotationRep", "AnchorMode", "DeepConfig", "ADAM_BETAS", "ADAM_EPS", "resolve_device"]
+__all__ = ["RotationRep", "AnchorMode", "DeepConfig", "ANCHORED_CONFIG", "ADAM_BETAS", "ADAM_EPS",
+           "resolve_device"]
 
 #: Adam's moment decay rates and epsilon, as the paper sets them (Kingma & Ba defaults).
 ADAM_BETAS: tuple[float, float] = (0.9, 0.999)
@@ -59,15 +60,26 @@ class AnchorMode(Enum):
     ``RESIDUAL`` feeds the same inputs and makes the head's output a correction added to that
     composed pose (in the output representation; held through tracking losses): the untrained
     network is EVO anchored with identity calibration, and training learns what to change.
+    ``RESIDUAL_ROTATION`` is ``INPUT`` for the translation (regressed in W, where the measured
+    magnetic position is nearly linear in it) and ``RESIDUAL`` for the rotation (the anchored EVO
+    rotation plus a correction, where EVO is the only sensor of roll). Measured on the benchmark
+    (25 epochs, head skip, magnetic row into the core, 1000-frame sequences): it keeps
+    ``INPUT``'s translation and brings the rotation down to that of anchored EVO.
     """
 
     NONE = "none"
     INPUT = "input"
     RESIDUAL = "residual"
+    RESIDUAL_ROTATION = "residual-rotation"
 
     @property
     def uses_anchor(self) -> bool:
         return self is not AnchorMode.NONE
+
+    @property
+    def has_base(self) -> bool:
+        """Whether the output is built on the anchored EVO pose (a residual mode)."""
+        return self in (AnchorMode.RESIDUAL, AnchorMode.RESIDUAL_ROTATION)
 
 
 @dataclass(frozen=True)
@@ -85,6 +97,11 @@ class DeepConfig:
     #: fit of the targets on the skip inputs over the training frames. Measured on the benchmark:
     #: no gain (test 4.03 mm with and without; it early-stopped at epoch 4 with it)
     head_skip: bool = False
+    #: ours, not in the paper: the core LSTM also reads the frame's normalised magnetic sample
+    #: (the row the magnetic LSTM last consumed) beside the two LSTM outputs, so it can form
+    #: linear combinations of the measured position with the anchor features directly instead of
+    #: through the magnetic LSTM's squashed state
+    mag_to_core: bool = False
     # --- windows and back-propagation through time (ours) ---------------------------------------
     window_frames: int = 100  #: camera frames per back-propagation window
     #: consecutive windows per training sequence with the hidden state carried across them
@@ -103,12 +120,22 @@ class DeepConfig:
     #: keep the weights of the best validation epoch (early stopping); False keeps the last
     keep_best: bool = True
     grad_clip: float = 1.0  #: gradient-norm clip (ours; LSTMs)
+    #: L2 penalty on the weights, added to the gradient as in ``torch.optim.Adam`` (ours; 0: off)
+    weight_decay: float = 0.0
     #: loss weight of orientation; None applies the paper's rule: the ratio of the expected
     #: (validation, mean per frame) position error to orientation error, re-estimated every
     #: epoch and stored at its end-of-training value
     beta: float | None = None
     beta_smoothing: float = 0.5  #: exponential smoothing of the per-epoch beta estimate
     val_fraction: float = 0.1  #: carved from the end of each training recording if no validation
+    #: validation frames are scored after the network has run (from a zero state, anchored at
+    #: the context's first frame) through the end of the training part of the same recording
+    #: that precedes them, context and validation part together one training sequence long: the
+    #: frames are judged as far from the zero state and the anchor as training reaches. False
+    #: scores each validation part from its own first frame (on smoke, 40 frames: the anchored
+    #: network's best epoch was then always epoch 0, since 1.5 s from the anchor EVO alone is
+    #: hard to beat)
+    val_context: bool = True
     # --- reproducibility / execution ------------------------------------------------------------
     seed: int = 0
     #: torch threads while training; None: min(2, CPUs) when the cores are idle (1-minute load
@@ -128,6 +155,7 @@ class DeepConfig:
             (self.batch_size >= 1, "batch_size must be >= 1"),
             (self.max_epochs >= 1, "max_epochs must be >= 1"),
             (self.lr > 0, "lr must be > 0"),
+            (self.weight_decay >= 0, "weight_decay must be >= 0"),
             (self.patience >= 1, "patience must be >= 1"),
             (self.time_budget_s is None or self.time_budget_s > 0, "time_budget_s must be > 0"),
             (self.beta is None or self.beta > 0, "beta must be > 0 (or None for the paper's rule)"),
@@ -181,6 +209,16 @@ class DeepConfig:
             return cls.from_dict(config)
         raise ConfigError(f"Endo-VMFuseNet config must be a DeepConfig or a dict, got "
                           f"{type(config).__name__}")
+
+
+#: Beyond the paper: the best configuration measured here, registered as
+#: ``endo-vmfusenet-anchored``. It uses ``initial_pose`` (granted to every method by the harness),
+#: regresses translation in W with a least-squares-initialised linear skip of the magnetic sample
+#: and the anchor features into the head, feeds the magnetic sample to the core LSTM too, builds
+#: the rotation on the anchored EVO rotation, and trains on 1000-frame sequences (the length of a
+#: benchmark test range). See ``deep/fuser.py`` for the measured ablations.
+ANCHORED_CONFIG = DeepConfig(anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
+                             head_skip=True, mag_to_core=True, chunks_per_sequence=10)
 
 
 def resolve_device(device: str = "auto") -> str:

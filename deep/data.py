@@ -100,6 +100,31 @@ class PreparedRecording:
             raise MethodError("recording has no ground truth", recording=self.name)
         return Pose(self.gt_pos[i], self.gt_rot[i])
 
+    def continued_by(self, later: PreparedRecording) -> bool:
+        """Whether ``later`` is the same recording's next part (same name, both streams start
+        after this part's last sample): the two can be joined into one sequence."""
+        return (later.name == self.name and len(self) > 0 and len(later) > 0
+                and later.t_cam[0] > self.t_cam[-1]
+                and (len(later.t_mag) == 0 or len(self.t_mag) == 0
+                     or later.t_mag[0] > self.t_mag[-1]))
+
+    def joined(self, later: PreparedRecording) -> PreparedRecording:
+        """This part followed by ``later`` (see :meth:`continued_by`)."""
+        if not self.continued_by(later):
+            raise MethodError("recording parts do not continue each other", recording=later.name)
+        gt_pos = gt_rot = None
+        if self.gt_pos is not None and later.gt_pos is not None and self.gt_rot is not None \
+                and later.gt_rot is not None:
+            gt_pos = np.concatenate([self.gt_pos, later.gt_pos])
+            gt_rot = Rotation.concatenate([self.gt_rot, later.gt_rot])
+        return PreparedRecording(
+            self.name, np.concatenate([self.t_cam, later.t_cam]),
+            np.concatenate([self.evo_values, later.evo_values]),
+            np.concatenate([self.evo_valid, later.evo_valid]),
+            np.concatenate([self.t_mag, later.t_mag]),
+            np.concatenate([self.mag_values, later.mag_values]),
+            np.concatenate([self.mag_valid, later.mag_valid]), gt_pos, gt_rot)
+
 
 @dataclass(frozen=True, eq=False)
 class SequenceArrays:
@@ -114,6 +139,8 @@ class SequenceArrays:
     target_rot: np.ndarray | None  # (N, rep.dim)
     rate_key: float = 0.0  # camera rate, rounded (batching key)
     base: np.ndarray | None = None  # (N, 3 + rep.dim): residual-mode base pose
+    #: validation: frames before this one are context (run through, not scored)
+    score_from: int = 0
 
     def __len__(self) -> int:
         return len(self.evo)
@@ -137,7 +164,7 @@ def build_sequence(prep: PreparedRecording, i0: int, i1: int, rep: RotationRep,
         if anchor_pose is None:
             anchor_pose = prep.gt_pose(i0)
         anchor = anchor_features(t, prep.evo_values[i0:i1], prep.evo_valid[i0:i1], anchor_pose)
-        if anchor_mode is AnchorMode.RESIDUAL:
+        if anchor_mode.has_base:
             base = anchor_base(prep.evo_values[i0:i1], prep.evo_valid[i0:i1], anchor_pose, rep)
     tp = tr = None
     if prep.gt_pos is not None and prep.gt_rot is not None:
@@ -337,9 +364,12 @@ def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording]
     only the translation correction, in the anchor's frame (``R_anchor^T (x - x_base)``), on EVO's
     displacement since the anchor (:data:`~deep.features.ANCHOR_REL_COLUMNS`): a linear map that
     absorbs EVO's scale and hand-eye rotation, learnt from data; every other weight stays 0, so
-    nothing absolute (which would let the fit memorise recordings) enters. Ridge-regularised.
+    nothing absolute (which would let the fit memorise recordings) enters. In rotation-residual
+    mode: as without residual mode, for the translation rows only (the rotation rows stay 0: the
+    anchored EVO rotation). Ridge-regularised.
     """
     residual = config.anchor is AnchorMode.RESIDUAL
+    rot_residual = config.anchor is AnchorMode.RESIDUAL_ROTATION
     h, n_mag = model.hidden_size, len(MAG_LAYOUT)
     xs, ys = [], []
     for s in sample_sequences(preps, config, np.random.default_rng([config.seed, 1])):
@@ -362,7 +392,7 @@ def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording]
             parts.append(model.anchor_norm(_f32(s.anchor)).numpy())
         xs.append(np.concatenate(parts, axis=1))
         pos_n = (s.target_pos - model.target_shift.numpy()) / model.target_scale.numpy()
-        ys.append(np.concatenate([pos_n, s.target_rot], axis=1))
+        ys.append(pos_n if rot_residual else np.concatenate([pos_n, s.target_rot], axis=1))
     if not xs:
         return
     x = np.concatenate(xs).astype(np.float64)
@@ -375,9 +405,10 @@ def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording]
         model.head.weight[:3, cols] = _f32(w[:-1].T)
         model.head.bias[:3] = _f32(w[-1])
         return
-    model.head.weight[:, :h] *= lstm_gain
-    model.head.weight[:, h:] = _f32(w[:-1].T)
-    model.head.bias.copy_(_f32(w[-1]))
+    rows = slice(0, w.shape[1])  # all outputs, or the translation only (rotation-residual)
+    model.head.weight[rows, :h] *= lstm_gain
+    model.head.weight[rows, h:] = _f32(w[:-1].T)
+    model.head.bias[rows] = _f32(w[-1])
 
 
 def _f32(a: np.ndarray) -> torch.Tensor:

@@ -66,16 +66,17 @@ from .checkpoint import (
     save_checkpoint,
     shipped_checkpoints,
 )
-from .config import DeepConfig
+from .config import ANCHORED_CONFIG, DeepConfig
 from .data import carve_validation, recordings_fingerprint
 from .infer import DeepStream, predict_recordings
 from .model import EndoVMFuseNetModel
 
-__all__ = ["EndoVMFuseNet", "find_shipped_checkpoint"]
+__all__ = ["EndoVMFuseNet", "EndoVMFuseNetAnchored", "find_shipped_checkpoint"]
 
 # Options that do not change what a trained model computes: a shipped model trained with other
 # values of these is still the model a config asks for.
-_RUN_ONLY = {"max_epochs", "time_budget_s", "num_threads", "patience", "lr_patience", "keep_best"}
+_RUN_ONLY = {"max_epochs", "time_budget_s", "num_threads", "patience", "lr_patience", "keep_best",
+             "val_context"}
 
 
 def _compatible(a: DeepConfig, b: DeepConfig) -> bool:
@@ -195,3 +196,16 @@ class EndoVMFuseNet(Fuser):
         if self.model is None:
             raise MethodError(f"method '{self.name}' is not fitted: call fit() first")
         return self.model
+
+
+class EndoVMFuseNetAnchored(EndoVMFuseNet):
+    """Endo-VMFuseNet beyond the paper: :data:`deep.config.ANCHORED_CONFIG` (a dict config
+    overrides single options of it; a :class:`DeepConfig` replaces it)."""
+
+    name = "endo-vmfusenet-anchored"
+
+    def __init__(self, config: DeepConfig | Mapping[str, Any] | None = None, *,
+                 checkpoint: Path | str | None = "auto", device: str = "cpu") -> None:
+        if config is None or isinstance(config, Mapping):
+            config = DeepConfig.from_dict({**ANCHORED_CONFIG.to_dict(), **dict(config or {})})
+        super().__init__(config, checkpoint=checkpoint, device=device)

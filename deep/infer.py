@@ -25,7 +25,6 @@ from fusionlab.fuser import Measurement, StreamingFuser
 from fusionlab.geometry import Pose
 from fusionlab.types import Recording
 
-from .config import AnchorMode
 from .data import Chunk, PreparedRecording, SequenceArrays, build_sequence, collate
 from .features import (
     AnchorFeatureState,
@@ -122,7 +121,7 @@ class DeepStream(StreamingFuser):
         self._mag = MagFeatureState()
         self._anchor = None
         if initial_pose is not None and model.anchor_mode.uses_anchor:
-            rep = model.rotation_rep if model.anchor_mode is AnchorMode.RESIDUAL else None
+            rep = model.rotation_rep if model.anchor_mode.has_base else None
             self._anchor = AnchorFeatureState(initial_pose, rep)
         self._last_t: dict[str, float] = {}
         self._last_pose = initial_pose

@@ -172,16 +172,21 @@ class EndoVMFuseNetModel(nn.Module):
         self.anchor_norm = FeatureNorm(ANCHOR_LAYOUT) if n_anchor else None
         self.mag_lstm = nn.LSTM(len(MAG_LAYOUT), h, batch_first=True)
         self.evo_lstm = nn.LSTM(len(EVO_LAYOUT), h, batch_first=True)
-        self.core_lstm = nn.LSTM(2 * h + n_anchor, h, batch_first=True)
+        self.mag_to_core = bool(config.mag_to_core)
+        n_core_mag = len(MAG_LAYOUT) if self.mag_to_core else 0
+        self.core_lstm = nn.LSTM(2 * h + n_anchor + n_core_mag, h, batch_first=True)
         self.drop_in = nn.Dropout(config.dropout)
         self.drop_out = nn.Dropout(config.dropout)
         self.head_skip = bool(config.head_skip)
         n_skip = (len(MAG_LAYOUT) + n_anchor) if self.head_skip else 0
         self.head = nn.Linear(h + n_skip, 3 + config.rotation.dim)
-        self.residual = config.anchor is AnchorMode.RESIDUAL
-        if self.residual:  # the untrained network outputs the base pose exactly
-            nn.init.zeros_(self.head.weight)
-            nn.init.zeros_(self.head.bias)
+        self.residual = config.anchor.has_base
+        self.residual_translation = config.anchor is AnchorMode.RESIDUAL
+        if self.residual:  # the untrained network outputs the base pose (rotation) exactly
+            rows = slice(None) if self.residual_translation else slice(3, None)
+            with torch.no_grad():
+                self.head.weight[rows].zero_()
+                self.head.bias[rows].zero_()
         # translation is regressed normalised: x = shift + scale * head[:3]
         self.register_buffer("target_shift", torch.zeros(3))
         self.register_buffer("target_scale", torch.ones(3))
@@ -250,6 +255,8 @@ class EndoVMFuseNetModel(nn.Module):
         x = evo if normalized else self.evo_norm(evo)
         e_out, eh, ec = _lstm(self.evo_lstm, x, state.evo_h, state.evo_c)
         parts = [e_out, mag_at_frames]
+        if self.mag_to_core:
+            parts.append(mag_x_at_frames)
         a = None
         if self.anchor_norm is not None:
             if anchor is None:
@@ -269,10 +276,13 @@ class EndoVMFuseNetModel(nn.Module):
             if base is None:
                 raise ValueError("residual-mode network called without its base pose")
             d = self.rotation_rep.dim
+            rot = base[..., 3:3 + d] + y[..., 3:]
+            if not self.residual_translation:
+                return NetOutput(self.target_shift + self.target_scale * y[..., :3], rot), new
             r_anchor = base[..., 3 + d:].reshape(*base.shape[:-1], 3, 3)
             # translation correction in the anchor's body frame: x = x_base + R_anchor dx
             dx = torch.einsum("...ij,...j->...i", r_anchor, self.residual_scale * y[..., :3])
-            return NetOutput(base[..., :3] + dx, base[..., 3:3 + d] + y[..., 3:]), new
+            return NetOutput(base[..., :3] + dx, rot), new
         trans = self.target_shift + self.target_scale * y[..., :3]
         return NetOutput(trans, y[..., 3:]), new
 

@@ -30,6 +30,7 @@ restored. Device-agnostic: ``device`` is 'auto', 'cpu' or 'cuda'.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -143,12 +144,14 @@ def validate(model: EndoVMFuseNetModel, seqs: Sequence[SequenceArrays]) -> _ValS
     ex, eq, ang = [], [], []
     for (t, r), s in zip(raw, seqs, strict=True):
         assert s.target_pos is not None and s.target_rot is not None
+        k = s.score_from
+        t, r, tp, tr = t[k:], r[k:], s.target_pos[k:], s.target_rot[k:]
         out = NetOutput(torch.from_numpy(t), torch.from_numpy(r))
-        e_x, e_q = pose_errors(out, torch.tensor(s.target_pos), torch.tensor(s.target_rot), rep)
+        e_x, e_q = pose_errors(out, torch.tensor(tp), torch.tensor(tr), rep)
         ex.append(e_x.numpy())
         eq.append(e_q.numpy())
         rot_hat, _ = target_to_rotation(r, rep)
-        rot_gt, _ = target_to_rotation(s.target_rot, rep)
+        rot_gt, _ = target_to_rotation(tr, rep)
         ang.append((rot_gt.inv() * rot_hat).magnitude())
     e_x_all, e_q_all, a_all = np.concatenate(ex), np.concatenate(eq), np.concatenate(ang)
     return _ValStats(float(e_x_all.mean()), float(e_q_all.mean()),
@@ -156,9 +159,28 @@ def validate(model: EndoVMFuseNetModel, seqs: Sequence[SequenceArrays]) -> _ValS
                      float(np.degrees(np.sqrt(np.mean(a_all ** 2)))))
 
 
-def _val_sequences(preps: Sequence[PreparedRecording], config: DeepConfig) -> list[SequenceArrays]:
-    return [build_sequence(p, 0, len(p), config.rotation, config.anchor) for p in preps
-            if len(p) >= 2]
+def _val_sequences(preps: Sequence[PreparedRecording], config: DeepConfig,
+                   context: Sequence[PreparedRecording] = ()) -> list[SequenceArrays]:
+    """Whole validation parts; with ``config.val_context``, each preceded by the end of the
+    training part of the same recording it continues (run through, not scored: ``score_from``),
+    so that context and part together are ``config.sequence_frames`` long."""
+    out = []
+    for p in preps:
+        if len(p) < 2:
+            continue
+        before = next((c for c in context if c.continued_by(p)), None) \
+            if config.val_context else None
+        if before is None:
+            out.append(build_sequence(p, 0, len(p), config.rotation, config.anchor))
+            continue
+        # as much context as makes the whole validation sequence one training sequence long
+        # (the horizon training teaches; all of the training part if it is shorter)
+        n_ctx = min(len(before), max(0, config.sequence_frames - len(p)))
+        joined = before.joined(p)
+        seq = build_sequence(joined, len(before) - n_ctx, len(joined), config.rotation,
+                             config.anchor)
+        out.append(dataclasses.replace(seq, score_from=n_ctx))
+    return out
 
 
 def _finite_state(model: torch.nn.Module) -> bool:
@@ -210,7 +232,8 @@ def _train(train: Sequence[Recording], validation: Sequence[Recording], config: 
     val_fp = recordings_fingerprint(validation)
     train_val_fp = recordings_fingerprint(list(train) + list(validation))
     preps = [PreparedRecording.from_recording(r) for r in train]
-    val_seqs = _val_sequences([PreparedRecording.from_recording(r) for r in validation], config)
+    val_seqs = _val_sequences([PreparedRecording.from_recording(r) for r in validation], config,
+                              preps)
     rep = config.rotation
 
     torch.manual_seed(config.seed)
@@ -222,7 +245,8 @@ def _train(train: Sequence[Recording], validation: Sequence[Recording], config: 
         # displacement did not help there (measured: smoke and benchmark validation)
         init_head_skip(model, preps, config)
     model.to(dev)
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr, betas=ADAM_BETAS, eps=ADAM_EPS)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, betas=ADAM_BETAS, eps=ADAM_EPS,
+                           weight_decay=config.weight_decay)
 
     history: list[EpochLog] = []
     start_epoch = 1

@@ -7,8 +7,10 @@ A pure function of the results: :func:`evaluate_claims` takes one :class:`Method
 Every number is the pooled RMSE over all test frames of the split: ``T`` translational (mm),
 ``R`` rotational (deg, 6-DoF methods), ``D`` direction of the magnet axis (deg, every method),
 ``roll`` the twist about the magnet axis (deg, 6-DoF). "deep" is the first method of group
-``deep`` (Endo-VMFuseNet); "best calibrated classical" is, per metric, the lowest among the
-classical fusers in calibrated mode, "best uncalibrated classical" likewise in uncalibrated mode.
+``deep`` (Endo-VMFuseNet in the paper's configuration; further deep configurations are
+summarised in each claim's notes, check by check, without entering the verdict); "best
+calibrated classical" is, per metric, the lowest among the classical fusers in calibrated mode,
+"best uncalibrated classical" likewise in uncalibrated mode.
 
 The rules (also printed in the report, see :data:`RULES_TEXT`):
 
@@ -264,15 +266,20 @@ def _sweep_checks(deep: _Pick, sweep: OffsetSweep) -> list[Check]:
 
 
 def _context(methods: Sequence[MethodScores], label: str,
-             checks_for: Callable[[_Pick], list[Check]]) -> str | None:
-    """How each of ``methods`` would fare in a claim's checks (a note, not the verdict)."""
+             checks_for: Callable[[_Pick], list[Check]], *, detail: bool = False) -> str | None:
+    """How each of ``methods`` would fare in a claim's checks (a note, not the verdict); with
+    ``detail``, each check's mark and numbers too."""
     parts = []
     for m in methods:
         if not m.usable:
             continue
         cs = checks_for(_Pick(m.name, [m], m.why_not()))
         n_ok = sum(bool(c.passed) for c in cs if c.passed is not None)
-        parts.append(f"{m.name} {n_ok}/{len(cs)}")
+        text = f"{m.name} {n_ok}/{len(cs)}"
+        if detail:
+            marks = {True: "✓", False: "✗", None: "?"}
+            text += " (" + "; ".join(f"{marks[c.passed]} {c.numbers}" for c in cs) + ")"
+        parts.append(text)
     return f"{label}: " + ", ".join(parts) if parts else None
 
 
@@ -281,7 +288,8 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
     """The claims table C1-C6 from per-method scores (and, for C4, an offset sweep)."""
     ms = list(scores.values()) if isinstance(scores, Mapping) else list(scores)
     by_name = {m.name: m for m in ms}
-    deep_all = [m for m in ms if m.group == "deep"][:1]
+    deep_group = [m for m in ms if m.group == "deep"]
+    deep_all, deep_rest = deep_group[:1], deep_group[1:]
     cal = [m for m in ms if m.group == "classical" and m.calibrated is True]
     uncal = [m for m in ms if m.group == "classical" and m.calibrated is False]
 
@@ -313,18 +321,30 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
         rows.append(ClaimResult(cid, claim, verdict_of(checks), tuple(checks), source,
                                 tuple(n for n in notes if n)))
 
+    def c3(f: _Pick) -> list[Check]:
+        return [_compare(f, "translation_mm", best_uncal, "translation_mm", "beats"),
+                _compare(f, "rotation_deg", best_uncal, "rotation_deg", "beats"),
+                _compare(f, "translation_mm", best_cal, "translation_mm", "matches"),
+                _compare(f, "rotation_deg", best_cal, "rotation_deg", "matches")]
+
+    def c6(f: _Pick) -> list[Check]:
+        return [_compare(f, "translation_mm", best_cal, "translation_mm", "beats"),
+                _compare(f, "rotation_deg", best_cal, "rotation_deg", "beats")]
+
+    # the verdict is the first deep method's (the paper's configuration); any other deep
+    # configuration in the comparison is summarised beside it
+    other_deep = "other deep configurations (checks passed)"
     add("C1", "Fusion beats EVO alone and magnetic localization alone", c1(deep),
-        notes=[_context(cal, "classical calibrated fusers (checks passed)", c1)])
+        notes=[_context(deep_rest, other_deep, c1, detail=True),
+               _context(cal, "classical calibrated fusers (checks passed)", c1)])
     add("C2", "Sub-millimetre translational and sub-degree rotational accuracy", c2(deep),
-        notes=[_context(cal + uncal, "other fusers (checks passed)", c2)])
-    c3 = [_compare(deep, "translation_mm", best_uncal, "translation_mm", "beats"),
-          _compare(deep, "rotation_deg", best_uncal, "rotation_deg", "beats"),
-          _compare(deep, "translation_mm", best_cal, "translation_mm", "matches"),
-          _compare(deep, "rotation_deg", best_cal, "rotation_deg", "matches")]
+        notes=[_context(deep_rest, other_deep, c2, detail=True),
+               _context(cal + uncal, "other fusers (checks passed)", c2)])
     need = _compare(best_uncal, "translation_mm", best_cal, "translation_mm", "matches")
     add("C3", "No sensor calibration needed (deep, uncalibrated by design, vs classical "
-        "uncalibrated and calibrated)", c3,
-        notes=[f"classical fusers need calibration: {need.what} is "
+        "uncalibrated and calibrated)", c3(deep),
+        notes=[_context(deep_rest, other_deep, c3, detail=True),
+               f"classical fusers need calibration: {need.what} is "
                f"{'true' if need.passed else 'false'} ({need.numbers})"
                if need.passed is not None else None])
     if offset_sweep is not None:
@@ -337,10 +357,10 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
             source="fallback: no offset sweep; deep on raw clocks vs classical with calibrated "
                    "clocks (clock and extrinsic calibration confounded)")
     add("C5", "Asymmetric 5-DoF magnetic + 6-DoF EVO handled (full rotation, roll included)",
-        c5(deep), notes=[_context(cal + uncal, "classical fusers (checks passed)", c5)])
-    c6 = [_compare(deep, "translation_mm", best_cal, "translation_mm", "beats"),
-          _compare(deep, "rotation_deg", best_cal, "rotation_deg", "beats")]
-    add("C6", "Open question: does the deep fuser beat the best calibrated classical fuser?", c6)
+        c5(deep), notes=[_context(deep_rest, other_deep, c5, detail=True),
+                         _context(cal + uncal, "classical fusers (checks passed)", c5)])
+    add("C6", "Open question: does the deep fuser beat the best calibrated classical fuser?",
+        c6(deep), notes=[_context(deep_rest, other_deep, c6, detail=True)])
     return rows
 
 

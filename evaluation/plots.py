@@ -55,6 +55,7 @@ _BASE_COLORS = {
     "graph-batch": "#e377c2",
     "graph-isam2": "#8c564b",
     "endo-vmfusenet": "#d62728",
+    "endo-vmfusenet-anchored": "#ff9896",
 }
 _SPARE_COLORS = ("#bcbd22", "#17becf", "#7f7f7f", "#393b79", "#637939", "#8c6d31", "#843c39",
                  "#7b4173", "#3182bd", "#e6550d")

@@ -48,6 +48,9 @@ METHODS: dict[str, MethodSpec] = {
                    "GTSAM factor graph, causal iSAM2", True),
         MethodSpec("endo-vmfusenet", "deep.fuser:EndoVMFuseNet",
                    "the paper's multi-rate LSTM network (PyTorch)", group="deep"),
+        MethodSpec("endo-vmfusenet-anchored", "deep.fuser:EndoVMFuseNetAnchored",
+                   "the network beyond the paper: anchored at the initial pose, magnetic skip, "
+                   "rotation on anchored EVO", group="deep"),
     )
 }
 

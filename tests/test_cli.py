@@ -95,3 +95,23 @@ def test_simulate_along_an_imported_trajectory(tmp_path: Path) -> None:
                            str(tmp_path / "big.h5"), "--quiet")
     assert code == 2 and "big.tum" in err and "Traceback" not in err
     assert not (tmp_path / "big.h5").exists()
+
+
+def test_train_variant_and_overrides_reach_the_checkpoint(tmp_path: Path,
+                                                          smoke_file: Path) -> None:
+    from deep.checkpoint import load_checkpoint
+    from deep.config import ANCHORED_CONFIG, AnchorMode
+
+    out = tmp_path / "a.pt"
+    assert main(["train", "--dataset", str(smoke_file), "--variant", "anchored", "--epochs", "1",
+                 "--hidden", "6", "--no-mag-to-core", "--threads", "1", "--out", str(out)]) == 0
+    ck = load_checkpoint(out)
+    assert ck.config.anchor is AnchorMode.RESIDUAL_ROTATION and ck.config.hidden_size == 6
+    assert ck.config.mag_to_core is False  # the override
+    assert ck.config.head_skip is ANCHORED_CONFIG.head_skip  # the variant's setting
+    assert ck.config.chunks_per_sequence == ANCHORED_CONFIG.chunks_per_sequence
+    assert "--variant anchored" in ck.info["command"] and "--no-mag-to-core" in ck.info["command"]
+    code, _, err = run_cli("train", "--dataset", str(smoke_file), "--variant", "nope",
+                           "--out", str(tmp_path / "b.pt"))
+    assert code == 2 and "unknown --variant 'nope'" in err and "Traceback" not in err
+    assert not (tmp_path / "b.pt").exists()

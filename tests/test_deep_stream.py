@@ -51,13 +51,18 @@ def measurements(rec: Recording) -> list[Measurement]:
     DeepConfig(hidden_size=12, anchor=AnchorMode.RESIDUAL, rotation=RotationRep.EULER_VECTOR),
     DeepConfig(hidden_size=12, anchor=AnchorMode.RESIDUAL, rotation=RotationRep.QUATERNION,
                head_skip=True),
-], ids=["paper", "anchor-6d-skip", "quat-skip", "residual-euler", "residual-quat-skip"])
+    DeepConfig(hidden_size=12, mag_to_core=True, head_skip=True),
+    DeepConfig(hidden_size=12, anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
+               head_skip=True, mag_to_core=True),
+], ids=["paper", "anchor-6d-skip", "quat-skip", "residual-euler", "residual-quat-skip",
+        "mag-to-core-skip", "residual-rotation-6d"])
 def test_streaming_equals_batch(config: DeepConfig) -> None:
     rec = synthetic_recording(n_frames=90, rate_hz=30.0, seed=4, evo_loss=(30, 40),
                               mag_invalid_fraction=0.1).stripped()
     truth = synthetic_recording(n_frames=90, rate_hz=30.0, seed=4)
     fuser = _fitted(config)
-    if config.anchor is AnchorMode.RESIDUAL:  # zero-initialised head: give it something to do
+    if config.anchor.has_base:
+        # zero-initialised head: give it something to do
         with torch.no_grad():
             for p in fuser.model.head.parameters():
                 p.normal_(0.0, 0.1)

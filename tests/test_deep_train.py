@@ -5,12 +5,15 @@ the same training part), or, where that module is missing, with the same numbers
 from the simulator's true calibration (true ``T_WS``, lever arm, hand-eye and scale: an oracle
 the network never sees; fine as a reference number, never as a network input).
 
-What holds on smoke (measured; DESIGN.md section 5 names smoke a plumbing preset): the anchored
-network (``anchor="residual"``) beats ``magnetic-only`` in translation. It does *not* beat
-``evo-only`` there: smoke's test ranges are 200 frames (7-8 s), over which calibrated EVO
-drifts below 1 mm, and 4 x 360 training frames teach the network no better calibration than the
-identity it starts from. That check is an expected failure, kept so that it reports when it
-starts to pass.
+What holds on smoke (measured; DESIGN.md section 5 names smoke a plumbing preset), for the
+anchored network in residual mode (``anchor="residual"``: the untrained network is EVO anchored
+at the initial pose with identity calibration, 1.25 mm on smoke's test part): 60 short epochs
+bring it to 0.93 mm, which beats ``magnetic-only`` (1.82 mm). It does *not* beat ``evo-only``
+(0.87 mm): smoke's test ranges are 200 frames (7-8 s), over which EVO through the calibrated
+hand-eye transform drifts below 1 mm, and 4 x 360 training frames of two cameras teach the network
+most of that calibration but not all of it. That check is an expected failure, kept so that it
+reports when it starts to pass. On the benchmark (40 s test ranges) the shipped models do beat
+``evo-only``; ``test_shipped_checkpoints_on_the_benchmark`` checks it.
 """
 
 from __future__ import annotations
@@ -107,28 +110,118 @@ def _baseline_mm(name: str, smoke: Dataset) -> tuple[float, str]:
     return _rmse_mm(errs), "baselines.single"
 
 
+#: the smoke test's network: anchored, residual, small; 30-frame windows, 3 per sequence (90
+#: frames, so 16 sequences and 12 optimiser steps per epoch on smoke's 4 x 360 training frames)
+SMOKE_CONFIG = DeepConfig(hidden_size=48, max_epochs=60, patience=100, anchor=AnchorMode.RESIDUAL,
+                          rotation=RotationRep.SIX_D, head_skip=True, mag_to_core=True,
+                          window_frames=30, chunks_per_sequence=3, batch_size=4, num_threads=1)
+
+
 @pytest.fixture(scope="module")
 def trained(smoke: Dataset) -> dict[str, float]:
-    """A short training of the anchored network on smoke, scored on smoke's test part."""
-    config = DeepConfig(hidden_size=48, max_epochs=6, anchor=AnchorMode.RESIDUAL,
-                        rotation=RotationRep.SIX_D, window_frames=90, chunks_per_sequence=4,
-                        batch_size=8)
-    fuser = EndoVMFuseNet(config, checkpoint=None)
-    fuser.fit_split(smoke.parts("paper", "train"), smoke.parts("paper", "validation"))
-    return accuracy(fuser, smoke.parts("paper", "test"))
+    """A short training of the anchored network on smoke (about 10 s), scored on smoke's test
+    part; ``untrained_mm``: the same network before training (anchored EVO, identity
+    calibration)."""
+    from deep.checkpoint import Checkpoint
+    from deep.data import PreparedRecording, fit_normalization
+    from deep.model import EndoVMFuseNetModel
+
+    train, val = smoke.parts("paper", "train"), smoke.parts("paper", "validation")
+    fuser = EndoVMFuseNet(SMOKE_CONFIG, checkpoint=None)
+    fuser.fit_split(train, val)
+    out = accuracy(fuser, smoke.parts("paper", "test"))
+    model = EndoVMFuseNetModel(SMOKE_CONFIG)
+    fit_normalization(model, [PreparedRecording.from_recording(r) for r in train], SMOKE_CONFIG)
+    start = EndoVMFuseNet(SMOKE_CONFIG, checkpoint=None)
+    start._use(Checkpoint(model.eval(), SMOKE_CONFIG, 1.0), None)
+    start._fitted = True
+    out["untrained_mm"] = accuracy(start, smoke.parts("paper", "test"))["trans_rmse_mm"]
+    out["best_epoch"] = fuser.checkpoint.info["best_epoch"]
+    return out
 
 
 def test_deep_beats_magnetic_only_on_smoke(smoke: Dataset, trained: dict[str, float]) -> None:
     mag_mm, source = _baseline_mm("magnetic-only", smoke)
     assert trained["valid_frames"] == trained["frames"]
     assert trained["trans_rmse_mm"] < mag_mm, (trained, mag_mm, source)
-    assert trained["trans_rmse_mm"] < 2.0  # absolute regression threshold (measured ~1.3)
-    assert trained["dir_rmse_deg"] < 5.0  # measured ~2.5
+    # training, not the anchored start, does it (measured: 1.25 -> 0.93 mm, best epoch 60)
+    assert trained["best_epoch"] > 0
+    assert trained["trans_rmse_mm"] < 0.85 * trained["untrained_mm"], trained
+    assert trained["trans_rmse_mm"] < 1.05  # absolute regression threshold (measured 0.93)
+    assert trained["dir_rmse_deg"] < 2.5  # measured 1.6
 
 
-@pytest.mark.xfail(reason="on smoke's 7-8 s test ranges calibrated EVO (< 1 mm) stays ahead of "
-                          "the anchored network (~1.3 mm); see the module docstring",
+@pytest.mark.xfail(reason="on smoke's 7-8 s test ranges calibrated EVO (0.87 mm) stays ahead of "
+                          "the anchored network (0.93 mm); see the module docstring",
                    strict=False)
 def test_deep_beats_evo_only_on_smoke(smoke: Dataset, trained: dict[str, float]) -> None:
     evo_mm, source = _baseline_mm("evo-only", smoke)
     assert trained["trans_rmse_mm"] < evo_mm, (trained, evo_mm, source)
+
+
+# ------------------------------------------------------------------------------------------------
+# validation with context (config.val_context)
+# ------------------------------------------------------------------------------------------------
+
+
+def test_validation_part_is_seen_after_its_training_part() -> None:
+    from deep.data import PreparedRecording, build_sequence
+    from deep.testing import synthetic_recording
+    from deep.train import _val_sequences
+
+    rec = synthetic_recording("r", n_frames=150, seed=2)
+    train, val = rec.slice_frames(0, 110), rec.slice_frames(110, 150)
+    p_tr, p_va = PreparedRecording.from_recording(train), PreparedRecording.from_recording(val)
+    assert p_tr.continued_by(p_va) and not p_va.continued_by(p_tr)
+    cfg = DeepConfig(hidden_size=4, anchor=AnchorMode.INPUT, window_frames=50,
+                     chunks_per_sequence=4)  # sequences of 200 frames: all 110 as context
+    (seq,) = _val_sequences([p_va], cfg, [p_tr])
+    whole = build_sequence(PreparedRecording.from_recording(rec), 0, 150, cfg.rotation,
+                           cfg.anchor)
+    # the joined parts are the whole recording, features, magnetic gather and anchor alike
+    assert seq.score_from == 110 and len(seq) == 150
+    np.testing.assert_array_equal(seq.mag_idx, whole.mag_idx)
+    np.testing.assert_allclose(seq.evo, whole.evo)
+    np.testing.assert_allclose(seq.mag, whole.mag)
+    np.testing.assert_allclose(seq.anchor, whole.anchor)
+    # shorter sequences: only the end of the training part, as the anchor's start
+    (short,) = _val_sequences([p_va], cfg.with_(chunks_per_sequence=2), [p_tr])
+    assert short.score_from == 60 and len(short) == 100
+    part = build_sequence(PreparedRecording.from_recording(rec), 50, 150, cfg.rotation,
+                          cfg.anchor)
+    np.testing.assert_allclose(short.anchor, part.anchor)
+    np.testing.assert_allclose(short.evo, part.evo)
+    # without context (or without a matching training part) the part is seen on its own
+    (own,) = _val_sequences([p_va], cfg.with_(val_context=False), [p_tr])
+    assert own.score_from == 0 and len(own) == 40
+    other = PreparedRecording.from_recording(synthetic_recording("other", n_frames=110))
+    (alone,) = _val_sequences([p_va], cfg, [other])
+    assert alone.score_from == 0 and len(alone) == 40
+
+
+def test_validation_scores_only_the_frames_after_the_context() -> None:
+    import dataclasses
+
+    import torch
+
+    from deep.data import PreparedRecording, build_sequence, fit_normalization
+    from deep.model import EndoVMFuseNetModel
+    from deep.testing import synthetic_recording
+    from deep.train import validate
+
+    torch.manual_seed(0)
+    rec = synthetic_recording("r", n_frames=120, seed=3)
+    prep = PreparedRecording.from_recording(rec)
+    cfg = DeepConfig(hidden_size=6)
+    model = EndoVMFuseNetModel(cfg)
+    fit_normalization(model, [prep], cfg)
+    seq = build_sequence(prep, 0, 120, cfg.rotation, cfg.anchor)
+    full = validate(model, [seq])
+    tail = validate(model, [dataclasses.replace(seq, score_from=80)])
+    # the scored tail equals the same frames' errors computed by hand from the whole run
+    from deep.infer import predict_sequences
+
+    (t, _), = predict_sequences(model, [seq])
+    err = np.linalg.norm(t[80:] - seq.target_pos[80:], axis=1)
+    assert tail.trans_rmse_mm == pytest.approx(np.sqrt(np.mean(err ** 2)) * 1e3, rel=1e-5)
+    assert tail.trans_rmse_mm != pytest.approx(full.trans_rmse_mm, rel=1e-3)

@@ -173,3 +173,18 @@ def test_every_claim_row_serialises(claim: str) -> None:
     d = by_id(standard())[claim].to_dict()
     assert d["id"] == claim and d["verdict"] in {v.value for v in Verdict}
     assert all(set(k) == {"what", "numbers", "passed"} for k in d["checks"])
+
+
+def test_a_second_deep_configuration_is_a_note_not_the_verdict() -> None:
+    base = standard()
+    variant = deep(name="endo-vmfusenet-anchored", translation_mm=0.6, rotation_deg=0.8)
+    with_variant = base[:1] + [variant] + base[1:]
+    c0, c = by_id(base), by_id(with_variant)
+    for cid in ("C1", "C2", "C3", "C4", "C5", "C6"):
+        assert c[cid].verdict is c0[cid].verdict  # the first deep method decides
+        assert [k.numbers for k in c[cid].checks] == [k.numbers for k in c0[cid].checks]
+    # C6 for the variant: 0.6 <= 0.95 * 0.7 and 0.8 <= 0.95 * 0.85: both pass, with numbers
+    note = next(n for n in c["C6"].notes if n.startswith("other deep configurations"))
+    assert "endo-vmfusenet-anchored 2/2" in note
+    assert "✓ 0.6 mm [endo-vmfusenet-anchored] vs 0.7 mm [ekf]" in note
+    assert not any(n.startswith("other deep") for n in c0["C6"].notes)

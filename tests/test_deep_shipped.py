@@ -1,0 +1,91 @@
+"""The shipped Endo-VMFuseNet checkpoints on the benchmark they were trained for.
+
+Three things are checked on ``simulate_preset("benchmark", seed=0)`` (about 10-20 s to
+simulate): the simulator still produces the dataset the checkpoints were trained on (if not,
+retrain them with the commands in ``deep/checkpoints/README.md``); ``fusionlab compare`` finds
+each for its configuration; and their accuracy on the test part (20 recordings x 1000 frames,
+each anchored at its first ground-truth pose) holds: regression thresholds a few per cent above
+the measured values, and, for the anchored model, a win over both single-sensor methods,
+computed here on the same frames (calibrated on the training split, as in ``compare``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deep.bench import accuracy
+from deep.checkpoint import read_checkpoint, shipped_checkpoints
+from deep.config import ANCHORED_CONFIG, DeepConfig
+from deep.fuser import EndoVMFuseNet, find_shipped_checkpoint
+from fusionlab.types import Dataset
+
+pytest.importorskip("fusionlab.sim.presets")
+
+#: file -> (config it must be found for, translation mm / rotation deg / direction deg RMSE
+#: thresholds, about 5-7 % above the measured 3.22 / 104 / 27.9 and 2.65 / 7.81 / 6.27; the
+#: paper's configuration has no rotation threshold: without the anchor roll is a guess)
+SHIPPED = {
+    "benchmark.pt": (DeepConfig(), 3.4, None, 30.0),
+    "benchmark-anchored.pt": (ANCHORED_CONFIG, 2.8, 8.3, 6.7),
+}
+
+
+@pytest.fixture(scope="module")
+def bench_data() -> Dataset:
+    from fusionlab.sim import simulate_preset
+
+    return simulate_preset("benchmark", seed=0)
+
+
+@pytest.fixture(scope="module")
+def scores(bench_data: Dataset) -> dict[str, dict[str, float]]:
+    tests = bench_data.parts("paper", "test")
+    out = {}
+    for path in shipped_checkpoints():
+        if path.name in SHIPPED:
+            out[path.name] = accuracy(EndoVMFuseNet.from_checkpoint(path), tests)
+    return out
+
+
+def _single_sensor_mm(name: str, ds: Dataset) -> float:
+    from fusionlab.registry import make_method
+
+    method = make_method(name).fit(ds.parts("paper", "train") + ds.parts("paper", "validation"))
+    errs = []
+    for r in ds.parts("paper", "test"):
+        est = method.estimate(r.stripped(), initial_pose=r.gt.poses[0])
+        errs.append(np.linalg.norm(est.trajectory.positions_m - r.gt.positions_m,
+                                   axis=1)[est.valid])
+    return float(np.sqrt(np.mean(np.concatenate(errs) ** 2)) * 1e3)
+
+
+def test_checkpoints_match_the_simulated_benchmark(bench_data: Dataset) -> None:
+    names = {p.name for p in shipped_checkpoints()}
+    assert set(SHIPPED) <= names
+    fp = bench_data.fingerprint()
+    for name, (config, *_) in SHIPPED.items():
+        meta = read_checkpoint(next(p for p in shipped_checkpoints() if p.name == name))
+        assert meta["dataset_fingerprint"] == fp, (
+            f"{name} was trained on dataset {meta['dataset_fingerprint']}, the simulator now "
+            f"gives {fp}: retrain it (deep/checkpoints/README.md)")
+        found = find_shipped_checkpoint(bench_data.parts("paper", "train"), config=config)
+        assert found is not None and found.name == name
+
+
+def test_shipped_accuracy_holds(scores: dict[str, dict[str, float]]) -> None:
+    for name, (_, t_mm, r_deg, d_deg) in SHIPPED.items():
+        s = scores[name]
+        assert s["valid_frames"] == s["frames"] == 20000
+        assert s["trans_rmse_mm"] < t_mm, (name, s)
+        assert s["dir_rmse_deg"] < d_deg, (name, s)
+        if r_deg is not None:
+            assert s["rot_rmse_deg"] < r_deg, (name, s)
+
+
+def test_anchored_model_beats_both_single_sensors(bench_data: Dataset,
+                                                  scores: dict[str, dict[str, float]]) -> None:
+    deep_mm = scores["benchmark-anchored.pt"]["trans_rmse_mm"]
+    for name in ("magnetic-only", "evo-only"):
+        ref = _single_sensor_mm(name, bench_data)
+        assert deep_mm < 0.95 * ref, (name, deep_mm, ref)
