@@ -252,24 +252,34 @@ def bench_rows(quick: bool = False) -> list[dict[str, Any]]:
     """Rows for :mod:`evaluation.bench` (``fusionlab bench``).
 
     Quick: the smoke preset, one training epoch of the default network. Otherwise the benchmark
-    preset: two training epochs (seconds per epoch) and, for inference and streaming, the shipped
-    checkpoint when its fingerprint matches (else the model of the two epochs).
+    preset, for the paper's configuration and for the anchored one
+    (:data:`deep.config.ANCHORED_CONFIG`): two training epochs (seconds per epoch) and, for
+    inference and streaming, the shipped checkpoint of that configuration when its fingerprint
+    matches (else the model of the two epochs).
     """
-    from .fuser import find_shipped_checkpoint
-
-    preset = "smoke" if quick else "benchmark"
     from fusionlab.sim import simulate_preset
 
-    ds = simulate_preset(preset, seed=0)
-    ck = None if quick else find_shipped_checkpoint(dataset_fingerprint=ds.fingerprint(),
-                                                    config=DeepConfig())
-    r = bench_deep(ck, dataset=ds, train_epochs=1 if quick else 2, quiet=True,
-                   config=None if ck else DeepConfig())
+    from .config import ANCHORED_CONFIG
+    from .fuser import find_shipped_checkpoint
+
+    ds = simulate_preset("smoke" if quick else "benchmark", seed=0)
+    variants = [("deep", DeepConfig())] + ([] if quick else [("deep (anchored)", ANCHORED_CONFIG)])
+    rows = []
+    for component, config in variants:
+        ck = None if quick else find_shipped_checkpoint(dataset_fingerprint=ds.fingerprint(),
+                                                        config=config)
+        r = bench_deep(ck, dataset=ds, train_epochs=1 if quick else 2, quiet=True,
+                       config=None if ck else config)
+        rows += _rows(component, r)
+    return rows
+
+
+def _rows(component: str, r: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     tr, inf, st = r.get("training"), r["inference"], r["streaming"]
     if tr:
         rows.append(dict(
-            component="deep",
+            component=component,
             figure=f"training seconds per epoch ({tr['frames_per_epoch']} frames)",
             value=tr["seconds_per_epoch"], unit="s", reference="bare 3x nn.LSTM fwd+bwd",
             reference_value=tr["reference_seconds_per_epoch"],
@@ -277,14 +287,14 @@ def bench_rows(quick: bool = False) -> list[dict[str, Any]]:
             aim="200 epochs (full training) <= 15 min",
             note=f"{tr['max_epochs']} epochs: {tr['projected_max_epochs_s'] / 60:.1f} min"))
     rows.append(dict(
-        component="deep",
+        component=component,
         figure=f"offline inference ({inf['recordings']} recordings, one pass each)",
         value=inf["frames_per_s"], unit="frames/s", reference="bare 3x nn.LSTM forward",
         reference_value=inf["reference_frames_per_s"],
         ratio=inf["frames_per_s"] / inf["reference_frames_per_s"], aim=">= 10000 frames/s",
         note=f"all recordings in one batch: {inf['batched_frames_per_s']:.0f} frames/s"))
     rows.append(dict(
-        component="deep", figure="streaming latency per camera frame (median)",
+        component=component, figure="streaming latency per camera frame (median)",
         value=st["median_ms"], unit="ms", reference="one bare nn.LSTM step",
         reference_value=st["reference_lstm_step_ms"],
         ratio=st["reference_lstm_step_ms"] / st["median_ms"], aim="<= 1 ms",

@@ -13,37 +13,79 @@ required. ``stream(initial_pose=...)`` gives the causal, sample-by-sample form
 
 Design decisions (see also :mod:`deep.config`). Figures: benchmark preset (fingerprint
 ``636fa80c1accfdf2`` unless noted), paper split, test part (20 recordings x 1000 frames, each
-anchored at its first gt pose), RMSE over all frames; baselines on the same data: magnetic-only
-2.99 mm / direction 4.1 deg, evo-only 4.35 mm / 3.27 deg / direction 2.7 deg.
+anchored at its first gt pose), RMSE over all frames, T mm / R deg / D deg (direction of the
+magnet axis); baselines on the same data: magnetic-only 2.99 / - / 4.06, evo-only
+4.35 / 3.27 / 2.74, a least-squares linear map of the raw magnetic sample to the body position
+3.00 mm (so 3 mm is what "learning T_WS and the lever arm" alone gives).
 
-1. *Anchor (``initial_pose``).* Default, as the paper: not used (``AnchorMode.NONE``); the
-   network sees raw streams only. Roll about the capsule axis is then a guess from dataset
-   priors: the shipped default model has rotational RMSE 100 deg, roll (twist about m_B)
-   98 deg, direction 27 deg, translation 3.36 mm. ``anchor="input"`` feeds the anchor pose, the
-   anchor composed with EVO's motion since the first frame and the time since the anchor to the
-   core LSTM: with the 6-D rotation output (``benchmark-anchor-6d.pt``) 3.11 mm, 13.4 deg, roll
-   10.6 deg, direction 8.3 deg. ``anchor="residual"`` (output = anchored EVO + correction)
-   starts at anchored EVO and, in 9 minutes of training, never beat that start on validation
-   (test 5.5 mm / 8.5 deg, older dataset ``6ace0bc80b96ca84``).
-2. *Windows vs 1000-frame test ranges.* Default: stateful truncated BPTT, sequences of 5 x 100
-   frames with the hidden state carried (detached) across windows. Measured against independent
-   random 100-frame windows from a zero state (same 9-10 minute budget, dataset
-   ``6ace0bc80b96ca84``): 4.03 vs 3.91 mm, no difference beyond noise; inference over 1000 frames
-   does not degrade with the horizon (shipped model: 4.4 mm in frames 0-99, the zero-state
-   warm-up, then 3.4, 3.3, 3.0 mm in frames 100-299, 300-599, 600-999).
+Two configurations are registered and shipped:
+
+- ``endo-vmfusenet`` (``benchmark.pt``): the paper's configuration. 3.22 / 104 / 27.9, roll
+  102 deg: without an anchor, roll about the capsule axis is unobservable (the magnetic stream is
+  5-DoF and EVO's origin differs in every recording), and with an Euler-vector L2 loss the
+  network averages over roll, which also corrupts the axis. It beats evo-only in translation,
+  not magnetic-only.
+- ``endo-vmfusenet-anchored`` (``benchmark-anchored.pt``, :data:`deep.config.ANCHORED_CONFIG`):
+  beyond the paper. 2.65 / 7.81 / 6.27: it beats both single sensors in translation (by 11 % and
+  39 %), not in rotation (evo-only through the calibrated hand-eye transform: 3.27 deg; the
+  network starts from EVO with identity hand-eye, 8 deg, and training barely improves on that),
+  and stays far from calibrated classical fusion (graph-batch 1.17 mm).
+
+Ablation (each line one change from the line it is indented under; 20-25 epochs, one seed, so
+differences under about 0.1 mm are noise):
+
+=====================================================================  =====================
+configuration                                                          T / R / D
+=====================================================================  =====================
+paper (no anchor, Euler vector, 500-frame sequences)                   3.43 / 106 / 32
+  + linear head skip of the magnetic sample (``head_skip``)            3.04 / 104 / 34
+    + magnetic sample into the core LSTM (``mag_to_core``)             3.02 / 102 / -
+      + 1000-frame sequences                                           3.04 / 99 / 27
+      + weight decay 1e-4                                              3.07 / 109 / 32
+anchor ``input``, 6-D rotation                                         3.37 / 17.4 / 14.1
+  + head skip                                                          2.88 / 18.5 / 14.2
+    + magnetic sample into the core, beta fixed at 0.002               2.88 / 18.7 / 14.7
+    + magnetic sample into the core, 1000-frame sequences              2.64 / 22.8 / 19.1
+anchor ``residual-rotation``, 6-D, head skip, core, 1000 frames        2.62 / 8.59 / 6.96
+  Euler vector instead of 6-D                                          2.67 / 8.07 / 6.84
+  dropout 0.3 instead of 0.1                                           2.70 / 8.41 / 6.78
+  without the head skip                                                3.44 / 8.24 / 6.76
+anchor ``residual`` (pose), 6-D, core, 1000 frames                     5.25 / 7.87 / 6.46
+=====================================================================  =====================
+
+What the ablation says: the linear skip is what lets the network use the magnetic position at
+its precision (through the squashed LSTM states it lands 0.4-0.8 mm worse); sequences as long as
+a test range matter once the network uses the anchor; building the rotation on anchored EVO is
+what brings rotation to EVO's level; residual translation (anchored EVO plus a correction in the
+anchor's frame) inherits EVO's uncalibrated drift (identity hand-eye: 13.8 mm over a test
+range) and never recovers from it. An experiment with a translation correction in W (static
+least-squares blend of the magnetic sample and anchored EVO as its start, 3.7 mm) was dropped.
+A linear least-squares filter of the same inputs (anchored EVO and the linearly mapped magnetic
+sample, with exponential smoothers of their difference) reaches 2.49 mm: the network is near
+what fusion without calibration gives here, and the gap to graph-batch's 1.17 mm is the value of
+calibration (hand-eye, scale, lever arm, clock) that no input tells the network.
+
+Further decisions:
+
+1. *Validation.* Early stopping on the validation part of the training split, each part seen
+   after the end of the training part it continues (``val_context``): on smoke, parts of 40
+   frames seen alone always picked the untrained network (epoch 0).
+2. *Windows.* Stateful truncated BPTT: sequences of ``chunks_per_sequence`` x 100 frames with
+   the hidden state carried (detached) across windows. Without the anchor, independent random
+   100-frame windows from a zero state did as well (4.03 vs 3.91 mm, older dataset
+   ``6ace0bc80b96ca84``); with it, 1000-frame sequences gained 0.25 mm over 500.
 3. *Inputs.* Per sample: time since the previous sample (``log dt``, shifted by the training
    median), validity flags, and zero-fill of every invalid value (NaN never reaches a weight;
    :class:`deep.model.FeatureNorm` writes exact zeros where a flag is off). EVO enters as
    frame-to-frame relative motion from the last tracked frame with a "spans a tracking loss"
    flag; magnetic samples as measured in S.
 4. *beta.* The paper's rule (ratio of the expected position and orientation errors), estimated on
-   validation after every epoch and stored at its end-of-training value (shipped default:
-   0.00177 m/rad; anchored 6-D: 0.0110). Without an anchor the orientation error (roll) stays
-   large, so the rule turns the orientation loss almost off.
+   validation after every epoch and stored at its end-of-training value (``benchmark.pt``:
+   0.00161 m/rad; ``benchmark-anchored.pt``: 0.0154). Without an anchor the orientation error
+   (roll) stays large, so the rule turns the orientation loss almost off.
 5. *Rotation representation.* The paper's Euler vector is the default; ``quaternion`` and ``6d``
    avoid its jump at pi. Without an anchor 6-D did not help (direction 66 vs 30 deg, dataset
-   ``6ace0bc80b96ca84``: the tiny beta leaves rotation barely trained either way); with the
-   anchor 6-D reached 23 deg by epoch 5 where the Euler vector was at 66 deg.
+   ``6ace0bc80b96ca84``); with the anchor 6-D and the Euler vector do alike (table above).
 """
 
 from __future__ import annotations

@@ -130,7 +130,7 @@ class DeepStream(StreamingFuser):
         self._norm_anchor = None if model.anchor_norm is None else model.anchor_norm.numpy_fn()
 
     def _row(self, row: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(row, dtype=torch.float32, device=self._device).view(1, 1, -1)
+        return torch.from_numpy(row.astype(np.float32)).to(self._device).view(1, -1)
 
     def _check_time(self, m: Measurement) -> None:
         prev = self._last_t.get(m.stream)
@@ -145,7 +145,7 @@ class DeepStream(StreamingFuser):
             self._check_time(m)
             x = self._row(self._norm_mag(self._mag.step(m.t, np.asarray(m.values),
                                                           bool(m.valid))))
-            _, _, self._state = self._model.run_mag(x, None, self._state, normalized=True)
+            self._state = self._model.step_mag(x, self._state)
             return None
         if m.stream != "evo":
             return None  # other streams (hall) are not network inputs
@@ -158,11 +158,9 @@ class DeepStream(StreamingFuser):
         base = None
         if self._anchor is not None and self._anchor.base is not None:
             base = self._row(self._anchor.base)
-        st = self._state
-        out, self._state = self._model.run_frames(
-            x, st.mag_last.unsqueeze(1), st.mag_last_x.unsqueeze(1), a, st, base, normalized=True)
-        t = out.translation[0].double().cpu().numpy()
-        r = out.rotation[0].double().cpu().numpy()
+        out, self._state = self._model.step_frame(x, a, self._state, base)
+        t = out.translation.double().cpu().numpy()
+        r = out.rotation.double().cpu().numpy()
         poses, ok = decode_poses(t, r, self._model, self._last_pose)
         pose = poses[0]
         self._last_pose = pose

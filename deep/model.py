@@ -272,19 +272,62 @@ class EndoVMFuseNetModel(nn.Module):
                 head_in.append(a)
         y = self.head(torch.cat(head_in, dim=-1) if len(head_in) > 1 else head_in[0])
         new = state._replace(evo_h=eh, evo_c=ec, core_h=ch, core_c=cc)
+        return self._outputs(y, base), new
+
+    def _outputs(self, y: Tensor, base: Tensor | None) -> NetOutput:
+        """Head output ``y`` (..., 3 + d) to translation and rotation (residual modes: on
+        ``base``)."""
         if self.residual:
             if base is None:
                 raise ValueError("residual-mode network called without its base pose")
             d = self.rotation_rep.dim
             rot = base[..., 3:3 + d] + y[..., 3:]
             if not self.residual_translation:
-                return NetOutput(self.target_shift + self.target_scale * y[..., :3], rot), new
+                return NetOutput(self.target_shift + self.target_scale * y[..., :3], rot)
             r_anchor = base[..., 3 + d:].reshape(*base.shape[:-1], 3, 3)
             # translation correction in the anchor's body frame: x = x_base + R_anchor dx
             dx = torch.einsum("...ij,...j->...i", r_anchor, self.residual_scale * y[..., :3])
-            return NetOutput(base[..., :3] + dx, rot), new
+            return NetOutput(base[..., :3] + dx, rot)
         trans = self.target_shift + self.target_scale * y[..., :3]
-        return NetOutput(trans, y[..., 3:]), new
+        return NetOutput(trans, y[..., 3:])
+
+    # --- single steps (streaming, eval mode) ------------------------------------------------------
+    def step_mag(self, x: Tensor, state: NetState) -> NetState:
+        """One normalised magnetic sample (B, Fm): :meth:`run_mag` over one sample, without its
+        batching overhead (eval mode only: no dropout acts here either way)."""
+        m = self.mag_lstm
+        h, c = torch.lstm_cell(x, (state.mag_h, state.mag_c), m.weight_ih_l0, m.weight_hh_l0,
+                               m.bias_ih_l0, m.bias_hh_l0)
+        return state._replace(mag_h=h, mag_c=c, mag_last=h, mag_last_x=x)
+
+    def step_frame(self, x: Tensor, anchor: Tensor | None, state: NetState,
+                   base: Tensor | None = None) -> tuple[NetOutput, NetState]:
+        """One camera frame (B, F) of normalised inputs reading the last magnetic output:
+        :meth:`run_frames` over one frame with direct calls (the streaming path; a test checks
+        it equals batch inference). Eval mode only: dropout is the identity here."""
+        if self.training:
+            raise RuntimeError("step_frame is the inference path: call model.eval() first")
+        e, core = self.evo_lstm, self.core_lstm
+        eh, ec = torch.lstm_cell(x, (state.evo_h, state.evo_c), e.weight_ih_l0, e.weight_hh_l0,
+                                 e.bias_ih_l0, e.bias_hh_l0)
+        parts = [eh, state.mag_last]
+        if self.mag_to_core:
+            parts.append(state.mag_last_x)
+        if self.anchor_norm is not None:
+            if anchor is None:
+                raise ValueError("anchor-mode network called without anchor features")
+            parts.append(anchor)
+        ch, cc = torch.lstm_cell(torch.cat(parts, dim=-1), (state.core_h, state.core_c),
+                                 core.weight_ih_l0, core.weight_hh_l0, core.bias_ih_l0,
+                                 core.bias_hh_l0)
+        head_in = [ch]
+        if self.head_skip:
+            head_in.append(state.mag_last_x)
+            if anchor is not None:
+                head_in.append(anchor)
+        y = nn.functional.linear(torch.cat(head_in, dim=-1) if len(head_in) > 1 else ch,
+                                 self.head.weight, self.head.bias)
+        return self._outputs(y, base), state._replace(evo_h=eh, evo_c=ec, core_h=ch, core_c=cc)
 
     # --- whole forward --------------------------------------------------------------------------
     def forward(self, inp: NetInput, state: NetState | None = None) -> tuple[NetOutput, NetState]:

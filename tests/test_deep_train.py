@@ -8,12 +8,13 @@ the network never sees; fine as a reference number, never as a network input).
 What holds on smoke (measured; DESIGN.md section 5 names smoke a plumbing preset), for the
 anchored network in residual mode (``anchor="residual"``: the untrained network is EVO anchored
 at the initial pose with identity calibration, 1.25 mm on smoke's test part): 60 short epochs
-bring it to 0.93 mm, which beats ``magnetic-only`` (1.82 mm). It does *not* beat ``evo-only``
-(0.87 mm): smoke's test ranges are 200 frames (7-8 s), over which EVO through the calibrated
-hand-eye transform drifts below 1 mm, and 4 x 360 training frames of two cameras teach the network
-most of that calibration but not all of it. That check is an expected failure, kept so that it
-reports when it starts to pass. On the benchmark (40 s test ranges) the shipped models do beat
-``evo-only``; ``test_shipped_checkpoints_on_the_benchmark`` checks it.
+bring it to 0.90 mm (training seeds 1 and 2: 0.99 and 0.88 mm; with the paper's learning rate
+1e-3 instead of 2e-3, seed 1 never left epoch 0), which beats ``magnetic-only`` (1.82 mm). It does
+*not* beat ``evo-only`` (0.87 mm): smoke's test ranges are 200 frames (7-8 s), over which EVO
+through the calibrated hand-eye transform drifts below 1 mm, and 4 x 360 training frames of two
+cameras teach the network most of that calibration but not all of it. That check is an expected
+failure, kept so that it reports when it starts to pass. On the benchmark (40 s test ranges) the
+anchored shipped model does beat ``evo-only``: ``tests/test_deep_shipped.py`` checks it.
 """
 
 from __future__ import annotations
@@ -114,7 +115,8 @@ def _baseline_mm(name: str, smoke: Dataset) -> tuple[float, str]:
 #: frames, so 16 sequences and 12 optimiser steps per epoch on smoke's 4 x 360 training frames)
 SMOKE_CONFIG = DeepConfig(hidden_size=48, max_epochs=60, patience=100, anchor=AnchorMode.RESIDUAL,
                           rotation=RotationRep.SIX_D, head_skip=True, mag_to_core=True,
-                          window_frames=30, chunks_per_sequence=3, batch_size=4, num_threads=1)
+                          window_frames=30, chunks_per_sequence=3, batch_size=4, lr=2e-3,
+                          num_threads=1)
 
 
 @pytest.fixture(scope="module")
@@ -144,15 +146,15 @@ def test_deep_beats_magnetic_only_on_smoke(smoke: Dataset, trained: dict[str, fl
     mag_mm, source = _baseline_mm("magnetic-only", smoke)
     assert trained["valid_frames"] == trained["frames"]
     assert trained["trans_rmse_mm"] < mag_mm, (trained, mag_mm, source)
-    # training, not the anchored start, does it (measured: 1.25 -> 0.93 mm, best epoch 60)
+    # training, not the anchored start, does it (measured: 1.25 -> 0.90 mm)
     assert trained["best_epoch"] > 0
     assert trained["trans_rmse_mm"] < 0.85 * trained["untrained_mm"], trained
-    assert trained["trans_rmse_mm"] < 1.05  # absolute regression threshold (measured 0.93)
-    assert trained["dir_rmse_deg"] < 2.5  # measured 1.6
+    assert trained["trans_rmse_mm"] < 1.0  # absolute regression threshold (measured 0.90)
+    assert trained["dir_rmse_deg"] < 2.8  # measured 2.25
 
 
 @pytest.mark.xfail(reason="on smoke's 7-8 s test ranges calibrated EVO (0.87 mm) stays ahead of "
-                          "the anchored network (0.93 mm); see the module docstring",
+                          "the anchored network (0.90 mm); see the module docstring",
                    strict=False)
 def test_deep_beats_evo_only_on_smoke(smoke: Dataset, trained: dict[str, float]) -> None:
     evo_mm, source = _baseline_mm("evo-only", smoke)
