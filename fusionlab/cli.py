@@ -93,9 +93,10 @@ def methods() -> None:
     """List the registered methods."""
     from .registry import METHODS, UNCALIBRATED_SUFFIX
 
+    width = max(len(name) for name in METHODS)
     for name, spec in METHODS.items():
         modes = f" (also {name}{UNCALIBRATED_SUFFIX})" if spec.has_uncalibrated else ""
-        typer.echo(f"{name:<16} {spec.description}{modes}")
+        typer.echo(f"{name:<{width}}  {spec.description}{modes}")
 
 
 @app.command()
