@@ -65,6 +65,11 @@ sample, with exponential smoothers of their difference) reaches 2.49 mm: the net
 what fusion without calibration gives here, and the gap to graph-batch's 1.17 mm is the value of
 calibration (hand-eye, scale, lever arm, clock) that no input tells the network.
 
+More data from the same lab does not close the gap either: trained on the benchmark's training
+part plus 20 further simulated recordings in the same lab (60 000 frames more, 2.7x), the paper's
+configuration reached 3.07 / 104 / 23.1 (from 3.22 / 104 / 27.9) and the anchored one
+2.63 / 8.37 / 6.72 (from 2.65 / 7.81 / 6.27).
+
 Further decisions:
 
 1. *Validation.* Early stopping on the validation part of the training split, each part seen
