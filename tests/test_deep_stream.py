@@ -108,3 +108,18 @@ def test_registry_builds_the_deep_fuser() -> None:
 
     f = make_method("endo-vmfusenet", {"hidden_size": 8})
     assert isinstance(f, EndoVMFuseNet) and f.deep_config.hidden_size == 8 and f.causal
+
+
+def test_single_steps_are_inference_only() -> None:
+    fuser = _fitted(DeepConfig(hidden_size=4))
+    model = fuser.model
+    st = model.initial_state(1)
+    x = torch.zeros(1, model.evo_norm.shift.numel())
+    model.train()
+    try:
+        with pytest.raises(RuntimeError, match="eval"):
+            model.step_frame(x, None, st)
+    finally:
+        model.eval()
+    out, new = model.step_frame(x, None, st)
+    assert out.translation.shape == (1, 3) and new.core_h.shape == (1, 4)
