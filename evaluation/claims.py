@@ -348,8 +348,11 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
                f"{'true' if need.passed else 'false'} ({need.numbers})"
                if need.passed is not None else None])
     if offset_sweep is not None:
-        add("C4", "No time synchronization needed", _sweep_checks(deep, offset_sweep),
-            source="clock-offset sweep")
+        sweep = offset_sweep
+        add("C4", "No time synchronization needed", _sweep_checks(deep, sweep),
+            source="clock-offset sweep",
+            notes=[_context(deep_rest, other_deep, lambda f: _sweep_checks(f, sweep),
+                            detail=True)])
     else:
         c4 = [_compare(deep, "translation_mm", best_cal, "translation_mm", "matches"),
               _compare(deep, "rotation_deg", best_cal, "rotation_deg", "matches")]

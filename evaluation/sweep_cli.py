@@ -56,7 +56,8 @@ def sweep_command(
         str | None,
         typer.Option("--methods", help="Registry names separated by commas (default: evo-only, "
                                        "magnetic-only, ekf, graph-batch in both modes, "
-                                       "endo-vmfusenet)."),
+                                       "endo-vmfusenet, and for offset and noise "
+                                       "endo-vmfusenet-anchored)."),
     ] = None,
     out: Annotated[
         Path | None,

@@ -44,7 +44,10 @@ lab for the same seed (offset and noise sweeps; the calibration sweep replaces `
 new motions in that lab, never the benchmark's own recordings, and the same motions at every value
 of a sweep.
 
-**The deep method** (:class:`DeepTraining`). Classical methods are calibrated on each value's
+**The deep methods** (:class:`DeepTraining`; every registry name of group ``deep`` gets its own
+plan, the same for each: ``endo-vmfusenet`` and, in the offset and noise sweeps' defaults,
+``endo-vmfusenet-anchored``; a given :attr:`SweepOptions.deep_checkpoint` is the paper
+configuration's). Classical methods are calibrated on each value's
 training part by the harness (calibration is what they are designed to redo for every set-up).
 Endo-VMFuseNet is
 
@@ -132,6 +135,8 @@ __all__ = [
     "FACTORS",
     "SWEEP_PRESETS",
     "DEFAULT_METHODS",
+    "EXTRA_DEEP_METHODS",
+    "default_methods",
     "DEEP_METHOD",
     "DEFAULT_DEEP_BUDGET_S",
     "SweepOptions",
@@ -257,6 +262,22 @@ DEFAULT_METHODS: tuple[str, ...] = (
     "evo-only", "magnetic-only", "ekf", "ekf-uncalibrated", "graph-batch",
     "graph-batch-uncalibrated", DEEP_METHOD,
 )
+#: Deep configurations beyond the paper that the offset and noise sweeps add to the defaults
+#: (evaluated as shipped; the calibration sweep, which retrains per value, leaves them out).
+EXTRA_DEEP_METHODS: tuple[str, ...] = ("endo-vmfusenet-anchored",)
+
+
+def default_methods(kind: SweepKind | str) -> tuple[str, ...]:
+    """The methods a sweep of ``kind`` runs when none are given."""
+    kind = parse_enum(SweepKind, kind, "sweep kind")
+    return DEFAULT_METHODS + (() if kind is SweepKind.CALIBRATION else EXTRA_DEEP_METHODS)
+
+
+def _deep_names() -> set[str]:
+    """Registry names of the deep group (each planned by the sweep, see :class:`_DeepPlan`)."""
+    from fusionlab.registry import METHODS
+
+    return {n for n, s in METHODS.items() if s.group == "deep"}
 #: Default training-time cap of the deep method (s) per :class:`DeepTraining` mode.
 DEFAULT_DEEP_BUDGET_S: dict[DeepTraining, float] = {
     DeepTraining.BENCHMARK: 300.0, DeepTraining.ONCE: 120.0, DeepTraining.PER_VALUE: 60.0,
@@ -583,7 +604,8 @@ def _check_benchmark_lab(preset: Preset, seed: int) -> Preset:
 
 
 def _prepare_model(plan: _DeepPlan, preset: Preset, kind: SweepKind, seed: int,
-                   noise_target: NoiseTarget, directory: Path, progress: ProgressFn) -> None:
+                   noise_target: NoiseTarget, directory: Path, progress: ProgressFn,
+                   name: str = DEEP_METHOD) -> None:
     """BENCHMARK / ONCE: find or train the one model every value evaluates (fills ``plan``).
 
     Never raises for the deep method's own faults: a missing package makes it 'unavailable', an
@@ -593,7 +615,7 @@ def _prepare_model(plan: _DeepPlan, preset: Preset, kind: SweepKind, seed: int,
 
     t0 = time.perf_counter()
     try:
-        fuser = make_method(DEEP_METHOD, _deep_run_config(plan))
+        fuser = make_method(name, _deep_run_config(plan))
     except ModuleNotFoundError as e:
         plan.status, plan.error = "unavailable", f"not implemented here: {_one_line(e)}"
         return
@@ -628,7 +650,7 @@ def _prepare_model(plan: _DeepPlan, preset: Preset, kind: SweepKind, seed: int,
                          "source": "trained now"}
         progress(0, 1, f"deep: training (<= {plan.budget_s:g} s)")
         fuser.fit_split(train, val, dataset_fingerprint=data.fingerprint())
-        path = directory / "deep_model.pt"
+        path = directory / f"{name}.pt"
         fuser.save(path)
     except Exception as e:
         plan.status, plan.error = "failed", f"training: {_one_line(e)}"
@@ -832,19 +854,21 @@ class SweepResult:
 # ----------------------------------------------------------------------------------------------
 # the sweep
 # ----------------------------------------------------------------------------------------------
-def _entries(methods: Sequence[Any] | None) -> tuple[list[MethodEntry | None], list[str]]:
-    """Harness entries per method (None for the registry's deep method: planned per value)."""
+def _entries(methods: Sequence[Any] | None, kind: SweepKind = SweepKind.OFFSET,
+             ) -> tuple[list[MethodEntry | None], list[str]]:
+    """Harness entries per method (None for a registry deep method: planned, :class:`_DeepPlan`)."""
     from .harness import RESERVED_NAMES, MethodEntry
 
-    given = list(DEFAULT_METHODS if methods is None else methods)
+    given = list(default_methods(kind) if methods is None else methods)
+    deep = _deep_names()
     if not given:
         raise ConfigError("no methods to sweep")
     entries: list[MethodEntry | None] = []
     names: list[str] = []
     for m in given:
-        if isinstance(m, str) and m == DEEP_METHOD:
+        if isinstance(m, str) and m in deep:
             entries.append(None)
-            names.append(DEEP_METHOD)
+            names.append(m)
             continue
         e = MethodEntry.coerce(m)  # ConfigError for an unknown registry name
         if not e.name or "/" in e.name or e.name in RESERVED_NAMES:
@@ -857,19 +881,19 @@ def _entries(methods: Sequence[Any] | None) -> tuple[list[MethodEntry | None], l
     return entries, names
 
 
-def _deep_entry(plan: _DeepPlan) -> MethodEntry | None:
+def _deep_entry(plan: _DeepPlan, name: str = DEEP_METHOD) -> MethodEntry | None:
     from fusionlab.registry import make_method
 
     from .harness import MethodEntry
 
     if plan.mode is DeepTraining.PER_VALUE:
-        return MethodEntry(DEEP_METHOD, functools.partial(make_method, DEEP_METHOD,
-                                                          _deep_run_config(plan)), group="deep")
+        return MethodEntry(name, functools.partial(make_method, name, _deep_run_config(plan)),
+                           group="deep")
     if plan.checkpoint is None:
         return None
     # group 'custom' keeps the harness from applying its deep policy (fit() loads, never trains);
     # the sweep records it as group 'deep' (_point), which is how the claims find the network
-    return MethodEntry(DEEP_METHOD, functools.partial(PretrainedDeep, str(plan.checkpoint)),
+    return MethodEntry(name, functools.partial(PretrainedDeep, str(plan.checkpoint), name),
                        group="custom")
 
 
@@ -885,21 +909,21 @@ def _slim(method: dict[str, Any]) -> dict[str, Any]:
 
 
 def _point(value: float, ds: Dataset, result: ComparisonResult | None, names: Sequence[str],
-           plan: _DeepPlan | None, wall_s: float) -> SweepPoint:
+           plans: Mapping[str, _DeepPlan], wall_s: float) -> SweepPoint:
     from .claims import evaluate_claims, scores_from_methods
 
     by_name: dict[str, dict[str, Any]] = {}
     if result is not None:
         d = result.to_dict()
         by_name = {m["name"]: _slim(m) for m in d["methods"]}
-    if plan is not None and DEEP_METHOD in names:
-        m = by_name.get(DEEP_METHOD)
-        if m is None:  # no model to evaluate (ONCE mode: missing package or failed training)
-            m = {"name": DEEP_METHOD, "group": "deep", "calibrated": None,
+    for name, plan in plans.items():
+        m = by_name.get(name)
+        if m is None:  # no model to evaluate (missing package or failed training)
+            m = {"name": name, "group": "deep", "calibrated": None,
                  "status": plan.status or "failed", "error": plan.error, "pooled": None,
                  "recordings": [], "calibration": None, "calibration_check": None, "notes": []}
         m = {**m, "group": "deep", "notes": [*m.get("notes", []), f"sweep: {plan.note}"]}
-        by_name[DEEP_METHOD] = m
+        by_name[name] = m
     methods = tuple(by_name[n] for n in names)
     scores = scores_from_methods(list(methods))
     claims = tuple(evaluate_claims(scores))
@@ -909,6 +933,11 @@ def _point(value: float, ds: Dataset, result: ComparisonResult | None, names: Se
                "attrs": dict(ds.attrs)}
     return SweepPoint(value, dataset, _truth_summary(ds), {n: scores[n] for n in names},
                       methods, claims, wall_s)
+
+
+def _plan_facts(plans: Mapping[str, _DeepPlan]) -> dict[str, dict[str, Any]]:
+    return {n: {"training": p.mode.value, "budget_s": p.budget_s, "note": p.note, **p.info}
+            for n, p in plans.items()}
 
 
 def _scaled(progress: ProgressFn, base: int, units: int, total: int, prefix: str) -> ProgressFn:
@@ -949,31 +978,37 @@ def run_sweep(
     options = options or SweepOptions()
     if workers is not None and (isinstance(workers, bool) or int(workers) < 1):
         raise ConfigError(f"workers must be >= 1, got {workers}")
-    entries, names = _entries(methods)
-    plan = _plan_deep(kind, options, spec, seed)  # checks the options even if deep is not run
-    if DEEP_METHOD not in names:
-        plan = None
-    one_model = plan is not None and plan.mode is not DeepTraining.PER_VALUE
-    train_units = 1 if one_model else 0
+    entries, names = _entries(methods, kind)
+    base_plan = _plan_deep(kind, options, spec, seed)  # checks the options even if deep is not run
+    # one plan per deep method; a given checkpoint is the paper configuration's
+    plans = {n: replace(base_plan, info={},
+                        checkpoint=base_plan.checkpoint if n == DEEP_METHOD else None)
+             for n, e in zip(names, entries, strict=True) if e is None}
+    one_model = base_plan.mode is not DeepTraining.PER_VALUE
+    train_units = len(plans) if one_model else 0
     per_value = 1 + len(names)
     total = train_units + len(vals) * per_value
     notes: list[str] = []
     progress(0, total, f"{kind.value} sweep")
 
     with contextlib.ExitStack() as stack:
-        if one_model and plan is not None and plan.checkpoint is None:
-            tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="fusionlab-sweep-")))
-            _prepare_model(plan, spec, kind, seed, options.noise_target, tmp,
-                           _scaled(progress, 0, 1, total, "deep"))
-        elif one_model and plan is not None:  # a checkpoint given by the caller
-            with contextlib.suppress(ImportError):
-                plan.info.update(_checkpoint_facts(plan.checkpoint))
-        if plan is not None and plan.info.get("checkpoint_in_progress"):
-            notes.append(f"{DEEP_METHOD}: the checkpoint {plan.info.get('checkpoint')} is still "
-                         f"being trained ({plan.info.get('checkpoint_epochs')} epochs so far)")
-        if plan is not None and plan.error:
-            notes.append(f"{DEEP_METHOD} {plan.status}: {plan.error}")
-        deep_entry = _deep_entry(plan) if plan is not None else None
+        tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="fusionlab-sweep-")))
+        deep_entries = []
+        for k, (name, plan) in enumerate(plans.items()):
+            if one_model and plan.checkpoint is None:
+                _prepare_model(plan, spec, kind, seed, options.noise_target, tmp,
+                               _scaled(progress, k, 1, total, name), name)
+            elif one_model:  # a checkpoint given by the caller
+                with contextlib.suppress(ImportError):
+                    plan.info.update(_checkpoint_facts(plan.checkpoint))
+            if plan.info.get("checkpoint_in_progress"):
+                notes.append(f"{name}: the checkpoint {plan.info.get('checkpoint')} is still "
+                             f"being trained ({plan.info.get('checkpoint_epochs')} epochs so far)")
+            if plan.error:
+                notes.append(f"{name} {plan.status}: {plan.error}")
+            entry = _deep_entry(plan, name)
+            if entry is not None:
+                deep_entries.append(entry)
         points = []
         for i, v in enumerate(vals):
             t0 = time.perf_counter()
@@ -982,16 +1017,15 @@ def run_sweep(
             progress(base, total, f"{label}: simulate")
             ds = simulate_sweep_dataset(kind, v, preset=spec, seed=seed,
                                         noise_target=options.noise_target)
-            run = [e for e in entries if e is not None]
-            if deep_entry is not None:
-                run.insert(0, deep_entry)  # first: the longest task starts first in the pool
+            # the deep methods first: the longest tasks start first in the pool
+            run = deep_entries + [e for e in entries if e is not None]
             result = None
             if run:
                 result = compare(ds, run, SPLIT, workers=workers,
                                  progress=_scaled(progress, base + 1, len(names), total, label),
                                  options=CompareOptions(deep=DeepPolicy.RETRAIN))
                 notes += [f"{label}: {n}" for n in result.notes]
-            points.append(_point(v, ds, result, names, plan, time.perf_counter() - t0))
+            points.append(_point(v, ds, result, names, plans, time.perf_counter() - t0))
             progress(base + per_value, total, f"{label}: done")
 
     f = FACTORS[kind]
@@ -1004,9 +1038,10 @@ def run_sweep(
                    "description": spec.description},
         "seed": seed, "recording_seed": recording_seed(seed),
         "classical": "calibrated on each value's training part (the harness's protocol)",
-        "deep": None if plan is None else {"training": plan.mode.value,
-                                           "budget_s": plan.budget_s, "note": plan.note,
-                                           **plan.info},
+        # the paper configuration's (or the first deep method's), and every deep method's
+        "deep": next(iter(_plan_facts(plans).values()), None) if DEEP_METHOD not in plans
+        else _plan_facts(plans)[DEEP_METHOD],
+        "deep_methods": _plan_facts(plans),
     }
     if kind is SweepKind.NOISE:
         protocol["noise_target"] = options.noise_target.value
@@ -1096,8 +1131,10 @@ def render_markdown(result: SweepResult, figure: str | None) -> str:
              f"Data per value: `{result.protocol['preset']['name']}` "
              f"({result.protocol['preset']['description']}), seed {result.protocol['seed']}; "
              f"split `{SPLIT}`. Classical methods: {result.protocol['classical']}."]
-    if result.protocol.get("deep"):
-        lines += ["", f"Deep method: {result.protocol['deep']['note']}."]
+    deep_methods = result.protocol.get("deep_methods") or (
+        {DEEP_METHOD: result.protocol["deep"]} if result.protocol.get("deep") else {})
+    for name, facts in deep_methods.items():
+        lines += ["", f"Deep method `{name}`: {facts['note']}."]
     if "noise_target" in result.protocol:
         lines += ["", f"Noise scaled on: {result.protocol['noise_target']}."]
     for metric in METRICS:

@@ -230,6 +230,28 @@ def test_missing_deep_package_is_reported_and_others_run(monkeypatch: pytest.Mon
         assert result.protocol["deep"]["training"] == training.value
 
 
+def test_every_deep_method_gets_its_own_plan(monkeypatch: pytest.MonkeyPatch) -> None:
+    # two deep registry names: each is planned (here: found unavailable), recorded as group
+    # 'deep' and listed in the protocol; the defaults add the anchored one to offset and noise
+    from evaluation.sweeps import EXTRA_DEEP_METHODS, default_methods
+    from fusionlab import registry
+
+    assert set(EXTRA_DEEP_METHODS) <= set(default_methods("offset"))
+    assert set(EXTRA_DEEP_METHODS) <= set(default_methods("noise"))
+    assert not set(EXTRA_DEEP_METHODS) & set(default_methods("calibration"))
+    names = [DEEP_METHOD, *EXTRA_DEEP_METHODS]
+    for n in names:
+        monkeypatch.setitem(registry.METHODS, n, replace(
+            registry.METHODS[n], target=f"deep._no_such_module:{n.replace('-', '_')}"))
+    result = run_sweep("offset", [0.05], [*names, DeadReckoning()], preset=TINY, workers=1,
+                       options=SweepOptions(deep_training="once", deep_budget_s=1.0))
+    status = result.statuses()
+    assert status == {**{n: ["unavailable"] for n in names}, "test-dead-reckoning": ["ok"]}
+    assert all(result.points[0].scores[n].group == "deep" for n in names)
+    assert set(result.protocol["deep_methods"]) == set(names)
+    assert result.protocol["deep"] == result.protocol["deep_methods"][DEEP_METHOD]
+
+
 def test_cli_end_to_end(tmp_path: Path) -> None:
     import typer
     from typer.testing import CliRunner
