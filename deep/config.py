@@ -102,6 +102,14 @@ class DeepConfig:
     #: linear combinations of the measured position with the anchor features directly instead of
     #: through the magnetic LSTM's squashed state
     mag_to_core: bool = False
+    #: ours, anchor mode ``residual-rotation`` with the 6-D representation only: the rotation is
+    #: the anchored EVO rotation times a body-frame correction, ``R = R_base Exp(delta)`` (the
+    #: head regresses ``delta``, 3 numbers), and the core LSTM (and the head skip) read the
+    #: measured magnet axis rotated into the base's body frame, ``R_base^T (A m + c)``, with
+    #: ``A, c`` a least-squares map of the normalised magnetic axis onto the body axis fitted on
+    #: the training frames (buffers): a misaligned axis is then linear in an input, and the
+    #: correction that aligns it linear in ``delta``
+    body_rotation: bool = False
     # --- windows and back-propagation through time (ours) ---------------------------------------
     window_frames: int = 100  #: camera frames per back-propagation window
     #: consecutive windows per training sequence with the hidden state carried across them
@@ -161,6 +169,9 @@ class DeepConfig:
             (self.beta is None or self.beta > 0, "beta must be > 0 (or None for the paper's rule)"),
             (0.0 <= self.beta_smoothing < 1.0, "beta_smoothing must be in [0, 1)"),
             (0.0 < self.val_fraction < 0.5, "val_fraction must be in (0, 0.5)"),
+            (not self.body_rotation or (self.anchor is AnchorMode.RESIDUAL_ROTATION
+                                        and self.rotation is RotationRep.SIX_D),
+             "body_rotation needs anchor mode 'residual-rotation' and rotation '6d'"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -215,10 +226,12 @@ class DeepConfig:
 #: ``endo-vmfusenet-anchored``. It uses ``initial_pose`` (granted to every method by the harness),
 #: regresses translation in W with a least-squares-initialised linear skip of the magnetic sample
 #: and the anchor features into the head, feeds the magnetic sample to the core LSTM too, builds
-#: the rotation on the anchored EVO rotation, and trains on 1000-frame sequences (the length of a
-#: benchmark test range). See ``deep/fuser.py`` for the measured ablations.
+#: the rotation on the anchored EVO rotation (corrected in the body frame, reading the measured
+#: axis in that frame), and trains on 1000-frame sequences (the length of a benchmark test
+#: range). See ``deep/fuser.py`` for the measured ablations.
 ANCHORED_CONFIG = DeepConfig(anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
-                             head_skip=True, mag_to_core=True, chunks_per_sequence=10)
+                             head_skip=True, mag_to_core=True, body_rotation=True,
+                             chunks_per_sequence=10)
 
 
 def resolve_device(device: str = "auto") -> str:

@@ -346,6 +346,21 @@ def fit_normalization(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecordi
     with torch.no_grad():
         model.target_shift.copy_(_f32(pos.mean(axis=0)))
         model.target_scale.copy_(_f32(np.maximum(pos.std(axis=0), 1e-6)))
+        if config.body_rotation:  # least squares: normalised magnet axis -> body z axis in W
+            xs, zs = [], []
+            for s in seqs:
+                if s.target_rot is None:
+                    continue
+                mag_x = model.mag_norm(_f32(s.mag)).numpy()
+                ext = np.concatenate([np.zeros((1, mag_x.shape[1]), np.float32), mag_x])
+                rows = ext[s.mag_idx]
+                ok = rows[:, 6] > 0.5
+                xs.append(np.c_[rows[ok, 3:6], np.ones(int(ok.sum()))])
+                zs.append(np.cross(s.target_rot[ok, :3], s.target_rot[ok, 3:6]))
+            w = np.linalg.lstsq(np.concatenate(xs).astype(np.float64),
+                                np.concatenate(zs).astype(np.float64), rcond=None)[0]
+            model.axis_map.copy_(_f32(w[:3].T))
+            model.axis_bias.copy_(_f32(w[3]))
         if config.anchor is AnchorMode.RESIDUAL:  # RMS of what the base misses, per axis
             res = np.concatenate([s.target_pos - s.base[:, :3] for s in seqs
                                   if s.base is not None and s.target_pos is not None])
@@ -366,7 +381,9 @@ def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording]
     absorbs EVO's scale and hand-eye rotation, learnt from data; every other weight stays 0, so
     nothing absolute (which would let the fit memorise recordings) enters. In rotation-residual
     mode: as without residual mode, for the translation rows only (the rotation rows stay 0: the
-    anchored EVO rotation). Ridge-regularised.
+    anchored EVO rotation); with ``body_rotation`` the skip also reads the axis feature and the
+    rotation rows start at the fit of the body-frame correction ``Log(R_base^T R)``.
+    Ridge-regularised.
     """
     residual = config.anchor is AnchorMode.RESIDUAL
     rot_residual = config.anchor is AnchorMode.RESIDUAL_ROTATION
@@ -390,9 +407,16 @@ def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording]
         parts = [ext[s.mag_idx]]
         if model.anchor_norm is not None and s.anchor is not None:
             parts.append(model.anchor_norm(_f32(s.anchor)).numpy())
-        xs.append(np.concatenate(parts, axis=1))
         pos_n = (s.target_pos - model.target_shift.numpy()) / model.target_scale.numpy()
-        ys.append(pos_n if rot_residual else np.concatenate([pos_n, s.target_rot], axis=1))
+        if config.body_rotation and s.base is not None:
+            parts.append(model.axis_feature(_f32(ext[s.mag_idx]), _f32(s.base)).numpy())
+            base_r = Rotation.from_matrix(_base_matrix_np(s.base))
+            gt_r = Rotation.from_matrix(_base_matrix_np(np.c_[np.zeros((len(s), 3)),
+                                                              s.target_rot]))
+            ys.append(np.concatenate([pos_n, (base_r.inv() * gt_r).as_rotvec()], axis=1))
+        else:
+            ys.append(pos_n if rot_residual else np.concatenate([pos_n, s.target_rot], axis=1))
+        xs.append(np.concatenate(parts, axis=1))
     if not xs:
         return
     x = np.concatenate(xs).astype(np.float64)
@@ -409,6 +433,14 @@ def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording]
     model.head.weight[rows, :h] *= lstm_gain
     model.head.weight[rows, h:] = _f32(w[:-1].T)
     model.head.bias[rows] = _f32(w[-1])
+
+
+def _base_matrix_np(base: np.ndarray) -> np.ndarray:
+    """Rotation matrices from 6-D columns 3:9 of base-like rows (re-orthonormalised)."""
+    b1 = base[:, 3:6] / np.linalg.norm(base[:, 3:6], axis=1, keepdims=True)
+    b2 = base[:, 6:9] - np.sum(b1 * base[:, 6:9], axis=1, keepdims=True) * b1
+    b2 /= np.linalg.norm(b2, axis=1, keepdims=True)
+    return np.stack([b1, b2, np.cross(b1, b2)], axis=2)
 
 
 def _f32(a: np.ndarray) -> torch.Tensor:

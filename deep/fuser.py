@@ -26,10 +26,11 @@ Two configurations are registered and shipped:
   network averages over roll, which also corrupts the axis. It beats evo-only in translation,
   not magnetic-only.
 - ``endo-vmfusenet-anchored`` (``benchmark-anchored.pt``, :data:`deep.config.ANCHORED_CONFIG`):
-  beyond the paper. 2.65 / 7.81 / 6.27: it beats both single sensors in translation (by 11 % and
-  39 %), not in rotation (evo-only through the calibrated hand-eye transform: 3.27 deg; the
-  network starts from EVO with identity hand-eye, 8 deg, and training barely improves on that),
-  and stays far from calibrated classical fusion (graph-batch 1.17 mm).
+  beyond the paper. 2.68 / 6.46 / 4.04, roll about 5 deg: it beats both single sensors in
+  translation (by 10 % and 38 %), matches magnetic-only in direction (4.04 vs 4.06 deg), and
+  does not beat evo-only in rotation (EVO through the calibrated hand-eye transform: 3.27 deg;
+  the network starts from EVO with identity hand-eye, 8 deg, and the magnetic axis can correct
+  the axis but not roll); it stays far from calibrated classical fusion (graph-batch 1.17 mm).
 
 Ablation (each line one change from the line it is indented under; 20-25 epochs, one seed, so
 differences under about 0.1 mm are noise):
@@ -47,6 +48,7 @@ anchor ``input``, 6-D rotation                                         3.37 / 17
     + magnetic sample into the core, beta fixed at 0.002               2.88 / 18.7 / 14.7
     + magnetic sample into the core, 1000-frame sequences              2.64 / 22.8 / 19.1
 anchor ``residual-rotation``, 6-D, head skip, core, 1000 frames        2.62 / 8.59 / 6.96
+  + body-frame correction reading the axis (``body_rotation``)         2.73 / 6.61 / 4.14
   Euler vector instead of 6-D                                          2.67 / 8.07 / 6.84
   dropout 0.3 instead of 0.1                                           2.70 / 8.41 / 6.78
   without the head skip                                                3.44 / 8.24 / 6.76
@@ -56,7 +58,8 @@ anchor ``residual`` (pose), 6-D, core, 1000 frames                     5.25 / 7.
 What the ablation says: the linear skip is what lets the network use the magnetic position at
 its precision (through the squashed LSTM states it lands 0.4-0.8 mm worse); sequences as long as
 a test range matter once the network uses the anchor; building the rotation on anchored EVO is
-what brings rotation to EVO's level; residual translation (anchored EVO plus a correction in the
+what brings rotation to EVO's level, and correcting it in the body frame with the measured axis
+expressed there (both linear then) what lets the magnetic axis fix the direction; residual translation (anchored EVO plus a correction in the
 anchor's frame) inherits EVO's uncalibrated drift (identity hand-eye: 13.8 mm over a test
 range) and never recovers from it. An experiment with a translation correction in W (static
 least-squares blend of the magnetic sample and anchored EVO as its start, 3.7 mm) was dropped.
@@ -67,8 +70,8 @@ calibration (hand-eye, scale, lever arm, clock) that no input tells the network.
 
 More data from the same lab does not close the gap either: trained on the benchmark's training
 part plus 20 further simulated recordings in the same lab (60 000 frames more, 2.7x), the paper's
-configuration reached 3.07 / 104 / 23.1 (from 3.22 / 104 / 27.9) and the anchored one
-2.63 / 8.37 / 6.72 (from 2.65 / 7.81 / 6.27).
+configuration reached 3.07 / 104 / 23.1 (from 3.22 / 104 / 27.9) and the anchored one, before
+``body_rotation``, 2.63 / 8.37 / 6.72 (from 2.65 / 7.81 / 6.27).
 
 Further decisions:
 
@@ -86,7 +89,7 @@ Further decisions:
    flag; magnetic samples as measured in S.
 4. *beta.* The paper's rule (ratio of the expected position and orientation errors), estimated on
    validation after every epoch and stored at its end-of-training value (``benchmark.pt``:
-   0.00161 m/rad; ``benchmark-anchored.pt``: 0.0154). Without an anchor the orientation error
+   0.00161 m/rad; ``benchmark-anchored.pt``: 0.0207). Without an anchor the orientation error
    (roll) stays large, so the rule turns the orientation loss almost off.
 5. *Rotation representation.* The paper's Euler vector is the default; ``quaternion`` and ``6d``
    avoid its jump at pi. Without an anchor 6-D did not help (direction 66 vs 30 deg, dataset

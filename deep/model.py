@@ -148,6 +148,28 @@ def _lstm(lstm: nn.LSTM, x: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tenso
     return out, h1[0], c1[0]
 
 
+def _base_matrix(base: Tensor) -> Tensor:
+    """The base rotation matrix (..., 3, 3) from a residual-mode base row in 6-D (columns 3:9;
+    orthonormal by construction)."""
+    b1, b2 = base[..., 3:6], base[..., 6:9]
+    return torch.stack([b1, b2, torch.linalg.cross(b1, b2)], dim=-1)
+
+
+def _so3_exp(v: Tensor) -> Tensor:
+    """Rodrigues' formula, (..., 3) -> (..., 3, 3), with series near zero (finite gradients)."""
+    th2 = (v * v).sum(-1)[..., None, None]
+    th = torch.sqrt(th2 + 1e-18)
+    small = th2 < 1e-8
+    a = torch.where(small, 1.0 - th2 / 6.0, torch.sin(th) / th)
+    b = torch.where(small, 0.5 - th2 / 24.0, (1.0 - torch.cos(th)) / th2.clamp(min=1e-12))
+    z = torch.zeros_like(v[..., 0])
+    k = torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1),
+                     torch.stack([v[..., 2], z, -v[..., 0]], -1),
+                     torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+    eye = torch.eye(3, dtype=v.dtype, device=v.device).expand_as(k)
+    return eye + a * k + b * (k @ k)
+
+
 class NetOutput(NamedTuple):
     """Head output: translation of B in W (m) and the rotation representation, per frame."""
 
@@ -174,12 +196,14 @@ class EndoVMFuseNetModel(nn.Module):
         self.evo_lstm = nn.LSTM(len(EVO_LAYOUT), h, batch_first=True)
         self.mag_to_core = bool(config.mag_to_core)
         n_core_mag = len(MAG_LAYOUT) if self.mag_to_core else 0
-        self.core_lstm = nn.LSTM(2 * h + n_anchor + n_core_mag, h, batch_first=True)
+        self.body_rotation = bool(config.body_rotation)
+        n_axis = 3 if self.body_rotation else 0
+        self.core_lstm = nn.LSTM(2 * h + n_anchor + n_core_mag + n_axis, h, batch_first=True)
         self.drop_in = nn.Dropout(config.dropout)
         self.drop_out = nn.Dropout(config.dropout)
         self.head_skip = bool(config.head_skip)
-        n_skip = (len(MAG_LAYOUT) + n_anchor) if self.head_skip else 0
-        self.head = nn.Linear(h + n_skip, 3 + config.rotation.dim)
+        n_skip = (len(MAG_LAYOUT) + n_anchor + n_axis) if self.head_skip else 0
+        self.head = nn.Linear(h + n_skip, 3 + (3 if self.body_rotation else config.rotation.dim))
         self.residual = config.anchor.has_base
         self.residual_translation = config.anchor is AnchorMode.RESIDUAL
         if self.residual:  # the untrained network outputs the base pose (rotation) exactly
@@ -192,6 +216,12 @@ class EndoVMFuseNetModel(nn.Module):
         self.register_buffer("target_scale", torch.ones(3))
         # residual mode: the correction's unit (m), set from the training residuals
         self.register_buffer("residual_scale", torch.ones(1))
+        # body_rotation: the map of the normalised magnet axis (mag row columns 3:6) onto the
+        # body axis in W, fitted on the training frames (only then in the state dict, so that
+        # checkpoints of other configurations load unchanged)
+        if self.body_rotation:
+            self.register_buffer("axis_map", torch.zeros(3, 3))
+            self.register_buffer("axis_bias", torch.zeros(3))
 
     # --- state ----------------------------------------------------------------------------------
     def initial_state(self, batch: int, device: torch.device | str | None = None) -> NetState:
@@ -263,6 +293,9 @@ class EndoVMFuseNetModel(nn.Module):
                 raise ValueError("anchor-mode network called without anchor features")
             a = anchor if normalized else self.anchor_norm(anchor)
             parts.append(a)
+        ax = self.axis_feature(mag_x_at_frames, base) if self.body_rotation else None
+        if ax is not None:
+            parts.append(ax)
         z = self.drop_in(torch.cat(parts, dim=-1))
         c_out, ch, cc = _lstm(self.core_lstm, z, state.core_h, state.core_c)
         head_in = [self.drop_out(c_out)]
@@ -270,6 +303,8 @@ class EndoVMFuseNetModel(nn.Module):
             head_in.append(mag_x_at_frames)
             if a is not None:
                 head_in.append(a)
+            if ax is not None:
+                head_in.append(ax)
         y = self.head(torch.cat(head_in, dim=-1) if len(head_in) > 1 else head_in[0])
         new = state._replace(evo_h=eh, evo_c=ec, core_h=ch, core_c=cc)
         return self._outputs(y, base), new
@@ -281,7 +316,11 @@ class EndoVMFuseNetModel(nn.Module):
             if base is None:
                 raise ValueError("residual-mode network called without its base pose")
             d = self.rotation_rep.dim
-            rot = base[..., 3:3 + d] + y[..., 3:]
+            if self.body_rotation:  # R = R_base Exp(delta), back to 6-D
+                r = _base_matrix(base) @ _so3_exp(y[..., 3:6])
+                rot = torch.cat([r[..., :, 0], r[..., :, 1]], dim=-1)
+            else:
+                rot = base[..., 3:3 + d] + y[..., 3:]
             if not self.residual_translation:
                 return NetOutput(self.target_shift + self.target_scale * y[..., :3], rot)
             r_anchor = base[..., 3 + d:].reshape(*base.shape[:-1], 3, 3)
@@ -290,6 +329,16 @@ class EndoVMFuseNetModel(nn.Module):
             return NetOutput(base[..., :3] + dx, rot)
         trans = self.target_shift + self.target_scale * y[..., :3]
         return NetOutput(trans, y[..., 3:])
+
+    def axis_feature(self, mag_x: Tensor, base: Tensor | None) -> Tensor:
+        """``R_base^T (A m + c)`` for each frame's normalised magnetic row (zero where the row is
+        not a valid sample): the measured axis in the anchored EVO body frame."""
+        if base is None:
+            raise ValueError("body_rotation network called without its base pose")
+        axis_w = mag_x[..., 3:6] @ self.axis_map.T + self.axis_bias
+        r = _base_matrix(base)
+        out = torch.einsum("...ji,...j->...i", r, axis_w)
+        return out * (mag_x[..., 6:7] > 0.5).to(out.dtype)
 
     # --- single steps (streaming, eval mode) ------------------------------------------------------
     def step_mag(self, x: Tensor, state: NetState) -> NetState:
@@ -317,6 +366,9 @@ class EndoVMFuseNetModel(nn.Module):
             if anchor is None:
                 raise ValueError("anchor-mode network called without anchor features")
             parts.append(anchor)
+        ax = self.axis_feature(state.mag_last_x, base) if self.body_rotation else None
+        if ax is not None:
+            parts.append(ax)
         ch, cc = torch.lstm_cell(torch.cat(parts, dim=-1), (state.core_h, state.core_c),
                                  core.weight_ih_l0, core.weight_hh_l0, core.bias_ih_l0,
                                  core.bias_hh_l0)
@@ -325,6 +377,8 @@ class EndoVMFuseNetModel(nn.Module):
             head_in.append(state.mag_last_x)
             if anchor is not None:
                 head_in.append(anchor)
+            if ax is not None:
+                head_in.append(ax)
         y = nn.functional.linear(torch.cat(head_in, dim=-1) if len(head_in) > 1 else ch,
                                  self.head.weight, self.head.bias)
         return self._outputs(y, base), state._replace(evo_h=eh, evo_c=ec, core_h=ch, core_c=cc)

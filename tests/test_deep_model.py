@@ -228,3 +228,54 @@ def test_untrained_residual_network_is_anchored_evo(rep: RotationRep) -> None:
         state.step(0.0, v, bool(ok))
         rows.append(state.base)
     np.testing.assert_allclose(np.array(rows), base, atol=1e-12)
+
+
+@pytest.mark.parametrize("body", [False, True])
+def test_untrained_rotation_residual_network_rotates_as_anchored_evo(body: bool) -> None:
+    """Rotation-residual mode (with or without the body-frame correction) starts with the
+    anchored EVO rotation exactly, whatever its translation head does."""
+    from deep.features import anchor_base
+
+    rec = synthetic_recording(n_frames=80, evo_loss=(30, 45), seed=6)
+    rep = RotationRep.SIX_D
+    model = _model(TINY.with_(anchor=AnchorMode.RESIDUAL_ROTATION, rotation=rep,
+                              body_rotation=body))
+    _, r = _raw(model, rec, rec.gt.poses[0])
+    base = anchor_base(np.asarray(rec.evo.values), np.asarray(rec.evo.valid), rec.gt.poses[0], rep)
+    np.testing.assert_allclose(r, base[:, 3:3 + rep.dim], atol=1e-6)
+
+
+def test_body_rotation_exp_map_and_axis_feature() -> None:
+    """The body-frame correction composes with scipy's exponential map; the axis feature is the
+    mapped axis in the base frame, and zero for an invalid magnetic row."""
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    from deep.features import rot6d
+    from deep.model import _base_matrix, _so3_exp
+
+    rng = np.random.default_rng(3)
+    v = rng.normal(scale=0.4, size=(5, 3))
+    v[0] = 0.0
+    v[1] = 1e-6
+    np.testing.assert_allclose(_so3_exp(torch.tensor(v)).numpy(),
+                               Rotation.from_rotvec(v).as_matrix(), atol=1e-12)
+    g = torch.tensor(v, requires_grad=True)
+    _so3_exp(g).sum().backward()
+    assert torch.isfinite(g.grad).all()
+    base_rot = Rotation.from_rotvec(rng.normal(size=(5, 3)))
+    base = np.c_[np.zeros((5, 3)), rot6d(base_rot)]
+    np.testing.assert_allclose(_base_matrix(torch.tensor(base)).numpy(), base_rot.as_matrix(),
+                               atol=1e-12)
+    model = _model(TINY.with_(anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
+                              body_rotation=True))
+    with torch.no_grad():
+        model.axis_map.copy_(torch.eye(3))
+        model.axis_bias.zero_()
+    row = np.zeros((5, 9), np.float32)
+    row[:, 3:6] = rng.normal(size=(5, 3))
+    row[:, 6] = [1, 1, 1, 1, 0]
+    f = model.axis_feature(torch.tensor(row), torch.tensor(base, dtype=torch.float32)).numpy()
+    want = base_rot.inv().apply(row[:, 3:6].astype(np.float64))
+    np.testing.assert_allclose(f[:4], want[:4], atol=1e-5)
+    np.testing.assert_array_equal(f[4], 0.0)

@@ -23,11 +23,11 @@ from fusionlab.types import Dataset
 pytest.importorskip("fusionlab.sim.presets")
 
 #: file -> (config it must be found for, translation mm / rotation deg / direction deg RMSE
-#: thresholds, about 5-7 % above the measured 3.22 / 104 / 27.9 and 2.65 / 7.81 / 6.27; the
+#: thresholds, about 4-7 % above the measured 3.22 / 104 / 27.9 and 2.68 / 6.46 / 4.04; the
 #: paper's configuration has no rotation threshold: without the anchor roll is a guess)
 SHIPPED = {
     "benchmark.pt": (DeepConfig(), 3.4, None, 30.0),
-    "benchmark-anchored.pt": (ANCHORED_CONFIG, 2.8, 8.3, 6.7),
+    "benchmark-anchored.pt": (ANCHORED_CONFIG, 2.8, 6.9, 4.3),
 }
 
 

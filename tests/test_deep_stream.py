@@ -54,8 +54,10 @@ def measurements(rec: Recording) -> list[Measurement]:
     DeepConfig(hidden_size=12, mag_to_core=True, head_skip=True),
     DeepConfig(hidden_size=12, anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
                head_skip=True, mag_to_core=True),
+    DeepConfig(hidden_size=12, anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
+               head_skip=True, mag_to_core=True, body_rotation=True),
 ], ids=["paper", "anchor-6d-skip", "quat-skip", "residual-euler", "residual-quat-skip",
-        "mag-to-core-skip", "residual-rotation-6d"])
+        "mag-to-core-skip", "residual-rotation-6d", "body-rotation"])
 def test_streaming_equals_batch(config: DeepConfig) -> None:
     rec = synthetic_recording(n_frames=90, rate_hz=30.0, seed=4, evo_loss=(30, 40),
                               mag_invalid_fraction=0.1).stripped()
