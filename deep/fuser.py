@@ -59,10 +59,11 @@ What the ablation says: the linear skip is what lets the network use the magneti
 its precision (through the squashed LSTM states it lands 0.4-0.8 mm worse); sequences as long as
 a test range matter once the network uses the anchor; building the rotation on anchored EVO is
 what brings rotation to EVO's level, and correcting it in the body frame with the measured axis
-expressed there (both linear then) what lets the magnetic axis fix the direction; residual translation (anchored EVO plus a correction in the
-anchor's frame) inherits EVO's uncalibrated drift (identity hand-eye: 13.8 mm over a test
-range) and never recovers from it. An experiment with a translation correction in W (static
-least-squares blend of the magnetic sample and anchored EVO as its start, 3.7 mm) was dropped.
+expressed there (both linear then) what lets the magnetic axis fix the direction; residual
+translation (anchored EVO plus a correction in the anchor's frame) inherits EVO's uncalibrated
+drift (identity hand-eye: 13.8 mm over a test range) and never recovers from it. An experiment
+with a translation correction in W (static least-squares blend of the magnetic sample and
+anchored EVO as its start, 3.7 mm) was dropped.
 A linear least-squares filter of the same inputs (anchored EVO and the linearly mapped magnetic
 sample, with exponential smoothers of their difference) reaches 2.49 mm: the network is near
 what fusion without calibration gives here, and the gap to graph-batch's 1.17 mm is the value of
