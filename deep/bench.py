@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusionlab.fuser import Measurement
+from fusionlab.fuser import Fuser, Measurement
 from fusionlab.geometry import angle_between
 from fusionlab.types import Dataset, Recording
 
@@ -46,8 +46,9 @@ def stream_measurements(rec: Recording) -> list[Measurement]:
     return [m for _, _, m in items]
 
 
-def accuracy(fuser: EndoVMFuseNet, tests: Sequence[Recording]) -> dict[str, float]:
-    """RMSE over the valid frames of the test recordings (each anchored at its first gt pose)."""
+def accuracy(fuser: Fuser, tests: Sequence[Recording]) -> dict[str, float]:
+    """RMSE over the valid frames of the test recordings (each anchored at its first gt pose);
+    any fitted :class:`~fusionlab.fuser.Fuser`."""
     et, er, ed = [], [], []
     n_valid = n = 0
     for r in tests:

@@ -42,6 +42,7 @@ from .features import (
     evo_features,
     mag_features,
     rotation_to_target,
+    target_to_rotation,
 )
 from .model import EndoVMFuseNetModel, NetInput
 
@@ -351,9 +352,7 @@ def fit_normalization(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecordi
             for s in seqs:
                 if s.target_rot is None:
                     continue
-                mag_x = model.mag_norm(_f32(s.mag)).numpy()
-                ext = np.concatenate([np.zeros((1, mag_x.shape[1]), np.float32), mag_x])
-                rows = ext[s.mag_idx]
+                rows = _mag_rows_at_frames(model, s)
                 ok = rows[:, 6] > 0.5
                 xs.append(np.c_[rows[ok, 3:6], np.ones(int(ok.sum()))])
                 zs.append(np.cross(s.target_rot[ok, :3], s.target_rot[ok, 3:6]))
@@ -402,17 +401,15 @@ def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording]
             miss = np.einsum("nji,nj->ni", r_anchor, s.target_pos - s.base[:, :3])
             ys.append(miss / float(model.residual_scale))
             continue
-        mag_x = model.mag_norm(_f32(s.mag)).numpy()
-        ext = np.concatenate([np.zeros((1, mag_x.shape[1]), np.float32), mag_x])
-        parts = [ext[s.mag_idx]]
+        mag_rows = _mag_rows_at_frames(model, s)
+        parts = [mag_rows]
         if model.anchor_norm is not None and s.anchor is not None:
             parts.append(model.anchor_norm(_f32(s.anchor)).numpy())
         pos_n = (s.target_pos - model.target_shift.numpy()) / model.target_scale.numpy()
         if config.body_rotation and s.base is not None:
-            parts.append(model.axis_feature(_f32(ext[s.mag_idx]), _f32(s.base)).numpy())
-            base_r = Rotation.from_matrix(_base_matrix_np(s.base))
-            gt_r = Rotation.from_matrix(_base_matrix_np(np.c_[np.zeros((len(s), 3)),
-                                                              s.target_rot]))
+            parts.append(model.axis_feature(_f32(mag_rows), _f32(s.base)).numpy())
+            base_r, _ = target_to_rotation(s.base[:, 3:9], RotationRep.SIX_D)
+            gt_r, _ = target_to_rotation(s.target_rot, RotationRep.SIX_D)
             ys.append(np.concatenate([pos_n, (base_r.inv() * gt_r).as_rotvec()], axis=1))
         else:
             ys.append(pos_n if rot_residual else np.concatenate([pos_n, s.target_rot], axis=1))
@@ -435,12 +432,12 @@ def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording]
     model.head.bias[rows] = _f32(w[-1])
 
 
-def _base_matrix_np(base: np.ndarray) -> np.ndarray:
-    """Rotation matrices from 6-D columns 3:9 of base-like rows (re-orthonormalised)."""
-    b1 = base[:, 3:6] / np.linalg.norm(base[:, 3:6], axis=1, keepdims=True)
-    b2 = base[:, 6:9] - np.sum(b1 * base[:, 6:9], axis=1, keepdims=True) * b1
-    b2 /= np.linalg.norm(b2, axis=1, keepdims=True)
-    return np.stack([b1, b2, np.cross(b1, b2)], axis=2)
+def _mag_rows_at_frames(model: EndoVMFuseNetModel, s: SequenceArrays) -> np.ndarray:
+    """The normalised magnetic row each frame of ``s`` reads (zeros before the first sample),
+    as the network's gather does."""
+    mag_x = model.mag_norm(_f32(s.mag)).numpy()
+    ext = np.concatenate([np.zeros((1, mag_x.shape[1]), np.float32), mag_x])
+    return ext[s.mag_idx]
 
 
 def _f32(a: np.ndarray) -> torch.Tensor:

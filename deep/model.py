@@ -284,30 +284,30 @@ class EndoVMFuseNetModel(nn.Module):
         and ``anchor`` already went through their :class:`FeatureNorm` (streaming)."""
         x = evo if normalized else self.evo_norm(evo)
         e_out, eh, ec = _lstm(self.evo_lstm, x, state.evo_h, state.evo_c)
-        parts = [e_out, mag_at_frames]
-        if self.mag_to_core:
-            parts.append(mag_x_at_frames)
-        a = None
-        if self.anchor_norm is not None:
-            if anchor is None:
-                raise ValueError("anchor-mode network called without anchor features")
-            a = anchor if normalized else self.anchor_norm(anchor)
-            parts.append(a)
-        ax = self.axis_feature(mag_x_at_frames, base) if self.body_rotation else None
-        if ax is not None:
-            parts.append(ax)
-        z = self.drop_in(torch.cat(parts, dim=-1))
+        a = anchor if normalized or anchor is None or self.anchor_norm is None \
+            else self.anchor_norm(anchor)
+        core_in, skip = self._core_and_skip_inputs(e_out, mag_at_frames, mag_x_at_frames, a, base)
+        z = self.drop_in(core_in)
         c_out, ch, cc = _lstm(self.core_lstm, z, state.core_h, state.core_c)
-        head_in = [self.drop_out(c_out)]
-        if self.head_skip:
-            head_in.append(mag_x_at_frames)
-            if a is not None:
-                head_in.append(a)
-            if ax is not None:
-                head_in.append(ax)
-        y = self.head(torch.cat(head_in, dim=-1) if len(head_in) > 1 else head_in[0])
+        y = self.head(torch.cat([self.drop_out(c_out), *skip], dim=-1) if skip else
+                      self.drop_out(c_out))
         new = state._replace(evo_h=eh, evo_c=ec, core_h=ch, core_c=cc)
         return self._outputs(y, base), new
+
+    def _core_and_skip_inputs(self, evo_out: Tensor, mag_out: Tensor, mag_x: Tensor,
+                              anchor: Tensor | None, base: Tensor | None,
+                              ) -> tuple[Tensor, list[Tensor]]:
+        """The core LSTM's input (EVO and magnetic LSTM outputs, then the options' extras) and
+        the head skip's extra inputs, for :meth:`run_frames` and :meth:`step_frame` alike.
+        ``anchor`` is already normalised."""
+        if self.anchor_norm is not None and anchor is None:
+            raise ValueError("anchor-mode network called without anchor features")
+        a = anchor if self.anchor_norm is not None else None
+        ax = self.axis_feature(mag_x, base) if self.body_rotation else None
+        extras = [t for t in (a, ax) if t is not None]
+        core = [evo_out, mag_out, *([mag_x] if self.mag_to_core else []), *extras]
+        skip = [mag_x, *extras] if self.head_skip else []
+        return torch.cat(core, dim=-1), skip
 
     def _outputs(self, y: Tensor, base: Tensor | None) -> NetOutput:
         """Head output ``y`` (..., 3 + d) to translation and rotation (residual modes: on
@@ -359,27 +359,11 @@ class EndoVMFuseNetModel(nn.Module):
         e, core = self.evo_lstm, self.core_lstm
         eh, ec = torch.lstm_cell(x, (state.evo_h, state.evo_c), e.weight_ih_l0, e.weight_hh_l0,
                                  e.bias_ih_l0, e.bias_hh_l0)
-        parts = [eh, state.mag_last]
-        if self.mag_to_core:
-            parts.append(state.mag_last_x)
-        if self.anchor_norm is not None:
-            if anchor is None:
-                raise ValueError("anchor-mode network called without anchor features")
-            parts.append(anchor)
-        ax = self.axis_feature(state.mag_last_x, base) if self.body_rotation else None
-        if ax is not None:
-            parts.append(ax)
-        ch, cc = torch.lstm_cell(torch.cat(parts, dim=-1), (state.core_h, state.core_c),
-                                 core.weight_ih_l0, core.weight_hh_l0, core.bias_ih_l0,
-                                 core.bias_hh_l0)
-        head_in = [ch]
-        if self.head_skip:
-            head_in.append(state.mag_last_x)
-            if anchor is not None:
-                head_in.append(anchor)
-            if ax is not None:
-                head_in.append(ax)
-        y = nn.functional.linear(torch.cat(head_in, dim=-1) if len(head_in) > 1 else ch,
+        core_in, skip = self._core_and_skip_inputs(eh, state.mag_last, state.mag_last_x, anchor,
+                                                   base)
+        ch, cc = torch.lstm_cell(core_in, (state.core_h, state.core_c), core.weight_ih_l0,
+                                 core.weight_hh_l0, core.bias_ih_l0, core.bias_hh_l0)
+        y = nn.functional.linear(torch.cat([ch, *skip], dim=-1) if skip else ch,
                                  self.head.weight, self.head.bias)
         return self._outputs(y, base), state._replace(evo_h=eh, evo_c=ec, core_h=ch, core_c=cc)
 

@@ -1029,6 +1029,7 @@ def run_sweep(
             progress(base + per_value, total, f"{label}: done")
 
     f = FACTORS[kind]
+    deep_facts = _plan_facts(plans)
     protocol: dict[str, Any] = {
         "kind": kind.value, "factor": f.description, "split": SPLIT,
         "preset": {"name": spec.name, "stomachs": list(spec.stomachs),
@@ -1039,9 +1040,8 @@ def run_sweep(
         "seed": seed, "recording_seed": recording_seed(seed),
         "classical": "calibrated on each value's training part (the harness's protocol)",
         # the paper configuration's (or the first deep method's), and every deep method's
-        "deep": next(iter(_plan_facts(plans).values()), None) if DEEP_METHOD not in plans
-        else _plan_facts(plans)[DEEP_METHOD],
-        "deep_methods": _plan_facts(plans),
+        "deep": deep_facts.get(DEEP_METHOD, next(iter(deep_facts.values()), None)),
+        "deep_methods": deep_facts,
     }
     if kind is SweepKind.NOISE:
         protocol["noise_target"] = options.noise_target.value

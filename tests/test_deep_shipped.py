@@ -11,7 +11,6 @@ computed here on the same frames (calibrated on the training split, as in ``comp
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from deep.bench import accuracy
@@ -52,12 +51,7 @@ def _single_sensor_mm(name: str, ds: Dataset) -> float:
     from fusionlab.registry import make_method
 
     method = make_method(name).fit(ds.parts("paper", "train") + ds.parts("paper", "validation"))
-    errs = []
-    for r in ds.parts("paper", "test"):
-        est = method.estimate(r.stripped(), initial_pose=r.gt.poses[0])
-        errs.append(np.linalg.norm(est.trajectory.positions_m - r.gt.positions_m,
-                                   axis=1)[est.valid])
-    return float(np.sqrt(np.mean(np.concatenate(errs) ** 2)) * 1e3)
+    return accuracy(method, ds.parts("paper", "test"))["trans_rmse_mm"]
 
 
 def test_checkpoints_match_the_simulated_benchmark(bench_data: Dataset) -> None:

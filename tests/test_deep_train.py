@@ -103,12 +103,7 @@ def _baseline_mm(name: str, smoke: Dataset) -> tuple[float, str]:
         oracle = _oracle_magnetic_mm if name == "magnetic-only" else _oracle_evo_mm
         return oracle(tests), "oracle (true calibration)"
     method.fit(smoke.parts("paper", "train") + smoke.parts("paper", "validation"))
-    errs = []
-    for r in tests:
-        est = method.estimate(r.stripped(), initial_pose=r.gt.poses[0])
-        errs.append(np.linalg.norm(est.trajectory.positions_m - r.gt.positions_m,
-                                   axis=1)[est.valid])
-    return _rmse_mm(errs), "baselines.single"
+    return accuracy(method, tests)["trans_rmse_mm"], "baselines.single"
 
 
 #: the smoke test's network: anchored, residual, small; 30-frame windows, 3 per sequence (90
