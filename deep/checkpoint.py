@@ -66,6 +66,7 @@ def _payload(ck: Checkpoint) -> dict[str, Any]:
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
         "config": ck.config.to_dict(),
+        "cameras": list(ck.model.cameras),  # rows of the per-camera extrinsics, if any
         "state_dict": state,
         "beta": float(ck.beta),
         "dataset_fingerprint": ck.dataset_fingerprint,
@@ -121,7 +122,7 @@ def load_checkpoint(path: Path | str, *, expected_fingerprint: str | None = None
                               file=str(path))
     try:
         config = DeepConfig.from_dict(payload["config"])
-        model = EndoVMFuseNetModel(config)
+        model = EndoVMFuseNetModel(config, cameras=[str(c) for c in payload.get("cameras", [])])
         model.load_state_dict(payload["state_dict"])
     except (KeyError, RuntimeError, TypeError, ValueError, ConfigError) as exc:
         raise CheckpointError(f"checkpoint does not match the model ({exc})",

@@ -38,7 +38,7 @@ def _command_line(**kw: Any) -> str:
         args += ["--preset", kw["preset"]]
     defaults = {"variant": "paper", "epochs": None, "seed": 0, "split": DEFAULT_SPLIT,
                 "rotation": None, "anchor": None, "head_skip": None, "mag_to_core": None,
-                "sequence_windows": None, "time_budget": None, "hidden": 200, "threads": None}
+                "camera_extrinsics": None, "sequence_windows": None, "time_budget": None, "hidden": 200, "threads": None}
     for key, default in defaults.items():
         value = kw[key]
         if value == default:
@@ -77,6 +77,9 @@ def train_command(
         help="linear skip of the inputs into the head")] = None,
     mag_to_core: Annotated[bool | None, typer.Option(
         help="the core LSTM also reads the magnetic sample")] = None,
+    camera_extrinsics: Annotated[bool | None, typer.Option(
+        help="learn a hand-eye transform and EVO scale per camera (residual anchor modes)")
+                                 ] = None,
     sequence_windows: Annotated[int | None, typer.Option(
         help="100-frame windows per training sequence (state carried across them)")] = None,
     time_budget: Annotated[float | None, typer.Option(
@@ -110,10 +113,12 @@ def train_command(
     console = Console(stderr=True)
     kw = dict(preset=preset, epochs=epochs, out=out, seed=seed, dataset=dataset, split=split,
               variant=variant, rotation=rotation, anchor=anchor, head_skip=head_skip,
-              mag_to_core=mag_to_core, sequence_windows=sequence_windows,
+              mag_to_core=mag_to_core, camera_extrinsics=camera_extrinsics,
+              sequence_windows=sequence_windows,
               time_budget=time_budget, hidden=hidden, threads=threads)
     overrides = {"rotation": rotation, "anchor": anchor, "head_skip": head_skip,
-                 "mag_to_core": mag_to_core, "chunks_per_sequence": sequence_windows,
+                 "mag_to_core": mag_to_core, "camera_extrinsics": camera_extrinsics,
+                 "chunks_per_sequence": sequence_windows,
                  "max_epochs": epochs}
     config = variants[variant].with_(
         hidden_size=hidden, seed=seed, time_budget_s=time_budget, num_threads=threads,

@@ -110,6 +110,14 @@ class DeepConfig:
     #: the training frames (buffers): a misaligned axis is then linear in an input, and the
     #: correction that aligns it linear in ``delta``
     body_rotation: bool = False
+    #: ours, residual anchor modes with the 6-D representation only: a hand-eye transform
+    #: ``T_BC`` (rotation vector, lever arm) and an EVO scale per camera (``meta.camera`` of the
+    #: training recordings) are parameters of the network, learnt by back-propagation from
+    #: identity with everything else; the base pose is the anchor composed with EVO's motion
+    #: mapped through them, ``T_W B0 T_BC T_C0Ct(t / s) T_CB``. No calibration input: what the
+    #: classical methods estimate per camera the network learns, and a camera it was not trained
+    #: on gets the mean of the learnt ones
+    camera_extrinsics: bool = False
     # --- windows and back-propagation through time (ours) ---------------------------------------
     window_frames: int = 100  #: camera frames per back-propagation window
     #: consecutive windows per training sequence with the hidden state carried across them
@@ -172,6 +180,9 @@ class DeepConfig:
             (not self.body_rotation or (self.anchor is AnchorMode.RESIDUAL_ROTATION
                                         and self.rotation is RotationRep.SIX_D),
              "body_rotation needs anchor mode 'residual-rotation' and rotation '6d'"),
+            (not self.camera_extrinsics or (self.anchor.has_base
+                                            and self.rotation is RotationRep.SIX_D),
+             "camera_extrinsics needs a residual anchor mode and rotation '6d'"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -231,7 +242,7 @@ class DeepConfig:
 #: range). See ``deep/fuser.py`` for the measured ablations.
 ANCHORED_CONFIG = DeepConfig(anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
                              head_skip=True, mag_to_core=True, body_rotation=True,
-                             chunks_per_sequence=10)
+                             camera_extrinsics=True, chunks_per_sequence=10)
 
 
 def resolve_device(device: str = "auto") -> str:

@@ -75,6 +75,7 @@ class PreparedRecording:
     mag_valid: np.ndarray
     gt_pos: np.ndarray | None = None
     gt_rot: Rotation | None = None
+    camera: str = ""  #: ``meta.camera`` (per-camera learnt extrinsics)
 
     @classmethod
     def from_recording(cls, rec: Recording) -> PreparedRecording:
@@ -91,7 +92,8 @@ class PreparedRecording:
             gt_pos, gt_rot = np.asarray(rec.gt.positions_m), rec.gt.rotations
         return cls(rec.name, np.asarray(rec.evo.t), np.asarray(rec.evo.values[:, :7]),
                    np.asarray(rec.evo.valid), np.asarray(rec.mag.t),
-                   np.asarray(rec.mag.values[:, :6]), np.asarray(rec.mag.valid), gt_pos, gt_rot)
+                   np.asarray(rec.mag.values[:, :6]), np.asarray(rec.mag.valid), gt_pos, gt_rot,
+                   rec.meta.camera)
 
     def __len__(self) -> int:
         return len(self.t_cam)
@@ -124,7 +126,7 @@ class PreparedRecording:
             np.concatenate([self.evo_valid, later.evo_valid]),
             np.concatenate([self.t_mag, later.t_mag]),
             np.concatenate([self.mag_values, later.mag_values]),
-            np.concatenate([self.mag_valid, later.mag_valid]), gt_pos, gt_rot)
+            np.concatenate([self.mag_valid, later.mag_valid]), gt_pos, gt_rot, self.camera)
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,6 +144,7 @@ class SequenceArrays:
     base: np.ndarray | None = None  # (N, 3 + rep.dim): residual-mode base pose
     #: validation: frames before this one are context (run through, not scored)
     score_from: int = 0
+    camera: str = ""  #: the recording's ``meta.camera``
 
     def __len__(self) -> int:
         return len(self.evo)
@@ -172,7 +175,8 @@ def build_sequence(prep: PreparedRecording, i0: int, i1: int, rep: RotationRep,
         tp = prep.gt_pos[i0:i1]
         tr = rotation_to_target(prep.gt_rot[i0:i1], rep)
     rate = round(1.0 / float(np.median(np.diff(t)))) if len(t) > 1 else 0.0
-    return SequenceArrays(prep.name, evo, mag, mag_idx, anchor, tp, tr, float(rate), base)
+    return SequenceArrays(prep.name, evo, mag, mag_idx, anchor, tp, tr, float(rate), base,
+                          camera=prep.camera)
 
 
 @dataclass(frozen=True, eq=False)
@@ -245,7 +249,8 @@ def collate(chunks: Sequence[Chunk | None], *, n_frames: int | None = None,
                 trot[k, :k_n] = s.target_rot[c.f0:c.f1]
     inp = NetInput(torch.from_numpy(evo), torch.from_numpy(mag), torch.from_numpy(idx),
                    torch.from_numpy(mlen), None if anchor is None else torch.from_numpy(anchor),
-                   None if base is None else torch.from_numpy(base))
+                   None if base is None else torch.from_numpy(base),
+                   tuple(c.seq.camera if c is not None else "" for c in chunks))
     targets = {"mask": torch.from_numpy(mask)}
     if with_targets:
         targets["pos"] = torch.from_numpy(tpos)
@@ -397,7 +402,7 @@ def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording]
             a = model.anchor_norm(_f32(s.anchor)).numpy()
             xs.append(a[:, list(ANCHOR_REL_COLUMNS)])
             d = config.rotation.dim
-            r_anchor = s.base[:, 3 + d:].reshape(-1, 3, 3)
+            r_anchor = s.base[:, 3 + d:12 + d].reshape(-1, 3, 3)
             miss = np.einsum("nji,nj->ni", r_anchor, s.target_pos - s.base[:, :3])
             ys.append(miss / float(model.residual_scale))
             continue

@@ -246,10 +246,12 @@ def anchor_features(t: np.ndarray, values: np.ndarray, valid: np.ndarray,
 
 def anchor_base(values: np.ndarray, valid: np.ndarray, anchor: Pose,
                 rep: RotationRep) -> np.ndarray:
-    """Residual-mode base per frame, (N, 3 + rep.dim + 9): the anchor composed with EVO's
+    """Residual-mode base per frame, (N, 3 + rep.dim + 12): the anchor composed with EVO's
     motion since its first tracked frame, held through tracking losses (the anchor itself before
     the first tracked frame), rotation in the output representation; then the anchor's rotation
-    matrix (row-major), the frame in which the translation correction is expressed."""
+    matrix (row-major), the frame in which the translation correction is expressed, and the
+    anchor's translation (with the matrix, what maps EVO's motion through learnt per-camera
+    extrinsics: ``config.camera_extrinsics``)."""
     n = len(values)
     valid = np.asarray(valid, dtype=bool)
     pos = np.tile(np.asarray(anchor.translation, dtype=np.float64), (n, 1))
@@ -270,7 +272,8 @@ def anchor_base(values: np.ndarray, valid: np.ndarray, anchor: Pose,
     else:
         rot = Rotation.concatenate(rot)
     r_anchor = np.tile(anchor.rotation.as_matrix().reshape(1, 9), (n, 1))
-    return np.concatenate([pos, rotation_to_target(rot, rep), r_anchor], axis=1)
+    p_anchor = np.tile(np.asarray(anchor.translation, dtype=np.float64).reshape(1, 3), (n, 1))
+    return np.concatenate([pos, rotation_to_target(rot, rep), r_anchor, p_anchor], axis=1)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -346,7 +349,8 @@ class AnchorFeatureState:
     def _base_row(self, p: np.ndarray, r: Rotation) -> np.ndarray:
         assert self._rep is not None
         return np.concatenate([p, rotation_to_target(r, self._rep)[0],
-                               self._anchor.rotation.as_matrix().reshape(9)])
+                               self._anchor.rotation.as_matrix().reshape(9),
+                               np.asarray(self._anchor.translation, dtype=np.float64).reshape(3)])
 
     def step(self, t: float, values: np.ndarray, valid: bool) -> np.ndarray:
         """The anchor-feature row of this frame (and, with ``rep``, updates :attr:`base`)."""

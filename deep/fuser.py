@@ -240,8 +240,14 @@ class EndoVMFuseNet(Fuser):
         """Batched inference over several recordings at once (one padded pass)."""
         return predict_recordings(self._require_model(), recordings, initial_poses)
 
-    def stream(self, *, initial_pose: Pose | None = None) -> DeepStream:
-        return DeepStream(self._require_model(), initial_pose)
+    def stream(self, *, initial_pose: Pose | None = None, recording: Recording | None = None,
+               camera: str | None = None) -> DeepStream:
+        """A streaming form: push ``evo`` and ``mag`` measurements in time order. The camera
+        (for a network with learnt per-camera extrinsics) is ``camera`` or ``recording``'s
+        ``meta.camera``; without either it is unknown (the mean of the learnt ones)."""
+        if camera is None and recording is not None:
+            camera = recording.meta.camera
+        return DeepStream(self._require_model(), initial_pose, camera)
 
     def _require_model(self) -> EndoVMFuseNetModel:
         if self.model is None:

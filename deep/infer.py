@@ -111,11 +111,17 @@ def predict_recordings(model: EndoVMFuseNetModel, recordings: Sequence[Recording
 class DeepStream(StreamingFuser):
     """Causal, sample-by-sample Endo-VMFuseNet (see the module docstring for the push order)."""
 
-    def __init__(self, model: EndoVMFuseNetModel, initial_pose: Pose | None = None) -> None:
+    def __init__(self, model: EndoVMFuseNetModel, initial_pose: Pose | None = None,
+                 camera: str | None = None) -> None:
         if model.anchor_mode.uses_anchor and initial_pose is None:
             raise MethodError("this Endo-VMFuseNet uses the anchor: pass initial_pose")
         self._model = model.eval()
         self._device = model.target_shift.device
+        #: the camera's learnt extrinsics (camera_extrinsics; unknown: their mean), once
+        self._extrinsics = None
+        if model.camera_extrinsics:
+            with torch.inference_mode():
+                self._extrinsics = model.extrinsics(model.camera_index([camera], 1))
         self._state = model.initial_state(1, self._device)
         self._evo = EvoFeatureState()
         self._mag = MagFeatureState()
@@ -158,7 +164,7 @@ class DeepStream(StreamingFuser):
         base = None
         if self._anchor is not None and self._anchor.base is not None:
             base = self._row(self._anchor.base)
-        out, self._state = self._model.step_frame(x, a, self._state, base)
+        out, self._state = self._model.step_frame(x, a, self._state, base, self._extrinsics)
         t = out.translation.double().cpu().numpy()
         r = out.rotation.double().cpu().numpy()
         poses, ok = decode_poses(t, r, self._model, self._last_pose)

@@ -26,7 +26,7 @@ Input normalisation statistics and target scaling are buffers, saved in the stat
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -103,14 +103,16 @@ class NetInput:
     mag_idx: Tensor  # (B, N) int64
     mag_len: Tensor | None = None  # (B,) int64
     anchor: Tensor | None = None
-    base: Tensor | None = None  # (B, N, 3 + rep.dim): residual-mode base pose
+    base: Tensor | None = None  # (B, N, 3 + rep.dim + 12): residual-mode base pose
+    #: each lane's ``meta.camera`` ("" or None: unknown), for per-camera learnt extrinsics
+    cameras: tuple[str, ...] | None = None
 
     def to(self, device: torch.device | str) -> NetInput:
         def mv(x: Tensor | None) -> Tensor | None:
             return None if x is None else x.to(device, non_blocking=True)
 
         return NetInput(mv(self.evo), mv(self.mag), mv(self.mag_idx), mv(self.mag_len),
-                        mv(self.anchor), mv(self.base))
+                        mv(self.anchor), mv(self.base), self.cameras)
 
 
 class NetState(NamedTuple):
@@ -183,7 +185,7 @@ class EndoVMFuseNetModel(nn.Module):
     target_shift: Tensor
     target_scale: Tensor
 
-    def __init__(self, config: DeepConfig) -> None:
+    def __init__(self, config: DeepConfig, cameras: Sequence[str] = ()) -> None:
         super().__init__()
         self.hidden_size = h = config.hidden_size
         self.rotation_rep: RotationRep = config.rotation
@@ -222,6 +224,57 @@ class EndoVMFuseNetModel(nn.Module):
         if self.body_rotation:
             self.register_buffer("axis_map", torch.zeros(3, 3))
             self.register_buffer("axis_bias", torch.zeros(3))
+        # camera_extrinsics: per training camera, T_BC's rotation vector (rad) and lever arm
+        # (cm, so that Adam's steps suit millimetre levers) and the log EVO scale, from identity
+        self.camera_extrinsics = bool(config.camera_extrinsics)
+        self.cameras: tuple[str, ...] = tuple(cameras) if self.camera_extrinsics else ()
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"camera names repeat: {self.cameras}")
+        if self.camera_extrinsics:
+            self.cam_rotvec = nn.Parameter(torch.zeros(len(self.cameras), 3))
+            self.cam_lever_cm = nn.Parameter(torch.zeros(len(self.cameras), 3))
+            self.cam_log_scale = nn.Parameter(torch.zeros(len(self.cameras), 1))
+
+    # --- per-camera extrinsics (camera_extrinsics) ----------------------------------------------
+    def camera_index(self, cameras: Sequence[str | None] | None, batch: int) -> Tensor:
+        """Row of each lane's camera in the extrinsics table; ``len(self.cameras)`` (the mean
+        of the learnt rows) for a camera the network was not trained on, or none given."""
+        n = len(self.cameras)
+        names = list(cameras) if cameras is not None else [None] * batch
+        if len(names) != batch:
+            raise ValueError(f"{len(names)} camera names for {batch} lanes")
+        lookup = {c: k for k, c in enumerate(self.cameras)}
+        return torch.tensor([lookup.get(c, n) if c else n for c in names],
+                            device=self.target_shift.device)
+
+    def extrinsics(self, index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(R_BC (B, 3, 3), t_BC (B, 3) m, s (B, 1))`` of the table rows ``index``."""
+        table = torch.cat([self.cam_rotvec, self.cam_lever_cm, self.cam_log_scale], dim=1)
+        mean = table.mean(0, keepdim=True) if len(table) else table.new_zeros(1, 7)
+        rows = torch.cat([table, mean])[index]
+        return _so3_exp(rows[:, 0:3]), 0.01 * rows[:, 3:6], torch.exp(rows[:, 6:7])
+
+    def calibrate_base(self, base: Tensor, extrinsics: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+        """The base pose with EVO's motion since the anchor mapped through each lane's learnt
+        extrinsics (:meth:`extrinsics`): ``T_WB = T_W B0 T_BC T_C0Ct(t / s) T_CB``, i.e.
+        ``R_B0Bt = R_BC R_rel R_BC^T`` and ``t_B0Bt = R_BC t_rel / s + (I - R_B0Bt) t_BC``.
+        ``base`` (B, [N,] 21) as :func:`deep.features.anchor_base` gives it (6-D); identity
+        extrinsics return it."""
+        r_bc, t_bc, scale = extrinsics
+        lead = base.shape[:-1]
+        shape = (lead[0],) + (1,) * (len(lead) - 1)
+        r_bc, t_bc, scale = (r_bc.view(*shape, 3, 3), t_bc.view(*shape, 3),
+                             scale.view(*shape, 1))
+        r0 = base[..., 9:18].reshape(*lead, 3, 3)
+        p0 = base[..., 18:21]
+        r_rel = r0.transpose(-1, -2) @ _base_matrix(base)
+        t_rel = torch.einsum("...ji,...j->...i", r0, base[..., :3] - p0)
+        r_b = r_bc @ r_rel @ r_bc.transpose(-1, -2)
+        t_b = torch.einsum("...ij,...j->...i", r_bc, t_rel / scale) + t_bc \
+            - torch.einsum("...ij,...j->...i", r_b, t_bc)
+        r = r0 @ r_b
+        p = p0 + torch.einsum("...ij,...j->...i", r0, t_b)
+        return torch.cat([p, r[..., :, 0], r[..., :, 1], base[..., 9:]], dim=-1)
 
     # --- state ----------------------------------------------------------------------------------
     def initial_state(self, batch: int, device: torch.device | str | None = None) -> NetState:
@@ -323,7 +376,7 @@ class EndoVMFuseNetModel(nn.Module):
                 rot = base[..., 3:3 + d] + y[..., 3:]
             if not self.residual_translation:
                 return NetOutput(self.target_shift + self.target_scale * y[..., :3], rot)
-            r_anchor = base[..., 3 + d:].reshape(*base.shape[:-1], 3, 3)
+            r_anchor = base[..., 3 + d:12 + d].reshape(*base.shape[:-1], 3, 3)
             # translation correction in the anchor's body frame: x = x_base + R_anchor dx
             dx = torch.einsum("...ij,...j->...i", r_anchor, self.residual_scale * y[..., :3])
             return NetOutput(base[..., :3] + dx, rot)
@@ -350,12 +403,20 @@ class EndoVMFuseNetModel(nn.Module):
         return state._replace(mag_h=h, mag_c=c, mag_last=h, mag_last_x=x)
 
     def step_frame(self, x: Tensor, anchor: Tensor | None, state: NetState,
-                   base: Tensor | None = None) -> tuple[NetOutput, NetState]:
+                   base: Tensor | None = None,
+                   extrinsics: tuple[Tensor, Tensor, Tensor] | None = None,
+                   ) -> tuple[NetOutput, NetState]:
         """One camera frame (B, F) of normalised inputs reading the last magnetic output:
         :meth:`run_frames` over one frame with direct calls (the streaming path; a test checks
-        it equals batch inference). Eval mode only: dropout is the identity here."""
+        it equals batch inference). ``extrinsics``: each lane's :meth:`extrinsics` (with
+        ``camera_extrinsics``; computed once per stream; None: an unknown camera). Eval mode
+        only: dropout is the identity here."""
         if self.training:
             raise RuntimeError("step_frame is the inference path: call model.eval() first")
+        if self.camera_extrinsics and base is not None:
+            if extrinsics is None:
+                extrinsics = self.extrinsics(self.camera_index(None, x.shape[0]))
+            base = self.calibrate_base(base, extrinsics)
         e, core = self.evo_lstm, self.core_lstm
         eh, ec = torch.lstm_cell(x, (state.evo_h, state.evo_c), e.weight_ih_l0, e.weight_hh_l0,
                                  e.bias_ih_l0, e.bias_hh_l0)
@@ -376,5 +437,7 @@ class EndoVMFuseNetModel(nn.Module):
         idx = inp.mag_idx.unsqueeze(-1)
         mag_at_frames = torch.gather(ext, 1, idx.expand(b, n, ext.shape[-1]))
         mag_x_at_frames = torch.gather(ext_x, 1, idx.expand(b, n, ext_x.shape[-1]))
-        return self.run_frames(inp.evo, mag_at_frames, mag_x_at_frames, inp.anchor, state,
-                               inp.base)
+        base = inp.base
+        if self.camera_extrinsics and base is not None:
+            base = self.calibrate_base(base, self.extrinsics(self.camera_index(inp.cameras, b)))
+        return self.run_frames(inp.evo, mag_at_frames, mag_x_at_frames, inp.anchor, state, base)

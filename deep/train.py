@@ -238,7 +238,7 @@ def _train(train: Sequence[Recording], validation: Sequence[Recording], config: 
 
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    model = EndoVMFuseNetModel(config)
+    model = EndoVMFuseNetModel(config, cameras=sorted({p.camera for p in preps if p.camera}))
     fit_normalization(model, preps, config)
     if config.head_skip and config.anchor is not AnchorMode.RESIDUAL:
         # residual mode keeps its zero head (anchored EVO): a linear warm start on EVO's

@@ -10,7 +10,7 @@ from deep.config import AnchorMode, DeepConfig, RotationRep
 from deep.data import PreparedRecording, fit_normalization, init_head_skip
 from deep.fuser import EndoVMFuseNet
 from deep.model import EndoVMFuseNetModel
-from deep.testing import synthetic_recording, synthetic_set
+from deep.testing import measurements, synthetic_recording, synthetic_set
 from fusionlab.errors import MethodError
 from fusionlab.fuser import Measurement
 from fusionlab.types import Recording
@@ -20,7 +20,7 @@ def _fitted(config: DeepConfig) -> EndoVMFuseNet:
     """An untrained but normalised model behind the Fuser API (no training needed here)."""
     torch.manual_seed(0)
     recs = synthetic_set(2, n_frames=120)
-    model = EndoVMFuseNetModel(config)
+    model = EndoVMFuseNetModel(config, cameras=sorted({r.meta.camera for r in recs}))
     preps = [PreparedRecording.from_recording(r) for r in recs]
     fit_normalization(model, preps, config)
     if config.head_skip:
@@ -31,16 +31,6 @@ def _fitted(config: DeepConfig) -> EndoVMFuseNet:
     fuser._use(Checkpoint(model.eval(), config, 0.01), None)
     fuser._fitted = True
     return fuser
-
-
-def measurements(rec: Recording) -> list[Measurement]:
-    """Both streams merged in raw-timestamp order, magnetic first on ties."""
-    items = [(t, 0, Measurement("mag", float(t), v, bool(ok)))
-             for t, v, ok in zip(rec.mag.t, rec.mag.values, rec.mag.valid, strict=True)]
-    items += [(t, 1, Measurement("evo", float(t), v, bool(ok)))
-              for t, v, ok in zip(rec.evo.t, rec.evo.values, rec.evo.valid, strict=True)]
-    items.sort(key=lambda x: (x[0], x[1]))
-    return [m for _, _, m in items]
 
 
 @pytest.mark.parametrize("config", [
@@ -56,8 +46,13 @@ def measurements(rec: Recording) -> list[Measurement]:
                head_skip=True, mag_to_core=True),
     DeepConfig(hidden_size=12, anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
                head_skip=True, mag_to_core=True, body_rotation=True),
+    DeepConfig(hidden_size=12, anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
+               head_skip=True, mag_to_core=True, body_rotation=True, camera_extrinsics=True),
+    DeepConfig(hidden_size=12, anchor=AnchorMode.RESIDUAL, rotation=RotationRep.SIX_D,
+               head_skip=True, camera_extrinsics=True),
 ], ids=["paper", "anchor-6d-skip", "quat-skip", "residual-euler", "residual-quat-skip",
-        "mag-to-core-skip", "residual-rotation-6d", "body-rotation"])
+        "mag-to-core-skip", "residual-rotation-6d", "body-rotation", "anchored-extrinsics",
+        "residual-extrinsics"])
 def test_streaming_equals_batch(config: DeepConfig) -> None:
     rec = synthetic_recording(n_frames=90, rate_hz=30.0, seed=4, evo_loss=(30, 40),
                               mag_invalid_fraction=0.1).stripped()
@@ -68,9 +63,13 @@ def test_streaming_equals_batch(config: DeepConfig) -> None:
         with torch.no_grad():
             for p in fuser.model.head.parameters():
                 p.normal_(0.0, 0.1)
+            if config.camera_extrinsics:
+                for p in (fuser.model.cam_rotvec, fuser.model.cam_lever_cm,
+                          fuser.model.cam_log_scale):
+                    p.normal_(0.0, 0.05)
     anchor = truth.gt.poses[0]
     batch = fuser.estimate(rec, initial_pose=anchor)
-    stream = fuser.stream(initial_pose=anchor)
+    stream = fuser.stream(initial_pose=anchor, recording=rec)
     poses = [p for m in measurements(rec) if (p := stream.push(m)) is not None]
     assert len(poses) == len(rec.frame_times)
     pos = np.array([p.translation for p in poses])

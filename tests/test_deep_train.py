@@ -6,18 +6,21 @@ from the simulator's true calibration (true ``T_WS``, lever arm, hand-eye and sc
 the network never sees; fine as a reference number, never as a network input).
 
 What holds on smoke (measured; DESIGN.md section 5 names smoke a plumbing preset), for the
-anchored network in residual mode (``anchor="residual"``: the untrained network is EVO anchored
-at the initial pose with identity calibration, 1.25 mm on smoke's test part): 60 short epochs
-bring it to 0.90 mm (training seeds 1 and 2: 0.99 and 0.88 mm; with the paper's learning rate
-1e-3 instead of 2e-3, seed 1 never left epoch 0), which beats ``magnetic-only`` (1.82 mm). It does
-*not* beat ``evo-only`` (0.87 mm): smoke's test ranges are 200 frames (7-8 s), over which EVO
-through the calibrated hand-eye transform drifts below 1 mm, and 4 x 360 training frames of two
-cameras teach the network most of that calibration but not all of it. That check is an expected
-failure, kept so that it reports when it starts to pass. On the benchmark (40 s test ranges) the
-anchored shipped model does beat ``evo-only``: ``tests/test_deep_shipped.py`` checks it.
+anchored network in residual mode with learnt per-camera extrinsics (``anchor="residual"``,
+``camera_extrinsics``: the untrained network is EVO anchored at the initial pose with identity
+extrinsics, 1.25 mm on smoke's test part): 60 short epochs bring it to 0.72 mm (training seeds
+1, 2, 3: 0.74, 0.74, 0.74 mm; the paper's learning rate 1e-3 instead of 2e-3: 0.71 mm), which
+beats ``magnetic-only`` (1.82 mm) and ``evo-only`` (0.87 mm; EVO through the hand-eye transform
+and scale that ``baselines.calibration`` estimates per camera). The hand-eye rotation the network
+learns is within 1 deg of the simulator's (true 4.6 and 7.5 deg), its lever arm within 0.25 mm,
+its EVO scale within 1.3 %. Without the extrinsics (a camera-agnostic network) the same training
+gave 0.90 mm (seeds 1, 2: 0.99, 0.88): 4 x 360 training frames of two cameras do not teach a
+generic network the per-camera calibration that calibrated EVO has over smoke's 8-s test ranges.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 import pytest
@@ -110,12 +113,12 @@ def _baseline_mm(name: str, smoke: Dataset) -> tuple[float, str]:
 #: frames, so 16 sequences and 12 optimiser steps per epoch on smoke's 4 x 360 training frames)
 SMOKE_CONFIG = DeepConfig(hidden_size=48, max_epochs=60, patience=100, anchor=AnchorMode.RESIDUAL,
                           rotation=RotationRep.SIX_D, head_skip=True, mag_to_core=True,
-                          window_frames=30, chunks_per_sequence=3, batch_size=4, lr=2e-3,
-                          num_threads=1)
+                          camera_extrinsics=True, window_frames=30, chunks_per_sequence=3,
+                          batch_size=4, lr=2e-3, num_threads=1)
 
 
 @pytest.fixture(scope="module")
-def trained(smoke: Dataset) -> dict[str, float]:
+def trained(smoke: Dataset) -> dict[str, Any]:
     """A short training of the anchored network on smoke (about 10 s), scored on smoke's test
     part; ``untrained_mm``: the same network before training (anchored EVO, identity
     calibration)."""
@@ -134,26 +137,47 @@ def trained(smoke: Dataset) -> dict[str, float]:
     start._fitted = True
     out["untrained_mm"] = accuracy(start, smoke.parts("paper", "test"))["trans_rmse_mm"]
     out["best_epoch"] = fuser.checkpoint.info["best_epoch"]
+    out["fuser"] = fuser
     return out
 
 
-def test_deep_beats_magnetic_only_on_smoke(smoke: Dataset, trained: dict[str, float]) -> None:
+def test_deep_beats_magnetic_only_on_smoke(smoke: Dataset, trained: dict[str, Any]) -> None:
     mag_mm, source = _baseline_mm("magnetic-only", smoke)
     assert trained["valid_frames"] == trained["frames"]
     assert trained["trans_rmse_mm"] < mag_mm, (trained, mag_mm, source)
-    # training, not the anchored start, does it (measured: 1.25 -> 0.90 mm)
+    # training, not the anchored start, does it (measured: 1.25 -> 0.72 mm)
     assert trained["best_epoch"] > 0
-    assert trained["trans_rmse_mm"] < 0.85 * trained["untrained_mm"], trained
-    assert trained["trans_rmse_mm"] < 1.0  # absolute regression threshold (measured 0.90)
-    assert trained["dir_rmse_deg"] < 2.8  # measured 2.25
+    assert trained["trans_rmse_mm"] < 0.7 * trained["untrained_mm"], trained
+    assert trained["trans_rmse_mm"] < 0.8  # absolute regression threshold (measured 0.72)
+    assert trained["dir_rmse_deg"] < 1.0  # measured 0.51
+    assert trained["rot_rmse_deg"] < 1.5  # measured 0.95
 
 
-@pytest.mark.xfail(reason="on smoke's 7-8 s test ranges calibrated EVO (0.87 mm) stays ahead of "
-                          "the anchored network (0.90 mm); see the module docstring",
-                   strict=False)
-def test_deep_beats_evo_only_on_smoke(smoke: Dataset, trained: dict[str, float]) -> None:
+def test_deep_beats_evo_only_on_smoke(smoke: Dataset, trained: dict[str, Any]) -> None:
     evo_mm, source = _baseline_mm("evo-only", smoke)
-    assert trained["trans_rmse_mm"] < evo_mm, (trained, evo_mm, source)
+    assert trained["trans_rmse_mm"] < 0.9 * evo_mm, (trained, evo_mm, source)  # 0.72 vs 0.87
+
+
+def test_network_learns_each_cameras_hand_eye_and_scale(smoke: Dataset,
+                                                       trained: dict[str, Any]) -> None:
+    """The per-camera extrinsics, learnt by back-propagation from identity, approach the
+    simulator's true ``T_BC`` and EVO scale (the oracle is read here only to score them)."""
+    import torch
+
+    model = trained["fuser"].model
+    truth = {r.meta.camera: r.truth for r in smoke.parts("paper", "train")}
+    assert set(model.cameras) == set(truth)
+    for k, cam in enumerate(model.cameras):
+        with torch.no_grad():
+            r_bc, t_bc, scale = model.extrinsics(torch.tensor([k]))
+        true = truth[cam]
+        learnt = Rotation.from_matrix(r_bc[0].double().numpy())
+        err_deg = np.degrees((learnt.inv() * true.T_BC.rotation).magnitude())
+        start_deg = np.degrees(true.T_BC.rotation.magnitude())
+        assert err_deg < 2.0 and err_deg < 0.3 * start_deg, (cam, err_deg, start_deg)
+        lever_err = np.linalg.norm(t_bc[0].double().numpy() - np.asarray(true.T_BC.translation))
+        assert lever_err < 0.5e-3, (cam, lever_err)  # measured 0.16, 0.25 mm (levers 1-2 mm)
+        assert abs(float(scale[0]) - true.evo_scale) < 0.025, (cam, float(scale[0]))
 
 
 # ------------------------------------------------------------------------------------------------

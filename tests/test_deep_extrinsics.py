@@ -1,0 +1,157 @@
+"""Per-camera extrinsics learnt inside Endo-VMFuseNet (``DeepConfig.camera_extrinsics``).
+
+The network holds, for each training camera, a hand-eye transform ``T_BC`` and an EVO scale as
+parameters, and builds its base pose as ``T_W B0 T_BC T_C0Ct(t / s) T_CB``. These tests check
+that formula against pose algebra done independently with :class:`fusionlab.geometry.Pose`,
+that identity extrinsics change nothing, that an unknown camera gets the mean of the learnt
+rows, and that the table survives a checkpoint. That training recovers the simulator's true
+extrinsics is checked on smoke in ``tests/test_deep_train.py``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from deep.config import AnchorMode, DeepConfig, RotationRep
+from deep.data import PreparedRecording, build_sequence, fit_normalization
+from deep.features import anchor_base, target_to_rotation
+from deep.model import EndoVMFuseNetModel
+from deep.testing import measurements, synthetic_recording, synthetic_set
+from fusionlab.errors import ConfigError
+from fusionlab.geometry import Pose
+
+CONFIG = DeepConfig(hidden_size=8, anchor=AnchorMode.RESIDUAL, rotation=RotationRep.SIX_D,
+                    camera_extrinsics=True)
+T_BC = Pose(np.array([0.004, -0.003, 0.008]), Rotation.from_rotvec([0.05, -0.08, 0.06]))
+SCALE = 0.93
+
+
+def _tile(p: Pose, n: int) -> Pose:
+    return Pose(np.tile(p.translation, (n, 1)), Rotation.concatenate([p.rotation] * n))
+
+
+def _evo_from_body(t_wb: Pose, t_bc: Pose, scale: float) -> np.ndarray:
+    """Noise-free EVO rows (x y z qx qy qz qw) of a camera at ``T_BC`` on the body path
+    ``T_WB``, in an origin V of its own, translation scaled by ``scale``."""
+    n = len(t_wb.translation)
+    t_wc = t_wb @ _tile(t_bc, n)
+    t_vw = Pose(np.array([0.02, 0.01, -0.03]), Rotation.from_rotvec([0.3, -0.2, 0.9])) \
+        @ t_wc[0].inv()
+    t_vc = _tile(t_vw, n) @ t_wc
+    return np.concatenate([np.asarray(t_vc.translation) * scale, t_vc.rotation.as_quat()], axis=1)
+
+
+def _set_row(model: EndoVMFuseNetModel, k: int, t_bc: Pose, scale: float) -> None:
+    with torch.no_grad():
+        model.cam_rotvec[k] = torch.tensor(t_bc.rotation.as_rotvec(), dtype=torch.float32)
+        model.cam_lever_cm[k] = torch.tensor(np.asarray(t_bc.translation) * 100.0,
+                                             dtype=torch.float32)
+        model.cam_log_scale[k] = float(np.log(scale))
+
+
+def _calibrated(model: EndoVMFuseNetModel, base: np.ndarray, camera: str | None) -> np.ndarray:
+    with torch.no_grad():
+        ext = model.extrinsics(model.camera_index([camera], 1))
+        out = model.calibrate_base(torch.tensor(base[None], dtype=torch.float32), ext)
+    return out[0].double().numpy()
+
+
+def test_true_extrinsics_map_evo_onto_the_body_trajectory() -> None:
+    rec = synthetic_recording(n_frames=120, seed=2)
+    t_wb = rec.gt.poses
+    values = _evo_from_body(t_wb, T_BC, SCALE)
+    base = anchor_base(values, np.ones(len(values), bool), t_wb[0], RotationRep.SIX_D)
+    model = EndoVMFuseNetModel(CONFIG, cameras=["cam-a", "cam-b"])
+    _set_row(model, 1, T_BC, SCALE)
+    out = _calibrated(model, base, "cam-b")
+    np.testing.assert_allclose(out[:, :3], rec.gt.positions_m, atol=2e-6)
+    rot, ok = target_to_rotation(out[:, 3:9], RotationRep.SIX_D)
+    assert ok.all()
+    assert np.degrees((rot.inv() * rec.gt.rotations).magnitude()).max() < 1e-3
+    # the uncalibrated base (identity extrinsics: camera a) is off by the lever arm and scale
+    plain = _calibrated(model, base, "cam-a")
+    np.testing.assert_allclose(plain, base, atol=1e-6)
+    assert np.linalg.norm(plain[:, :3] - rec.gt.positions_m, axis=1).max() > 1e-3
+    # the anchor's columns pass through unchanged
+    np.testing.assert_allclose(out[:, 9:], base[:, 9:], atol=1e-7)
+
+
+def test_unknown_camera_gets_the_mean_of_the_learnt_rows() -> None:
+    model = EndoVMFuseNetModel(CONFIG, cameras=["a", "b"])
+    _set_row(model, 0, T_BC, 0.9)
+    _set_row(model, 1, Pose(np.zeros(3), Rotation.identity()), 1.1)
+    with torch.no_grad():
+        r, t, s = model.extrinsics(model.camera_index(["nope", "", None, "a"], 4))
+    mean_rotvec = 0.5 * T_BC.rotation.as_rotvec()
+    np.testing.assert_allclose(r[0].numpy(),
+                               Rotation.from_rotvec(mean_rotvec).as_matrix(), atol=1e-6)
+    np.testing.assert_allclose(t[0].numpy(), 0.5 * np.asarray(T_BC.translation),
+                               atol=1e-7)
+    assert float(s[0]) == pytest.approx(np.exp(0.5 * (np.log(0.9) + np.log(1.1))), rel=1e-6)
+    assert torch.equal(r[0], r[1]) and torch.equal(r[1], r[2])
+    assert float(s[3]) == pytest.approx(0.9, rel=1e-6)
+    # a table without rows (no camera named in training) is identity
+    empty = EndoVMFuseNetModel(CONFIG)
+    with torch.no_grad():
+        r0, t0, s0 = empty.extrinsics(empty.camera_index(None, 2))
+    np.testing.assert_allclose(r0.numpy(), np.stack([np.eye(3)] * 2), atol=0)
+    assert float(t0.abs().max()) == 0.0 and float(s0.min()) == 1.0
+
+
+def test_learnt_base_feeds_the_whole_network_and_streaming_agrees() -> None:
+    """Through the Fuser API: batch and streaming inference apply the recording's camera row,
+    and another camera's row gives another output."""
+    from deep.checkpoint import Checkpoint
+    from deep.fuser import EndoVMFuseNet
+
+    recs = synthetic_set(2, n_frames=100)
+    cams = sorted({r.meta.camera for r in recs})
+    torch.manual_seed(0)
+    model = EndoVMFuseNetModel(CONFIG, cameras=cams)
+    fit_normalization(model, [PreparedRecording.from_recording(r) for r in recs], CONFIG)
+    _set_row(model, 0, T_BC, SCALE)
+    fuser = EndoVMFuseNet(CONFIG, checkpoint=None)
+    fuser._use(Checkpoint(model.eval(), CONFIG, 0.01), None)
+    fuser._fitted = True
+    rec = recs[0]
+    assert rec.meta.camera == cams[0]
+    anchor = rec.gt.poses[0]
+    batch = fuser.estimate(rec.stripped(), initial_pose=anchor).trajectory.positions_m
+    stream = fuser.stream(initial_pose=anchor, recording=rec)
+    got = [p for m in measurements(rec.stripped()) if (p := stream.push(m)) is not None]
+    np.testing.assert_allclose(np.array([p.translation for p in got]), batch, atol=1e-5)
+    # untrained head: the output is the calibrated base, which the camera's row decides
+    prep = PreparedRecording.from_recording(rec)
+    seq = build_sequence(prep, 0, len(prep), RotationRep.SIX_D, AnchorMode.RESIDUAL, anchor)
+    np.testing.assert_allclose(batch, _calibrated(model, seq.base, cams[0])[:, :3], atol=1e-5)
+    other = fuser.stream(initial_pose=anchor, camera=cams[1])
+    got_other = [p for m in measurements(rec.stripped()) if (p := other.push(m)) is not None]
+    assert np.abs(np.array([p.translation for p in got_other]) - batch).max() > 1e-4
+
+
+def test_checkpoint_keeps_the_camera_table(tmp_path) -> None:
+    from deep.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+
+    model = EndoVMFuseNetModel(CONFIG, cameras=["a", "b", "c"])
+    _set_row(model, 2, T_BC, SCALE)
+    path = save_checkpoint(tmp_path / "ext.pt", Checkpoint(model, CONFIG, 0.02))
+    back = load_checkpoint(path).model
+    assert back.cameras == ("a", "b", "c")
+    assert torch.equal(back.cam_lever_cm, model.cam_lever_cm)
+    assert torch.equal(back.cam_log_scale, model.cam_log_scale)
+
+
+def test_camera_extrinsics_needs_a_residual_mode_in_6d() -> None:
+    with pytest.raises(ConfigError, match="camera_extrinsics"):
+        DeepConfig(camera_extrinsics=True)
+    with pytest.raises(ConfigError, match="camera_extrinsics"):
+        DeepConfig(camera_extrinsics=True, anchor=AnchorMode.RESIDUAL,
+                   rotation=RotationRep.QUATERNION)
+    with pytest.raises(ValueError, match="repeat"):
+        EndoVMFuseNetModel(CONFIG, cameras=["a", "a"])
+    # without the option the model has no table, whatever cameras it is given
+    plain = EndoVMFuseNetModel(CONFIG.with_(camera_extrinsics=False), cameras=["a"])
+    assert plain.cameras == () and not any("cam_" in k for k in plain.state_dict())
