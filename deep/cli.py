@@ -38,7 +38,8 @@ def _command_line(**kw: Any) -> str:
         args += ["--preset", kw["preset"]]
     defaults = {"variant": "paper", "epochs": None, "seed": 0, "split": DEFAULT_SPLIT,
                 "rotation": None, "anchor": None, "head_skip": None, "mag_to_core": None,
-                "camera_extrinsics": None, "sequence_windows": None, "time_budget": None, "hidden": 200, "threads": None}
+                "camera_extrinsics": None, "sequence_windows": None, "time_budget": None,
+                "hidden": 200, "threads": None}
     for key, default in defaults.items():
         value = kw[key]
         if value == default:

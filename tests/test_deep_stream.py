@@ -13,7 +13,6 @@ from deep.model import EndoVMFuseNetModel
 from deep.testing import measurements, synthetic_recording, synthetic_set
 from fusionlab.errors import MethodError
 from fusionlab.fuser import Measurement
-from fusionlab.types import Recording
 
 
 def _fitted(config: DeepConfig) -> EndoVMFuseNet:
