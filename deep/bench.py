@@ -221,7 +221,7 @@ def bench_deep(
         # --- streaming ------------------------------------------------------------------------
         lat: list[float] = []
         for r, a in list(zip(stripped, anchors, strict=True))[:stream_recordings]:
-            s = fuser.stream(initial_pose=a)
+            s = fuser.stream(initial_pose=a, recording=r)
             t_last = time.perf_counter()
             for m in stream_measurements(r):
                 s.push(m)

@@ -118,6 +118,11 @@ class DeepConfig:
     #: classical methods estimate per camera the network learns, and a camera it was not trained
     #: on gets the mean of the learnt ones
     camera_extrinsics: bool = False
+    #: ours, anchor mode ``residual-rotation``: the base position (anchored EVO, through the
+    #: learnt extrinsics if any; normalised as the target) also enters the core LSTM and the
+    #: head skip, so the translation, regressed in W, can read calibrated EVO directly (and the
+    #: extrinsics' lever arm and scale learn through it)
+    base_input: bool = False
     # --- windows and back-propagation through time (ours) ---------------------------------------
     window_frames: int = 100  #: camera frames per back-propagation window
     #: consecutive windows per training sequence with the hidden state carried across them
@@ -180,6 +185,8 @@ class DeepConfig:
             (not self.body_rotation or (self.anchor is AnchorMode.RESIDUAL_ROTATION
                                         and self.rotation is RotationRep.SIX_D),
              "body_rotation needs anchor mode 'residual-rotation' and rotation '6d'"),
+            (not self.base_input or self.anchor is AnchorMode.RESIDUAL_ROTATION,
+             "base_input needs anchor mode 'residual-rotation'"),
             (not self.camera_extrinsics or (self.anchor.has_base
                                             and self.rotation is RotationRep.SIX_D),
              "camera_extrinsics needs a residual anchor mode and rotation '6d'"),
@@ -242,7 +249,7 @@ class DeepConfig:
 #: range). See ``deep/fuser.py`` for the measured ablations.
 ANCHORED_CONFIG = DeepConfig(anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
                              head_skip=True, mag_to_core=True, body_rotation=True,
-                             camera_extrinsics=True, chunks_per_sequence=10)
+                             camera_extrinsics=True, base_input=True, chunks_per_sequence=10)
 
 
 def resolve_device(device: str = "auto") -> str:

@@ -413,6 +413,9 @@ def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording]
         pos_n = (s.target_pos - model.target_shift.numpy()) / model.target_scale.numpy()
         if config.body_rotation and s.base is not None:
             parts.append(model.axis_feature(_f32(mag_rows), _f32(s.base)).numpy())
+        if config.base_input and s.base is not None:
+            parts.append(model.base_position_feature(_f32(s.base)).numpy())
+        if config.body_rotation and s.base is not None:
             base_r, _ = target_to_rotation(s.base[:, 3:9], RotationRep.SIX_D)
             gt_r, _ = target_to_rotation(s.target_rot, RotationRep.SIX_D)
             ys.append(np.concatenate([pos_n, (base_r.inv() * gt_r).as_rotvec()], axis=1))

@@ -343,14 +343,15 @@ class AnchorFeatureState:
         self._row0[3:9] = rot6d(anchor.rotation)[0]
         self._ref: tuple[np.ndarray, Rotation] | None = None
         self._t0: float | None = None
+        # the base row's constant tail: the anchor's rotation matrix and translation
+        self._anchor_tail = np.concatenate([anchor.rotation.as_matrix().reshape(9),
+                                            np.asarray(anchor.translation, np.float64).reshape(3)])
         self._base = None if rep is None else self._base_row(
             np.asarray(anchor.translation, dtype=np.float64), anchor.rotation)
 
     def _base_row(self, p: np.ndarray, r: Rotation) -> np.ndarray:
         assert self._rep is not None
-        return np.concatenate([p, rotation_to_target(r, self._rep)[0],
-                               self._anchor.rotation.as_matrix().reshape(9),
-                               np.asarray(self._anchor.translation, dtype=np.float64).reshape(3)])
+        return np.concatenate([p, rotation_to_target(r, self._rep)[0], self._anchor_tail])
 
     def step(self, t: float, values: np.ndarray, valid: bool) -> np.ndarray:
         """The anchor-feature row of this frame (and, with ``rep``, updates :attr:`base`)."""

@@ -200,6 +200,8 @@ class EndoVMFuseNetModel(nn.Module):
         n_core_mag = len(MAG_LAYOUT) if self.mag_to_core else 0
         self.body_rotation = bool(config.body_rotation)
         n_axis = 3 if self.body_rotation else 0
+        self.base_input = bool(config.base_input)
+        n_axis += 3 if self.base_input else 0
         self.core_lstm = nn.LSTM(2 * h + n_anchor + n_core_mag + n_axis, h, batch_first=True)
         self.drop_in = nn.Dropout(config.dropout)
         self.drop_out = nn.Dropout(config.dropout)
@@ -357,7 +359,8 @@ class EndoVMFuseNetModel(nn.Module):
             raise ValueError("anchor-mode network called without anchor features")
         a = anchor if self.anchor_norm is not None else None
         ax = self.axis_feature(mag_x, base) if self.body_rotation else None
-        extras = [t for t in (a, ax) if t is not None]
+        bp = self.base_position_feature(base) if self.base_input else None
+        extras = [t for t in (a, ax, bp) if t is not None]
         core = [evo_out, mag_out, *([mag_x] if self.mag_to_core else []), *extras]
         skip = [mag_x, *extras] if self.head_skip else []
         return torch.cat(core, dim=-1), skip
@@ -382,6 +385,12 @@ class EndoVMFuseNetModel(nn.Module):
             return NetOutput(base[..., :3] + dx, rot)
         trans = self.target_shift + self.target_scale * y[..., :3]
         return NetOutput(trans, y[..., 3:])
+
+    def base_position_feature(self, base: Tensor | None) -> Tensor:
+        """The base position normalised as the translation target (``base_input``)."""
+        if base is None:
+            raise ValueError("base_input network called without its base pose")
+        return (base[..., :3] - self.target_shift) / self.target_scale
 
     def axis_feature(self, mag_x: Tensor, base: Tensor | None) -> Tensor:
         """``R_base^T (A m + c)`` for each frame's normalised magnetic row (zero where the row is

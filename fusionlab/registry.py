@@ -50,7 +50,7 @@ METHODS: dict[str, MethodSpec] = {
                    "the paper's multi-rate LSTM network (PyTorch)", group="deep"),
         MethodSpec("endo-vmfusenet-anchored", "deep.fuser:EndoVMFuseNetAnchored",
                    "the network beyond the paper: anchored at the initial pose, magnetic skip, "
-                   "rotation on anchored EVO", group="deep"),
+                   "per-camera extrinsics learnt in the network", group="deep"),
     )
 }
 

@@ -150,8 +150,39 @@ def test_camera_extrinsics_needs_a_residual_mode_in_6d() -> None:
     with pytest.raises(ConfigError, match="camera_extrinsics"):
         DeepConfig(camera_extrinsics=True, anchor=AnchorMode.RESIDUAL,
                    rotation=RotationRep.QUATERNION)
+    with pytest.raises(ConfigError, match="base_input"):
+        DeepConfig(base_input=True, anchor=AnchorMode.RESIDUAL, rotation=RotationRep.SIX_D)
     with pytest.raises(ValueError, match="repeat"):
         EndoVMFuseNetModel(CONFIG, cameras=["a", "a"])
     # without the option the model has no table, whatever cameras it is given
     plain = EndoVMFuseNetModel(CONFIG.with_(camera_extrinsics=False), cameras=["a"])
     assert plain.cameras == () and not any("cam_" in k for k in plain.state_dict())
+
+
+def test_base_input_reads_the_calibrated_base_position() -> None:
+    """With ``base_input`` the head skip's last three columns are the base position after the
+    camera's extrinsics, normalised as the target: a head that copies them outputs the
+    calibrated base position, whatever the LSTMs do."""
+    from deep.infer import predict_sequences
+
+    cfg = DeepConfig(hidden_size=8, anchor=AnchorMode.RESIDUAL_ROTATION,
+                     rotation=RotationRep.SIX_D, head_skip=True, camera_extrinsics=True,
+                     base_input=True)
+    recs = synthetic_set(2, n_frames=80)
+    torch.manual_seed(1)
+    model = EndoVMFuseNetModel(cfg, cameras=sorted({r.meta.camera for r in recs}))
+    fit_normalization(model, [PreparedRecording.from_recording(r) for r in recs], cfg)
+    h = model.hidden_size
+    assert model.head.in_features == h + 9 + 23 + 3  # LSTM, magnetic row, anchor, base position
+    with torch.no_grad():
+        model.head.weight[:3].zero_()
+        model.head.bias[:3].zero_()
+        model.head.weight[:3, -3:] = torch.eye(3)
+    rec = recs[1]
+    _set_row(model, model.cameras.index(rec.meta.camera), T_BC, SCALE)
+    prep = PreparedRecording.from_recording(rec)
+    seq = build_sequence(prep, 0, len(prep), cfg.rotation, cfg.anchor, rec.gt.poses[0])
+    (t, _), = predict_sequences(model.eval(), [seq])
+    want = _calibrated(model, seq.base, rec.meta.camera)[:, :3]
+    np.testing.assert_allclose(t, want, atol=1e-5)
+    assert np.abs(want - seq.base[:, :3]).max() > 1e-3  # the extrinsics moved it

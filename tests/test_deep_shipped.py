@@ -22,11 +22,11 @@ from fusionlab.types import Dataset
 pytest.importorskip("fusionlab.sim.presets")
 
 #: file -> (config it must be found for, translation mm / rotation deg / direction deg RMSE
-#: thresholds, about 4-7 % above the measured 3.22 / 104 / 27.9 and 2.68 / 6.46 / 4.04; the
+#: thresholds, about 4-7 % above the measured 3.22 / 104 / 27.9 and 2.49 / 4.11 / 3.18; the
 #: paper's configuration has no rotation threshold: without the anchor roll is a guess)
 SHIPPED = {
     "benchmark.pt": (DeepConfig(), 3.4, None, 30.0),
-    "benchmark-anchored.pt": (ANCHORED_CONFIG, 2.8, 6.9, 4.3),
+    "benchmark-anchored.pt": (ANCHORED_CONFIG, 2.6, 4.4, 3.4),
 }
 
 
@@ -47,11 +47,11 @@ def scores(bench_data: Dataset) -> dict[str, dict[str, float]]:
     return out
 
 
-def _single_sensor_mm(name: str, ds: Dataset) -> float:
+def _single_sensor(name: str, ds: Dataset) -> dict[str, float]:
     from fusionlab.registry import make_method
 
     method = make_method(name).fit(ds.parts("paper", "train") + ds.parts("paper", "validation"))
-    return accuracy(method, ds.parts("paper", "test"))["trans_rmse_mm"]
+    return accuracy(method, ds.parts("paper", "test"))
 
 
 def test_checkpoints_match_the_simulated_benchmark(bench_data: Dataset) -> None:
@@ -79,7 +79,11 @@ def test_shipped_accuracy_holds(scores: dict[str, dict[str, float]]) -> None:
 
 def test_anchored_model_beats_both_single_sensors(bench_data: Dataset,
                                                   scores: dict[str, dict[str, float]]) -> None:
-    deep_mm = scores["benchmark-anchored.pt"]["trans_rmse_mm"]
+    """In translation (measured 2.49 mm against 2.98 and 4.35) and, against magnetic-only, in
+    the direction of the magnet axis (3.18 against 4.06 deg)."""
+    deep = scores["benchmark-anchored.pt"]
     for name in ("magnetic-only", "evo-only"):
-        ref = _single_sensor_mm(name, bench_data)
-        assert deep_mm < 0.95 * ref, (name, deep_mm, ref)
+        ref = _single_sensor(name, bench_data)
+        assert deep["trans_rmse_mm"] < 0.95 * ref["trans_rmse_mm"], (name, deep, ref)
+        if name == "magnetic-only":
+            assert deep["dir_rmse_deg"] < 0.95 * ref["dir_rmse_deg"], (name, deep, ref)
