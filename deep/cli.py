@@ -38,7 +38,8 @@ def _command_line(**kw: Any) -> str:
         args += ["--preset", kw["preset"]]
     defaults = {"variant": "paper", "epochs": None, "seed": 0, "split": DEFAULT_SPLIT,
                 "rotation": None, "anchor": None, "head_skip": None, "mag_to_core": None,
-                "camera_extrinsics": None, "base_input": None, "sequence_windows": None,
+                "camera_extrinsics": None, "base_input": None, "base_loss": None,
+                "sequence_windows": None,
                 "time_budget": None,
                 "hidden": 200, "threads": None}
     for key, default in defaults.items():
@@ -85,6 +86,9 @@ def train_command(
     base_input: Annotated[bool | None, typer.Option(
         help="the base position (anchored EVO) enters the core LSTM and head skip "
              "(anchor residual-rotation)")] = None,
+    base_loss: Annotated[float | None, typer.Option(
+        help="weight of the auxiliary loss on the calibrated base pose (camera extrinsics)")
+                         ] = None,
     sequence_windows: Annotated[int | None, typer.Option(
         help="100-frame windows per training sequence (state carried across them)")] = None,
     time_budget: Annotated[float | None, typer.Option(
@@ -119,11 +123,12 @@ def train_command(
     kw = dict(preset=preset, epochs=epochs, out=out, seed=seed, dataset=dataset, split=split,
               variant=variant, rotation=rotation, anchor=anchor, head_skip=head_skip,
               mag_to_core=mag_to_core, camera_extrinsics=camera_extrinsics, base_input=base_input,
+              base_loss=base_loss,
               sequence_windows=sequence_windows,
               time_budget=time_budget, hidden=hidden, threads=threads)
     overrides = {"rotation": rotation, "anchor": anchor, "head_skip": head_skip,
                  "mag_to_core": mag_to_core, "camera_extrinsics": camera_extrinsics,
-                 "base_input": base_input,
+                 "base_input": base_input, "base_loss": base_loss,
                  "chunks_per_sequence": sequence_windows,
                  "max_epochs": epochs}
     config = variants[variant].with_(

@@ -123,6 +123,11 @@ class DeepConfig:
     #: head skip, so the translation, regressed in W, can read calibrated EVO directly (and the
     #: extrinsics' lever arm and scale learn through it)
     base_input: bool = False
+    #: ours, with ``camera_extrinsics``: weight of an auxiliary loss, the paper's pose loss of the
+    #: calibrated base pose itself (anchored EVO through the learnt extrinsics) against the
+    #: target. Only the extrinsics shape the base, so this trains them on what they are for, not
+    #: only through the head's correction (0: off)
+    base_loss: float = 0.0
     # --- windows and back-propagation through time (ours) ---------------------------------------
     window_frames: int = 100  #: camera frames per back-propagation window
     #: consecutive windows per training sequence with the hidden state carried across them
@@ -185,6 +190,8 @@ class DeepConfig:
             (not self.body_rotation or (self.anchor is AnchorMode.RESIDUAL_ROTATION
                                         and self.rotation is RotationRep.SIX_D),
              "body_rotation needs anchor mode 'residual-rotation' and rotation '6d'"),
+            (self.base_loss >= 0, "base_loss must be >= 0"),
+            (self.base_loss == 0 or self.camera_extrinsics, "base_loss needs camera_extrinsics"),
             (not self.base_input or self.anchor is AnchorMode.RESIDUAL_ROTATION,
              "base_input needs anchor mode 'residual-rotation'"),
             (not self.camera_extrinsics or (self.anchor.has_base
@@ -245,8 +252,9 @@ class DeepConfig:
 #: regresses translation in W with a least-squares-initialised linear skip of the magnetic sample
 #: and the anchor features into the head, feeds the magnetic sample to the core LSTM too, builds
 #: the rotation on the anchored EVO rotation (corrected in the body frame, reading the measured
-#: axis in that frame), and trains on 1000-frame sequences (the length of a benchmark test
-#: range). See ``deep/fuser.py`` for the measured ablations.
+#: axis in that frame), maps EVO through a hand-eye transform and scale it learns per camera and
+#: reads that calibrated base position as an input, and trains on 1000-frame sequences (the
+#: length of a benchmark test range). See ``deep/fuser.py`` for the measured ablations.
 ANCHORED_CONFIG = DeepConfig(anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
                              head_skip=True, mag_to_core=True, body_rotation=True,
                              camera_extrinsics=True, base_input=True, chunks_per_sequence=10)

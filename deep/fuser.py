@@ -26,11 +26,13 @@ Two configurations are registered and shipped:
   network averages over roll, which also corrupts the axis. It beats evo-only in translation,
   not magnetic-only.
 - ``endo-vmfusenet-anchored`` (``benchmark-anchored.pt``, :data:`deep.config.ANCHORED_CONFIG`):
-  beyond the paper. 2.68 / 6.46 / 4.04, roll about 5 deg: it beats both single sensors in
-  translation (by 10 % and 38 %), matches magnetic-only in direction (4.04 vs 4.06 deg), and
-  does not beat evo-only in rotation (EVO through the calibrated hand-eye transform: 3.27 deg;
-  the network starts from EVO with identity hand-eye, 8 deg, and the magnetic axis can correct
-  the axis but not roll); it stays far from calibrated classical fusion (graph-batch 1.17 mm).
+  beyond the paper. 2.49 / 4.11 / 3.18: it beats both single sensors in translation (by 16 %
+  and 43 %) and magnetic-only in direction (by 22 %), and does not beat evo-only in rotation
+  (EVO through the hand-eye transform that ``baselines.calibration`` estimates: 3.27 deg). It
+  learns a hand-eye transform and EVO scale per camera inside the network
+  (``camera_extrinsics``): the learnt hand-eye rotations land within 0.4-0.9 deg of the
+  simulator's (4.6-9.0 deg), the scales within 0.2-3.6 % (true errors 4-9 %). It stays far from
+  calibrated classical fusion (graph-batch 1.17 mm).
 
 Ablation (each line one change from the line it is indented under; 20-25 epochs, one seed, so
 differences under about 0.1 mm are noise):
@@ -49,10 +51,14 @@ anchor ``input``, 6-D rotation                                         3.37 / 17
     + magnetic sample into the core, 1000-frame sequences              2.64 / 22.8 / 19.1
 anchor ``residual-rotation``, 6-D, head skip, core, 1000 frames        2.62 / 8.59 / 6.96
   + body-frame correction reading the axis (``body_rotation``)         2.73 / 6.61 / 4.14
+    + learnt per-camera extrinsics (``camera_extrinsics``)             2.66 / 4.07 / 3.11
+      + the calibrated base position as input (``base_input``)         2.49 / 4.24 / 3.18
+        + auxiliary loss on the calibrated base (``base_loss`` 1)      2.48 / 4.18 / 3.20
   Euler vector instead of 6-D                                          2.67 / 8.07 / 6.84
   dropout 0.3 instead of 0.1                                           2.70 / 8.41 / 6.78
   without the head skip                                                3.44 / 8.24 / 6.76
 anchor ``residual`` (pose), 6-D, core, 1000 frames                     5.25 / 7.87 / 6.46
+  + learnt per-camera extrinsics (validation after 15 epochs)          4.87 mm (val.)
 =====================================================================  =====================
 
 What the ablation says: the linear skip is what lets the network use the magnetic position at
@@ -60,14 +66,29 @@ its precision (through the squashed LSTM states it lands 0.4-0.8 mm worse); sequ
 a test range matter once the network uses the anchor; building the rotation on anchored EVO is
 what brings rotation to EVO's level, and correcting it in the body frame with the measured axis
 expressed there (both linear then) what lets the magnetic axis fix the direction; residual
-translation (anchored EVO plus a correction in the anchor's frame) inherits EVO's uncalibrated
-drift (identity hand-eye: 13.8 mm over a test range) and never recovers from it. An experiment
+translation (anchored EVO plus a correction in the anchor's frame) inherits EVO's drift
+(identity hand-eye: 13.8 mm over a test range) and never recovers from it, even with learnt
+extrinsics (over 1000 frames EVO's drift, not its calibration, dominates; on smoke's 200-frame
+test ranges the same residual form is the better one: ``tests/test_deep_train.py``). Learning
+the hand-eye transform per camera (the camera is known from ``meta.camera``, as the calibrated
+classical methods know it) is what the rotation lacked: the roll about the capsule axis comes
+from EVO alone, and with an identity hand-eye it carried each camera's mounting error; with
+``base_input`` the translation reads calibrated EVO too, and the lever arm and scale learn.
+``base_loss`` (the pose loss of the calibrated base itself, which only the extrinsics shape)
+brings the learnt extrinsics closer to the truth (hand-eye 0.15-0.87 deg, lever arms 0.1-0.5 mm,
+scales 0.1-1.7 %; classical calibration: at most 0.19 deg, 0.08 mm, 0.24 %) but not the output,
+so the shipped configuration leaves it off; on smoke it helps (0.72 -> 0.66 mm). On the frames
+where EVO tracks, the anchored network's rotation is 3.42 deg against evo-only's 3.27 (which
+reports no pose during its tracking losses); the 3 % of frames in tracking losses, where the
+network holds EVO's last rotation and the magnetic axis corrects only the direction, bring it
+to 4.11 deg over all frames. An experiment
 with a translation correction in W (static least-squares blend of the magnetic sample and
 anchored EVO as its start, 3.7 mm) was dropped.
 A linear least-squares filter of the same inputs (anchored EVO and the linearly mapped magnetic
-sample, with exponential smoothers of their difference) reaches 2.49 mm: the network is near
-what fusion without calibration gives here, and the gap to graph-batch's 1.17 mm is the value of
-calibration (hand-eye, scale, lever arm, clock) that no input tells the network.
+sample, with exponential smoothers of their difference) reaches 2.49 mm, as the anchored
+network now does; the rest of the gap to graph-batch's 1.17 mm is what a physical model of the
+sensors buys (the array pose, the magnet's lever arm and the clock enter the classical methods as
+a few calibrated parameters; the network has to learn their effect from 36 000 frames).
 
 More data from the same lab does not close the gap either: trained on the benchmark's training
 part plus 20 further simulated recordings in the same lab (60 000 frames more, 2.7x), the paper's
@@ -90,7 +111,7 @@ Further decisions:
    flag; magnetic samples as measured in S.
 4. *beta.* The paper's rule (ratio of the expected position and orientation errors), estimated on
    validation after every epoch and stored at its end-of-training value (``benchmark.pt``:
-   0.00161 m/rad; ``benchmark-anchored.pt``: 0.0207). Without an anchor the orientation error
+   0.00161 m/rad; ``benchmark-anchored.pt``: 0.0266). Without an anchor the orientation error
    (roll) stays large, so the rule turns the orientation loss almost off.
 5. *Rotation representation.* The paper's Euler vector is the default; ``quaternion`` and ``6d``
    avoid its jump at pi. Without an anchor 6-D did not help (direction 66 vs 30 deg, dataset

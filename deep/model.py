@@ -177,6 +177,9 @@ class NetOutput(NamedTuple):
 
     translation: Tensor  # (B, N, 3)
     rotation: Tensor  # (B, N, rep.dim)
+    #: with ``camera_extrinsics``: the base pose after the learnt extrinsics (B, N, 21), for the
+    #: auxiliary base loss (``DeepConfig.base_loss``)
+    base: Tensor | None = None
 
 
 class EndoVMFuseNetModel(nn.Module):
@@ -377,12 +380,14 @@ class EndoVMFuseNetModel(nn.Module):
                 rot = torch.cat([r[..., :, 0], r[..., :, 1]], dim=-1)
             else:
                 rot = base[..., 3:3 + d] + y[..., 3:]
+            calibrated = base if self.camera_extrinsics else None
             if not self.residual_translation:
-                return NetOutput(self.target_shift + self.target_scale * y[..., :3], rot)
+                return NetOutput(self.target_shift + self.target_scale * y[..., :3], rot,
+                                 calibrated)
             r_anchor = base[..., 3 + d:12 + d].reshape(*base.shape[:-1], 3, 3)
             # translation correction in the anchor's body frame: x = x_base + R_anchor dx
             dx = torch.einsum("...ij,...j->...i", r_anchor, self.residual_scale * y[..., :3])
-            return NetOutput(base[..., :3] + dx, rot)
+            return NetOutput(base[..., :3] + dx, rot, calibrated)
         trans = self.target_shift + self.target_scale * y[..., :3]
         return NetOutput(trans, y[..., 3:])
 

@@ -304,6 +304,9 @@ def _train(train: Sequence[Recording], validation: Sequence[Recording], config: 
                 targets = {k: v.to(dev) for k, v in targets.items()}
                 out, state = model(inp, state)
                 loss = pose_loss(out, targets, beta, rep)
+                if config.base_loss > 0 and out.base is not None:
+                    base_out = NetOutput(out.base[..., :3], out.base[..., 3:9])
+                    loss = loss + config.base_loss * pose_loss(base_out, targets, beta, rep)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)

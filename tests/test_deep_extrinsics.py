@@ -186,3 +186,33 @@ def test_base_input_reads_the_calibrated_base_position() -> None:
     want = _calibrated(model, seq.base, rec.meta.camera)[:, :3]
     np.testing.assert_allclose(t, want, atol=1e-5)
     assert np.abs(want - seq.base[:, :3]).max() > 1e-3  # the extrinsics moved it
+
+
+def test_base_loss_trains_only_the_extrinsics() -> None:
+    """The network's output carries the calibrated base; the auxiliary base loss built on it
+    has a gradient for the extrinsics and for nothing else."""
+    from deep.data import collate, split_chunks
+    from deep.model import NetOutput
+    from deep.train import pose_loss
+
+    cfg = CONFIG.with_(base_loss=1.0, head_skip=True)
+    recs = synthetic_set(2, n_frames=60)
+    model = EndoVMFuseNetModel(cfg, cameras=sorted({r.meta.camera for r in recs}))
+    fit_normalization(model, [PreparedRecording.from_recording(r) for r in recs], cfg)
+    seqs = [build_sequence(PreparedRecording.from_recording(r), 0, 60, cfg.rotation, cfg.anchor)
+            for r in recs]
+    inp, targets = collate([split_chunks(s, 60)[0] for s in seqs])
+    out, _ = model.train()(inp)
+    assert out.base is not None and out.base.shape == (2, 60, 21)
+    with torch.no_grad():
+        want = model.calibrate_base(inp.base, model.extrinsics(
+            model.camera_index(inp.cameras, 2)))
+    torch.testing.assert_close(out.base.detach(), want)
+    loss = pose_loss(NetOutput(out.base[..., :3], out.base[..., 3:9]), targets, 0.02,
+                     cfg.rotation)
+    loss.backward()
+    with_grad = {n for n, p in model.named_parameters()
+                 if p.grad is not None and float(p.grad.abs().max()) > 0}
+    assert with_grad == {"cam_rotvec", "cam_lever_cm", "cam_log_scale"}
+    with pytest.raises(ConfigError, match="base_loss"):
+        DeepConfig(base_loss=1.0)

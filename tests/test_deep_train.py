@@ -7,15 +7,18 @@ the network never sees; fine as a reference number, never as a network input).
 
 What holds on smoke (measured; DESIGN.md section 5 names smoke a plumbing preset), for the
 anchored network in residual mode with learnt per-camera extrinsics (``anchor="residual"``,
-``camera_extrinsics``: the untrained network is EVO anchored at the initial pose with identity
-extrinsics, 1.25 mm on smoke's test part): 60 short epochs bring it to 0.72 mm (training seeds
-1, 2, 3: 0.74, 0.74, 0.74 mm; the paper's learning rate 1e-3 instead of 2e-3: 0.71 mm), which
-beats ``magnetic-only`` (1.82 mm) and ``evo-only`` (0.87 mm; EVO through the hand-eye transform
-and scale that ``baselines.calibration`` estimates per camera). The hand-eye rotation the network
-learns is within 1 deg of the simulator's (true 4.6 and 7.5 deg), its lever arm within 0.25 mm,
-its EVO scale within 1.3 %. Without the extrinsics (a camera-agnostic network) the same training
-gave 0.90 mm (seeds 1, 2: 0.99, 0.88): 4 x 360 training frames of two cameras do not teach a
-generic network the per-camera calibration that calibrated EVO has over smoke's 8-s test ranges.
+``camera_extrinsics``, with the auxiliary ``base_loss``: the untrained network is EVO anchored at
+the initial pose with identity extrinsics, 1.25 mm on smoke's test part): 60 short epochs bring
+it to 0.66 mm (training seeds 1, 2, 3: 0.69, 0.73, 0.69 mm; the paper's learning rate 1e-3
+instead of 2e-3: 0.66 mm), which beats ``magnetic-only`` (1.82 mm) and ``evo-only`` (0.87 mm;
+EVO through the hand-eye transform and scale that ``baselines.calibration`` estimates per
+camera). The hand-eye rotation the network learns is within 0.2-0.3 deg of the simulator's
+(true 4.6 and 7.5 deg), its lever arm within 0.25 mm, its EVO scale within 1.1 %. Without
+``base_loss`` (extrinsics trained only through the output): 0.72 mm (seeds 0.74, 0.74, 0.74),
+hand-eye within 0.6-1.0 deg. Without the extrinsics (a camera-agnostic network) the same
+training gave 0.90 mm (seeds 0.99, 0.88): 4 x 360 training frames of two cameras do not teach
+a generic network the per-camera calibration that calibrated EVO has over smoke's 8-s test
+ranges.
 """
 
 from __future__ import annotations
@@ -113,7 +116,8 @@ def _baseline_mm(name: str, smoke: Dataset) -> tuple[float, str]:
 #: frames, so 16 sequences and 12 optimiser steps per epoch on smoke's 4 x 360 training frames)
 SMOKE_CONFIG = DeepConfig(hidden_size=48, max_epochs=60, patience=100, anchor=AnchorMode.RESIDUAL,
                           rotation=RotationRep.SIX_D, head_skip=True, mag_to_core=True,
-                          camera_extrinsics=True, window_frames=30, chunks_per_sequence=3,
+                          camera_extrinsics=True, base_loss=1.0, window_frames=30,
+                          chunks_per_sequence=3,
                           batch_size=4, lr=2e-3, num_threads=1)
 
 
@@ -145,17 +149,17 @@ def test_deep_beats_magnetic_only_on_smoke(smoke: Dataset, trained: dict[str, An
     mag_mm, source = _baseline_mm("magnetic-only", smoke)
     assert trained["valid_frames"] == trained["frames"]
     assert trained["trans_rmse_mm"] < mag_mm, (trained, mag_mm, source)
-    # training, not the anchored start, does it (measured: 1.25 -> 0.72 mm)
+    # training, not the anchored start, does it (measured: 1.25 -> 0.66 mm)
     assert trained["best_epoch"] > 0
     assert trained["trans_rmse_mm"] < 0.7 * trained["untrained_mm"], trained
-    assert trained["trans_rmse_mm"] < 0.8  # absolute regression threshold (measured 0.72)
-    assert trained["dir_rmse_deg"] < 1.0  # measured 0.51
-    assert trained["rot_rmse_deg"] < 1.5  # measured 0.95
+    assert trained["trans_rmse_mm"] < 0.76  # absolute regression threshold (measured 0.66)
+    assert trained["dir_rmse_deg"] < 0.9  # measured 0.53
+    assert trained["rot_rmse_deg"] < 1.2  # measured 0.72
 
 
 def test_deep_beats_evo_only_on_smoke(smoke: Dataset, trained: dict[str, Any]) -> None:
     evo_mm, source = _baseline_mm("evo-only", smoke)
-    assert trained["trans_rmse_mm"] < 0.9 * evo_mm, (trained, evo_mm, source)  # 0.72 vs 0.87
+    assert trained["trans_rmse_mm"] < 0.9 * evo_mm, (trained, evo_mm, source)  # 0.66 vs 0.87
 
 
 def test_network_learns_each_cameras_hand_eye_and_scale(smoke: Dataset,
@@ -174,10 +178,10 @@ def test_network_learns_each_cameras_hand_eye_and_scale(smoke: Dataset,
         learnt = Rotation.from_matrix(r_bc[0].double().numpy())
         err_deg = np.degrees((learnt.inv() * true.T_BC.rotation).magnitude())
         start_deg = np.degrees(true.T_BC.rotation.magnitude())
-        assert err_deg < 2.0 and err_deg < 0.3 * start_deg, (cam, err_deg, start_deg)
+        assert err_deg < 1.0 and err_deg < 0.2 * start_deg, (cam, err_deg, start_deg)  # 0.2, 0.3
         lever_err = np.linalg.norm(t_bc[0].double().numpy() - np.asarray(true.T_BC.translation))
-        assert lever_err < 0.5e-3, (cam, lever_err)  # measured 0.16, 0.25 mm (levers 1-2 mm)
-        assert abs(float(scale[0]) - true.evo_scale) < 0.025, (cam, float(scale[0]))
+        assert lever_err < 0.5e-3, (cam, lever_err)  # measured 0.15, 0.25 mm (levers 1-2 mm)
+        assert abs(float(scale[0]) - true.evo_scale) < 0.02, (cam, float(scale[0]))  # 0.007, 0.011
 
 
 # ------------------------------------------------------------------------------------------------
