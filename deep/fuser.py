@@ -261,6 +261,27 @@ class EndoVMFuseNet(Fuser):
         """Batched inference over several recordings at once (one padded pass)."""
         return predict_recordings(self._require_model(), recordings, initial_poses)
 
+    def learnt_extrinsics(self) -> dict[str, dict[str, Any]]:
+        """Per training camera, the hand-eye transform and EVO scale the network learnt
+        (``camera_extrinsics``): ``{camera: {"T_BC": Pose, "evo_scale": s}}``; empty for a
+        network without them. The harness scores them against the simulator's truth."""
+        model = self._require_model()
+        if not model.camera_extrinsics:
+            return {}
+        import torch
+
+        out: dict[str, dict[str, Any]] = {}
+        with torch.no_grad():
+            r, t, sc = model.extrinsics(torch.arange(len(model.cameras),
+                                                     device=model.target_shift.device))
+        from scipy.spatial.transform import Rotation
+
+        for k, cam in enumerate(model.cameras):
+            out[cam] = {"T_BC": Pose(t[k].double().cpu().numpy(),
+                                     Rotation.from_matrix(r[k].double().cpu().numpy())),
+                        "evo_scale": float(sc[k, 0])}
+        return out
+
     def stream(self, *, initial_pose: Pose | None = None, recording: Recording | None = None,
                camera: str | None = None) -> DeepStream:
         """A streaming form: push ``evo`` and ``mag`` measurements in time order. The camera

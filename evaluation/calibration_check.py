@@ -22,12 +22,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from baselines.calibration_types import Calibration, ClockModel
 from fusionlab.geometry import Pose, angle_between
 from fusionlab.types import Recording
 
-__all__ = ["CalibrationCheck", "check_calibration", "pose_errors"]
+__all__ = ["CalibrationCheck", "check_calibration", "check_learnt_extrinsics", "pose_errors"]
 
 
 def pose_errors(est: Pose, true: Pose) -> dict[str, float]:
@@ -116,3 +117,34 @@ def check_calibration(calibration: Calibration, test_recordings: Mapping[str, Re
         m_B_deg=float(np.degrees(angle_between(calibration.m_B, tr0.m_B))),
         clocks=clocks,
     )
+
+
+def check_learnt_extrinsics(extrinsics: Mapping[str, Mapping[str, Any]],
+                            test_recordings: Mapping[str, Recording]) -> dict[str, Any] | None:
+    """Errors of the hand-eye transforms and EVO scales a network learnt (``{camera: {"T_BC":
+    Pose, "evo_scale": s}}``, :meth:`deep.fuser.EndoVMFuseNet.learnt_extrinsics`) against the
+    truth of the test recordings' cameras, with the same errors for the identity the network
+    starts from. None without truth or without a learnt camera among the test recordings."""
+    cams: dict[str, dict[str, float]] = {}
+    start: dict[str, dict[str, float]] = {}
+    identity = Pose(np.zeros(3), Rotation.identity())
+    for r in test_recordings.values():
+        cam = r.meta.camera
+        if r.truth is None or cam not in extrinsics or cam in cams:
+            continue
+        e = pose_errors(extrinsics[cam]["T_BC"], r.truth.T_BC)
+        e["scale_pct"] = float(100.0 * (float(extrinsics[cam]["evo_scale"])
+                                        / r.truth.evo_scale - 1.0))
+        cams[cam] = e
+        e0 = pose_errors(identity, r.truth.T_BC)
+        e0["scale_pct"] = float(100.0 * (1.0 / r.truth.evo_scale - 1.0))
+        start[cam] = e0
+
+    def worst(d: Mapping[str, Mapping[str, float]]) -> dict[str, float]:
+        return {"T_BC_rot_deg": max(v["rot_deg"] for v in d.values()),
+                "T_BC_trans_mm": max(v["trans_mm"] for v in d.values()),
+                "evo_scale_pct": max(abs(v["scale_pct"]) for v in d.values())}
+
+    if not cams:
+        return None
+    return {"hand_eye": cams, "worst": worst(cams), "identity_worst": worst(start)}

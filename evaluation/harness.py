@@ -203,6 +203,9 @@ class MethodResult:
     pooled: PooledScore | None = None
     calibration: Mapping[str, Any] | None = None  #: Calibration.to_dict() of the fitted method
     calibration_check: Mapping[str, Any] | None = None  #: errors against the truth
+    #: a deep method's learnt per-camera extrinsics against the truth
+    #: (:func:`evaluation.calibration_check.check_learnt_extrinsics`)
+    extrinsics_check: Mapping[str, Any] | None = None
     notes: tuple[str, ...] = ()
 
     @property
@@ -233,6 +236,8 @@ class MethodResult:
             "calibration": None if self.calibration is None else dict(self.calibration),
             "calibration_check": (None if self.calibration_check is None
                                   else dict(self.calibration_check)),
+            "extrinsics_check": (None if self.extrinsics_check is None
+                                 else dict(self.extrinsics_check)),
             "notes": list(self.notes),
         }
 
@@ -308,6 +313,8 @@ class _Outcome:
     estimates: dict[str, Estimate] = field(default_factory=dict)
     recording_errors: dict[str, str] = field(default_factory=dict)
     calibration: Any = None  #: the fitted method's Calibration, if it exposes one
+    #: a deep method's learnt extrinsics (``learnt_extrinsics()``), if it has any
+    learnt_extrinsics: dict[str, Any] | None = None
     test_clocks: dict[str, Any] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
@@ -447,6 +454,12 @@ def _fit_and_estimate(dataset: Dataset, task: _Task, emit: Callable[[str], None]
         out.error = f"failed on {len(out.recording_errors)} of {len(test)} test recordings"
     from baselines.calibration_types import Calibration
 
+    learnt = getattr(fuser, "learnt_extrinsics", None)
+    if callable(learnt) and out.estimates:
+        try:
+            out.learnt_extrinsics = learnt() or None
+        except Exception as e:  # a report detail must not sink the run
+            out.notes.append(f"learnt extrinsics: {_one_line(e)}")
     calib = getattr(fuser, "calibration", None)
     if isinstance(calib, Calibration):
         out.calibration = calib
@@ -536,7 +549,7 @@ def _run_parallel(dataset_path: Path, fingerprint: str, tasks: list[_Task], work
 
 def _score(entry: MethodEntry, outcome: _Outcome, test: Mapping[str, Recording],
            scoring: ScoringOptions) -> MethodResult:
-    from .calibration_check import check_calibration
+    from .calibration_check import check_calibration, check_learnt_extrinsics
 
     scores: dict[str, RecordingScore] = {}
     errors = dict(outcome.recording_errors)
@@ -573,6 +586,8 @@ def _score(entry: MethodEntry, outcome: _Outcome, test: Mapping[str, Recording],
         cpu_time_s=outcome.cpu_time_s,
         estimates=dict(outcome.estimates), recording_errors=errors, scores=scores,
         pooled=pooled, calibration=calib_dict, calibration_check=check,
+        extrinsics_check=(None if outcome.learnt_extrinsics is None
+                          else check_learnt_extrinsics(outcome.learnt_extrinsics, test)),
         notes=tuple(outcome.notes))
 
 

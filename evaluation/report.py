@@ -173,6 +173,25 @@ def _claims_table(claims: Sequence[ClaimResult]) -> list[str]:
     return lines
 
 
+def _extrinsics_table(methods: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Deep methods that learn per-camera extrinsics: their largest errors against the truth,
+    beside those of the identity they start from."""
+    rows = [(m["name"], m["extrinsics_check"]) for m in methods if m.get("extrinsics_check")]
+    if not rows:
+        return []
+    lines = ["Learnt inside the network (no calibration input; per camera from `meta.camera`, "
+             "by back-propagation from the identity):", "",
+             "| method | T_BC rot (deg) | T_BC trans (mm) | EVO scale (%) |", "|---|---|---|---|"]
+    for name, chk in rows:
+        w = chk["worst"]
+        lines.append(f"| {name} | {_f(w['T_BC_rot_deg'])} | {_f(w['T_BC_trans_mm'])} | "
+                     f"{_f(w['evo_scale_pct'])} |")
+    w0 = rows[0][1]["identity_worst"]
+    lines += [f"| identity (the untrained start) | {_f(w0['T_BC_rot_deg'])} | "
+              f"{_f(w0['T_BC_trans_mm'])} | {_f(w0['evo_scale_pct'])} |", ""]
+    return lines
+
+
 def _calibration_table(methods: Sequence[Mapping[str, Any]]) -> list[str]:
     groups: list[tuple[list[str], Mapping[str, Any]]] = []
     for m in methods:
@@ -265,6 +284,7 @@ def render_markdown(d: Mapping[str, Any], claims: Sequence[ClaimResult],
         *_claims_table(claims), "",
         "## Estimated calibration against the simulator's truth", "",
         *_calibration_table(d["methods"]), "",
+        *_extrinsics_table(d["methods"]),
         *render_sensor_section(d.get("diagnostics", {})),
         "## Figures", "",
     ]

@@ -216,3 +216,45 @@ def test_base_loss_trains_only_the_extrinsics() -> None:
     assert with_grad == {"cam_rotvec", "cam_lever_cm", "cam_log_scale"}
     with pytest.raises(ConfigError, match="base_loss"):
         DeepConfig(base_loss=1.0)
+
+
+def test_learnt_extrinsics_are_scored_against_the_truth_in_the_report() -> None:
+    """``EndoVMFuseNet.learnt_extrinsics`` -> ``check_learnt_extrinsics`` -> the report's table:
+    the true extrinsics score zero, the identity start scores the true offsets."""
+    from deep.checkpoint import Checkpoint
+    from deep.fuser import EndoVMFuseNet
+    from evaluation.calibration_check import check_learnt_extrinsics
+    from evaluation.report import _extrinsics_table
+    from fusionlab.sim import simulate_preset
+
+    tests = {r.name: r for r in simulate_preset("smoke", seed=0).parts("paper", "test")}
+    truth = {r.meta.camera: r.truth for r in tests.values()}
+    cams = sorted(truth)
+    model = EndoVMFuseNetModel(CONFIG, cameras=[*cams, "never-tested"])
+    _set_row(model, 0, truth[cams[0]].T_BC, truth[cams[0]].evo_scale)
+    fuser = EndoVMFuseNet(CONFIG, checkpoint=None)
+    fuser._use(Checkpoint(model, CONFIG, 0.01), None)
+    learnt = fuser.learnt_extrinsics()
+    assert set(learnt) == {*cams, "never-tested"}
+    chk = check_learnt_extrinsics(learnt, tests)
+    assert chk is not None and set(chk["hand_eye"]) == set(cams)
+    exact = chk["hand_eye"][cams[0]]
+    assert exact["rot_deg"] < 1e-4 and exact["trans_mm"] < 1e-4 and abs(exact["scale_pct"]) < 1e-4
+    ident = chk["hand_eye"][cams[1]]  # row left at the identity
+    true1 = truth[cams[1]]
+    assert ident["rot_deg"] == pytest.approx(np.degrees(true1.T_BC.rotation.magnitude()), rel=1e-4)
+    assert ident["trans_mm"] == pytest.approx(1e3 * np.linalg.norm(true1.T_BC.translation),
+                                              rel=1e-4)
+    assert chk["worst"]["T_BC_rot_deg"] == pytest.approx(ident["rot_deg"])
+    assert chk["identity_worst"]["T_BC_rot_deg"] >= chk["worst"]["T_BC_rot_deg"]
+    table = "\n".join(_extrinsics_table([{"name": "endo-vmfusenet-anchored",
+                                          "extrinsics_check": chk},
+                                         {"name": "ekf", "extrinsics_check": None}]))
+    assert "| endo-vmfusenet-anchored |" in table and "identity (the untrained start)" in table
+    assert "ekf" not in table
+    # a network without the option reports nothing, and nothing is checked
+    plain = EndoVMFuseNet(CONFIG.with_(camera_extrinsics=False), checkpoint=None)
+    plain._use(Checkpoint(EndoVMFuseNetModel(CONFIG.with_(camera_extrinsics=False)),
+                          CONFIG.with_(camera_extrinsics=False), 0.01), None)
+    assert plain.learnt_extrinsics() == {}
+    assert check_learnt_extrinsics({}, tests) is None
