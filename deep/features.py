@@ -155,15 +155,20 @@ def target_to_rotation(raw: np.ndarray, rep: RotationRep) -> tuple[Rotation, np.
         q = np.where(ok[:, None], raw, _IDENTITY7[3:])
         return Rotation.from_quat(q), ok
     a1, a2 = raw[:, :3], raw[:, 3:]
-    n1 = np.linalg.norm(a1, axis=1)
+    n1 = np.sqrt((a1 * a1).sum(axis=1))
     b1 = a1 / np.maximum(n1, 1e-12)[:, None]
-    a2p = a2 - np.sum(b1 * a2, axis=1, keepdims=True) * b1
-    n2 = np.linalg.norm(a2p, axis=1)
+    a2p = a2 - (b1 * a2).sum(axis=1, keepdims=True) * b1
+    n2 = np.sqrt((a2p * a2p).sum(axis=1))
     ok &= (n1 > 1e-6) & (n2 > 1e-6)
     b2 = a2p / np.maximum(n2, 1e-12)[:, None]
-    b3 = np.cross(b1, b2)
-    m = np.stack([b1, b2, b3], axis=2)
-    m[~ok] = np.eye(3)
+    m = np.empty((len(raw), 3, 3))
+    m[:, :, 0], m[:, :, 1] = b1, b2
+    # b3 = b1 x b2 (np.cross costs more than these three lines on one row)
+    m[:, 0, 2] = b1[:, 1] * b2[:, 2] - b1[:, 2] * b2[:, 1]
+    m[:, 1, 2] = b1[:, 2] * b2[:, 0] - b1[:, 0] * b2[:, 2]
+    m[:, 2, 2] = b1[:, 0] * b2[:, 1] - b1[:, 1] * b2[:, 0]
+    if not ok.all():
+        m[~ok] = np.eye(3)
     return Rotation.from_matrix(m, assume_valid=True), ok  # orthonormal by construction
 
 
@@ -341,17 +346,23 @@ class AnchorFeatureState:
         self._row0 = np.zeros(len(ANCHOR_LAYOUT))
         self._row0[0:3] = anchor.translation
         self._row0[3:9] = rot6d(anchor.rotation)[0]
-        self._ref: tuple[np.ndarray, Rotation] | None = None
+        # per frame this runs on 3 x 3 matrices in numpy (scipy's per-call overhead is what a
+        # single frame pays for); the batch path composes the same rotations with scipy
+        self._a_m = anchor.rotation.as_matrix().reshape(3, 3)
+        self._a_t = np.asarray(anchor.translation, dtype=np.float64).reshape(3)
+        self._ref: tuple[np.ndarray, np.ndarray] | None = None  # p0, R0^T
         self._t0: float | None = None
         # the base row's constant tail: the anchor's rotation matrix and translation
-        self._anchor_tail = np.concatenate([anchor.rotation.as_matrix().reshape(9),
-                                            np.asarray(anchor.translation, np.float64).reshape(3)])
-        self._base = None if rep is None else self._base_row(
-            np.asarray(anchor.translation, dtype=np.float64), anchor.rotation)
+        self._anchor_tail = np.concatenate([self._a_m.reshape(9), self._a_t])
+        self._base = None if rep is None else self._base_row(self._a_t, self._a_m)
 
-    def _base_row(self, p: np.ndarray, r: Rotation) -> np.ndarray:
+    def _base_row(self, p: np.ndarray, r_m: np.ndarray) -> np.ndarray:
         assert self._rep is not None
-        return np.concatenate([p, rotation_to_target(r, self._rep)[0], self._anchor_tail])
+        if self._rep is RotationRep.SIX_D:
+            rot = np.concatenate([r_m[:, 0], r_m[:, 1]])
+        else:
+            rot = rotation_to_target(Rotation.from_matrix(r_m), self._rep)[0]
+        return np.concatenate([p, rot, self._anchor_tail])
 
     def step(self, t: float, values: np.ndarray, valid: bool) -> np.ndarray:
         """The anchor-feature row of this frame (and, with ``rep``, updates :attr:`base`)."""
@@ -361,15 +372,16 @@ class AnchorFeatureState:
         row[19] = np.log1p(t - self._t0)
         if valid:
             p_i = np.asarray(values[:3], dtype=np.float64)
-            r_i = Rotation.from_quat(values[3:7])
+            r_i = Rotation.from_quat(values[3:7]).as_matrix()
             if self._ref is None:
-                self._ref = (p_i, r_i.inv())
+                self._ref = (p_i, r_i.T)
             p0, r0_inv = self._ref
-            t_rel = r0_inv.apply(p_i - p0)
-            comp_p = self._anchor.rotation.apply(t_rel) + self._anchor.translation
-            comp_r = self._anchor.rotation * (r0_inv * r_i)
+            t_rel = r0_inv @ (p_i - p0)
+            comp_p = self._a_m @ t_rel + self._a_t
+            comp_r = self._a_m @ (r0_inv @ r_i)
             row[9:12] = comp_p
-            row[12:18] = rot6d(comp_r)[0]
+            row[12:15] = comp_r[:, 0]
+            row[15:18] = comp_r[:, 1]
             row[18] = 1.0
             row[20:23] = t_rel
             if self._rep is not None:

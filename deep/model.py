@@ -158,18 +158,31 @@ def _base_matrix(base: Tensor) -> Tensor:
 
 
 def _so3_exp(v: Tensor) -> Tensor:
-    """Rodrigues' formula, (..., 3) -> (..., 3, 3), with series near zero (finite gradients)."""
+    """Rodrigues' formula, (..., 3) -> (..., 3, 3), with series near zero (finite gradients).
+    The skew matrix is one product with a constant (3, 9) map: a handful of tensor ops, which
+    is what the single-frame streaming path pays for."""
     th2 = (v * v).sum(-1)[..., None, None]
     th = torch.sqrt(th2 + 1e-18)
     small = th2 < 1e-8
     a = torch.where(small, 1.0 - th2 / 6.0, torch.sin(th) / th)
     b = torch.where(small, 0.5 - th2 / 24.0, (1.0 - torch.cos(th)) / th2.clamp(min=1e-12))
-    z = torch.zeros_like(v[..., 0])
-    k = torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1),
-                     torch.stack([v[..., 2], z, -v[..., 0]], -1),
-                     torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
-    eye = torch.eye(3, dtype=v.dtype, device=v.device).expand_as(k)
+    k = (v @ _HAT.to(v.dtype)).unflatten(-1, (3, 3))
+    eye = torch.eye(3, dtype=v.dtype, device=v.device)
     return eye + a * k + b * (k @ k)
+
+
+def _mv(m: Tensor, v: Tensor) -> Tensor:
+    """Matrix (..., 3, 3) times vector (..., 3) (``einsum`` costs several times more on the
+    single-frame streaming path)."""
+    return (m @ v.unsqueeze(-1)).squeeze(-1)
+
+
+#: ``v @ _HAT`` is the skew matrix of v, row-major: [[0, -z, y], [z, 0, -x], [-y, x, 0]]
+_HAT = torch.zeros(3, 9)
+for _k, (_i, _j, _sign) in enumerate([(1, 2, 1.0), (0, 2, -1.0), (0, 1, 1.0)]):
+    # v_k enters (i, j) with +sign and (j, i) with -sign, for the pair not containing k
+    _HAT[_k, _i * 3 + _j] = -_sign
+    _HAT[_k, _j * 3 + _i] = _sign
 
 
 class NetOutput(NamedTuple):
@@ -273,12 +286,11 @@ class EndoVMFuseNetModel(nn.Module):
         r0 = base[..., 9:18].reshape(*lead, 3, 3)
         p0 = base[..., 18:21]
         r_rel = r0.transpose(-1, -2) @ _base_matrix(base)
-        t_rel = torch.einsum("...ji,...j->...i", r0, base[..., :3] - p0)
+        t_rel = _mv(r0.transpose(-1, -2), base[..., :3] - p0)
         r_b = r_bc @ r_rel @ r_bc.transpose(-1, -2)
-        t_b = torch.einsum("...ij,...j->...i", r_bc, t_rel / scale) + t_bc \
-            - torch.einsum("...ij,...j->...i", r_b, t_bc)
+        t_b = _mv(r_bc, t_rel / scale) + t_bc - _mv(r_b, t_bc)
         r = r0 @ r_b
-        p = p0 + torch.einsum("...ij,...j->...i", r0, t_b)
+        p = p0 + _mv(r0, t_b)
         return torch.cat([p, r[..., :, 0], r[..., :, 1], base[..., 9:]], dim=-1)
 
     # --- state ----------------------------------------------------------------------------------
@@ -344,39 +356,42 @@ class EndoVMFuseNetModel(nn.Module):
         e_out, eh, ec = _lstm(self.evo_lstm, x, state.evo_h, state.evo_c)
         a = anchor if normalized or anchor is None or self.anchor_norm is None \
             else self.anchor_norm(anchor)
-        core_in, skip = self._core_and_skip_inputs(e_out, mag_at_frames, mag_x_at_frames, a, base)
+        base_m = _base_matrix(base) if self.body_rotation and base is not None else None
+        core_in, skip = self._core_and_skip_inputs(e_out, mag_at_frames, mag_x_at_frames, a, base,
+                                                   base_m)
         z = self.drop_in(core_in)
         c_out, ch, cc = _lstm(self.core_lstm, z, state.core_h, state.core_c)
         y = self.head(torch.cat([self.drop_out(c_out), *skip], dim=-1) if skip else
                       self.drop_out(c_out))
         new = state._replace(evo_h=eh, evo_c=ec, core_h=ch, core_c=cc)
-        return self._outputs(y, base), new
+        return self._outputs(y, base, base_m), new
 
     def _core_and_skip_inputs(self, evo_out: Tensor, mag_out: Tensor, mag_x: Tensor,
                               anchor: Tensor | None, base: Tensor | None,
-                              ) -> tuple[Tensor, list[Tensor]]:
+                              base_m: Tensor | None = None) -> tuple[Tensor, list[Tensor]]:
         """The core LSTM's input (EVO and magnetic LSTM outputs, then the options' extras) and
         the head skip's extra inputs, for :meth:`run_frames` and :meth:`step_frame` alike.
-        ``anchor`` is already normalised."""
+        ``anchor`` is already normalised; ``base_m``: the base's rotation matrix, if built."""
         if self.anchor_norm is not None and anchor is None:
             raise ValueError("anchor-mode network called without anchor features")
         a = anchor if self.anchor_norm is not None else None
-        ax = self.axis_feature(mag_x, base) if self.body_rotation else None
+        ax = self.axis_feature(mag_x, base, base_m) if self.body_rotation else None
         bp = self.base_position_feature(base) if self.base_input else None
         extras = [t for t in (a, ax, bp) if t is not None]
         core = [evo_out, mag_out, *([mag_x] if self.mag_to_core else []), *extras]
         skip = [mag_x, *extras] if self.head_skip else []
         return torch.cat(core, dim=-1), skip
 
-    def _outputs(self, y: Tensor, base: Tensor | None) -> NetOutput:
+    def _outputs(self, y: Tensor, base: Tensor | None, base_m: Tensor | None = None
+                 ) -> NetOutput:
         """Head output ``y`` (..., 3 + d) to translation and rotation (residual modes: on
-        ``base``)."""
+        ``base``; ``base_m`` its rotation matrix, if already built)."""
         if self.residual:
             if base is None:
                 raise ValueError("residual-mode network called without its base pose")
             d = self.rotation_rep.dim
             if self.body_rotation:  # R = R_base Exp(delta), back to 6-D
-                r = _base_matrix(base) @ _so3_exp(y[..., 3:6])
+                r = (_base_matrix(base) if base_m is None else base_m) @ _so3_exp(y[..., 3:6])
                 rot = torch.cat([r[..., :, 0], r[..., :, 1]], dim=-1)
             else:
                 rot = base[..., 3:3 + d] + y[..., 3:]
@@ -386,7 +401,7 @@ class EndoVMFuseNetModel(nn.Module):
                                  calibrated)
             r_anchor = base[..., 3 + d:12 + d].reshape(*base.shape[:-1], 3, 3)
             # translation correction in the anchor's body frame: x = x_base + R_anchor dx
-            dx = torch.einsum("...ij,...j->...i", r_anchor, self.residual_scale * y[..., :3])
+            dx = _mv(r_anchor, self.residual_scale * y[..., :3])
             return NetOutput(base[..., :3] + dx, rot, calibrated)
         trans = self.target_shift + self.target_scale * y[..., :3]
         return NetOutput(trans, y[..., 3:])
@@ -397,14 +412,15 @@ class EndoVMFuseNetModel(nn.Module):
             raise ValueError("base_input network called without its base pose")
         return (base[..., :3] - self.target_shift) / self.target_scale
 
-    def axis_feature(self, mag_x: Tensor, base: Tensor | None) -> Tensor:
+    def axis_feature(self, mag_x: Tensor, base: Tensor | None,
+                     base_m: Tensor | None = None) -> Tensor:
         """``R_base^T (A m + c)`` for each frame's normalised magnetic row (zero where the row is
         not a valid sample): the measured axis in the anchored EVO body frame."""
         if base is None:
             raise ValueError("body_rotation network called without its base pose")
         axis_w = mag_x[..., 3:6] @ self.axis_map.T + self.axis_bias
-        r = _base_matrix(base)
-        out = torch.einsum("...ji,...j->...i", r, axis_w)
+        r = _base_matrix(base) if base_m is None else base_m
+        out = _mv(r.transpose(-1, -2), axis_w)
         return out * (mag_x[..., 6:7] > 0.5).to(out.dtype)
 
     # --- single steps (streaming, eval mode) ------------------------------------------------------
@@ -434,13 +450,15 @@ class EndoVMFuseNetModel(nn.Module):
         e, core = self.evo_lstm, self.core_lstm
         eh, ec = torch.lstm_cell(x, (state.evo_h, state.evo_c), e.weight_ih_l0, e.weight_hh_l0,
                                  e.bias_ih_l0, e.bias_hh_l0)
+        base_m = _base_matrix(base) if self.body_rotation and base is not None else None
         core_in, skip = self._core_and_skip_inputs(eh, state.mag_last, state.mag_last_x, anchor,
-                                                   base)
+                                                   base, base_m)
         ch, cc = torch.lstm_cell(core_in, (state.core_h, state.core_c), core.weight_ih_l0,
                                  core.weight_hh_l0, core.bias_ih_l0, core.bias_hh_l0)
         y = nn.functional.linear(torch.cat([ch, *skip], dim=-1) if skip else ch,
                                  self.head.weight, self.head.bias)
-        return self._outputs(y, base), state._replace(evo_h=eh, evo_c=ec, core_h=ch, core_c=cc)
+        return (self._outputs(y, base, base_m),
+                state._replace(evo_h=eh, evo_c=ec, core_h=ch, core_c=cc))
 
     # --- whole forward --------------------------------------------------------------------------
     def forward(self, inp: NetInput, state: NetState | None = None) -> tuple[NetOutput, NetState]:

@@ -104,13 +104,18 @@ def test_train_variant_and_overrides_reach_the_checkpoint(tmp_path: Path,
 
     out = tmp_path / "a.pt"
     assert main(["train", "--dataset", str(smoke_file), "--variant", "anchored", "--epochs", "1",
-                 "--hidden", "6", "--no-mag-to-core", "--threads", "1", "--out", str(out)]) == 0
+                 "--hidden", "6", "--no-mag-to-core", "--base-loss", "0.5", "--threads", "1",
+                 "--out", str(out)]) == 0
     ck = load_checkpoint(out)
     assert ck.config.anchor is AnchorMode.RESIDUAL_ROTATION and ck.config.hidden_size == 6
     assert ck.config.mag_to_core is False  # the override
+    assert ck.config.base_loss == 0.5 and ck.config.camera_extrinsics  # override; the variant's
+    # the learnt extrinsics' rows are the training recordings' cameras, saved with the weights
+    assert ck.model.cameras and len(ck.model.cameras) == ck.model.cam_rotvec.shape[0]
     assert ck.config.head_skip is ANCHORED_CONFIG.head_skip  # the variant's setting
     assert ck.config.chunks_per_sequence == ANCHORED_CONFIG.chunks_per_sequence
     assert "--variant anchored" in ck.info["command"] and "--no-mag-to-core" in ck.info["command"]
+    assert "--base-loss 0.5" in ck.info["command"]
     code, _, err = run_cli("train", "--dataset", str(smoke_file), "--variant", "nope",
                            "--out", str(tmp_path / "b.pt"))
     assert code == 2 and "unknown --variant 'nope'" in err and "Traceback" not in err
