@@ -31,6 +31,8 @@ checks that they agree with the batch functions.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -291,7 +293,8 @@ class EvoFeatureState:
 
     def __init__(self) -> None:
         self._t_prev: float | None = None
-        self._last: tuple[float, np.ndarray, Rotation] | None = None  # t, position, rotation
+        #: t, position, inverse rotation (and its matrix) of the last tracked frame
+        self._last: tuple[float, np.ndarray, Rotation, np.ndarray] | None = None
         self._last_index = -1
         self._index = -1
 
@@ -302,19 +305,19 @@ class EvoFeatureState:
             p_i = np.asarray(values[:3], dtype=np.float64)
             r_i = Rotation.from_quat(values[3:7])
             if self._last is not None:
-                t_p, p_p, r_p = self._last
-                r_p_inv = r_p.inv()
-                row[0:3] = r_p_inv.apply(p_i - p_p)
+                t_p, p_p, r_p_inv, m_p_inv = self._last
+                row[0:3] = m_p_inv @ (p_i - p_p)
                 row[3:6] = (r_p_inv * r_i).as_rotvec()
                 row[7] = 1.0
                 row[8] = float(self._last_index != self._index - 1)
-                row[11] = _log(t - t_p)
+                row[11] = math.log(max(t - t_p, 1e-9))
             row[6] = 1.0
-            self._last = (t, p_i, r_i)
+            r_inv = r_i.inv()
+            self._last = (t, p_i, r_inv, r_inv.as_matrix())
             self._last_index = self._index
         if self._t_prev is not None:
             row[9] = 1.0
-            row[10] = _log(t - self._t_prev)
+            row[10] = math.log(max(t - self._t_prev, 1e-9))
         self._t_prev = t
         return row
 
@@ -340,9 +343,19 @@ class MagFeatureState:
 class AnchorFeatureState:
     """Computes :func:`anchor_features` (and :func:`anchor_base`) rows one frame at a time."""
 
-    def __init__(self, anchor: Pose, rep: RotationRep | None = None) -> None:
+    def __init__(self, anchor: Pose, rep: RotationRep | None = None,
+                 extrinsics: tuple[np.ndarray, np.ndarray, float] | None = None) -> None:
+        """``extrinsics``: ``(R_BC, t_BC, s)`` of a network with learnt per-camera extrinsics;
+        :attr:`base` is then already mapped through them (what
+        :meth:`deep.model.EndoVMFuseNetModel.calibrate_base` does to the batch base), in
+        float64 numpy, which on one frame costs a fraction of the tensor ops."""
         self._anchor = anchor
         self._rep = rep
+        if extrinsics is not None and rep is not RotationRep.SIX_D:
+            raise ValueError("learnt extrinsics need the 6-D base")
+        self._ext = None if extrinsics is None else (
+            np.asarray(extrinsics[0], np.float64).reshape(3, 3),
+            np.asarray(extrinsics[1], np.float64).reshape(3), float(extrinsics[2]))
         self._row0 = np.zeros(len(ANCHOR_LAYOUT))
         self._row0[0:3] = anchor.translation
         self._row0[3:9] = rot6d(anchor.rotation)[0]
@@ -385,6 +398,11 @@ class AnchorFeatureState:
             row[18] = 1.0
             row[20:23] = t_rel
             if self._rep is not None:
+                if self._ext is not None:  # T_W B0 T_BC T_C0Ct(t / s) T_CB
+                    r_bc, t_bc, scale = self._ext
+                    r_b = r_bc @ (r0_inv @ r_i) @ r_bc.T
+                    t_b = r_bc @ t_rel / scale + t_bc - r_b @ t_bc
+                    comp_p, comp_r = self._a_m @ t_b + self._a_t, self._a_m @ r_b
                 self._base = self._base_row(comp_p, comp_r)
         return row
 

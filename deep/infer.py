@@ -117,18 +117,21 @@ class DeepStream(StreamingFuser):
             raise MethodError("this Endo-VMFuseNet uses the anchor: pass initial_pose")
         self._model = model.eval()
         self._device = model.target_shift.device
-        #: the camera's learnt extrinsics (camera_extrinsics; unknown: their mean), once
-        self._extrinsics = None
+        #: the camera's learnt extrinsics (camera_extrinsics; unknown: their mean), once; the
+        #: anchor feature state maps the base through them
+        ext = None
         if model.camera_extrinsics:
             with torch.inference_mode():
-                self._extrinsics = model.extrinsics(model.camera_index([camera], 1))
+                r_bc, t_bc, scale = model.extrinsics(model.camera_index([camera], 1))
+            ext = (r_bc[0].double().cpu().numpy(), t_bc[0].double().cpu().numpy(),
+                   float(scale[0, 0]))
         self._state = model.initial_state(1, self._device)
         self._evo = EvoFeatureState()
         self._mag = MagFeatureState()
         self._anchor = None
         if initial_pose is not None and model.anchor_mode.uses_anchor:
             rep = model.rotation_rep if model.anchor_mode.has_base else None
-            self._anchor = AnchorFeatureState(initial_pose, rep)
+            self._anchor = AnchorFeatureState(initial_pose, rep, ext)
         self._last_t: dict[str, float] = {}
         self._last_pose = initial_pose
         self._norm_evo = model.evo_norm.numpy_fn()
@@ -164,7 +167,8 @@ class DeepStream(StreamingFuser):
         base = None
         if self._anchor is not None and self._anchor.base is not None:
             base = self._row(self._anchor.base)
-        out, self._state = self._model.step_frame(x, a, self._state, base, self._extrinsics)
+        out, self._state = self._model.step_frame(x, a, self._state, base,
+                                                  base_calibrated=True)
         t = out.translation.double().cpu().numpy()
         r = out.rotation.double().cpu().numpy()
         poses, ok = decode_poses(t, r, self._model, self._last_pose)

@@ -26,6 +26,7 @@ Input normalisation statistics and target scaling are buffers, saved in the stat
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -158,17 +159,15 @@ def _base_matrix(base: Tensor) -> Tensor:
 
 
 def _so3_exp(v: Tensor) -> Tensor:
-    """Rodrigues' formula, (..., 3) -> (..., 3, 3), with series near zero (finite gradients).
-    The skew matrix is one product with a constant (3, 9) map: a handful of tensor ops, which
-    is what the single-frame streaming path pays for."""
-    th2 = (v * v).sum(-1)[..., None, None]
-    th = torch.sqrt(th2 + 1e-18)
-    small = th2 < 1e-8
-    a = torch.where(small, 1.0 - th2 / 6.0, torch.sin(th) / th)
-    b = torch.where(small, 0.5 - th2 / 24.0, (1.0 - torch.cos(th)) / th2.clamp(min=1e-12))
+    """Rodrigues' formula, (..., 3) -> (..., 3, 3): ``I + a K + b K^2`` with ``a = sin t / t =
+    sinc(t / pi)`` and ``b = (1 - cos t) / t^2 = sinc(t / 2 pi)^2 / 2``, both exact through
+    zero (``torch.sinc``; finite gradients there too). The skew matrix K is one product with a
+    constant (3, 9) map: few tensor ops, which is what the single-frame streaming path pays."""
+    th = torch.sqrt((v * v).sum(-1) + 1e-18)[..., None, None] * (1.0 / math.pi)
+    a = torch.sinc(th)
+    b = 0.5 * torch.sinc(0.5 * th) ** 2
     k = (v @ _HAT.to(v.dtype)).unflatten(-1, (3, 3))
-    eye = torch.eye(3, dtype=v.dtype, device=v.device)
-    return eye + a * k + b * (k @ k)
+    return torch.eye(3, dtype=v.dtype, device=v.device) + a * k + b * (k @ k)
 
 
 def _mv(m: Tensor, v: Tensor) -> Tensor:
@@ -435,15 +434,16 @@ class EndoVMFuseNetModel(nn.Module):
     def step_frame(self, x: Tensor, anchor: Tensor | None, state: NetState,
                    base: Tensor | None = None,
                    extrinsics: tuple[Tensor, Tensor, Tensor] | None = None,
-                   ) -> tuple[NetOutput, NetState]:
+                   base_calibrated: bool = False) -> tuple[NetOutput, NetState]:
         """One camera frame (B, F) of normalised inputs reading the last magnetic output:
         :meth:`run_frames` over one frame with direct calls (the streaming path; a test checks
         it equals batch inference). ``extrinsics``: each lane's :meth:`extrinsics` (with
-        ``camera_extrinsics``; computed once per stream; None: an unknown camera). Eval mode
-        only: dropout is the identity here."""
+        ``camera_extrinsics``; None: an unknown camera), unless ``base_calibrated`` says the
+        base already went through them (:class:`deep.features.AnchorFeatureState` does that in
+        streaming). Eval mode only: dropout is the identity here."""
         if self.training:
             raise RuntimeError("step_frame is the inference path: call model.eval() first")
-        if self.camera_extrinsics and base is not None:
+        if self.camera_extrinsics and base is not None and not base_calibrated:
             if extrinsics is None:
                 extrinsics = self.extrinsics(self.camera_index(None, x.shape[0]))
             base = self.calibrate_base(base, extrinsics)

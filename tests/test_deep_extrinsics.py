@@ -258,3 +258,29 @@ def test_learnt_extrinsics_are_scored_against_the_truth_in_the_report() -> None:
                           CONFIG.with_(camera_extrinsics=False), 0.01), None)
     assert plain.learnt_extrinsics() == {}
     assert check_learnt_extrinsics({}, tests) is None
+
+
+def test_streaming_anchor_state_applies_the_extrinsics_as_the_model_does() -> None:
+    """:class:`deep.features.AnchorFeatureState` with extrinsics (float64 numpy, the streaming
+    path) gives the base that :meth:`calibrate_base` makes of the batch base, tracking losses
+    included (held through them)."""
+    from deep.features import AnchorFeatureState
+
+    rec = synthetic_recording(n_frames=90, seed=5, evo_loss=(30, 45))
+    values, valid = np.asarray(rec.evo.values), np.asarray(rec.evo.valid)
+    anchor = rec.gt.poses[0]
+    base = anchor_base(values, valid, anchor, RotationRep.SIX_D)
+    model = EndoVMFuseNetModel(CONFIG, cameras=["c"])
+    _set_row(model, 0, T_BC, SCALE)
+    want = _calibrated(model, base, "c")
+    with torch.no_grad():
+        r_bc, t_bc, s = model.extrinsics(model.camera_index(["c"], 1))
+    state = AnchorFeatureState(anchor, RotationRep.SIX_D,
+                               (r_bc[0].double().numpy(), t_bc[0].double().numpy(), float(s[0])))
+    rows = []
+    for v, ok in zip(values, valid, strict=True):
+        state.step(0.0, v, bool(ok))
+        rows.append(state.base)
+    np.testing.assert_allclose(np.array(rows), want, atol=2e-6)
+    with pytest.raises(ValueError, match="6-D"):
+        AnchorFeatureState(anchor, RotationRep.QUATERNION, (np.eye(3), np.zeros(3), 1.0))
