@@ -32,7 +32,6 @@ checks that they agree with the batch functions.
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 
 import numpy as np
