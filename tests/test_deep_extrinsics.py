@@ -130,6 +130,19 @@ def test_learnt_base_feeds_the_whole_network_and_streaming_agrees() -> None:
     other = fuser.stream(initial_pose=anchor, camera=cams[1])
     got_other = [p for m in measurements(rec.stripped()) if (p := other.push(m)) is not None]
     assert np.abs(np.array([p.translation for p in got_other]) - batch).max() > 1e-4
+    # a camera the network never saw: the mean of the learnt rows, finite, every frame valid
+    import dataclasses
+
+    unseen = dataclasses.replace(rec, meta=dataclasses.replace(rec.meta, camera="unseen-cam"))
+    est = fuser.estimate(unseen.stripped(), initial_pose=anchor)
+    assert np.isfinite(est.trajectory.positions_m).all() and np.asarray(est.valid).all()
+    mean = EndoVMFuseNetModel(CONFIG, cameras=["m"])
+    mean.load_state_dict({**model.state_dict(),
+                          "cam_rotvec": model.cam_rotvec.mean(0, keepdim=True),
+                          "cam_lever_cm": model.cam_lever_cm.mean(0, keepdim=True),
+                          "cam_log_scale": model.cam_log_scale.mean(0, keepdim=True)})
+    np.testing.assert_allclose(est.trajectory.positions_m[:, :3],
+                               _calibrated(mean, seq.base, "m")[:, :3], atol=1e-5)
 
 
 def test_checkpoint_keeps_the_camera_table(tmp_path) -> None:
