@@ -3,8 +3,9 @@
 Public API (imported lazily: ``import deep`` imports no torch):
 
 - :class:`~deep.fuser.EndoVMFuseNet` — the ``endo-vmfusenet`` method (``fit``, ``fit_split``,
-  ``estimate``, ``estimate_many``, ``stream``, ``from_checkpoint``, ``save``);
-  :func:`~deep.fuser.find_shipped_checkpoint`.
+  ``estimate``, ``estimate_many``, ``stream``, ``learnt_extrinsics``, ``from_checkpoint``,
+  ``save``); :class:`~deep.fuser.EndoVMFuseNetAnchored` — ``endo-vmfusenet-anchored``
+  (:data:`~deep.config.ANCHORED_CONFIG`); :func:`~deep.fuser.find_shipped_checkpoint`.
 - :class:`~deep.config.DeepConfig`, :class:`~deep.config.RotationRep`,
   :class:`~deep.config.AnchorMode` — options.
 - :func:`~deep.train.train_model` -> :class:`~deep.train.TrainResult` — training;
