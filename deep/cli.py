@@ -96,6 +96,8 @@ def train_command(
     hidden: Annotated[int, typer.Option(help="hidden units of each LSTM (paper: 200)")] = 200,
     threads: Annotated[int | None, typer.Option(
         help="torch CPU threads (default: 2 on idle cores, else 1)")] = None,
+    plot: Annotated[bool, typer.Option(
+        help="also write the training curve next to the checkpoint (<out>.png)")] = True,
 ) -> None:
     """Train Endo-VMFuseNet and save a checkpoint (state dict, config, beta, statistics,
     dataset fingerprint)."""
@@ -168,4 +170,8 @@ def train_command(
                   f"{result.info['val_rot_rmse_deg']:.2f} deg, "
                   f"beta {result.beta:.4g}, {result.train_seconds:.0f} s "
                   f"({result.seconds_per_epoch:.1f} s/epoch)")
+    if plot:
+        from .plots import plot_checkpoint
+
+        console.print(f"training curve: {plot_checkpoint(out)}")
     typer.echo(str(out))

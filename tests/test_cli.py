@@ -116,6 +116,13 @@ def test_train_variant_and_overrides_reach_the_checkpoint(tmp_path: Path,
     assert ck.config.chunks_per_sequence == ANCHORED_CONFIG.chunks_per_sequence
     assert "--variant anchored" in ck.info["command"] and "--no-mag-to-core" in ck.info["command"]
     assert "--base-loss 0.5" in ck.info["command"]
+    # the training curve lands beside the checkpoint (a real PNG), unless --no-plot
+    png = out.with_suffix(".png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    out2 = tmp_path / "c.pt"
+    assert main(["train", "--dataset", str(smoke_file), "--epochs", "1", "--hidden", "4",
+                 "--threads", "1", "--no-plot", "--out", str(out2)]) == 0
+    assert out2.is_file() and not out2.with_suffix(".png").exists()
     code, _, err = run_cli("train", "--dataset", str(smoke_file), "--variant", "nope",
                            "--out", str(tmp_path / "b.pt"))
     assert code == 2 and "unknown --variant 'nope'" in err and "Traceback" not in err

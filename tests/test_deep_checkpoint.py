@@ -104,3 +104,16 @@ def test_resume_continues_exactly(tmp_path: Path, data) -> None:
 def test_no_shipped_checkpoint_matches_unrelated_data(data) -> None:
     train, _, _ = data
     assert find_shipped_checkpoint(train) is None
+
+
+def test_training_curve_of_a_shipped_checkpoint(tmp_path) -> None:
+    """The curve is drawn from the history a checkpoint stores; no history is a clear error."""
+    from deep.checkpoint import shipped_checkpoints
+    from deep.plots import plot_checkpoint, plot_training_history
+    from fusionlab.errors import ValidationError
+
+    path = plot_checkpoint(shipped_checkpoints()[0], tmp_path / "curve.png")
+    assert path.read_bytes()[:4] == b"\x89PNG" and path.stat().st_size > 10_000
+    with pytest.raises(ValidationError, match="no training history"):
+        plot_training_history([], tmp_path / "empty.png")
+    assert not (tmp_path / "empty.png").exists()
