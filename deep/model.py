@@ -22,6 +22,13 @@ The state (:class:`NetState`) carries across chunks for stateful truncated BPTT 
 samples for streaming; the same two sub-steps (:meth:`EndoVMFuseNetModel.run_mag`,
 :meth:`EndoVMFuseNetModel.run_frames`) serve batch training, batch inference and streaming.
 Input normalisation statistics and target scaling are buffers, saved in the state dict.
+
+Beyond the paper (options of :class:`~deep.config.DeepConfig`): in the residual anchor modes the
+output is built on a *base pose*, EVO composed onto the initial pose; with ``camera_extrinsics``
+the base first goes through a hand-eye transform and EVO scale that the network holds per
+training camera as parameters (:meth:`EndoVMFuseNetModel.calibrate_base`), learnt with the
+other weights; ``body_rotation`` corrects the base rotation in the body frame from the measured
+magnet axis, ``base_input`` feeds the base position to the core LSTM and the head skip.
 """
 
 from __future__ import annotations
@@ -176,12 +183,11 @@ def _mv(m: Tensor, v: Tensor) -> Tensor:
     return (m @ v.unsqueeze(-1)).squeeze(-1)
 
 
-#: ``v @ _HAT`` is the skew matrix of v, row-major: [[0, -z, y], [z, 0, -x], [-y, x, 0]]
-_HAT = torch.zeros(3, 9)
-for _k, (_i, _j, _sign) in enumerate([(1, 2, 1.0), (0, 2, -1.0), (0, 1, 1.0)]):
-    # v_k enters (i, j) with +sign and (j, i) with -sign, for the pair not containing k
-    _HAT[_k, _i * 3 + _j] = -_sign
-    _HAT[_k, _j * 3 + _i] = _sign
+#: ``v @ _HAT`` is the skew matrix of v = (x, y, z), row-major:
+#: ``[[0, -z, y], [z, 0, -x], [-y, x, 0]]`` (rows of _HAT: where x, y, z enter, with their sign)
+_HAT = torch.tensor([[0, 0, 0, 0, 0, -1, 0, 1, 0],
+                     [0, 0, 1, 0, 0, 0, -1, 0, 0],
+                     [0, -1, 0, 1, 0, 0, 0, 0, 0]], dtype=torch.float32)
 
 
 class NetOutput(NamedTuple):
@@ -214,14 +220,14 @@ class EndoVMFuseNetModel(nn.Module):
         self.mag_to_core = bool(config.mag_to_core)
         n_core_mag = len(MAG_LAYOUT) if self.mag_to_core else 0
         self.body_rotation = bool(config.body_rotation)
-        n_axis = 3 if self.body_rotation else 0
         self.base_input = bool(config.base_input)
-        n_axis += 3 if self.base_input else 0
-        self.core_lstm = nn.LSTM(2 * h + n_anchor + n_core_mag + n_axis, h, batch_first=True)
+        # extras read by the core LSTM and the head skip: the axis feature, the base position
+        n_extra = (3 if self.body_rotation else 0) + (3 if self.base_input else 0)
+        self.core_lstm = nn.LSTM(2 * h + n_anchor + n_core_mag + n_extra, h, batch_first=True)
         self.drop_in = nn.Dropout(config.dropout)
         self.drop_out = nn.Dropout(config.dropout)
         self.head_skip = bool(config.head_skip)
-        n_skip = (len(MAG_LAYOUT) + n_anchor + n_axis) if self.head_skip else 0
+        n_skip = (len(MAG_LAYOUT) + n_anchor + n_extra) if self.head_skip else 0
         self.head = nn.Linear(h + n_skip, 3 + (3 if self.body_rotation else config.rotation.dim))
         self.residual = config.anchor.has_base
         self.residual_translation = config.anchor is AnchorMode.RESIDUAL
