@@ -141,7 +141,7 @@ class SequenceArrays:
     target_pos: np.ndarray | None  # (N, 3)
     target_rot: np.ndarray | None  # (N, rep.dim)
     rate_key: float = 0.0  # camera rate, rounded (batching key)
-    base: np.ndarray | None = None  # (N, 3 + rep.dim): residual-mode base pose
+    base: np.ndarray | None = None  # (N, 3 + rep.dim + 12): residual-mode base pose
     #: validation: frames before this one are context (run through, not scored)
     score_from: int = 0
     camera: str = ""  #: the recording's ``meta.camera``

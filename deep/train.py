@@ -20,7 +20,9 @@ Optimisation (paper): Adam(beta1 0.9, beta2 0.999, eps 1e-8), initial learning r
 back-propagation through time on windows, up to 200 epochs, dropout, early stopping on the
 validation part of the training split (never the test part). Ours: the learning rate halves after
 ``lr_patience`` epochs without improvement; gradients are clipped; the hidden state crosses the
-windows of a sequence (stateful truncated BPTT, :mod:`deep.data`).
+windows of a sequence (stateful truncated BPTT, :mod:`deep.data`). With learnt per-camera
+extrinsics, ``config.base_loss`` adds the same loss, so weighted, of the calibrated base pose
+itself (only the extrinsics shape it).
 
 Reproducible: ``torch.manual_seed(config.seed)`` before the weights are drawn, a seeded
 ``numpy.random.Generator`` for the windows; ``torch.set_num_threads`` is set for the run and
