@@ -297,3 +297,31 @@ def test_streaming_anchor_state_applies_the_extrinsics_as_the_model_does() -> No
     np.testing.assert_allclose(np.array(rows), want, atol=2e-6)
     with pytest.raises(ValueError, match="6-D"):
         AnchorFeatureState(anchor, RotationRep.QUATERNION, (np.eye(3), np.zeros(3), 1.0))
+
+
+def test_tracking_lost_at_the_start_and_magnetic_gaps_give_finite_poses() -> None:
+    """EVO invalid for the first frames (the base is the anchor until EVO tracks) and invalid
+    magnetic samples: batch and streaming stay finite and agree."""
+    from deep.checkpoint import Checkpoint
+    from deep.fuser import EndoVMFuseNet
+    from deep.testing import measurements
+
+    cfg = DeepConfig(hidden_size=8, anchor=AnchorMode.RESIDUAL_ROTATION,
+                     rotation=RotationRep.SIX_D, head_skip=True, body_rotation=True,
+                     camera_extrinsics=True, base_input=True)
+    recs = synthetic_set(2, n_frames=80)
+    model = EndoVMFuseNetModel(cfg, cameras=sorted({r.meta.camera for r in recs}))
+    fit_normalization(model, [PreparedRecording.from_recording(r) for r in recs], cfg)
+    _set_row(model, 0, T_BC, SCALE)
+    fuser = EndoVMFuseNet(cfg, checkpoint=None)
+    fuser._use(Checkpoint(model.eval(), cfg, 0.01), None)
+    fuser._fitted = True
+    rec = synthetic_recording(n_frames=80, rate_hz=25.0, seed=9, evo_loss=(0, 15),
+                              mag_invalid_fraction=0.3)
+    anchor = rec.gt.poses[0]
+    est = fuser.estimate(rec.stripped(), initial_pose=anchor)
+    pos = est.trajectory.positions_m
+    assert np.isfinite(pos).all() and np.asarray(est.valid).all()
+    stream = fuser.stream(initial_pose=anchor, recording=rec)
+    got = [p for m in measurements(rec.stripped()) if (p := stream.push(m)) is not None]
+    np.testing.assert_allclose(np.array([p.translation for p in got]), pos, atol=1e-5)
