@@ -81,14 +81,16 @@ so the shipped configuration leaves it off; on smoke it helps (0.72 -> 0.66 mm).
 where EVO tracks, the anchored network's rotation is 3.42 deg against evo-only's 3.27 (which
 reports no pose during its tracking losses); the 3 % of frames in tracking losses, where the
 network holds EVO's last rotation and the magnetic axis corrects only the direction, bring it
-to 4.11 deg over all frames. An experiment
-with a translation correction in W (static least-squares blend of the magnetic sample and
-anchored EVO as its start, 3.7 mm) was dropped.
+to 4.11 deg over all frames. An experiment with a translation correction in W (static
+least-squares blend of the magnetic sample and anchored EVO as its start, 3.7 mm) was dropped.
+
 A linear least-squares filter of the same inputs (anchored EVO and the linearly mapped magnetic
-sample, with exponential smoothers of their difference) reaches 2.49 mm, as the anchored
-network now does; the rest of the gap to graph-batch's 1.17 mm is what a physical model of the
-sensors buys (the array pose, the magnet's lever arm and the clock enter the classical methods as
-a few calibrated parameters; the network has to learn their effect from 36 000 frames).
+sample, with exponential smoothers of their difference) reaches 2.49 mm, as the anchored network
+now does; the rest of the gap to graph-batch's 1.17 mm is what a physical model of the sensors
+buys: the array pose and the magnet's lever arm enter the classical methods as a few calibrated
+parameters (the network has to learn their effect from 36 000 frames), and each recording's
+clock offset (68 ms on average) is fitted per recording there, while the network sees raw
+clocks.
 
 More data from the same lab does not close the gap either: trained on the benchmark's training
 part plus 20 further simulated recordings in the same lab (60 000 frames more, 2.7x), the paper's
