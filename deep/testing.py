@@ -12,7 +12,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fusionlab.fuser import Measurement
 from fusionlab.geometry import Pose
 from fusionlab.types import EVO_COLUMNS, MAG_COLUMNS, Recording, RecordingMeta, Stream, Trajectory
 
@@ -96,14 +95,3 @@ def synthetic_set(n: int = 4, *, n_frames: int = 200, seed: int = 0) -> list[Rec
 
 def _bcast(T: Pose, n: int) -> Pose:
     return Pose(np.tile(T.translation, (n, 1)), Rotation.concatenate([T.rotation] * n))
-
-
-def measurements(rec: Recording) -> list[Measurement]:
-    """Both streams of ``rec`` merged in raw-timestamp order, magnetic first on ties (the push
-    order of :class:`deep.infer.DeepStream`)."""
-    items = [(t, 0, Measurement("mag", float(t), v, bool(ok)))
-             for t, v, ok in zip(rec.mag.t, rec.mag.values, rec.mag.valid, strict=True)]
-    items += [(t, 1, Measurement("evo", float(t), v, bool(ok)))
-              for t, v, ok in zip(rec.evo.t, rec.evo.values, rec.evo.valid, strict=True)]
-    items.sort(key=lambda x: (x[0], x[1]))
-    return [m for _, _, m in items]

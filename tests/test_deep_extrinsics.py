@@ -15,11 +15,12 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from deep.bench import stream_measurements
 from deep.config import AnchorMode, DeepConfig, RotationRep
 from deep.data import PreparedRecording, build_sequence, fit_normalization
 from deep.features import anchor_base, target_to_rotation
 from deep.model import EndoVMFuseNetModel
-from deep.testing import measurements, synthetic_recording, synthetic_set
+from deep.testing import synthetic_recording, synthetic_set
 from fusionlab.errors import ConfigError
 from fusionlab.geometry import Pose
 
@@ -121,14 +122,14 @@ def test_learnt_base_feeds_the_whole_network_and_streaming_agrees() -> None:
     anchor = rec.gt.poses[0]
     batch = fuser.estimate(rec.stripped(), initial_pose=anchor).trajectory.positions_m
     stream = fuser.stream(initial_pose=anchor, recording=rec)
-    got = [p for m in measurements(rec.stripped()) if (p := stream.push(m)) is not None]
+    got = [p for m in stream_measurements(rec.stripped()) if (p := stream.push(m)) is not None]
     np.testing.assert_allclose(np.array([p.translation for p in got]), batch, atol=1e-5)
     # untrained head: the output is the calibrated base, which the camera's row decides
     prep = PreparedRecording.from_recording(rec)
     seq = build_sequence(prep, 0, len(prep), RotationRep.SIX_D, AnchorMode.RESIDUAL, anchor)
     np.testing.assert_allclose(batch, _calibrated(model, seq.base, cams[0])[:, :3], atol=1e-5)
     other = fuser.stream(initial_pose=anchor, camera=cams[1])
-    got_other = [p for m in measurements(rec.stripped()) if (p := other.push(m)) is not None]
+    got_other = [p for m in stream_measurements(rec.stripped()) if (p := other.push(m)) is not None]
     assert np.abs(np.array([p.translation for p in got_other]) - batch).max() > 1e-4
     # a camera the network never saw: the mean of the learnt rows, finite, every frame valid
     import dataclasses
@@ -304,7 +305,6 @@ def test_tracking_lost_at_the_start_and_magnetic_gaps_give_finite_poses() -> Non
     magnetic samples: batch and streaming stay finite and agree."""
     from deep.checkpoint import Checkpoint
     from deep.fuser import EndoVMFuseNet
-    from deep.testing import measurements
 
     cfg = DeepConfig(hidden_size=8, anchor=AnchorMode.RESIDUAL_ROTATION,
                      rotation=RotationRep.SIX_D, head_skip=True, body_rotation=True,
@@ -323,5 +323,5 @@ def test_tracking_lost_at_the_start_and_magnetic_gaps_give_finite_poses() -> Non
     pos = est.trajectory.positions_m
     assert np.isfinite(pos).all() and np.asarray(est.valid).all()
     stream = fuser.stream(initial_pose=anchor, recording=rec)
-    got = [p for m in measurements(rec.stripped()) if (p := stream.push(m)) is not None]
+    got = [p for m in stream_measurements(rec.stripped()) if (p := stream.push(m)) is not None]
     np.testing.assert_allclose(np.array([p.translation for p in got]), pos, atol=1e-5)

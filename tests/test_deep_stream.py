@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 import torch
 
+from deep.bench import stream_measurements
 from deep.config import AnchorMode, DeepConfig, RotationRep
 from deep.data import PreparedRecording, fit_normalization, init_head_skip
 from deep.fuser import EndoVMFuseNet
 from deep.model import EndoVMFuseNetModel
-from deep.testing import measurements, synthetic_recording, synthetic_set
+from deep.testing import synthetic_recording, synthetic_set
 from fusionlab.errors import MethodError
 from fusionlab.fuser import Measurement
 
@@ -70,7 +71,7 @@ def test_streaming_equals_batch(config: DeepConfig) -> None:
     anchor = truth.gt.poses[0]
     batch = fuser.estimate(rec, initial_pose=anchor)
     stream = fuser.stream(initial_pose=anchor, recording=rec)
-    poses = [p for m in measurements(rec) if (p := stream.push(m)) is not None]
+    poses = [p for m in stream_measurements(rec) if (p := stream.push(m)) is not None]
     assert len(poses) == len(rec.frame_times)
     pos = np.array([p.translation for p in poses])
     np.testing.assert_allclose(pos, batch.trajectory.positions_m, atol=1e-5)
