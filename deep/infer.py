@@ -167,8 +167,7 @@ class DeepStream(StreamingFuser):
         base = None
         if self._anchor is not None and self._anchor.base is not None:
             base = self._row(self._anchor.base)
-        out, self._state = self._model.step_frame(x, a, self._state, base,
-                                                  base_calibrated=True)
+        out, self._state = self._model.step_frame(x, a, self._state, base)
         t = out.translation.double().cpu().numpy()
         r = out.rotation.double().cpu().numpy()
         poses, ok = decode_poses(t, r, self._model, self._last_pose)

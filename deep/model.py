@@ -438,21 +438,15 @@ class EndoVMFuseNetModel(nn.Module):
         return state._replace(mag_h=h, mag_c=c, mag_last=h, mag_last_x=x)
 
     def step_frame(self, x: Tensor, anchor: Tensor | None, state: NetState,
-                   base: Tensor | None = None,
-                   extrinsics: tuple[Tensor, Tensor, Tensor] | None = None,
-                   base_calibrated: bool = False) -> tuple[NetOutput, NetState]:
+                   base: Tensor | None = None) -> tuple[NetOutput, NetState]:
         """One camera frame (B, F) of normalised inputs reading the last magnetic output:
         :meth:`run_frames` over one frame with direct calls (the streaming path; a test checks
-        it equals batch inference). ``extrinsics``: each lane's :meth:`extrinsics` (with
-        ``camera_extrinsics``; None: an unknown camera), unless ``base_calibrated`` says the
-        base already went through them (:class:`deep.features.AnchorFeatureState` does that in
-        streaming). Eval mode only: dropout is the identity here."""
+        it equals batch inference). With ``camera_extrinsics``, ``base`` is already mapped
+        through the camera's extrinsics (:class:`deep.features.AnchorFeatureState` does it, as
+        :meth:`calibrate_base` does for the batch path). Eval mode only: dropout is the
+        identity here."""
         if self.training:
             raise RuntimeError("step_frame is the inference path: call model.eval() first")
-        if self.camera_extrinsics and base is not None and not base_calibrated:
-            if extrinsics is None:
-                extrinsics = self.extrinsics(self.camera_index(None, x.shape[0]))
-            base = self.calibrate_base(base, extrinsics)
         e, core = self.evo_lstm, self.core_lstm
         eh, ec = torch.lstm_cell(x, (state.evo_h, state.evo_c), e.weight_ih_l0, e.weight_hh_l0,
                                  e.bias_ih_l0, e.bias_hh_l0)
