@@ -56,6 +56,7 @@ __all__ = [
     "rotation_to_target",
     "target_to_rotation",
     "rot6d",
+    "rot6d_of_matrices",
 ]
 
 
@@ -126,8 +127,13 @@ def _log(dt: np.ndarray | float) -> np.ndarray | float:
 
 def rot6d(rot: Rotation) -> np.ndarray:
     """First two columns of R, (N, 6) as ``[R[:,0], R[:,1]]`` (Zhou et al. 2019)."""
-    m = rot.as_matrix().reshape(-1, 3, 3)
-    return np.concatenate([m[:, :, 0], m[:, :, 1]], axis=1)
+    return rot6d_of_matrices(rot.as_matrix().reshape(-1, 3, 3))
+
+
+def rot6d_of_matrices(m: np.ndarray) -> np.ndarray:
+    """:func:`rot6d` of rotation matrices (..., 3, 3) -> (..., 6), without building a
+    ``Rotation`` (the single-frame streaming path)."""
+    return np.concatenate([m[..., :, 0], m[..., :, 1]], axis=-1)
 
 
 def rotation_to_target(rot: Rotation, rep: RotationRep) -> np.ndarray:
@@ -371,7 +377,7 @@ class AnchorFeatureState:
     def _base_row(self, p: np.ndarray, r_m: np.ndarray) -> np.ndarray:
         assert self._rep is not None
         if self._rep is RotationRep.SIX_D:
-            rot = np.concatenate([r_m[:, 0], r_m[:, 1]])
+            rot = rot6d_of_matrices(r_m)
         else:
             rot = rotation_to_target(Rotation.from_matrix(r_m), self._rep)[0]
         return np.concatenate([p, rot, self._anchor_tail])
@@ -389,17 +395,17 @@ class AnchorFeatureState:
                 self._ref = (p_i, r_i.T)
             p0, r0_inv = self._ref
             t_rel = r0_inv @ (p_i - p0)
+            r_rel = r0_inv @ r_i  # T_C0Ct's rotation
             comp_p = self._a_m @ t_rel + self._a_t
-            comp_r = self._a_m @ (r0_inv @ r_i)
+            comp_r = self._a_m @ r_rel
             row[9:12] = comp_p
-            row[12:15] = comp_r[:, 0]
-            row[15:18] = comp_r[:, 1]
+            row[12:18] = rot6d_of_matrices(comp_r)
             row[18] = 1.0
             row[20:23] = t_rel
             if self._rep is not None:
                 if self._ext is not None:  # T_W B0 T_BC T_C0Ct(t / s) T_CB
                     r_bc, t_bc, scale = self._ext
-                    r_b = r_bc @ (r0_inv @ r_i) @ r_bc.T
+                    r_b = r_bc @ r_rel @ r_bc.T
                     t_b = r_bc @ t_rel / scale + t_bc - r_b @ t_bc
                     comp_p, comp_r = self._a_m @ t_b + self._a_t, self._a_m @ r_b
                 self._base = self._base_row(comp_p, comp_r)

@@ -165,6 +165,12 @@ def _base_matrix(base: Tensor) -> Tensor:
     return torch.stack([b1, b2, torch.linalg.cross(b1, b2)], dim=-1)
 
 
+def _rot6d(r: Tensor) -> Tensor:
+    """The 6-D rows ``[R[:,0], R[:,1]]`` (..., 6) of rotation matrices (..., 3, 3): the inverse
+    of :func:`_base_matrix`."""
+    return torch.cat([r[..., :, 0], r[..., :, 1]], dim=-1)
+
+
 def _so3_exp(v: Tensor) -> Tensor:
     """Rodrigues' formula, (..., 3) -> (..., 3, 3): ``I + a K + b K^2`` with ``a = sin t / t =
     sinc(t / pi)`` and ``b = (1 - cos t) / t^2 = sinc(t / 2 pi)^2 / 2``, both exact through
@@ -296,7 +302,7 @@ class EndoVMFuseNetModel(nn.Module):
         t_b = _mv(r_bc, t_rel / scale) + t_bc - _mv(r_b, t_bc)
         r = r0 @ r_b
         p = p0 + _mv(r0, t_b)
-        return torch.cat([p, r[..., :, 0], r[..., :, 1], base[..., 9:]], dim=-1)
+        return torch.cat([p, _rot6d(r), base[..., 9:]], dim=-1)
 
     # --- state ----------------------------------------------------------------------------------
     def initial_state(self, batch: int, device: torch.device | str | None = None) -> NetState:
@@ -396,8 +402,8 @@ class EndoVMFuseNetModel(nn.Module):
                 raise ValueError("residual-mode network called without its base pose")
             d = self.rotation_rep.dim
             if self.body_rotation:  # R = R_base Exp(delta), back to 6-D
-                r = (_base_matrix(base) if base_m is None else base_m) @ _so3_exp(y[..., 3:6])
-                rot = torch.cat([r[..., :, 0], r[..., :, 1]], dim=-1)
+                rot = _rot6d((_base_matrix(base) if base_m is None else base_m)
+                             @ _so3_exp(y[..., 3:6]))
             else:
                 rot = base[..., 3:3 + d] + y[..., 3:]
             calibrated = base if self.camera_extrinsics else None
