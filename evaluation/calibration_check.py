@@ -26,9 +26,10 @@ from scipy.spatial.transform import Rotation
 
 from baselines.calibration_types import Calibration, ClockModel
 from fusionlab.geometry import Pose, angle_between
-from fusionlab.types import Recording
+from fusionlab.types import Recording, Truth
 
-__all__ = ["CalibrationCheck", "check_calibration", "check_learnt_extrinsics", "pose_errors"]
+__all__ = ["CalibrationCheck", "check_calibration", "check_learnt_extrinsics", "hand_eye_errors",
+           "hand_eye_worst", "pose_errors"]
 
 
 def pose_errors(est: Pose, true: Pose) -> dict[str, float]:
@@ -38,6 +39,21 @@ def pose_errors(est: Pose, true: Pose) -> dict[str, float]:
         "trans_mm": float(1e3 * np.linalg.norm(np.asarray(est.translation)
                                                - np.asarray(true.translation))),
     }
+
+
+def hand_eye_errors(T_BC: Pose, scale: float, truth: Truth) -> dict[str, float]:
+    """One camera's hand-eye rotation (deg) and translation (mm) errors and its EVO scale error
+    (%) against the truth."""
+    e = pose_errors(T_BC, truth.T_BC)
+    e["scale_pct"] = float(100.0 * (float(scale) / truth.evo_scale - 1.0))
+    return e
+
+
+def hand_eye_worst(hand_eye: Mapping[str, Mapping[str, float]]) -> dict[str, float]:
+    """The largest of each :func:`hand_eye_errors` figure over cameras."""
+    return {"T_BC_rot_deg": max(v["rot_deg"] for v in hand_eye.values()),
+            "T_BC_trans_mm": max(v["trans_mm"] for v in hand_eye.values()),
+            "evo_scale_pct": max(abs(v["scale_pct"]) for v in hand_eye.values())}
 
 
 @dataclass(frozen=True)
@@ -56,9 +72,7 @@ class CalibrationCheck:
                                  "T_WS_trans_mm": self.T_WS["trans_mm"],
                                  "p_BM_mm": self.p_BM_mm, "m_B_deg": self.m_B_deg}
         if self.hand_eye:
-            out["T_BC_rot_deg"] = max(v["rot_deg"] for v in self.hand_eye.values())
-            out["T_BC_trans_mm"] = max(v["trans_mm"] for v in self.hand_eye.values())
-            out["evo_scale_pct"] = max(abs(v["scale_pct"]) for v in self.hand_eye.values())
+            out.update(hand_eye_worst(self.hand_eye))
         if self.clocks:
             out["clock_offset_ms"] = max(abs(v["offset_ms"]) for v in self.clocks.values())
             out["clock_map_ms"] = max(v["max_map_ms"] for v in self.clocks.values())
@@ -101,9 +115,8 @@ def check_calibration(calibration: Calibration, test_recordings: Mapping[str, Re
         cam = r.meta.camera
         assert r.truth is not None
         if cam in calibration.T_BC and cam not in hand_eye:
-            e = pose_errors(calibration.T_BC[cam], r.truth.T_BC)
-            e["scale_pct"] = float(100.0 * (calibration.scale(cam) / r.truth.evo_scale - 1.0))
-            hand_eye[cam] = e
+            hand_eye[cam] = hand_eye_errors(calibration.T_BC[cam], calibration.scale(cam),
+                                            r.truth)
     tr0 = recs[0].truth
     assert tr0 is not None
     clocks = {}
@@ -132,19 +145,10 @@ def check_learnt_extrinsics(extrinsics: Mapping[str, Mapping[str, Any]],
         cam = r.meta.camera
         if r.truth is None or cam not in extrinsics or cam in cams:
             continue
-        e = pose_errors(extrinsics[cam]["T_BC"], r.truth.T_BC)
-        e["scale_pct"] = float(100.0 * (float(extrinsics[cam]["evo_scale"])
-                                        / r.truth.evo_scale - 1.0))
-        cams[cam] = e
-        e0 = pose_errors(identity, r.truth.T_BC)
-        e0["scale_pct"] = float(100.0 * (1.0 / r.truth.evo_scale - 1.0))
-        start[cam] = e0
-
-    def worst(d: Mapping[str, Mapping[str, float]]) -> dict[str, float]:
-        return {"T_BC_rot_deg": max(v["rot_deg"] for v in d.values()),
-                "T_BC_trans_mm": max(v["trans_mm"] for v in d.values()),
-                "evo_scale_pct": max(abs(v["scale_pct"]) for v in d.values())}
-
+        cams[cam] = hand_eye_errors(extrinsics[cam]["T_BC"], extrinsics[cam]["evo_scale"],
+                                    r.truth)
+        start[cam] = hand_eye_errors(identity, 1.0, r.truth)
     if not cams:
         return None
-    return {"hand_eye": cams, "worst": worst(cams), "identity_worst": worst(start)}
+    return {"hand_eye": cams, "worst": hand_eye_worst(cams),
+            "identity_worst": hand_eye_worst(start)}
