@@ -17,6 +17,11 @@ import typer
 __all__ = ["train_command", "DEFAULT_SPLIT"]
 
 DEFAULT_SPLIT = "paper"
+#: options that override one setting of the chosen variant when given: CLI name -> config field
+_OVERRIDES = {"rotation": "rotation", "anchor": "anchor", "head_skip": "head_skip",
+              "mag_to_core": "mag_to_core", "camera_extrinsics": "camera_extrinsics",
+              "base_input": "base_input", "base_loss": "base_loss",
+              "sequence_windows": "chunks_per_sequence", "epochs": "max_epochs"}
 
 
 def _load(preset: str, dataset: Path | None, seed: int) -> Any:
@@ -37,11 +42,8 @@ def _command_line(**kw: Any) -> str:
     else:
         args += ["--preset", kw["preset"]]
     defaults = {"variant": "paper", "epochs": None, "seed": 0, "split": DEFAULT_SPLIT,
-                "rotation": None, "anchor": None, "head_skip": None, "mag_to_core": None,
-                "camera_extrinsics": None, "base_input": None, "base_loss": None,
-                "sequence_windows": None,
-                "time_budget": None,
-                "hidden": 200, "threads": None}
+                **dict.fromkeys(_OVERRIDES), "time_budget": None, "hidden": 200,
+                "threads": None}  # the order of the flags in the recorded command
     for key, default in defaults.items():
         value = kw[key]
         if value == default:
@@ -125,17 +127,11 @@ def train_command(
     kw = dict(preset=preset, epochs=epochs, out=out, seed=seed, dataset=dataset, split=split,
               variant=variant, rotation=rotation, anchor=anchor, head_skip=head_skip,
               mag_to_core=mag_to_core, camera_extrinsics=camera_extrinsics, base_input=base_input,
-              base_loss=base_loss,
-              sequence_windows=sequence_windows,
-              time_budget=time_budget, hidden=hidden, threads=threads)
-    overrides = {"rotation": rotation, "anchor": anchor, "head_skip": head_skip,
-                 "mag_to_core": mag_to_core, "camera_extrinsics": camera_extrinsics,
-                 "base_input": base_input, "base_loss": base_loss,
-                 "chunks_per_sequence": sequence_windows,
-                 "max_epochs": epochs}
+              base_loss=base_loss, sequence_windows=sequence_windows, time_budget=time_budget,
+              hidden=hidden, threads=threads)
     config = variants[variant].with_(
         hidden_size=hidden, seed=seed, time_budget_s=time_budget, num_threads=threads,
-        **{k: v for k, v in overrides.items() if v is not None})
+        **{field: kw[opt] for opt, field in _OVERRIDES.items() if kw[opt] is not None})
     console.print(f"loading {'dataset ' + str(dataset) if dataset else 'preset ' + preset} ...")
     ds = _load(preset, dataset, seed)
     train, val = ds.parts(split, "train"), ds.parts(split, "validation")
