@@ -411,17 +411,18 @@ def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording]
         if model.anchor_norm is not None and s.anchor is not None:
             parts.append(model.anchor_norm(_f32(s.anchor)).numpy())
         pos_n = (s.target_pos - model.target_shift.numpy()) / model.target_scale.numpy()
-        if config.body_rotation and s.base is not None:
+        body = config.body_rotation and s.base is not None
+        if body:  # the skip's columns: magnetic row, anchor, axis feature, base position
             parts.append(model.axis_feature(_f32(mag_rows), _f32(s.base)).numpy())
         if config.base_input and s.base is not None:
             parts.append(model.base_position_feature(_f32(s.base)).numpy())
-        if config.body_rotation and s.base is not None:
+        xs.append(np.concatenate(parts, axis=1))
+        if body:
             base_r, _ = target_to_rotation(s.base[:, 3:9], RotationRep.SIX_D)
             gt_r, _ = target_to_rotation(s.target_rot, RotationRep.SIX_D)
             ys.append(np.concatenate([pos_n, (base_r.inv() * gt_r).as_rotvec()], axis=1))
         else:
             ys.append(pos_n if rot_residual else np.concatenate([pos_n, s.target_rot], axis=1))
-        xs.append(np.concatenate(parts, axis=1))
     if not xs:
         return
     x = np.concatenate(xs).astype(np.float64)

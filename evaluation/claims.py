@@ -332,18 +332,21 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
                 _compare(f, "rotation_deg", best_cal, "rotation_deg", "beats")]
 
     # the verdict is the first deep method's (the paper's configuration); any other deep
-    # configuration in the comparison is summarised beside it
-    other_deep = "other deep configurations (checks passed)"
+    # configuration in the comparison is summarised beside it, check by check
+    def other_deep(checks_for: Callable[[_Pick], list[Check]]) -> str | None:
+        return _context(deep_rest, "other deep configurations (checks passed)", checks_for,
+                        detail=True)
+
     add("C1", "Fusion beats EVO alone and magnetic localization alone", c1(deep),
-        notes=[_context(deep_rest, other_deep, c1, detail=True),
+        notes=[other_deep(c1),
                _context(cal, "classical calibrated fusers (checks passed)", c1)])
     add("C2", "Sub-millimetre translational and sub-degree rotational accuracy", c2(deep),
-        notes=[_context(deep_rest, other_deep, c2, detail=True),
+        notes=[other_deep(c2),
                _context(cal + uncal, "other fusers (checks passed)", c2)])
     need = _compare(best_uncal, "translation_mm", best_cal, "translation_mm", "matches")
     add("C3", "No sensor calibration needed (deep, uncalibrated by design, vs classical "
         "uncalibrated and calibrated)", c3(deep),
-        notes=[_context(deep_rest, other_deep, c3, detail=True),
+        notes=[other_deep(c3),
                f"classical fusers need calibration: {need.what} is "
                f"{'true' if need.passed else 'false'} ({need.numbers})"
                if need.passed is not None else None])
@@ -351,8 +354,7 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
         sweep = offset_sweep
         add("C4", "No time synchronization needed", _sweep_checks(deep, sweep),
             source="clock-offset sweep",
-            notes=[_context(deep_rest, other_deep, lambda f: _sweep_checks(f, sweep),
-                            detail=True)])
+            notes=[other_deep(lambda f: _sweep_checks(f, sweep))])
     else:
         c4 = [_compare(deep, "translation_mm", best_cal, "translation_mm", "matches"),
               _compare(deep, "rotation_deg", best_cal, "rotation_deg", "matches")]
@@ -360,10 +362,10 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
             source="fallback: no offset sweep; deep on raw clocks vs classical with calibrated "
                    "clocks (clock and extrinsic calibration confounded)")
     add("C5", "Asymmetric 5-DoF magnetic + 6-DoF EVO handled (full rotation, roll included)",
-        c5(deep), notes=[_context(deep_rest, other_deep, c5, detail=True),
+        c5(deep), notes=[other_deep(c5),
                          _context(cal + uncal, "classical fusers (checks passed)", c5)])
     add("C6", "Open question: does the deep fuser beat the best calibrated classical fuser?",
-        c6(deep), notes=[_context(deep_rest, other_deep, c6, detail=True)])
+        c6(deep), notes=[other_deep(c6)])
     return rows
 
 
