@@ -9,16 +9,27 @@ validation recordings (:func:`deep.data.recordings_fingerprint`), so that
 runs, a ``resume`` section holds what ``--resume`` needs (current weights, optimiser, RNG states,
 counters); a finished checkpoint has none.
 
-Loading checks the format name and version and, if asked, the fingerprint; a mismatch is a
-:class:`~fusionlab.errors.CheckpointError` that says what differs.
+Since version 2 a checkpoint also records its training data by what generated them, not by their
+bytes (``training_data``: the generator identity of :func:`fusionlab.provenance.generator_identity`
+and tolerant content signatures of the training and validation parts,
+:func:`fusionlab.provenance.content_signature`), so that a change of rounding in a dependency
+does not make it unusable (:func:`deep.fuser.match_checkpoint`), and a ``checksum``: the SHA-256
+of every other field, tensors by their bytes, verified on every load (and so on ``--resume``).
+Version 1 files (no checksum, no training data) still load.
+
+Loading checks the format name and version, the checksum and, if asked, the fingerprint; a
+mismatch is a :class:`~fusionlab.errors.CheckpointError` that says what differs.
 """
 
 from __future__ import annotations
 
+import hashlib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from fusionlab.errors import CheckpointError, ConfigError
@@ -35,11 +46,14 @@ __all__ = [
     "read_checkpoint",
     "SHIPPED_DIR",
     "shipped_checkpoints",
+    "payload_checksum",
 ]
 
 CHECKPOINT_FORMAT = "fusionlab/endo-vmfusenet"
 #: Bump when the state dict, the feature layout or the payload changes meaning.
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+#: Versions this code reads (1: before the checksum and the training-data record).
+READABLE_VERSIONS = (1, 2)
 #: Where trained checkpoints ship with the package.
 SHIPPED_DIR = Path(__file__).resolve().parent / "checkpoints"
 
@@ -58,6 +72,40 @@ class Checkpoint:
     history: list[dict[str, Any]] = field(default_factory=list)
     info: dict[str, Any] = field(default_factory=dict)
     resume: dict[str, Any] | None = None
+    #: generator identity and content signatures of the training / validation parts
+    training_data: dict[str, Any] | None = None
+
+
+def _digest(obj: Any, h: Any) -> None:
+    """Feed a payload into ``h`` canonically: dicts by sorted key, tensors and arrays by dtype,
+    shape and bytes, numbers by repr (so a load of the same file gives the same digest)."""
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous()
+        h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    elif isinstance(obj, np.ndarray):
+        h.update(f"A{obj.dtype}{obj.shape}".encode())
+        h.update(np.ascontiguousarray(obj).tobytes())
+    elif isinstance(obj, Mapping):
+        h.update(b"{")
+        for k in sorted(obj, key=str):
+            h.update(repr(str(k)).encode())
+            _digest(obj[k], h)
+        h.update(b"}")
+    elif isinstance(obj, list | tuple):
+        h.update(b"[")
+        for x in obj:
+            _digest(x, h)
+        h.update(b"]")
+    else:
+        h.update(f"{type(obj).__name__}:{obj!r};".encode())
+
+
+def payload_checksum(payload: Mapping[str, Any]) -> str:
+    """SHA-256 (hex) of every field of a checkpoint payload but ``checksum`` itself."""
+    h = hashlib.sha256()
+    _digest({k: v for k, v in payload.items() if k != "checksum"}, h)
+    return h.hexdigest()
 
 
 def _payload(ck: Checkpoint) -> dict[str, Any]:
@@ -76,6 +124,7 @@ def _payload(ck: Checkpoint) -> dict[str, Any]:
         "history": list(ck.history),
         "info": dict(ck.info),
         "resume": ck.resume,
+        "training_data": ck.training_data,
     }
 
 
@@ -85,8 +134,10 @@ def save_checkpoint(path: Path | str, ck: Checkpoint) -> Path:
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    payload = _payload(ck)
+    payload["checksum"] = payload_checksum(payload)
     with atomic_write(path) as tmp:
-        torch.save(_payload(ck), tmp)
+        torch.save(payload, tmp)
     return path
 
 
@@ -104,10 +155,21 @@ def read_checkpoint(path: Path | str) -> dict[str, Any]:
         raise CheckpointError(f"not an Endo-VMFuseNet checkpoint (format "
                               f"{payload.get('format') if isinstance(payload, dict) else None!r})",
                               file=str(path))
-    if payload.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"checkpoint version {payload.get('version')} but this code reads "
-                              f"version {CHECKPOINT_VERSION}: retrain with `fusionlab train`",
-                              file=str(path))
+    version = payload.get("version")
+    if type(version) is not int or version not in READABLE_VERSIONS:
+        raise CheckpointError(f"checkpoint version {version!s} but this code reads versions "
+                              f"{', '.join(map(str, READABLE_VERSIONS))}: retrain with "
+                              "`fusionlab train`", file=str(path))
+    if version >= 2:
+        stored = payload.get("checksum")
+        if not isinstance(stored, str):
+            raise CheckpointError("checkpoint has no checksum: the file is damaged or was not "
+                                  "written by fusionlab; retrain with `fusionlab train`",
+                                  file=str(path))
+        if payload_checksum(payload) != stored:
+            raise CheckpointError("checkpoint content does not match its checksum (the file is "
+                                  "damaged or was edited): retrain with `fusionlab train`, or "
+                                  "restore the file", file=str(path))
     return payload
 
 
@@ -134,7 +196,8 @@ def load_checkpoint(path: Path | str, *, expected_fingerprint: str | None = None
                       validation_fingerprint=payload.get("validation_fingerprint"),
                       train_val_fingerprint=payload.get("train_val_fingerprint"),
                       history=list(payload.get("history") or []),
-                      info=dict(payload.get("info") or {}), resume=payload.get("resume"))
+                      info=dict(payload.get("info") or {}), resume=payload.get("resume"),
+                      training_data=payload.get("training_data"))
 
 
 def shipped_checkpoints() -> list[Path]:

@@ -110,9 +110,11 @@ def train_command(
         Progress,
         TextColumn,
         TimeElapsedColumn,
+        TimeRemainingColumn,
     )
 
     from fusionlab.errors import ConfigError
+    from fusionlab.provenance import generator_identity
 
     from .config import ANCHORED_CONFIG, DeepConfig, resolve_device
     from .train import EpochLog, train_model
@@ -142,7 +144,8 @@ def train_command(
             "dataset_file": str(dataset) if dataset else None, "split": split, "seed": seed}
 
     with Progress(TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), TextColumn("{task.description}"), console=console,
+                  TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.description}"),
+                  console=console,
                   transient=False) as progress:
         task = progress.add_task("", total=config.max_epochs)
 
@@ -158,7 +161,8 @@ def train_command(
 
         result = train_model(train, val, config, device=device, callback=on_epoch,
                              checkpoint_path=out, resume=resume,
-                             dataset_fingerprint=fingerprint, info=info)
+                             dataset_fingerprint=fingerprint, info=info,
+                             generator=generator_identity(ds.attrs))
     why = "early stopping" if result.stopped_early else (
         "time budget" if result.info.get("stopped_by_time_budget") else "epoch limit")
     console.print(f"done ({why}): best epoch {result.best_epoch}, validation "

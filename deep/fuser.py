@@ -1,8 +1,13 @@
 """``endo-vmfusenet``: the paper's network behind the common :class:`~fusionlab.fuser.Fuser` API.
 
 ``fit(train)`` trains (:func:`deep.train.train_model`) unless a shipped checkpoint under
-``deep/checkpoints`` was trained on exactly these recordings (content hash, see
-:func:`deep.data.recordings_fingerprint`) with a compatible config; then it loads that one.
+``deep/checkpoints`` (or one cached by ``fusionlab compare`` under
+:func:`fusionlab.paths.checkpoint_cache_dir`) was trained on these recordings with a compatible
+config; then it loads that one. "These recordings" is decided by :func:`match_checkpoint`: the
+exact content hash (:func:`deep.data.recordings_fingerprint`) or, failing that, the same
+generator (when both sides know it) and content equal within
+:data:`fusionlab.provenance.RTOL` (a dependency that rounds differently changes the bytes, not
+the data).
 ``fit`` receives training recordings only: the last ``config.val_fraction`` of each is carved
 off for early stopping (:meth:`EndoVMFuseNet.fit_split` takes an explicit validation part).
 
@@ -122,30 +127,32 @@ Further decisions:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from fusionlab.errors import CheckpointError, MethodError
+from fusionlab.errors import CheckpointError, ConfigError, MethodError
 from fusionlab.fuser import Estimate, Fuser
 from fusionlab.geometry import Pose
 from fusionlab.types import Recording, Trajectory
 
 from .checkpoint import (
+    SHIPPED_DIR,
     Checkpoint,
     load_checkpoint,
     read_checkpoint,
     save_checkpoint,
-    shipped_checkpoints,
 )
 from .config import ANCHORED_CONFIG, DeepConfig
 from .data import carve_validation, recordings_fingerprint
 from .infer import DeepStream, predict_recordings
 from .model import EndoVMFuseNetModel
 
-__all__ = ["EndoVMFuseNet", "EndoVMFuseNetAnchored", "find_shipped_checkpoint"]
+__all__ = ["EndoVMFuseNet", "EndoVMFuseNetAnchored", "CheckpointMatch", "checkpoint_dirs",
+           "find_checkpoint", "find_shipped_checkpoint", "match_checkpoint"]
 
 # Options that do not change what a trained model computes: a shipped model trained with other
 # values of these is still the model a config asks for.
@@ -158,29 +165,124 @@ def _compatible(a: DeepConfig, b: DeepConfig) -> bool:
     return all(da[k] == db[k] for k in da if k not in _RUN_ONLY)
 
 
+@dataclass(frozen=True)
+class CheckpointMatch:
+    """Whether one checkpoint fits the training data at hand, how, and in words why (not)."""
+
+    path: Path
+    matches: bool
+    how: str  #: "fingerprint" (identical bytes), "tolerance" (same data within RTOL) or ""
+    reason: str
+
+    def describe(self) -> str:
+        return f"{self.path.name}: {self.reason}"
+
+
+def checkpoint_dirs() -> list[Path]:
+    """Where :func:`find_checkpoint` looks: the shipped checkpoints, then compare's cache."""
+    from fusionlab.paths import checkpoint_cache_dir
+
+    return [SHIPPED_DIR, checkpoint_cache_dir()]
+
+
+def match_checkpoint(path: Path | str, train: Sequence[Recording] | None = None, *,
+                     generator: Mapping[str, Any] | None = None,
+                     config: DeepConfig | None = None,
+                     dataset_fingerprint: str | None = None) -> CheckpointMatch:
+    """Does the checkpoint at ``path`` fit ``train`` (and ``config``)? See the module docstring.
+
+    ``train`` is the training part as given to ``fit_split`` or, as ``fit`` gets it, the training
+    and validation parts together (then the checkpoint's ``val_fraction`` is carved off first,
+    as training would). ``generator`` is the dataset's
+    :func:`fusionlab.provenance.generator_identity` (None: decide on the content alone).
+    """
+    from fusionlab.provenance import (
+        compare_signatures,
+        content_signature,
+        describe_generator,
+        generator_mismatch,
+    )
+
+    path = Path(path)
+    try:
+        p = read_checkpoint(path)
+        ck_config = DeepConfig.from_dict(p["config"])
+    except (CheckpointError, ConfigError, KeyError, TypeError) as e:
+        return CheckpointMatch(path, False, "", f"unreadable ({e})")
+    if config is not None and not _compatible(ck_config, config):
+        return CheckpointMatch(path, False, "", "trained with another configuration")
+    if dataset_fingerprint is not None and p.get("dataset_fingerprint") == dataset_fingerprint:
+        return CheckpointMatch(path, True, "fingerprint", "trained on this dataset (identical)")
+    if train is None:
+        return CheckpointMatch(path, False, "", "trained on another dataset")
+    fp = recordings_fingerprint(train)
+    if fp in (p.get("train_fingerprint"), p.get("train_val_fingerprint")):
+        return CheckpointMatch(path, True, "fingerprint",
+                               "trained on these recordings (identical bytes)")
+    td = p.get("training_data")
+    if not isinstance(td, Mapping) or not isinstance(td.get("train"), Mapping):
+        return CheckpointMatch(path, False, "", "trained on other recordings (an older "
+                                                "checkpoint without a record of its data)")
+    stored_gen = td.get("generator")
+    differs = generator_mismatch(stored_gen, generator)
+    if differs is not None:
+        return CheckpointMatch(path, False, "", f"trained on data of another generator "
+                                                f"({differs})")
+    candidates = [list(train)]
+    try:
+        candidates.append(carve_validation(train, ck_config.val_fraction)[0])
+    except MethodError:
+        pass
+    diffs = [compare_signatures(td["train"], content_signature(c)) for c in candidates]
+    best = min(diffs, key=lambda d: (d.structural is not None, d.max_rel))
+    origin = (f"same generator, {describe_generator(stored_gen)}" if stored_gen and generator
+              else "generator unknown on one side")
+    if best.within_tolerance:
+        return CheckpointMatch(path, True, "tolerance", f"{origin}; content {best.describe()}")
+    return CheckpointMatch(path, False, "", f"{origin}, but the content {best.describe()}")
+
+
+def find_checkpoint(train: Sequence[Recording] | None = None, *,
+                    generator: Mapping[str, Any] | None = None,
+                    config: DeepConfig | None = None,
+                    dataset_fingerprint: str | None = None,
+                    directories: Sequence[Path] | None = None,
+                    ) -> tuple[Path | None, list[CheckpointMatch]]:
+    """The first checkpoint (by directory, then file name) that fits, and every verdict.
+
+    ``directories`` defaults to :func:`checkpoint_dirs`; with ``config``, only a checkpoint of a
+    compatible config fits (without, any config: pass ``DeepConfig()`` for the default model).
+    A checkpoint that fits by identical bytes wins over one that fits within tolerance.
+    """
+    verdicts: list[CheckpointMatch] = []
+    for d in checkpoint_dirs() if directories is None else directories:
+        d = Path(d)
+        if not d.is_dir():
+            continue
+        for path in sorted(d.glob("*.pt")):
+            verdicts.append(match_checkpoint(path, train, generator=generator, config=config,
+                                             dataset_fingerprint=dataset_fingerprint))
+    fits = [v for v in verdicts if v.matches]
+    exact = [v for v in fits if v.how == "fingerprint"]
+    chosen = (exact or fits or [None])[0]
+    return (None if chosen is None else chosen.path), verdicts
+
+
 def find_shipped_checkpoint(train: Sequence[Recording] | None = None, *,
                             dataset_fingerprint: str | None = None,
-                            config: DeepConfig | None = None) -> Path | None:
+                            config: DeepConfig | None = None,
+                            generator: Mapping[str, Any] | None = None) -> Path | None:
     """A committed checkpoint trained on these recordings (or this dataset), if any.
 
-    Matches when the training recordings given are the checkpoint's training part, or its
-    training and validation parts together; or when ``dataset_fingerprint`` equals the
-    checkpoint's. With ``config``, only a checkpoint of a compatible config matches (without,
-    the first match in file-name order: pass ``DeepConfig()`` for the default model).
+    :func:`find_checkpoint` over ``deep/checkpoints`` only: the training recordings given are
+    the checkpoint's training part, or its training and validation parts together, by identical
+    bytes or within tolerance (:func:`match_checkpoint`); or ``dataset_fingerprint`` equals the
+    checkpoint's.
     """
-    fp = recordings_fingerprint(train) if train is not None else None
-    for path in shipped_checkpoints():
-        try:
-            p = read_checkpoint(path)
-        except CheckpointError:
-            continue
-        if config is not None and not _compatible(DeepConfig.from_dict(p["config"]), config):
-            continue
-        if dataset_fingerprint is not None and p.get("dataset_fingerprint") == dataset_fingerprint:
-            return path
-        if fp is not None and fp in (p.get("train_fingerprint"), p.get("train_val_fingerprint")):
-            return path
-    return None
+    path, _ = find_checkpoint(train, generator=generator, config=config,
+                              dataset_fingerprint=dataset_fingerprint,
+                              directories=[SHIPPED_DIR])
+    return path
 
 
 class EndoVMFuseNet(Fuser):
@@ -219,6 +321,13 @@ class EndoVMFuseNet(Fuser):
         self.config = ck.config
         self.loaded_from = path
 
+    def load(self, path: Path | str) -> EndoVMFuseNet:
+        """Fit by loading the checkpoint at ``path`` (what ``fusionlab compare`` does with the
+        checkpoint :func:`find_checkpoint` chose)."""
+        self._use(load_checkpoint(path, device=self._device), Path(path))
+        self._fitted = True
+        return self
+
     def save(self, path: Path | str) -> Path:
         if self.checkpoint is None:
             raise MethodError("nothing to save: fit() first")
@@ -228,7 +337,7 @@ class EndoVMFuseNet(Fuser):
     def _fit(self, train: list[Recording]) -> None:
         path: Path | None = None
         if self._checkpoint_opt == "auto":
-            path = find_shipped_checkpoint(train, config=self.deep_config)
+            path, _ = find_checkpoint(train, config=self.deep_config)
         elif self._checkpoint_opt is not None:
             path = Path(self._checkpoint_opt)
         if path is not None:
@@ -238,12 +347,21 @@ class EndoVMFuseNet(Fuser):
         self.fit_split(tr, va)
 
     def fit_split(self, train: Sequence[Recording], validation: Sequence[Recording], *,
-                  dataset_fingerprint: str | None = None, **kwargs: Any) -> EndoVMFuseNet:
-        """Train on ``train`` with early stopping on ``validation`` (kwargs: train_model's)."""
+                  dataset_fingerprint: str | None = None,
+                  generator: Mapping[str, Any] | None = None,
+                  callback: Callable[[Any], None] | None = None,
+                  threads: int | None = None,
+                  **kwargs: Any) -> EndoVMFuseNet:
+        """Train on ``train`` with early stopping on ``validation``; ``generator`` is recorded
+        in the checkpoint, ``callback`` gets each epoch's log, ``threads`` overrides the
+        config's torch threads (kwargs: train_model's)."""
         from .train import train_model
 
+        if threads:
+            self.deep_config = self.deep_config.with_(num_threads=int(threads))
         result = train_model(train, validation, self.deep_config, device=self._device,
-                             dataset_fingerprint=dataset_fingerprint, **kwargs)
+                             dataset_fingerprint=dataset_fingerprint, generator=generator,
+                             callback=callback, **kwargs)
         self._use(result.checkpoint(dataset_fingerprint), None)
         self._fitted = True
         return self

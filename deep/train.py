@@ -35,7 +35,7 @@ import copy
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -101,12 +101,24 @@ class TrainResult:
     validation_fingerprint: str
     train_val_fingerprint: str
     info: dict[str, Any] = field(default_factory=dict)
+    #: what the model was trained on (:func:`training_data_record`)
+    training_data: dict[str, Any] | None = None
 
     def checkpoint(self, dataset_fingerprint: str | None = None) -> Checkpoint:
         return Checkpoint(self.model, self.config, self.beta, dataset_fingerprint,
                           self.train_fingerprint, self.validation_fingerprint,
                           self.train_val_fingerprint, [h.to_dict() for h in self.history],
-                          dict(self.info))
+                          dict(self.info), training_data=self.training_data)
+
+
+def training_data_record(train: Sequence[Recording], validation: Sequence[Recording],
+                         generator: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """What a checkpoint stores about its training data: the generator identity (None for
+    imported data) and tolerant content signatures (:mod:`fusionlab.provenance`)."""
+    from fusionlab.provenance import content_signature
+
+    return {"generator": dict(generator) if generator else None,
+            "train": content_signature(train), "validation": content_signature(validation)}
 
 
 def pose_errors(out: NetOutput, pos: torch.Tensor, rot: torch.Tensor,
@@ -200,12 +212,15 @@ def train_model(
     resume: bool = False,
     dataset_fingerprint: str | None = None,
     info: dict[str, Any] | None = None,
+    generator: Mapping[str, Any] | None = None,
 ) -> TrainResult:
     """Train Endo-VMFuseNet on ``train`` with early stopping on ``validation``.
 
     With ``checkpoint_path`` the run is saved after every epoch (best weights plus what resuming
     needs); with ``resume`` it continues from that file, which must come from the same config and
-    training data. Returns the best epoch's model in eval mode.
+    training data. ``generator`` (:func:`fusionlab.provenance.generator_identity` of the
+    dataset) is recorded in the checkpoint beside the content signatures. Returns the best
+    epoch's model in eval mode.
     """
     config = config or DeepConfig()
     if not train:
@@ -221,7 +236,8 @@ def train_model(
     torch.set_num_threads(config.threads())
     try:
         return _train(train, validation, config, dev, callback, checkpoint_path, resume,
-                      dataset_fingerprint, dict(info or {}))
+                      dataset_fingerprint, dict(info or {}),
+                      training_data_record(train, validation, generator))
     finally:
         torch.set_num_threads(threads_before)
 
@@ -229,7 +245,7 @@ def train_model(
 def _train(train: Sequence[Recording], validation: Sequence[Recording], config: DeepConfig,
            dev: str, callback: Callable[[EpochLog], None] | None,
            checkpoint_path: Path | str | None, resume: bool, dataset_fingerprint: str | None,
-           info: dict[str, Any]) -> TrainResult:
+           info: dict[str, Any], training_data: dict[str, Any]) -> TrainResult:
     train_fp = recordings_fingerprint(train)
     val_fp = recordings_fingerprint(validation)
     train_val_fp = recordings_fingerprint(list(train) + list(validation))
@@ -276,14 +292,19 @@ def _train(train: Sequence[Recording], validation: Sequence[Recording], config: 
         if ck.resume is None:
             raise CheckpointError("checkpoint holds a finished training: nothing to resume",
                                   file=str(checkpoint_path))
-        st = ck.resume
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["optimizer"])
-        rng.bit_generator.state = st["numpy_rng"]
-        torch.set_rng_state(st["torch_rng"])
-        history = [EpochLog(**h) for h in st["history"]]
-        start_epoch, bad, bad_lr = int(st["epoch"]) + 1, int(st["bad"]), int(st["bad_lr"])
-        beta, lr, elapsed = float(st["beta"]), float(st["lr"]), float(st["elapsed"])
+        st = _checked_resume(ck.resume, str(checkpoint_path))
+        try:
+            model.load_state_dict(st["model"])
+            opt.load_state_dict(st["optimizer"])
+            rng.bit_generator.state = st["numpy_rng"]
+            torch.set_rng_state(st["torch_rng"])
+            history = [EpochLog(**h) for h in st["history"]]
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            raise CheckpointError(f"checkpoint's resume section does not fit this training "
+                                  f"({type(e).__name__}: {e})", file=str(checkpoint_path)
+                                  ) from None
+        start_epoch, bad, bad_lr = st["epoch"] + 1, st["bad"], st["bad_lr"]
+        beta, lr, elapsed = st["beta"], st["lr"], st["elapsed"]
         best = {"state": ck.model.state_dict(), **st["best"]}
 
     stopped_early = False
@@ -348,7 +369,7 @@ def _train(train: Sequence[Recording], validation: Sequence[Recording], config: 
             assert best is not None
             _save_progress(checkpoint_path, model, best, config, history,
                            (train_fp, val_fp, train_val_fp), dataset_fingerprint, info,
-                           resume_state={
+                           training_data, resume_state={
                                "model": model.state_dict(), "optimizer": opt.state_dict(),
                                "numpy_rng": rng.bit_generator.state,
                                "torch_rng": torch.get_rng_state(), "epoch": epoch, "bad": bad,
@@ -381,16 +402,61 @@ def _train(train: Sequence[Recording], validation: Sequence[Recording], config: 
               "seconds_per_epoch": elapsed / max(n_epochs, 1), "device": dev,
               "threads": torch.get_num_threads(), "train_frames": int(sum(len(p) for p in preps)),
               "val_trans_rmse_mm": best["trans_rmse_mm"], "val_rot_rmse_deg": best["rot_rmse_deg"],
-              "val_initial_trans_rmse_mm": v0.trans_rmse_mm})
+              "val_initial_trans_rmse_mm": v0.trans_rmse_mm},
+        training_data=training_data)
     if checkpoint_path is not None:
         save_checkpoint(checkpoint_path, result.checkpoint(dataset_fingerprint))
     return result
 
 
+#: What ``--resume`` reads from a checkpoint's resume section, and what each must be.
+_RESUME_COUNTERS = ("epoch", "bad", "bad_lr")
+_RESUME_POSITIVE = ("beta", "lr")
+_RESUME_BEST = ("epoch", "trans_mean_m", "rot_mean", "trans_rmse_mm", "rot_rmse_deg")
+
+
+def _checked_resume(st: Any, path: str) -> dict[str, Any]:
+    """The resume section with every field it needs present and of the right type and range;
+    else a :class:`CheckpointError` naming the field (never a KeyError deep in the loop)."""
+    def bad(what: str) -> CheckpointError:
+        return CheckpointError(f"checkpoint's resume section: {what}; cannot resume (train "
+                               "again without --resume)", file=path)
+
+    if not isinstance(st, Mapping):
+        raise bad("missing")
+    out = dict(st)
+    for key in ("model", "optimizer", "numpy_rng", "best"):
+        if not isinstance(st.get(key), Mapping):
+            raise bad(f"'{key}' is missing or not a mapping")
+    if not isinstance(st.get("torch_rng"), torch.Tensor):
+        raise bad("'torch_rng' is missing or not a tensor")
+    if not isinstance(st.get("history"), list | tuple) or \
+            not all(isinstance(h, Mapping) for h in st["history"]):
+        raise bad("'history' is missing or not a list of epochs")
+    for key in _RESUME_COUNTERS:
+        v = st.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise bad(f"'{key}' must be a non-negative integer, got {type(v).__name__}")
+        out[key] = int(v)
+    for key in (*_RESUME_POSITIVE, "elapsed"):
+        v = st.get(key)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or \
+                v < 0 or (key in _RESUME_POSITIVE and v == 0):
+            sign = "non-negative" if key == "elapsed" else "positive"
+            raise bad(f"'{key}' must be a finite {sign} number, got {v!s:.40}")
+        out[key] = float(v)
+    best = st["best"]
+    for key in _RESUME_BEST:
+        v = best.get(key)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise bad(f"'best.{key}' must be a finite number")
+    return out
+
+
 def _save_progress(path: Path | str, model: EndoVMFuseNetModel, best: dict[str, Any],
                    config: DeepConfig, history: list[EpochLog],
                    fingerprints: tuple[str, str, str], dataset_fp: str | None,
-                   info: dict[str, Any],
+                   info: dict[str, Any], training_data: dict[str, Any],
                    resume_state: dict[str, Any]) -> None:
     """Save the best weights so far (usable as is) plus the state a resume needs."""
     best_model = copy.deepcopy(model)
@@ -399,4 +465,5 @@ def _save_progress(path: Path | str, model: EndoVMFuseNetModel, best: dict[str, 
         best["trans_mean_m"] / max(best["rot_mean"], 1e-9)
     save_checkpoint(path, Checkpoint(best_model, config, beta, dataset_fp, *fingerprints,
                                      [h.to_dict() for h in history],
-                                     {**info, "in_progress": True}, resume_state))
+                                     {**info, "in_progress": True}, resume_state,
+                                     training_data))

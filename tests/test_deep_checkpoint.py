@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from deep.checkpoint import CHECKPOINT_VERSION, load_checkpoint, read_checkpoint
+from deep.checkpoint import (
+    CHECKPOINT_VERSION,
+    load_checkpoint,
+    payload_checksum,
+    read_checkpoint,
+)
 from deep.config import AnchorMode, DeepConfig
 from deep.fuser import EndoVMFuseNet, find_shipped_checkpoint
 from deep.testing import synthetic_set
@@ -66,6 +71,7 @@ def test_mismatches_are_clear_errors(tmp_path: Path, data) -> None:
         read_checkpoint(tmp_path / "missing.pt")
     payload = torch.load(path, weights_only=True)
     payload["config"]["hidden_size"] = 16  # weights no longer fit the config
+    payload["checksum"] = payload_checksum(payload)  # an edit that keeps the checksum right
     torch.save(payload, tmp_path / "bad.pt")
     with pytest.raises(CheckpointError, match="does not match the model"):
         load_checkpoint(tmp_path / "bad.pt")
@@ -99,6 +105,50 @@ def test_resume_continues_exactly(tmp_path: Path, data) -> None:
     with pytest.raises(CheckpointError, match="another config"):
         train_model(train, val, cfg.with_(hidden_size=4), device="cpu", checkpoint_path=path,
                     resume=True)
+
+
+def test_resume_checks_every_field_and_the_checksum(tmp_path: Path, data) -> None:
+    train, val, _ = data
+    cfg = CFG.with_(max_epochs=3)
+    path = tmp_path / "run.pt"
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_1(log) -> None:
+        raise Stop
+
+    with pytest.raises(Stop):
+        train_model(train, val, cfg, device="cpu", checkpoint_path=path, callback=stop_after_1)
+    good = read_checkpoint(path)
+    edits = {
+        "no resume fields": lambda st: st.clear(),
+        "optimizer missing": lambda st: st.pop("optimizer"),
+        "string beta": lambda st: st.update(beta="0.01"),
+        "negative epoch": lambda st: st.update(epoch=-1),
+        "NaN lr": lambda st: st.update(lr=float("nan")),
+        "best without its errors": lambda st: st["best"].pop("trans_mean_m"),
+        "history of numbers": lambda st: st.update(history=[1, 2]),
+        "wrong optimizer state": lambda st: st.update(optimizer={"state": {}, "param_groups": []}),
+    }
+    for what, edit in edits.items():
+        payload = torch.load(path, weights_only=True)
+        edit(payload["resume"])
+        payload["checksum"] = payload_checksum(payload)
+        torch.save(payload, tmp_path / "edited.pt")
+        with pytest.raises(CheckpointError, match="resume section") as e:
+            train_model(train, val, cfg, device="cpu", checkpoint_path=tmp_path / "edited.pt",
+                        resume=True)
+        assert str(tmp_path / "edited.pt") in str(e.value), what
+    # one optimizer value changed by many orders of magnitude without re-stamping: refused
+    payload = torch.load(path, weights_only=True)
+    state = next(iter(payload["resume"]["optimizer"]["state"].values()))
+    state["exp_avg_sq"].view(-1)[0] *= 1e10
+    torch.save(payload, tmp_path / "flipped.pt")
+    with pytest.raises(CheckpointError, match="checksum"):
+        train_model(train, val, cfg, device="cpu", checkpoint_path=tmp_path / "flipped.pt",
+                    resume=True)
+    assert good["resume"]["epoch"] == 1
 
 
 def test_no_shipped_checkpoint_matches_unrelated_data(data) -> None:

@@ -1,7 +1,8 @@
 """The shipped Endo-VMFuseNet checkpoints on the benchmark they were trained for.
 
 Three things are checked on ``simulate_preset("benchmark", seed=0)`` (about 10-20 s to
-simulate): the simulator still produces the dataset the checkpoints were trained on (if not,
+simulate): the simulator still produces the data the checkpoints were trained on (same generator,
+content within `fusionlab.provenance.RTOL`; if not,
 retrain them with the commands in ``deep/checkpoints/README.md``); ``fusionlab compare`` finds
 each for its configuration; and their accuracy on the test part (20 recordings x 1000 frames,
 each anchored at its first ground-truth pose) holds: regression thresholds a few per cent above
@@ -14,9 +15,10 @@ from __future__ import annotations
 import pytest
 
 from deep.bench import accuracy
-from deep.checkpoint import read_checkpoint, shipped_checkpoints
+from deep.checkpoint import shipped_checkpoints
 from deep.config import ANCHORED_CONFIG, DeepConfig
-from deep.fuser import EndoVMFuseNet, find_shipped_checkpoint
+from deep.fuser import EndoVMFuseNet, find_shipped_checkpoint, match_checkpoint
+from fusionlab.provenance import generator_identity
 from fusionlab.types import Dataset
 
 pytest.importorskip("fusionlab.sim.presets")
@@ -55,15 +57,18 @@ def _single_sensor(name: str, ds: Dataset) -> dict[str, float]:
 
 
 def test_checkpoints_match_the_simulated_benchmark(bench_data: Dataset) -> None:
+    """By generator and content within tolerance (not by bytes: another machine's rounding
+    must not make the shipped networks unusable)."""
     names = {p.name for p in shipped_checkpoints()}
     assert set(SHIPPED) <= names
-    fp = bench_data.fingerprint()
+    gen = generator_identity(bench_data.attrs)
+    train = bench_data.parts("paper", "train")
     for name, (config, *_) in SHIPPED.items():
-        meta = read_checkpoint(next(p for p in shipped_checkpoints() if p.name == name))
-        assert meta["dataset_fingerprint"] == fp, (
-            f"{name} was trained on dataset {meta['dataset_fingerprint']}, the simulator now "
-            f"gives {fp}: retrain it (deep/checkpoints/README.md)")
-        found = find_shipped_checkpoint(bench_data.parts("paper", "train"), config=config)
+        path = next(p for p in shipped_checkpoints() if p.name == name)
+        verdict = match_checkpoint(path, train, generator=gen, config=config)
+        assert verdict.matches, (f"{verdict.describe()}: retrain it "
+                                 "(deep/checkpoints/README.md)")
+        found = find_shipped_checkpoint(train, config=config, generator=gen)
         assert found is not None and found.name == name
 
 

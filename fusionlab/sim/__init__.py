@@ -7,11 +7,11 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-__all__ = ["simulate_preset", "simulate_from_trajectory", "PRESETS", "SimConfig"]
+__all__ = ["simulate_preset", "simulate_from_trajectory", "PRESETS", "SimConfig", "SIM_VERSION"]
 
 if TYPE_CHECKING:
     from .presets import PRESETS, simulate_from_trajectory, simulate_preset
-    from .simulate import SimConfig
+    from .simulate import SIM_VERSION, SimConfig
 
 
 def __getattr__(name: str) -> Any:
@@ -19,8 +19,8 @@ def __getattr__(name: str) -> Any:
         from . import presets
 
         return getattr(presets, name)
-    if name == "SimConfig":
-        from .simulate import SimConfig
+    if name in ("SimConfig", "SIM_VERSION"):
+        from . import simulate
 
-        return SimConfig
+        return getattr(simulate, name)
     raise AttributeError(name)

@@ -26,6 +26,7 @@ from ..design import DESIGN_P_BM_M
 from ..errors import ConfigError
 from ..geometry import Pose
 from ..progress import ProgressFn, noop_progress
+from ..provenance import config_hash
 from ..types import (
     EVO_COLUMNS,
     MAG_COLUMNS,
@@ -52,6 +53,7 @@ from .magnetics import (
 from .trajectory import STOMACHS, SmoothTrajectory, Stomach, TrajectoryKind, generate_trajectory
 
 __all__ = [
+    "SIM_VERSION",
     "NOMINAL_P_BM_M",
     "MountParams",
     "SimConfig",
@@ -62,6 +64,12 @@ __all__ = [
     "recording_name",
     "make_splits",
 ]
+
+#: The simulator's version, recorded in every simulated dataset (``attrs["sim_version"]``) and so
+#: in every checkpoint trained on one (:mod:`fusionlab.provenance`). Bump it when the same
+#: configuration and seed would give other data (a model change, a new random draw), not for
+#: refactors that leave the output as it was.
+SIM_VERSION = 1
 
 #: Design lever arm of the ring magnet in B (see :mod:`fusionlab.design`).
 NOMINAL_P_BM_M = DESIGN_P_BM_M
@@ -307,5 +315,9 @@ def simulate_dataset(
     splits = make_splits(recordings, test_fraction=test_fraction,
                          validation_fraction=validation_fraction,
                          unseen_test_stomachs=unseen_test_stomachs)
+    layout = {"name": name, "stomachs": stomachs, "cameras": cameras, "n_frames": n_frames,
+              "test_fraction": test_fraction, "validation_fraction": validation_fraction,
+              "unseen_test_stomachs": unseen_test_stomachs, "config": config}
     return Dataset(name, {r.name: r for r in recordings}, splits,
-                   {"seed": seed, "generator": "fusionlab.sim", **(attrs or {})})
+                   {"seed": seed, "generator": "fusionlab.sim", "sim_version": SIM_VERSION,
+                    "config_hash": config_hash(layout), **(attrs or {})})
