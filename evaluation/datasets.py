@@ -1,7 +1,7 @@
 """The default data of ``fusionlab compare``: a simulated preset, generated once and cached.
 
-The cache file is ``<cache dir>/<preset>-seed<seed>.h5``; the cache dir is ``$FUSIONLAB_CACHE``
-when set, else ``.cache/`` at the repository root (the folder above this package). The file is
+The cache file is ``<cache dir>/<preset>-seed<seed>.h5`` (:func:`fusionlab.paths.cache_dir`:
+``$FUSIONLAB_CACHE``, the checkout's ``.cache/`` or the user's cache directory). The file is
 reused only if it is a readable dataset of the current schema whose stored fingerprint matches
 its content, and whose ``cache_key`` attribute equals the current one: a hash of the preset name,
 the seed, the HDF5 schema version and the source of the simulator and data model
@@ -12,24 +12,15 @@ regenerates the data (seconds for ``smoke``, about 20-30 s for ``benchmark``).
 from __future__ import annotations
 
 import hashlib
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from fusionlab.errors import FusionlabError
+from fusionlab.paths import CACHE_ENV, cache_dir
 from fusionlab.progress import ProgressFn, noop_progress
 from fusionlab.types import Dataset
 
 __all__ = ["CACHE_ENV", "CachedDataset", "cache_dir", "cache_key", "cached_preset"]
-
-CACHE_ENV = "FUSIONLAB_CACHE"
-_REPO_ROOT = Path(__file__).resolve().parent.parent
-
-
-def cache_dir() -> Path:
-    """``$FUSIONLAB_CACHE`` or ``<repo>/.cache``."""
-    env = os.environ.get(CACHE_ENV)
-    return Path(env).expanduser() if env else _REPO_ROOT / ".cache"
 
 
 def cache_key(preset: str, seed: int) -> str:

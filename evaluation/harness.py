@@ -9,11 +9,13 @@ The protocol, for every method alike:
 
 1. **Fit** on the split's ``train`` part (recordings with ground truth). A method whose ``fit``
    accepts a keyword ``validation`` also receives the split's ``validation`` part; others never
-   see it. The deep method (registry group ``deep``) follows :class:`DeepPolicy`: under
-   ``CHECKPOINT`` it runs only if ``deep.fuser.find_shipped_checkpoint`` finds a shipped
-   checkpoint trained on exactly this training part (then ``fit(train)`` loads it), else it is
-   ``unavailable``; under ``RETRAIN`` it is trained now with ``fit_split(train, validation)``
-   (early stopping on the split's validation part).
+   see it. The deep methods (registry group ``deep``) follow :class:`DeepPolicy`: under
+   ``AUTO`` (the default) a shipped or cached checkpoint that fits this training part
+   (``deep.fuser.find_checkpoint``: identical bytes, or the same generator and content within
+   tolerance) is loaded (``fuser.load(path)``), and when none fits the method is trained now
+   with ``fit_split(train, validation)`` (early stopping on the split's validation part,
+   progress per epoch) and cached for the next run; ``CHECKPOINT`` never trains (no fitting
+   checkpoint: ``unavailable``); ``RETRAIN`` always trains.
 2. **Estimate** every test recording with ``gt`` and ``truth`` stripped
    (:meth:`~fusionlab.types.Recording.stripped`) and ``initial_pose`` = the ground-truth body pose
    at the first test frame (the one piece of ground truth the protocol grants every method).
@@ -22,10 +24,11 @@ The protocol, for every method alike:
    true magnet axis ``m_B`` from ``truth`` when present (scoring may use truth, estimation may
    not), else the nominal axis z_B.
 
-A method that cannot be built (its module is missing) or, for the deep one under
-:attr:`DeepPolicy.CHECKPOINT`, has no shipped checkpoint trained on this split's training data is
-``unavailable``; an exception in ``fit`` makes it ``failed``, one in ``estimate`` fails that
-recording only (``partial``). Either way the message is recorded and the other methods run.
+A method that cannot be built (its module is missing) or, for a deep one under
+:attr:`DeepPolicy.CHECKPOINT` (asked for by the user), has no checkpoint that fits this
+split's training data is ``unavailable``; an exception in ``fit`` makes it ``failed``, one in
+``estimate`` fails that recording only (``partial``). Either way the message is recorded and
+the other methods run.
 
 Methods run in worker processes (``spawn`` start method, so torch, GTSAM and the progress bar's
 thread never meet a ``fork``), one task per method: a worker loads the dataset from its HDF5 file
@@ -107,11 +110,16 @@ class MethodStatus(Enum):
 
 
 class DeepPolicy(Enum):
-    """What the harness does with the deep method (registry group ``deep``)."""
+    """What the harness does with the deep methods (registry group ``deep``)."""
 
-    #: use a shipped checkpoint trained on this split's training data; none: ``unavailable``
+    #: a shipped or cached checkpoint that fits this split's training data
+    #: (:func:`deep.fuser.find_checkpoint`); when none fits, train now and cache the result
+    #: (:func:`fusionlab.paths.checkpoint_cache_dir`) for the next run. The default.
+    AUTO = "auto"
+    #: a shipped or cached checkpoint only; when none fits the method is ``unavailable`` (the
+    #: user opted out of training)
     CHECKPOINT = "checkpoint"
-    #: train it now on the split's training part (early stopping on the validation part)
+    #: always train now on the split's training part (early stopping on the validation part)
     RETRAIN = "retrain"
 
 
@@ -178,7 +186,7 @@ class CompareOptions:
     """Options of :func:`compare` beyond the method list and split."""
 
     scoring: ScoringOptions = field(default_factory=ScoringOptions)
-    deep: DeepPolicy = DeepPolicy.CHECKPOINT
+    deep: DeepPolicy = DeepPolicy.AUTO
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.scoring.to_dict(), "deep": self.deep.value}
@@ -337,9 +345,9 @@ def _worker_init(dataset_path: str, fingerprint: str, events: Any) -> None:
 def _worker_run(task: _Task) -> _Outcome:
     events = _WORKER.get("events")
 
-    def emit(what: str) -> None:
+    def emit(what: str, advance: bool = True) -> None:
         if events is not None:
-            events.put((task.index, what))
+            events.put((task.index, what, advance))
 
     return _run_method(_WORKER["dataset"], task, emit)
 
@@ -351,37 +359,99 @@ def _one_line(e: BaseException) -> str:
 
 
 def _fit_deep(fuser: Fuser, dataset: Dataset, train: list[Recording],
-              validation: list[Recording], policy: DeepPolicy, out: _Outcome) -> bool:
-    """Fit the deep method by ``policy``; False (and ``out`` unavailable) without a checkpoint.
+              validation: list[Recording], policy: DeepPolicy, out: _Outcome,
+              emit: Callable[..., None], name: str) -> bool:
+    """Fit the deep method by ``policy``; False (and ``out`` unavailable) when it may not train
+    and no checkpoint fits.
 
-    CHECKPOINT: ``deep.fuser.find_shipped_checkpoint`` must find a shipped checkpoint trained on
-    exactly this training part (with the method's config); then ``fit(train)`` loads it.
-    RETRAIN: ``fit_split(train, validation)`` trains now, with early stopping on the split's
-    validation part (``fit(train)`` if the method has no ``fit_split``).
+    A checkpoint fits when :func:`deep.fuser.find_checkpoint` says so (shipped ones, then those
+    cached by earlier runs; by identical bytes, or by generator and content within tolerance);
+    then ``fit(train)`` loads it. Otherwise (AUTO) or always (RETRAIN) ``fit_split(train,
+    validation)`` trains now, with early stopping on the split's validation part, reporting
+    each epoch through ``emit``; AUTO then caches the checkpoint for the next run.
     """
-    if policy is DeepPolicy.CHECKPOINT:
+    from fusionlab.provenance import generator_identity
+
+    generator = generator_identity(dataset.attrs)
+    config = getattr(fuser, "deep_config", None)
+    if policy is not DeepPolicy.RETRAIN:
         try:
-            from deep.fuser import find_shipped_checkpoint
+            from deep.fuser import find_checkpoint
         except ImportError as e:
             out.status, out.error = MethodStatus.UNAVAILABLE, f"deep package: {_one_line(e)}"
             return False
-        path = find_shipped_checkpoint(train, config=getattr(fuser, "deep_config", None))
-        if path is None:
+        path, verdicts = find_checkpoint(train, generator=generator, config=config)
+        if path is not None:
+            how = next(v for v in verdicts if v.path == path)
+            out.notes.append(f"uses the checkpoint {_shown_path(path)} ({how.reason})")
+            load = getattr(fuser, "load", None)
+            if callable(load):
+                load(path)
+            else:
+                fuser.fit(train)
+            return True
+        why = "; ".join(v.describe() for v in verdicts
+                        if v.reason != "trained with another configuration")
+        why = why or "no checkpoint of this configuration"
+        if policy is DeepPolicy.CHECKPOINT:
             out.status, out.error = MethodStatus.UNAVAILABLE, (
-                f"no shipped checkpoint trained on this split's training part (dataset "
-                f"{dataset.fingerprint()}): run `fusionlab train` or compare with --retrain")
+                f"no checkpoint fits this split's training part (dataset "
+                f"{dataset.fingerprint()}: {why}); compare without --deep checkpoint trains "
+                "it now, or run `fusionlab train`")
             return False
-        out.notes.append(f"uses the shipped checkpoint {Path(path).name}")
-        fuser.fit(train)
-        return True
+        out.notes.append(f"no checkpoint fits ({why})")
+    t0 = time.perf_counter()
     out.notes.append("trained now on the split's training part")
     fit_split = getattr(fuser, "fit_split", None)
     if fit_split is None:
         fuser.fit(train)
-    else:
-        fit_split(train, validation, **_fit_kwargs_of(fit_split, {
-            "dataset_fingerprint": dataset.fingerprint()}))
+        return True
+    max_epochs = getattr(config, "max_epochs", None)
+
+    def on_epoch(log: Any) -> None:
+        per = (time.perf_counter() - t0) / max(log.epoch, 1)
+        left = "" if max_epochs is None else \
+            f", at most {_minutes(per * (max_epochs - log.epoch))} left"
+        emit(f"{name}: training epoch {log.epoch}/{max_epochs or '?'} "
+             f"(val {log.val_trans_rmse_mm:.2f} mm, {per:.1f} s/epoch{left})", advance=False)
+
+    emit(f"{name}: training", advance=False)
+    # a worker process is single-threaded (_THREAD_ENV): training there uses one torch thread,
+    # as the shipped checkpoints were trained (deterministic for a given thread count)
+    threads = int(os.environ.get("OMP_NUM_THREADS") or 0) or None
+    fit_split(train, validation, **_fit_kwargs_of(fit_split, {
+        "dataset_fingerprint": dataset.fingerprint(), "generator": generator,
+        "callback": on_epoch, "threads": threads}))
+    info = getattr(getattr(fuser, "checkpoint", None), "info", None) or {}
+    out.notes.append(f"trained in {time.perf_counter() - t0:.0f} s "
+                     f"({info.get('epochs_run', '?')} epochs, best {info.get('best_epoch', '?')})")
+    save = getattr(fuser, "save", None)
+    if policy is DeepPolicy.AUTO and callable(save):
+        from deep.data import recordings_fingerprint
+        from fusionlab.paths import checkpoint_cache_dir
+        from fusionlab.provenance import config_hash
+
+        cfg = config.to_dict() if hasattr(config, "to_dict") else {}
+        target = checkpoint_cache_dir() / (f"{name}-{config_hash(cfg)[:8]}-"
+                                           f"{recordings_fingerprint(train)}.pt")
+        try:
+            save(target)
+            out.notes.append(f"cached as {_shown_path(target)} for the next run")
+        except OSError as e:  # an unwritable cache costs the next run the training, no more
+            out.notes.append(f"could not cache the checkpoint ({e.strerror or e})")
     return True
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min"
+
+
+def _shown_path(path: Path) -> str:
+    """A path as a report shows it: relative to the working directory when inside it."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
 
 
 def _fit_kwargs_of(fn: Callable[..., Any], names: Mapping[str, Any]) -> dict[str, Any]:
@@ -397,7 +467,7 @@ def _fit_kwargs(fuser: Fuser, names: Mapping[str, Any]) -> dict[str, Any]:
     return _fit_kwargs_of(fuser.fit, names)
 
 
-def _run_method(dataset: Dataset, task: _Task, emit: Callable[[str], None]) -> _Outcome:
+def _run_method(dataset: Dataset, task: _Task, emit: Callable[..., None]) -> _Outcome:
     """Fit one method and estimate every test recording; never raises for the method's faults."""
     out = _Outcome(task.index, MethodStatus.OK)
     cpu0 = time.process_time()
@@ -407,7 +477,7 @@ def _run_method(dataset: Dataset, task: _Task, emit: Callable[[str], None]) -> _
         out.cpu_time_s = time.process_time() - cpu0
 
 
-def _fit_and_estimate(dataset: Dataset, task: _Task, emit: Callable[[str], None],
+def _fit_and_estimate(dataset: Dataset, task: _Task, emit: Callable[..., None],
                       out: _Outcome) -> _Outcome:
     entry = task.entry
     train = dataset.parts(task.split, "train")
@@ -426,7 +496,8 @@ def _fit_and_estimate(dataset: Dataset, task: _Task, emit: Callable[[str], None]
     try:
         t0 = time.perf_counter()
         if entry.group == "deep":
-            if not _fit_deep(fuser, dataset, train, validation, task.deep, out):
+            if not _fit_deep(fuser, dataset, train, validation, task.deep, out, emit,
+                             entry.name):
                 return out
         else:
             fuser.fit(train, **_fit_kwargs(fuser, {"validation": validation}))
@@ -494,9 +565,13 @@ class _PoolStartFailure(Exception):
 
 
 def _run_parallel(dataset_path: Path, fingerprint: str, tasks: list[_Task], workers: int,
-                  on_event: Callable[[int, str], None], on_done: Callable[[_Outcome], None]
-                  ) -> None:
+                  on_event: Callable[[int, str, bool], None],
+                  on_done: Callable[[_Outcome], None]) -> None:
     """Run ``tasks`` in a spawn pool; a worker that dies fails its method (others go on).
+
+    The deep methods are submitted first: when one has to train it is by far the longest task,
+    and starting it first keeps the other worker busy with the rest (results are gathered by
+    index, so the order of submission changes nothing else).
 
     Raises :class:`_PoolStartFailure` if the pool breaks before any worker reported anything.
     """
@@ -510,16 +585,18 @@ def _run_parallel(dataset_path: Path, fingerprint: str, tasks: list[_Task], work
         nonlocal heard
         while True:
             try:
-                index, what = events.get_nowait()
+                index, what, advance = events.get_nowait()
             except queue.Empty:
                 return
             heard = True
-            on_event(index, what)
+            on_event(index, what, advance)
 
     with _single_threaded_children():
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
                                    initargs=(str(dataset_path), fingerprint, events))
-        futures: dict[Future[_Outcome], _Task] = {pool.submit(_worker_run, t): t for t in tasks}
+        ordered = sorted(tasks, key=lambda t: (t.entry.group != "deep", t.index))
+        futures: dict[Future[_Outcome], _Task] = {pool.submit(_worker_run, t): t
+                                                  for t in ordered}
     try:
         pending = set(futures)
         while pending:
@@ -674,8 +751,9 @@ def compare(
     steps = dict.fromkeys(range(len(tasks)), 0)  # finished steps (fit + recordings) per method
     results: dict[int, MethodResult] = {}
 
-    def on_event(index: int, what: str) -> None:
-        steps[index] = min(steps[index] + 1, 1 + len(test))
+    def on_event(index: int, what: str, advance: bool = True) -> None:
+        if advance:
+            steps[index] = min(steps[index] + 1, 1 + len(test))
         progress(sum(steps.values()), total, what)
 
     def on_done(outcome: _Outcome) -> None:
@@ -688,7 +766,7 @@ def compare(
     progress(0, total, "starting")
     if workers == 1 or len(tasks) == 1:
         for task in tasks:
-            on_done(_run_method(dataset, task, lambda what, i=task.index: on_event(i, what)))
+            on_done(_run_method(dataset, task, functools.partial(on_event, task.index)))
     else:
         with contextlib.ExitStack() as stack:
             data_path = path
@@ -706,7 +784,7 @@ def compare(
                 for task in tasks:
                     if task.index not in results:
                         on_done(_run_method(dataset, task,
-                                            lambda what, i=task.index: on_event(i, what)))
+                                            functools.partial(on_event, task.index)))
 
     result = ComparisonResult(
         dataset=_dataset_info(dataset, path),

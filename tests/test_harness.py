@@ -245,26 +245,38 @@ class FakeDeep(DeadReckoning):
         return est
 
 
-def test_deep_policy_checkpoint_or_retrain(smoke: Dataset,
-                                           monkeypatch: pytest.MonkeyPatch) -> None:
+def test_deep_policy_auto_checkpoint_or_retrain(smoke: Dataset,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
     import deep.fuser
+    from deep.fuser import CheckpointMatch
 
     entry = MethodEntry.from_fuser(FakeDeep(), group="deep")
-    monkeypatch.setattr(deep.fuser, "find_shipped_checkpoint", lambda train, config=None: None)
-    r = compare(smoke, [entry], workers=1)
-    m = r.method("fake-deep")
-    assert m.status is MethodStatus.UNAVAILABLE and "--retrain" in (m.error or "")
-    found = Path("endo-vmfusenet-benchmark.pt")
-    monkeypatch.setattr(deep.fuser, "find_shipped_checkpoint", lambda train, config=None: found)
+    none_fits = (None, [CheckpointMatch(Path("b.pt"), False, "", "trained on other data")])
+    monkeypatch.setattr(deep.fuser, "find_checkpoint", lambda train, **kw: none_fits)
+    n_val = len(smoke.split("paper").validation)
+    trained = {f"fit_split {n_val} {smoke.fingerprint()}"}
+    # the default (AUTO): no checkpoint fits, so it trains now and says why
     m = compare(smoke, [entry], workers=1).method("fake-deep")
     assert m.status is MethodStatus.OK
-    assert m.notes == ("uses the shipped checkpoint endo-vmfusenet-benchmark.pt",)
-    assert {e.info["how"] for e in m.estimates.values()} == {"fit"}
+    assert {e.info["how"] for e in m.estimates.values()} == trained
+    assert "b.pt: trained on other data" in m.notes[0]
+    # CHECKPOINT: the user opted out of training: unavailable, saying how to get it
+    m = compare(smoke, [entry], workers=1,
+                options=CompareOptions(deep=DeepPolicy.CHECKPOINT)).method("fake-deep")
+    assert m.status is MethodStatus.UNAVAILABLE and "--deep checkpoint" in (m.error or "")
+    assert "b.pt: trained on other data" in (m.error or "")
+    found = Path("endo-vmfusenet-benchmark.pt")
+    fits = (found, [CheckpointMatch(found, True, "tolerance", "same generator")])
+    monkeypatch.setattr(deep.fuser, "find_checkpoint", lambda train, **kw: fits)
+    for policy in (DeepPolicy.AUTO, DeepPolicy.CHECKPOINT):
+        m = compare(smoke, [entry], workers=1,
+                    options=CompareOptions(deep=policy)).method("fake-deep")
+        assert m.status is MethodStatus.OK
+        assert m.notes == ("uses the checkpoint endo-vmfusenet-benchmark.pt (same generator)",)
+        assert {e.info["how"] for e in m.estimates.values()} == {"fit"}
     m = compare(smoke, [entry], workers=1,
                 options=CompareOptions(deep=DeepPolicy.RETRAIN)).method("fake-deep")
-    n_val = len(smoke.split("paper").validation)
-    assert {e.info["how"] for e in m.estimates.values()} == {
-        f"fit_split {n_val} {smoke.fingerprint()}"}
+    assert {e.info["how"] for e in m.estimates.values()} == trained
 
 
 class NeverValid(DeadReckoning):
