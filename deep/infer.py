@@ -9,7 +9,12 @@ every EVO push returns the pose at that frame. Both paths run the same sub-steps
 (tested).
 
 A frame whose output does not decode (non-finite, degenerate rotation) is reported invalid and
-carries the last good pose instead: a valid frame is never NaN.
+carries the last good pose instead: a valid frame is never NaN. A streamed sample that cannot be
+right (wrong length, non-finite, a zero quaternion or axis, a magnetic position beyond 1 m:
+:func:`fusionlab.fuser.screen_measurement`) is consumed as an invalid sample, as the batch path
+consumes a sample flagged invalid; one whose timestamp is not finite or not after the previous
+one of its stream is skipped (an EVO frame then gets the last pose). Neither raises; both are
+counted in :attr:`DeepStream.skipped`.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from fusionlab.errors import MethodError
-from fusionlab.fuser import Measurement, StreamingFuser
+from fusionlab.fuser import Measurement, SampleScreen, StreamingFuser
 from fusionlab.geometry import Pose
 from fusionlab.types import Recording
 
@@ -132,7 +137,7 @@ class DeepStream(StreamingFuser):
         if initial_pose is not None and model.anchor_mode.uses_anchor:
             rep = model.rotation_rep if model.anchor_mode.has_base else None
             self._anchor = AnchorFeatureState(initial_pose, rep, ext)
-        self._last_t: dict[str, float] = {}
+        self._screen = SampleScreen()
         self._last_pose = initial_pose
         self._norm_evo = model.evo_norm.numpy_fn()
         self._norm_mag = model.mag_norm.numpy_fn()
@@ -141,24 +146,24 @@ class DeepStream(StreamingFuser):
     def _row(self, row: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(row.astype(np.float32)).to(self._device).view(1, -1)
 
-    def _check_time(self, m: Measurement) -> None:
-        prev = self._last_t.get(m.stream)
-        if prev is not None and not m.t > prev:
-            raise MethodError(f"samples must be pushed in time order ({prev!r} then {m.t!r})",
-                              stream=m.stream)
-        self._last_t[m.stream] = m.t
+    @property
+    def skipped(self) -> dict[str, int]:
+        """Samples consumed as invalid or skipped, counted by reason."""
+        return dict(self._screen.skipped)
 
     @torch.inference_mode()
     def push(self, m: Measurement) -> Pose | None:
+        if m.stream not in ("mag", "evo"):
+            return None  # other streams (hall) are not network inputs
+        admitted = self._screen.admit(m)
+        if admitted is None:
+            return self._last_pose if m.stream == "evo" else None
+        m = admitted
         if m.stream == "mag":
-            self._check_time(m)
             x = self._row(self._norm_mag(self._mag.step(m.t, np.asarray(m.values),
                                                           bool(m.valid))))
             self._state = self._model.step_mag(x, self._state)
             return None
-        if m.stream != "evo":
-            return None  # other streams (hall) are not network inputs
-        self._check_time(m)
         values = np.asarray(m.values)
         x = self._row(self._norm_evo(self._evo.step(m.t, values, bool(m.valid))))
         a = None

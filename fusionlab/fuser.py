@@ -25,7 +25,8 @@ from .errors import MethodError, ValidationError
 from .geometry import Pose
 from .types import Recording, Trajectory
 
-__all__ = ["Estimate", "Fuser", "StreamingFuser", "Measurement", "check_test_recording"]
+__all__ = ["Estimate", "Fuser", "StreamingFuser", "Measurement", "SampleScreen",
+           "screen_measurement", "check_test_recording"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,6 +76,98 @@ class Measurement:
     t: float
     values: np.ndarray
     valid: bool = True
+
+
+#: Value counts of the streams a streaming fuser reads (docs/conventions.md, "Streams").
+STREAM_WIDTHS = {"evo": 7, "mag": 6}
+#: Largest plausible |position| per stream: the magnetic array localizes within a few tens of
+#: centimetres (1 m is far outside its range); EVO's positions are in its own (monocular)
+#: scale, so only the absurd is refused there.
+MAX_ABS_POSITION = {"evo": 1e3, "mag": 1.0}
+#: A quaternion or axis whose norm is within this of 1 is renormalised; beyond it the sample is
+#: corrupt (a zero quaternion, an axis of length 0.5) and dropped.
+UNIT_NORM_TOL = 1e-3
+
+
+def screen_measurement(m: Measurement) -> tuple[Measurement, str | None]:
+    """A streamed sample made safe to consume, and why it was bad (None when it was fine).
+
+    Sensor faults are normal data: a *valid* sample of a known stream whose values cannot be
+    right (wrong length, non-finite, a quaternion or axis far from unit norm, a position beyond
+    :data:`MAX_ABS_POSITION`) comes back as an *invalid* sample of that stream (NaN values,
+    ``valid=False``), which every streaming fuser already handles as a dropped sample; a unit
+    vector slightly off norm is renormalised. Samples of other streams pass unchanged. Time order
+    is the caller's to check (it knows the previous timestamp).
+    """
+    width = STREAM_WIDTHS.get(m.stream)
+    if width is None or not m.valid:
+        if width is not None:
+            try:
+                values = np.asarray(m.values, dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError):
+                values = np.empty(0)
+            if values.shape != (width,):
+                return Measurement(m.stream, m.t, np.full(width, np.nan), False), \
+                    f"{m.stream}: invalid sample with {values.size} values, not {width}"
+        return m, None
+    try:
+        values = np.array(m.values, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        values = np.empty(0)
+
+    def dropped(why: str) -> tuple[Measurement, str]:
+        return Measurement(m.stream, m.t, np.full(width, np.nan), False), f"{m.stream}: {why}"
+
+    if values.shape != (width,):
+        return dropped(f"{values.size} values, not {width}")
+    if not np.isfinite(values).all():
+        return dropped("non-finite value in a valid sample")
+    if np.linalg.norm(values[:3]) > MAX_ABS_POSITION[m.stream]:
+        unit_name = " m" if m.stream == "mag" else " (EVO scale)"
+        return dropped(f"position beyond {MAX_ABS_POSITION[m.stream]:g}{unit_name}")
+    unit = values[3:]
+    norm = float(np.linalg.norm(unit))
+    what = "quaternion" if m.stream == "evo" else "axis"
+    if abs(norm - 1.0) > UNIT_NORM_TOL:
+        return dropped(f"{what} of norm {norm:.3g}")
+    if norm != 1.0:
+        values[3:] = unit / norm
+        return Measurement(m.stream, m.t, values, True), None
+    return m, None
+
+
+class SampleScreen:
+    """What a streaming fuser keeps about the samples it skipped: counts by reason, and the
+    last timestamp of each stream (out-of-order and non-finite timestamps are skipped too)."""
+
+    def __init__(self) -> None:
+        self.skipped: dict[str, int] = {}
+        self._last_t: dict[str, float] = {}
+
+    @property
+    def n_skipped(self) -> int:
+        return sum(self.skipped.values())
+
+    def count(self, why: str) -> None:
+        self.skipped[why] = self.skipped.get(why, 0) + 1
+
+    def admit(self, m: Measurement) -> Measurement | None:
+        """The sample to consume (screened, :func:`screen_measurement`), or None to skip it
+        (a timestamp that is not finite or not after the stream's previous one)."""
+        try:
+            t = float(m.t)
+        except (TypeError, ValueError):
+            t = float("nan")
+        prev = self._last_t.get(m.stream)
+        if not np.isfinite(t) or (prev is not None and not t > prev):
+            bad = "not finite" if not np.isfinite(t) else "out of order"
+            self.count(f"{m.stream}: timestamp {bad}")
+            return None
+        self._last_t[m.stream] = t
+        screened, why = screen_measurement(m)
+        if why is not None:
+            self.count(why)
+        return screened
 
 
 class StreamingFuser(ABC):

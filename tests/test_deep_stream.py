@@ -81,13 +81,59 @@ def test_streaming_equals_batch(config: DeepConfig) -> None:
     assert batch.valid.all() and np.isfinite(batch.trajectory.positions_m).all()
 
 
-def test_stream_rejects_out_of_order_and_ignores_hall() -> None:
+def test_stream_skips_out_of_order_and_ignores_hall() -> None:
     fuser = _fitted(DeepConfig(hidden_size=4))
     s = fuser.stream()
     assert s.push(Measurement("hall", 0.0, np.zeros(64))) is None
     assert s.push(Measurement("mag", 0.1, np.array([0, 0, -0.06, 0, 0, 1.0]))) is None
-    with pytest.raises(MethodError, match="time order"):
-        s.push(Measurement("mag", 0.05, np.array([0, 0, -0.06, 0, 0, 1.0])))
+    assert s.push(Measurement("mag", 0.05, np.array([0, 0, -0.06, 0, 0, 1.0]))) is None
+    assert s.push(Measurement("mag", float("nan"), np.array([0, 0, -0.06, 0, 0, 1.0]))) is None
+    assert s.skipped == {"mag: timestamp out of order": 1, "mag: timestamp not finite": 1}
+
+
+def _bad_sample_cases(rec) -> list[tuple[str, int, np.ndarray]]:
+    """(stream, index, bad values) of single corrupt samples in a recording."""
+    i_mag, i_evo = len(rec.mag) // 2, len(rec.evo) // 2
+    far = np.array(rec.mag.values[i_mag]).copy()
+    far[:3] = 1e6
+    zero_axis = np.array(rec.mag.values[i_mag]).copy()
+    zero_axis[3:] = 0.0
+    zero_quat = np.array(rec.evo.values[i_evo]).copy()
+    zero_quat[3:] = 0.0
+    nan_evo = np.array(rec.evo.values[i_evo]).copy()
+    nan_evo[0] = np.inf
+    return [("mag", i_mag, far), ("mag", i_mag, zero_axis), ("mag", i_mag, far[:3]),
+            ("evo", i_evo, zero_quat), ("evo", i_evo, nan_evo), ("evo", i_evo, np.ones(3))]
+
+
+@pytest.mark.parametrize("config", [
+    DeepConfig(hidden_size=8, head_skip=True, mag_to_core=True),
+    DeepConfig(hidden_size=8, anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
+               head_skip=True, mag_to_core=True, body_rotation=True),
+], ids=["paper-skip", "anchored"])
+def test_a_bad_streamed_sample_is_an_invalid_sample_and_never_raises(config: DeepConfig
+                                                                      ) -> None:
+    """A corrupt sample (1e6 m, zero axis or quaternion, inf, wrong length) is consumed as the
+    same sample flagged invalid: every later frame equals that stream's, and is finite."""
+    rec = synthetic_recording(n_frames=60, rate_hz=30.0, seed=5).stripped()
+    anchor = synthetic_recording(n_frames=60, rate_hz=30.0, seed=5).gt.poses[0]
+    fuser = _fitted(config)
+    for stream_name, index, bad in _bad_sample_cases(rec):
+        clean = stream_measurements(rec)
+        k = [i for i, m in enumerate(clean) if m.stream == stream_name][index]
+        corrupt = list(clean)
+        corrupt[k] = Measurement(stream_name, clean[k].t, bad, True)
+        flagged = list(clean)
+        flagged[k] = Measurement(stream_name, clean[k].t, clean[k].values, False)
+        runs = []
+        for ms in (corrupt, flagged):
+            s = fuser.stream(initial_pose=anchor, recording=rec)
+            runs.append((np.array([p.translation for m in ms if (p := s.push(m)) is not None]),
+                         s.skipped))
+        (got, skipped), (want, _) = runs
+        assert sum(skipped.values()) == 1, (stream_name, bad, skipped)
+        assert got.shape == (len(rec.frame_times), 3) and np.isfinite(got).all()
+        np.testing.assert_allclose(got, want, atol=1e-9, err_msg=str((stream_name, bad)))
 
 
 def test_anchor_mode_requires_initial_pose() -> None:
