@@ -44,10 +44,13 @@ def simulate(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Simulate a dataset (EVO + magnetic streams with ground truth) and write it as HDF5."""
+    from .errors import ConfigError
     from .io import save_dataset
     from .progress import progress_bar
     from .sim import simulate_from_trajectory, simulate_preset
 
+    if seed < 0:
+        raise ConfigError(f"--seed must be >= 0, got {seed}")
     with progress_bar("simulate", disable=quiet) as bar:
         if trajectory is not None:
             dataset = simulate_from_trajectory(trajectory, seed=seed, unit=unit, camera=camera,
@@ -140,28 +143,60 @@ _register_package_commands()
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: run the app, mapping FusionlabError to one line and exit code 2."""
+    """Entry point: run the app; every error is one line on stderr, never a traceback.
+
+    Exit codes: 0 on success, also for ``--help`` and for ``fusionlab`` with no arguments
+    (which prints the help on stdout, on every click version); 2 for a :class:`FusionlabError`,
+    a missing or unreadable file, and every command-line usage error (missing or extra
+    argument, unknown option, bad option value), printed as one line
+    ``fusionlab <command>: error: <message>``; 130 when interrupted.
+
+    Click errors are recognised by the name ``ClickException`` in the exception's class
+    hierarchy, not by importing click: typer >= 0.26 vendors click as ``typer._click`` and no
+    longer installs ``click``; older typer raises ``click``'s own classes.
+    """
+
+    def one_line(text: object) -> str:
+        return " ".join(str(text).split())
+
     try:
-        app(args=argv, standalone_mode=False)
+        rv = app(args=argv, prog_name="fusionlab", standalone_mode=False)
     except FusionlabError as e:
-        typer.echo(f"fusionlab: error: {e}", err=True)
+        typer.echo(f"fusionlab: error: {one_line(e)}", err=True)
         return 2
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
+    except OSError as e:
+        # A path the user named (missing, a directory, not readable or writable, ...).
+        path_errors = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+        if e.filename is None and not isinstance(e, path_errors):
+            raise
         where = f"file '{e.filename}': " if e.filename else ""
-        typer.echo(f"fusionlab: error: {where}{e.strerror or e}", err=True)
+        typer.echo(f"fusionlab: error: {where}{one_line(e.strerror or e)}", err=True)
         return 2
     except (typer.Abort, KeyboardInterrupt):
         typer.echo("fusionlab: interrupted", err=True)
         return 130
     except typer.Exit as e:
         return int(e.exit_code or 0)
-    except Exception as e:  # click usage errors
-        import click
-
-        if isinstance(e, click.ClickException):
-            e.show()
-            return 2
-        raise
+    except Exception as e:
+        if "ClickException" not in [c.__name__ for c in type(e).__mro__]:
+            raise
+        if type(e).__name__ == "NoArgsIsHelpError":
+            # click >= 8.2 raises this for ``no_args_is_help``; its message is the help text,
+            # empty when typer's rich help has already printed it. Older click printed the help
+            # and exited 0: do the same on every version.
+            text = e.format_message()
+            if text:
+                typer.echo(text)
+            return 0
+        where = getattr(getattr(e, "ctx", None), "command_path", None) or "fusionlab"
+        typer.echo(f"{where}: error: {one_line(e.format_message())}", err=True)
+        return 2
+    # Without standalone mode, typer returns the code of an ``Exit`` instead of raising it
+    # (newer typer turns Ctrl-C into ``Exit(130)``); the commands themselves return None.
+    if isinstance(rv, int) and not isinstance(rv, bool) and rv != 0:
+        if rv == 130:
+            typer.echo("fusionlab: interrupted", err=True)
+        return rv
     return 0
 
 
