@@ -76,8 +76,15 @@ def compare_command(
         typer.Option("--out", "-o", help="Report folder (default reports/benchmark; "
                                          "reports/smoke with --quick)."),
     ] = None,
+    deep: Annotated[
+        str,
+        typer.Option("--deep", help="The deep methods: auto (a shipped or cached checkpoint that "
+                                    "fits the data, else train now and cache it), checkpoint "
+                                    "(never train: without a fitting checkpoint they are "
+                                    "'unavailable'), retrain (always train now)."),
+    ] = "auto",
     retrain: Annotated[
-        bool, typer.Option(help="Train the deep model now instead of using a shipped checkpoint.")
+        bool, typer.Option(help="Short for --deep retrain.")
     ] = False,
     workers: Annotated[
         int | None, typer.Option(help="Worker processes (default: 2, or 1 on one core).")
@@ -91,22 +98,44 @@ def compare_command(
         typer.Option(help="Results of `fusionlab sweep offset` for claim C4 (default: "
                           "reports/sweeps/offset when it exists)."),
     ] = None,
+    force: Annotated[
+        bool,
+        typer.Option("--force", help="Refresh an existing report given by --out: only the files "
+                                     "fusionlab wrote there are replaced, any other file stays. "
+                                     "Without --out the default folder (reports/benchmark, "
+                                     "reports/smoke) is refreshed without it; a folder that is "
+                                     "not a fusionlab report is always refused."),
+    ] = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Fit and run every method on a split, score them, write the report (Markdown, JSON, PNG)."""
     from fusionlab.errors import ConfigError
+    from fusionlab.io.atomic import check_publish_target
     from fusionlab.progress import progress_bar
 
     from .datasets import cached_preset
     from .harness import CompareOptions, DeepPolicy, compare
-    from .report import write_report
+    from .report import LEGACY_FORMATS, write_report
 
     names = parse_methods(methods)
+    try:
+        policy = DeepPolicy(deep)
+    except ValueError:
+        raise ConfigError(f"--deep must be auto, checkpoint or retrain, got {deep!r}") from None
+    if retrain and policy is DeepPolicy.CHECKPOINT:
+        raise ConfigError("--retrain and --deep checkpoint exclude each other")
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
+    if seed < 0:
+        raise ConfigError(f"--seed must be >= 0, got {seed}")
     if dataset is not None and quick:
         raise ConfigError("--quick and --dataset exclude each other")
     out_dir = out if out is not None else (QUICK_OUT if quick else DEFAULT_OUT)
+    # the default folder is the tool's own reference report: refreshed without --force
+    force = force or out is None
+    # refuse a bad --out before minutes of work, not after (write_report checks again)
+    check_publish_target(out_dir, kind="comparison", force=force, legacy_formats=LEGACY_FORMATS,
+                         protect=[dataset] if dataset is not None else [])
     if dataset is None:
         preset = "smoke" if quick else "benchmark"
         with progress_bar(f"dataset {preset}", disable=quiet) as bar:
@@ -124,11 +153,11 @@ def compare_command(
         from .sweeps import read_offset_sweep
 
         sweep = read_offset_sweep(sweep_path)
-    options = CompareOptions(deep=DeepPolicy.RETRAIN if retrain else DeepPolicy.CHECKPOINT)
+    options = CompareOptions(deep=DeepPolicy.RETRAIN if retrain else policy)
     with progress_bar("compare", disable=quiet) as bar:
         result = compare(data, names, split, workers=workers, progress=bar, options=options)
         bar(1, 1, "writing the report")
-        write_report(result, out_dir, offset_sweep=sweep)
+        write_report(result, out_dir, offset_sweep=sweep, force=force)
     header = (f"{'method':<28}{'status':<13}{'T mm':>9}{'R deg':>9}{'D deg':>9}{'cover':>8}"
               f"{'frames/s':>11}")
     typer.echo(header)

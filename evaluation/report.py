@@ -10,7 +10,9 @@ Layout of ``reports/<name>/``::
 
 so that ``evo_ape tum estimates/ground-truth/s1-cam1.tum estimates/ekf/s1-cam1.tum`` reads them.
 The folder is built in a temporary sibling and moved into place (:func:`atomic_directory`): an
-interrupted run leaves the previous report, never half of a new one.
+interrupted run leaves the previous report, never half of a new one. A ``.fusionlab-report.json``
+marker lists the files fusionlab wrote; an existing folder is refreshed only when it is a previous
+report and ``force`` is given, and then only those files are replaced (the user's stay).
 """
 
 from __future__ import annotations
@@ -18,22 +20,21 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import shutil
-import tempfile
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from fusionlab.io import write_tum
+from fusionlab.io.atomic import publish_directory
 from fusionlab.types import Trajectory
 
 from .claims import RULES_TEXT, ClaimResult, OffsetSweep, evaluate_claims, scores_from_methods
 from .diagnostics import render_sensor_section
-from .harness import ComparisonResult
+from .harness import RESULTS_FORMAT, ComparisonResult
 from .scoring import json_clean
 
 __all__ = ["atomic_directory", "write_report", "write_estimates", "render_markdown",
-           "GROUND_TRUTH_DIR", "ESTIMATES_DIR"]
+           "GROUND_TRUTH_DIR", "ESTIMATES_DIR", "LEGACY_FORMATS"]
 
 ESTIMATES_DIR = "estimates"
 GROUND_TRUTH_DIR = "ground-truth"
@@ -47,29 +48,28 @@ magnet-axis direction only. Example: evo_ape tum ground-truth/<rec>.tum ekf/<rec
 """
 
 
-@contextlib.contextmanager
-def atomic_directory(target: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield an empty temporary directory beside ``target``; on success it replaces ``target``.
+#: ``results.json`` formats of the reports written before the marker existed, and their kinds.
+LEGACY_FORMATS = {RESULTS_FORMAT: "comparison", "fusionlab-sweep": "sweep"}
 
-    On an exception the temporary directory is removed and ``target`` is left as it was. The swap
-    is two renames (old out of the way, new into place), then the old one is deleted.
+
+@contextlib.contextmanager
+def atomic_directory(target: str | os.PathLike[str], *, kind: str = "comparison",
+                     force: bool = False,
+                     protect: Iterable[str | os.PathLike[str]] = ()) -> Iterator[Path]:
+    """Yield an empty temporary directory beside ``target``; on success it is published there.
+
+    :func:`fusionlab.io.atomic.publish_directory` with this tool's report formats: a folder that
+    does not exist is created (atomically, plain ``mkdir`` permissions); an existing folder is
+    refreshed only when it is a previous ``kind`` report (its ``.fusionlab-report.json`` marker,
+    or, for the reports written before the marker existed, e.g. the committed ones in
+    ``reports/``, a ``results.json`` whose ``format`` is ``fusionlab-comparison`` or
+    ``fusionlab-sweep``) and ``force`` is true, and then only fusionlab's files in it are
+    replaced; anything else is refused with a :class:`~fusionlab.errors.ConfigError`. On an
+    exception the temporary directory is removed and ``target`` is left as it was.
     """
-    target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
-    try:
+    with publish_directory(target, kind=kind, force=force, legacy_formats=LEGACY_FORMATS,
+                           protect=protect) as tmp:
         yield tmp
-        old = None
-        if target.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
-            old.rmdir()
-            os.replace(target, old)
-        os.replace(tmp, target)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def write_estimates(result: ComparisonResult, out_dir: Path) -> dict[str, dict[str, str]]:
@@ -302,13 +302,18 @@ def render_markdown(d: Mapping[str, Any], claims: Sequence[ClaimResult],
 
 def write_report(result: ComparisonResult, out_dir: str | os.PathLike[str], *,
                  offset_sweep: OffsetSweep | None = None, figures: bool = True,
-                 command: str = "fusionlab compare") -> Path:
+                 command: str = "fusionlab compare", force: bool = False) -> Path:
     """Write the whole report folder atomically; returns the path of ``report.md``.
 
-    ``offset_sweep`` (the sweep's results, when available) feeds claim C4.
+    ``offset_sweep`` (the sweep's results, when available) feeds claim C4. ``out_dir`` must not
+    exist, or be a previous comparison report and ``force`` be true (see
+    :func:`atomic_directory`: only fusionlab's files are replaced, the dataset never); otherwise
+    a :class:`~fusionlab.errors.ConfigError`.
     """
     out = Path(out_dir)
-    with atomic_directory(out) as tmp:
+    data = result.dataset.get("path")
+    with atomic_directory(out, kind="comparison", force=force,
+                          protect=[data] if data else []) as tmp:
         tum_paths = write_estimates(result, tmp)
         d = result.to_dict(tum_paths=tum_paths)
         claims = evaluate_claims(scores_from_methods(d["methods"]), offset_sweep)

@@ -91,14 +91,24 @@ def sweep_command(
         typer.Option(help="Evaluate this Endo-VMFuseNet checkpoint at every value (trained in "
                           "the same lab, i.e. with the same seed)."),
     ] = None,
+    force: Annotated[
+        bool,
+        typer.Option("--force", help="Refresh an existing sweep report given by --out: only the "
+                                     "files fusionlab wrote there are replaced, any other file "
+                                     "stays. Without --out the default folder "
+                                     "reports/sweeps/<kind> is refreshed without it; a folder "
+                                     "that is not a fusionlab sweep report is always refused."),
+    ] = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Re-simulate with one factor varied, run the methods, plot RMSE against it, save JSON."""
     from fusionlab.errors import ConfigError
+    from fusionlab.io.atomic import check_publish_target
     from fusionlab.progress import progress_bar
 
     from .cli import parse_methods
-    from .sweeps import FACTORS, SweepOptions, check_values, resolve_preset, run_sweep
+    from .report import LEGACY_FORMATS
+    from .sweeps import FACTORS, SweepOptions, check_values, resolve_preset, run_sweep, write_sweep
 
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
@@ -108,9 +118,16 @@ def sweep_command(
     options = SweepOptions(noise_target=noise_target, deep_training=deep_training,
                            deep_budget_s=deep_budget, deep_checkpoint=deep_checkpoint)
     out_dir = out if out is not None else DEFAULT_OUT_ROOT / kind
+    # the default folder is the tool's own reference report: refreshed without --force
+    force = force or out is None
+    protect = [deep_checkpoint] if deep_checkpoint is not None else []
+    # refuse before the (long) run rather than after it; write_sweep checks again
+    check_publish_target(out_dir, kind="sweep", force=force, legacy_formats=LEGACY_FORMATS,
+                         protect=protect)
     with progress_bar(f"sweep {kind}", disable=quiet) as bar:
-        result = run_sweep(kind, vals, names, preset=preset, seed=seed, out_dir=out_dir,
+        result = run_sweep(kind, vals, names, preset=preset, seed=seed, out_dir=None,
                            workers=workers, progress=bar, options=options)
+        result = write_sweep(result, out_dir, force=force, protect=protect)
     spec = FACTORS[result.kind]
     shown = [f"{spec.display(v):g}" for v in result.values]
     width = max([len(m) for m in result.methods] + [6]) + 2

@@ -1173,11 +1173,16 @@ def render_markdown(result: SweepResult, figure: str | None) -> str:
 
 
 def write_sweep(result: SweepResult, out_dir: str | os.PathLike[str], *,
-                figure: bool = True) -> SweepResult:
+                figure: bool = True, force: bool = False,
+                protect: Sequence[str | os.PathLike[str]] = ()) -> SweepResult:
     """Write ``results.json``, ``rmse_vs_<kind>.png`` and ``report.md`` into ``out_dir``.
 
     The folder is built beside ``out_dir`` and moved into place (an interrupted run leaves the
-    previous one). Returns ``result`` with ``files`` set.
+    previous one). ``out_dir`` must not exist, or be a previous sweep report and ``force`` be
+    true; then only fusionlab's files in it are replaced (see
+    :func:`evaluation.report.atomic_directory`); ``protect``: input files that must not be
+    touched. Otherwise a :class:`~fusionlab.errors.ConfigError`. Returns ``result`` with
+    ``files`` set.
     """
     from .report import atomic_directory
 
@@ -1187,7 +1192,7 @@ def write_sweep(result: SweepResult, out_dir: str | os.PathLike[str], *,
     if figure:
         files["figure"] = str(out / png)
     result = replace(result, files=files)
-    with atomic_directory(out) as tmp:
+    with atomic_directory(out, kind="sweep", force=force, protect=protect) as tmp:
         text = json.dumps(result.to_dict(), indent=1, allow_nan=False)
         (tmp / "results.json").write_text(text + "\n")
         if figure:

@@ -209,14 +209,15 @@ def test_interrupted_report_leaves_the_previous_one(run: tuple[ComparisonResult,
                                                     tmp_path: Path) -> None:
     result, _ = run
     target = tmp_path / "rep"
-    target.mkdir()
+    write_report(result, target, figures=False)  # a previous report of this tool
     (target / "report.md").write_text("old")
-    with pytest.raises(RuntimeError), atomic_directory(target) as tmp:
+    with pytest.raises(RuntimeError), atomic_directory(target, kind="comparison",
+                                                       force=True) as tmp:
         (tmp / "report.md").write_text("half")
         raise RuntimeError("interrupted")
     assert (target / "report.md").read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["rep"]
-    write_report(result, target, figures=False)
+    write_report(result, target, figures=False, force=True)
     assert (target / "report.md").read_text().startswith("# Comparison")
     assert not list(target.glob("*.png"))
 
