@@ -54,7 +54,6 @@ import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
-from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -66,16 +65,17 @@ from fusionlab.geometry import Pose
 from fusionlab.progress import ProgressFn, noop_progress
 from fusionlab.types import Dataset, Recording
 
-from .scoring import (
-    NOMINAL_M_B,
-    PooledScore,
-    RecordingScore,
-    ScoringOptions,
-    json_clean,
-    json_float,
-    pool_scores,
-    score_recording,
+from .results import (
+    RESERVED_NAMES,
+    RESULTS_FORMAT,
+    RESULTS_VERSION,
+    CompareOptions,
+    ComparisonResult,
+    DeepPolicy,
+    MethodResult,
+    MethodStatus,
 )
+from .scoring import NOMINAL_M_B, RecordingScore, ScoringOptions, pool_scores, score_recording
 
 __all__ = [
     "MethodStatus",
@@ -91,36 +91,9 @@ __all__ = [
     "RESERVED_NAMES",
 ]
 
-RESULTS_FORMAT = "fusionlab-comparison"
-RESULTS_VERSION = 1
-#: Names a method may not take (they name folders of the report).
-RESERVED_NAMES = ("ground-truth",)
 #: Environment variables that pin worker processes to one thread each.
 _THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
-
-
-class MethodStatus(Enum):
-    """How a method's run ended."""
-
-    OK = "ok"  #: fitted, and estimated every test recording
-    PARTIAL = "partial"  #: fitted, but failed on some test recordings
-    FAILED = "failed"  #: exception in fit, or on every test recording
-    UNAVAILABLE = "unavailable"  #: cannot be built here (module missing, no trained checkpoint)
-
-
-class DeepPolicy(Enum):
-    """What the harness does with the deep methods (registry group ``deep``)."""
-
-    #: a shipped or cached checkpoint that fits this split's training data
-    #: (:func:`deep.fuser.find_checkpoint`); when none fits, train now and cache the result
-    #: (:func:`fusionlab.paths.checkpoint_cache_dir`) for the next run. The default.
-    AUTO = "auto"
-    #: a shipped or cached checkpoint only; when none fits the method is ``unavailable`` (the
-    #: user opted out of training)
-    CHECKPOINT = "checkpoint"
-    #: always train now on the split's training part (early stopping on the validation part)
-    RETRAIN = "retrain"
 
 
 def _registry_factory(name: str) -> Fuser:
@@ -179,124 +152,6 @@ class MethodEntry:
 def default_workers() -> int:
     """Worker processes by default: 2, or 1 on a one-core machine."""
     return max(1, min(2, os.cpu_count() or 1))
-
-
-@dataclass(frozen=True)
-class CompareOptions:
-    """Options of :func:`compare` beyond the method list and split."""
-
-    scoring: ScoringOptions = field(default_factory=ScoringOptions)
-    deep: DeepPolicy = DeepPolicy.AUTO
-
-    def to_dict(self) -> dict[str, Any]:
-        return {**self.scoring.to_dict(), "deep": self.deep.value}
-
-
-@dataclass(frozen=True, eq=False)
-class MethodResult:
-    """One method's run: status, error, estimates, scores, and its calibration if it has one."""
-
-    name: str
-    group: str
-    calibrated: bool | None
-    status: MethodStatus
-    error: str | None = None
-    traceback: str | None = None
-    fit_time_s: float | None = None
-    #: CPU time of this process (fit, estimates) in the worker: comparable under machine load
-    cpu_time_s: float | None = None
-    estimates: Mapping[str, Estimate] = field(default_factory=dict)
-    recording_errors: Mapping[str, str] = field(default_factory=dict)
-    scores: Mapping[str, RecordingScore] = field(default_factory=dict)
-    pooled: PooledScore | None = None
-    calibration: Mapping[str, Any] | None = None  #: Calibration.to_dict() of the fitted method
-    calibration_check: Mapping[str, Any] | None = None  #: errors against the truth
-    #: a deep method's learnt per-camera extrinsics against the truth
-    #: (:func:`evaluation.calibration_check.check_learnt_extrinsics`)
-    extrinsics_check: Mapping[str, Any] | None = None
-    notes: tuple[str, ...] = ()
-
-    @property
-    def ok(self) -> bool:
-        """Whether there are scores to report (status ok or partial)."""
-        return self.pooled is not None
-
-    def to_dict(self, *, tum_paths: Mapping[str, str] | None = None) -> dict[str, Any]:
-        recs = []
-        for rec in sorted(set(self.scores) | set(self.recording_errors)):
-            entry: dict[str, Any] = {"recording": rec}
-            if rec in self.scores:
-                entry.update(self.scores[rec].to_dict())
-                entry["status"] = "ok"
-            else:
-                entry["status"] = "failed"
-                entry["error"] = self.recording_errors[rec]
-            if tum_paths and rec in tum_paths:
-                entry["tum"] = tum_paths[rec]
-            recs.append(entry)
-        return {
-            "name": self.name, "group": self.group, "calibrated": self.calibrated,
-            "status": self.status.value, "error": self.error, "traceback": self.traceback,
-            "fit_time_s": json_float(self.fit_time_s),
-            "cpu_time_s": json_float(self.cpu_time_s),
-            "pooled": None if self.pooled is None else self.pooled.to_dict(),
-            "recordings": recs,
-            "calibration": None if self.calibration is None else dict(self.calibration),
-            "calibration_check": (None if self.calibration_check is None
-                                  else dict(self.calibration_check)),
-            "extrinsics_check": (None if self.extrinsics_check is None
-                                 else dict(self.extrinsics_check)),
-            "notes": list(self.notes),
-        }
-
-
-@dataclass(frozen=True, eq=False)
-class ComparisonResult:
-    """Everything a comparison produced.
-
-    ``recordings`` are the split's test parts *with* ground truth and truth (for scoring and
-    plots; no method ever saw those fields). ``methods`` keep the order they were given in.
-    """
-
-    dataset: Mapping[str, Any]
-    protocol: Mapping[str, Any]
-    methods: tuple[MethodResult, ...]
-    recordings: Mapping[str, Recording]
-    options: CompareOptions
-    workers: int
-    wall_time_s: float
-    notes: tuple[str, ...] = ()
-    diagnostics: Mapping[str, Any] = field(default_factory=dict)
-
-    def method(self, name: str) -> MethodResult:
-        for m in self.methods:
-            if m.name == name:
-                return m
-        raise ConfigError(f"no method '{name}' in this comparison; it has "
-                          f"{', '.join(m.name for m in self.methods)}")
-
-    @property
-    def method_names(self) -> list[str]:
-        return [m.name for m in self.methods]
-
-    def to_dict(self, *, tum_paths: Mapping[str, Mapping[str, str]] | None = None
-                ) -> dict[str, Any]:
-        """JSON-ready (no NaN: None), claims included."""
-        from .claims import evaluate_claims, scores_from_methods
-
-        tum_paths = tum_paths or {}
-        d = {
-            "format": RESULTS_FORMAT, "version": RESULTS_VERSION,
-            "dataset": dict(self.dataset), "protocol": dict(self.protocol),
-            "options": self.options.to_dict(),
-            "run": {"workers": self.workers, "wall_time_s": json_float(self.wall_time_s),
-                    "notes": list(self.notes)},
-            "methods": [m.to_dict(tum_paths=tum_paths.get(m.name)) for m in self.methods],
-            "diagnostics": dict(self.diagnostics),
-        }
-        claims = evaluate_claims(scores_from_methods(d["methods"]))
-        d["claims"] = [c.to_dict() for c in claims]
-        return json_clean(d)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -30,7 +30,7 @@ from fusionlab.registry import UNCALIBRATED_SUFFIX
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from .harness import ComparisonResult, MethodResult
+    from .results import ComparisonResult, MethodResult
 
 __all__ = [
     "MethodStyle",

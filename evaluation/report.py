@@ -30,7 +30,7 @@ from fusionlab.types import Trajectory
 
 from .claims import RULES_TEXT, ClaimResult, OffsetSweep, evaluate_claims, scores_from_methods
 from .diagnostics import render_sensor_section
-from .harness import RESULTS_FORMAT, ComparisonResult
+from .results import RESULTS_FORMAT, ComparisonResult
 from .scoring import json_clean
 
 __all__ = ["atomic_directory", "write_report", "write_estimates", "render_markdown",
@@ -315,7 +315,7 @@ def write_report(result: ComparisonResult, out_dir: str | os.PathLike[str], *,
     with atomic_directory(out, kind="comparison", force=force,
                           protect=[data] if data else []) as tmp:
         tum_paths = write_estimates(result, tmp)
-        d = result.to_dict(tum_paths=tum_paths)
+        d = result.to_dict(tum_paths=tum_paths, claims=())  # claims: once, with the sweep
         claims = evaluate_claims(scores_from_methods(d["methods"]), offset_sweep)
         d["claims"] = [c.to_dict() for c in claims]
         if offset_sweep is not None:
