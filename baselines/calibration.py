@@ -1,6 +1,6 @@
 """Calibration of the classical methods from training recordings with ground truth.
 
-What a lab would do with a motion-capture system, in four steps (DESIGN.md sections 2 and 6):
+What a lab would do with a motion-capture system, in four steps (docs/conventions.md, "Frames"):
 
 1. **Hand-eye and EVO scale, per camera.** Relative motions over pose pairs inside one tracking
    segment: body motion ``A = T_WB(i)^-1 T_WB(j)`` (ground truth), camera motion

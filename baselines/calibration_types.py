@@ -1,6 +1,7 @@
 """The :class:`Calibration` every classical method consumes, and its JSON form.
 
-What is constant where (DESIGN.md section 2): ``T_WS`` one per dataset (one lab set-up), ``T_BC``
+What is constant where (docs/conventions.md, "Frames"): ``T_WS`` one per dataset (one lab
+set-up), ``T_BC``
 and the EVO scale one per camera, ``p_BM`` and ``m_B`` one per capsule; the magnetic clock's
 offset and drift change with every recording, so a calibration holds the clock of each recording
 it was fitted on and a rule for recordings it has not seen (estimated from the recording's own

@@ -1,4 +1,4 @@
-"""Single-sensor methods: ``evo-only`` and ``magnetic-only`` (DESIGN.md section 6).
+"""Single-sensor methods: ``evo-only`` and ``magnetic-only`` (docs/architecture.md, section 4).
 
 Both are calibrated on the training recordings (:func:`baselines.calibration.calibrate`) and set
 the bar the fused methods must beat.

@@ -1,6 +1,7 @@
 """Speed (and accuracy) of Endo-VMFuseNet: ``bench_deep(...) -> dict``, printed as it runs.
 
-Figures, each next to a simple reference measured in the same process (STYLE.md, point 12):
+Figures, each next to a simple reference measured in the same process (a ratio stays
+meaningful on a shared, noisy machine):
 
 - training: seconds per epoch on the preset's training part (a short run of ``train_epochs``),
   the projected time of ``max_epochs`` and, for a checkpoint, its recorded total training time;

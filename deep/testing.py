@@ -4,7 +4,7 @@
 a hand-eye transform, scale error, small noise and optional tracking losses with NaN) at 25 or
 30 Hz on the camera clock, and the magnetic stream (magnet position + axis in S, 50 Hz, on a clock
 with an offset and drift, optional dropped and invalid NaN samples). It follows the conventions
-of the data model (DESIGN.md sections 2-3); it is not the physical simulator.
+of the data model (docs/conventions.md); it is not the physical simulator.
 """
 
 from __future__ import annotations

@@ -2,12 +2,13 @@
 
 :func:`bench_filters` runs each filter over one recording (3000 frames in the benchmark) and
 reports frames/s, by wall clock and by process CPU time (steadier when other jobs share the
-machine). Beside it, the same process times a plain filterpy step (STYLE.md 12: a ratio against
-a simple reference run in the same process): EKF, 12 states and 6 measurements, one
-``predict`` + ``update``; UKF, the same with 25 Merwe sigma points (DESIGN.md section 9 quotes
-82 us and 857 us for such steps; how they were set up is not recorded, so only the in-process
-reference is compared). ``steps_per_frame = us_per_frame / reference_us``: what one fused frame
-(motion, about two magnetic samples, gating) costs in plain filterpy steps.
+machine). Beside it, the same process times a plain filterpy step (a ratio against a simple
+reference run in the same process): EKF, 12 states and 6 measurements, one
+``predict`` + ``update``; UKF, the same with 25 Merwe sigma points (docs/conventions.md,
+"Design figures", quotes 82 us and 857 us for such steps; how they were set up is not
+recorded, so only the in-process reference is compared).
+``steps_per_frame = us_per_frame / reference_us``: what one fused frame (motion, about two
+magnetic samples, gating) costs in plain filterpy steps.
 
 ``python -m evaluation.bench_filters [preset]`` prints the figures for the first recording of a
 preset (default ``benchmark``, 3000 frames; calibration from the simulator's truth, so no
@@ -26,8 +27,8 @@ from fusionlab.types import Recording
 
 __all__ = ["bench_filters", "reference_step_us", "DESIGN_REFERENCE_US"]
 
-#: DESIGN.md section 9: filterpy EKF (12 states, 6 measurements) and UKF (25 sigma points),
-#: microseconds per predict + update, on the project's reference machine.
+#: docs/conventions.md, "Design figures": filterpy EKF (12 states, 6 measurements) and UKF
+#: (25 sigma points), microseconds per predict + update, on the project's reference machine.
 DESIGN_REFERENCE_US = {"ekf": 82.0, "ukf": 857.0}
 
 
@@ -80,7 +81,7 @@ def bench_filters(recording: Recording, *, repeats: int = 3, calibration: Any = 
     pose when there is one. Returns, per method: ``frames``, ``seconds`` (best wall time),
     ``frames_per_s``, ``cpu_seconds``, ``frames_per_cpu_s``, ``us_per_frame``,
     ``reference_us`` (a plain filterpy step, now, here), ``steps_per_frame`` and
-    ``reference_us_design`` (DESIGN.md's figure, for information).
+    ``reference_us_design`` (the design figure, for information).
     """
     from baselines.calibration_types import Calibration
     from baselines.filters import EKF, UKF

@@ -1,4 +1,4 @@
-"""The paper's claims as a table: each claim, its numbers and a verdict (DESIGN.md section 7).
+"""The paper's claims as a table: each claim, its numbers and a verdict.
 
 A pure function of the results: :func:`evaluate_claims` takes one :class:`MethodScores` per method
 (built from ``results.json`` by :func:`scores_from_methods`) and, for claim C4, an optional

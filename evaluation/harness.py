@@ -1,5 +1,5 @@
 """The comparison harness: fit every method on a split's training part, run it on the test part,
-score it against ground truth (DESIGN.md sections 5-7).
+score it against ground truth (docs/architecture.md, section 3).
 
 ``compare(dataset, methods, split)`` returns a :class:`ComparisonResult`; with ``out_dir`` it also
 writes the report folder (``results.json``, TUM estimates, figures, ``report.md``; see

@@ -1,4 +1,4 @@
-"""Error metrics of an estimate against ground truth (DESIGN.md section 7).
+"""Error metrics of an estimate against ground truth (docs/architecture.md, section 3).
 
 SI inside (m, rad); the summaries report millimetres and degrees, and their names say so.
 Estimates are compared with ground truth at the *same* camera frames, with no post-hoc alignment:

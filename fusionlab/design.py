@@ -1,7 +1,7 @@
 """Design values of the capsule and the lab: what an *uncalibrated* system assumes.
 
 The simulator draws the as-built set-up around these values; the uncalibrated classical methods
-use them as they are (DESIGN.md section 6).
+use them as they are (docs/conventions.md, "Frames").
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The one interface every method implements (DESIGN.md section 6).
+"""The one interface every method implements (docs/architecture.md, section 4).
 
 ``fit(train recordings)`` calibrates or trains; ``estimate(recording)`` returns an
 :class:`Estimate`: a trajectory of B in W at the recording's camera frames, per-frame validity, and

@@ -3,7 +3,7 @@
 Importing this module imports no estimator (nor torch, gtsam or filterpy): a method's module is
 imported only when the method is made. Classical fused methods come in two modes; the plain name
 is calibrated and the suffix ``-uncalibrated`` gives identity extrinsics, nominal lever arm and
-axis, and raw clocks (DESIGN.md section 6).
+axis, and raw clocks (docs/architecture.md, section 5).
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ the same training part), or, where that module is missing, with the same numbers
 from the simulator's true calibration (true ``T_WS``, lever arm, hand-eye and scale: an oracle
 the network never sees; fine as a reference number, never as a network input).
 
-What holds on smoke (measured; DESIGN.md section 5 names smoke a plumbing preset), for the
+What holds on smoke (measured; smoke is a plumbing preset), for the
 anchored network in residual mode with learnt per-camera extrinsics (``anchor="residual"``,
 ``camera_extrinsics``, with the auxiliary ``base_loss``: the untrained network is EVO anchored at
 the initial pose with identity extrinsics, 1.25 mm on smoke's test part): 60 short epochs bring

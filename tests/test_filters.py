@@ -1,6 +1,6 @@
 """Tests of the EKF and UKF fusers (baselines.filters) and their filterpy adapter.
 
-Cross-checks of independent paths (STYLE.md 7): EKF = UKF = a plain linear Kalman filter on a
+Cross-checks of independent paths: EKF = UKF = a plain linear Kalman filter on a
 linear-Gaussian case; analytic Jacobians = numerical ones; streaming = batch; NEES consistency on
 a hand-made recording with known white noise; fused beats each sensor alone on the smoke preset;
 faults (tracking losses, dropouts, gross outliers, a wrong initial pose) keep every valid frame

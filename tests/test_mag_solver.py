@@ -59,7 +59,8 @@ def test_noise_only_solver_is_unbiased_and_reaches_the_crb(depth_m: float) -> No
 
 
 def test_crb_matches_the_design_anchors_and_grows_with_depth() -> None:
-    """DESIGN.md: 2 uT, 0.1-0.2 A m^2, pitch 10-20 mm -> 0.1-0.3 / 0.4-1.0 / 1.3-3 mm."""
+    """docs/conventions.md, "Design figures": 2 uT, 0.1-0.2 A m^2, pitch 10-20 mm ->
+    0.1-0.3 / 0.4-1.0 / 1.3-3 mm."""
     u = np.array([0.5, 0.3, 0.81]) / np.linalg.norm([0.5, 0.3, 0.81])
     depths = np.array([0.04, 0.06, 0.08])
     p = np.column_stack([np.zeros((3, 2)), -depths])

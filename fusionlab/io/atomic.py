@@ -1,6 +1,6 @@
 """Atomic file output: write to a temporary file beside the target, fsync, then ``os.replace``.
 
-DESIGN.md section 8: bad input or an interruption never leaves a half-written output. A reader of
+Bad input or an interruption never leaves a half-written output. A reader of
 the target sees either the old file or the complete new one, never a mixture; on any exception
 (``KeyboardInterrupt`` included) the temporary file is removed and an existing target is left
 untouched.

@@ -1,7 +1,7 @@
 """The magnetic localization system's clock, and the instants of its samples.
 
-The camera clock is the reference (motion capture was synchronised with the camera, DESIGN.md
-section 2). The magnetic system runs on its own clock::
+The camera clock is the reference (motion capture was synchronised with the camera,
+docs/conventions.md). The magnetic system runs on its own clock::
 
     t_mag = t0 + (1 + drift) * t_cam + jitter
 

@@ -80,12 +80,12 @@ class HallArrayParams:
     """Sensors along x_S (Son et al. 2016: 8x8)."""
     pitch_m: float = 0.020
     """Sensor spacing. 20 mm gives a 140 mm aperture, wider than the ~100 x 60 mm workspace plus
-    a margin, which keeps the deep (80-100 mm) samples observable; DESIGN.md's CRB anchors are
-    quoted for pitches of 10-20 mm."""
+    a margin, which keeps the deep (80-100 mm) samples observable; the CRB anchors
+    (docs/conventions.md, "Design figures") are quoted for pitches of 10-20 mm."""
     noise_T: float = 1.0e-6
     """White noise per reading of the 50 Hz magnetic stream, rms. Linear Hall ICs of the kind
     Son et al. used, amplified and digitised, give about 2 uT rms per conversion at their 200 Hz
-    (the value behind DESIGN.md's CRB anchors); averaging 4 conversions per 50 Hz sample halves
+    (the value behind the CRB anchors); averaging 4 conversions per 50 Hz sample halves
     it."""
     gain_std: float = 0.01
     """Residual relative sensitivity error per sensor after a bench calibration. Raw Hall IC
@@ -244,9 +244,10 @@ class MotionParams:
     """
 
     centre_S_m: tuple[float, float, float] = (0.0, 0.0, -0.065)
-    """Workspace centre: under the array centre, 65 mm deep (DESIGN.md: depth 40-100 mm)."""
+    """Workspace centre: under the array centre, 65 mm deep (design: depth 40-100 mm)."""
     semi_axes_m: tuple[float, float, float] = (0.05, 0.03, 0.025)
-    """Ellipsoid semi-axes: a 100 x 60 x 50 mm stomach-like volume (DESIGN.md section 4)."""
+    """Ellipsoid semi-axes: a 100 x 60 x 50 mm stomach-like volume (docs/conventions.md,
+    "Design figures")."""
     frequencies_hz: tuple[float, float] = (0.01, 0.15)
     """Band of the position and axis sinusoids: speeds 4-26 mm/s and axis rates 9-61 deg/s
     (5-95 %), those of a magnetically steered capsule."""

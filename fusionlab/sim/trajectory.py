@@ -6,8 +6,8 @@ fast, complex rotations and translations. We generate each kind as a continuous-
 that can be evaluated at *any* instant, since the magnetic samples (50 Hz, own clock) fall
 between the camera frames (25 or 30 Hz).
 
-Frames and conventions (DESIGN.md section 2): W is the motion-capture world frame, z_W up, its
-origin near the workspace; the Hall-sensor array lies above the workspace, at
+Frames and conventions (docs/conventions.md, "Frames"): W is the motion-capture world frame,
+z_W up, its origin near the workspace; the Hall-sensor array lies above the workspace, at
 ``z_W = center_W_m[2] + depth_below_array_m``. B is the capsule body, z_B along the capsule's long
 axis. Positions are in metres, times in seconds, angles in radians.
 
