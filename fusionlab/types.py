@@ -4,7 +4,7 @@ Every object is immutable (frozen dataclasses holding read-only arrays) and vali
 construction: an object that exists is valid. Validation errors are :class:`ValidationError` and
 name the recording, stream and first bad index. Slicing and transforming return new objects.
 
-Conventions (DESIGN.md section 2): SI units; quaternions scalar-last ``[x, y, z, w]``; timestamps
+Conventions (docs/conventions.md): SI units; quaternions scalar-last ``[x, y, z, w]``; timestamps
 in seconds on the stream's own clock (camera clock for ``evo`` and ``gt``, the magnetic system's
 clock for ``mag`` and ``hall``).
 
@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+import numbers
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from types import MappingProxyType
@@ -39,14 +41,67 @@ __all__ = [
     "Dataset",
     "EVO_COLUMNS",
     "MAG_COLUMNS",
+    "MAG_QUALITY_COLUMNS",
+    "StreamSpec",
+    "STREAM_SPECS",
+    "STREAM_DOFS",
+    "MAX_CLOCK_DRIFT",
+    "check_stream_contract",
 ]
 
 #: Columns of the ``evo`` stream: pose of C in V (translation in m, quaternion xyzw).
 EVO_COLUMNS = ("x", "y", "z", "qx", "qy", "qz", "qw")
 #: Columns of the ``mag`` stream: magnet position in S (m) and unit magnet axis in S.
 MAG_COLUMNS = ("px", "py", "pz", "mx", "my", "mz")
+#: Columns of the ``mag_quality`` stream: the solver's residual rms (T) and LM iterations.
+MAG_QUALITY_COLUMNS = ("residual_rms_T", "iterations")
 
 _UNIT_TOL = 1e-6
+
+#: The degrees of freedom a stream may observe: 0 (raw readings, diagnostics), 5 (magnetic
+#: localization: position and axis), 6 (a full pose).
+STREAM_DOFS = (0, 5, 6)
+#: Largest |clock drift| of a :class:`Truth` (1 %: the simulator's own bound; real crystals
+#: drift by ppm).
+MAX_CLOCK_DRIFT = 1e-2
+
+
+@dataclass(frozen=True)
+class StreamSpec:
+    """What a documented stream is (docs/conventions.md, "Streams of a recording")."""
+
+    columns: tuple[str, ...]  #: exact column names (``hall``: none, one raw reading per sensor)
+    dof: int
+
+
+#: The documented streams: a :class:`Stream` of one of these names must have exactly these
+#: columns; a stream read from (or written to) a dataset file also exactly this ``dof``.
+STREAM_SPECS: Mapping[str, StreamSpec] = MappingProxyType({
+    "evo": StreamSpec(EVO_COLUMNS, 6),
+    "mag": StreamSpec(MAG_COLUMNS, 5),
+    "mag_quality": StreamSpec(MAG_QUALITY_COLUMNS, 0),
+    "hall": StreamSpec((), 0),
+})
+
+
+def _show(value: Any) -> str:
+    """A value as a message shows it: numpy scalars as plain Python numbers, at most 60 chars."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    elif isinstance(value, np.ndarray):
+        value = value.tolist()
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _is_real(x: Any) -> bool:
+    """A real number (Python or numpy), not a bool."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool | np.bool_)
+
+
+def _is_int(x: Any) -> bool:
+    """An integer (Python or numpy), not a bool."""
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool | np.bool_)
 
 
 def _frozen_array(a: Any, dtype=np.float64) -> np.ndarray:
@@ -82,7 +137,11 @@ class Stream:
 
     ``t`` (N,) strictly increasing seconds; ``values`` (N, D); ``valid`` (N,) bool. Invalid samples
     may hold NaN; valid ones never do. ``dof`` is the degrees of freedom the stream observes
-    (6 for EVO, 5 for magnetic localization, 0 for raw readings).
+    (6 for EVO, 5 for magnetic localization, 0 for raw readings; one of :data:`STREAM_DOFS`).
+    ``rate_hz`` is finite and >= 0 (0: not stated; a stream in a dataset file states it, see
+    :func:`check_stream_contract`). The documented streams (:data:`STREAM_SPECS`: ``evo``,
+    ``mag``, ``mag_quality``, ``hall``) must carry exactly their documented ``columns``, so the
+    unit checks of quaternion and axis columns always run on them.
     """
 
     name: str
@@ -98,6 +157,7 @@ class Stream:
 
     def __post_init__(self) -> None:
         rec, name = self.recording, self.name
+        self._check_scalars()
         t = _frozen_array(self.t)
         values = _frozen_array(self.values)
         if values.ndim == 1:
@@ -126,6 +186,25 @@ class Stream:
         object.__setattr__(self, "columns", tuple(self.columns))
         object.__setattr__(self, "rate_hz", float(self.rate_hz))
         object.__setattr__(self, "dof", int(self.dof))
+
+    def _check_scalars(self) -> None:
+        """rate_hz, dof and columns: types, ranges, and the documented columns of known streams."""
+        loc = {"recording": self.recording, "stream": self.name}
+        rate = self.rate_hz
+        if not (_is_real(rate) and math.isfinite(rate) and rate >= 0):
+            raise ValidationError(f"rate_hz must be a finite number >= 0 (0: not stated), got "
+                                  f"{_show(rate)}", **loc)
+        if not (_is_int(self.dof) and int(self.dof) in STREAM_DOFS):
+            raise ValidationError(f"dof must be one of {', '.join(map(str, STREAM_DOFS))} (raw "
+                                  f"readings, magnetic localization, pose), got {_show(self.dof)}",
+                                  **loc)
+        cols = self.columns
+        if isinstance(cols, str) or not all(isinstance(c, str) for c in cols):
+            raise ValidationError(f"columns must be a sequence of names, got {_show(cols)}", **loc)
+        spec = STREAM_SPECS.get(self.name)
+        if spec is not None and tuple(cols) != spec.columns:
+            raise ValidationError(f"columns must be {list(spec.columns)} (the documented "
+                                  f"'{self.name}' stream), got {list(cols)}", **loc)
 
     def _check_units_vectors(self, values: np.ndarray, valid: np.ndarray) -> None:
         """Quaternion and axis columns of valid samples must have unit norm."""
@@ -175,6 +254,22 @@ class Stream:
                                   stream=self.name)
         v = np.where(self.valid[:, None], self.values[:, :7], [0, 0, 0, 0, 0, 0, 1.0])
         return Pose(v[:, :3], Rotation.from_quat(v[:, 3:7]))
+
+
+def check_stream_contract(stream: Stream) -> None:
+    """What a stream stored in a dataset file must be beyond any :class:`Stream`.
+
+    Its rate is stated (``rate_hz > 0``), and a documented stream (:data:`STREAM_SPECS`) has
+    exactly its documented ``dof``. The reader and the writer of :mod:`fusionlab.io.hdf5` call
+    it on every stream; :class:`ValidationError` names the recording and stream.
+    """
+    loc = {"recording": stream.recording, "stream": stream.name}
+    if not stream.rate_hz > 0:
+        raise ValidationError(f"rate_hz must be > 0, got {_show(stream.rate_hz)}", **loc)
+    spec = STREAM_SPECS.get(stream.name)
+    if spec is not None and stream.dof != spec.dof:
+        raise ValidationError(f"dof must be {spec.dof} for the '{stream.name}' stream, got "
+                              f"{stream.dof}", **loc)
 
 
 @dataclass(frozen=True, eq=False)
@@ -272,7 +367,12 @@ def _broadcast(T: Pose, n: int) -> Pose:
 
 @dataclass(frozen=True)
 class RecordingMeta:
-    """What a recording is: which stomach, which camera, which trajectory class, which seed."""
+    """What a recording is: which stomach, which camera, which trajectory class, which seed.
+
+    Validated: ``stomach`` an integer >= 0 (1-based; 0: unknown), ``camera``,
+    ``trajectory_kind`` and ``source`` strings, ``camera_rate_hz`` a finite number >= 0 (0: not
+    stated), ``seed`` None or an integer >= 0. Anything else is a :class:`ValidationError`.
+    """
 
     stomach: int = 0
     camera: str = ""
@@ -282,6 +382,19 @@ class RecordingMeta:
     source: str = "sim"
 
     def __post_init__(self) -> None:
+        def bad(what: str, value: Any) -> ValidationError:
+            return ValidationError(f"meta: {what}, got {_show(value)}")
+
+        if not (_is_int(self.stomach) and self.stomach >= 0):
+            raise bad("stomach must be an integer >= 0", self.stomach)
+        for key in ("camera", "trajectory_kind", "source"):
+            if not isinstance(getattr(self, key), str):
+                raise bad(f"{key} must be a string", getattr(self, key))
+        rate = self.camera_rate_hz
+        if not (_is_real(rate) and math.isfinite(rate) and rate >= 0):
+            raise bad("camera_rate_hz must be a finite number >= 0", rate)
+        if self.seed is not None and not (_is_int(self.seed) and self.seed >= 0):
+            raise bad("seed must be null or an integer >= 0", self.seed)
         # plain Python types, so numpy scalars cannot break JSON or the fingerprint
         object.__setattr__(self, "stomach", int(self.stomach))
         object.__setattr__(self, "camera", str(self.camera))
@@ -304,6 +417,12 @@ class Truth:
     """The simulator's true calibration of one recording: for tests and diagnostics only.
 
     Methods never see it (the harness strips it). Translations in m, quaternions xyzw.
+
+    Validated as physically consistent (:class:`ValidationError` otherwise): the three poses
+    single and finite, ``p_BM_m`` a finite 3-vector, ``m_B`` a unit 3-vector, ``evo_scale`` and
+    ``magnet_moment_Am2`` finite and > 0, ``clock_offset_s`` finite, ``|clock_drift| <``
+    :data:`MAX_CLOCK_DRIFT`. :meth:`from_dict` also requires unit quaternions (it does not
+    normalise them) and plain numbers.
     """
 
     T_BC: Pose  #: camera in body (hand-eye)
@@ -317,8 +436,40 @@ class Truth:
     magnet_moment_Am2: float
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "p_BM_m", _frozen_array(self.p_BM_m))
-        object.__setattr__(self, "m_B", _frozen_array(self.m_B))
+        def bad(what: str) -> ValidationError:
+            return ValidationError(f"truth: {what}")
+
+        for key in ("T_BC", "T_WS", "T_WV"):
+            pose = getattr(self, key)
+            if not isinstance(pose, Pose) or not pose.single:
+                raise bad(f"{key} must be a single pose")
+            if not (np.isfinite(pose.translation).all()
+                    and np.isfinite(pose.rotation.as_quat()).all()):
+                raise bad(f"{key} is not finite")
+        try:
+            p_BM = _frozen_array(self.p_BM_m)
+            m_B = _frozen_array(self.m_B)
+        except (TypeError, ValueError):
+            raise bad(f"p_BM_m and m_B must be 3-vectors of numbers, got {_show(self.p_BM_m)} "
+                      f"and {_show(self.m_B)}") from None
+        if p_BM.shape != (3,) or not np.isfinite(p_BM).all():
+            raise bad(f"p_BM_m must be a finite 3-vector, got {_show(p_BM)}")
+        if m_B.shape != (3,) or not np.isfinite(m_B).all():
+            raise bad(f"m_B must be a finite 3-vector, got {_show(m_B)}")
+        norm = float(np.linalg.norm(m_B))
+        if abs(norm - 1.0) > _UNIT_TOL:
+            raise bad(f"magnet axis m_B is not unit (norm {norm:.6g})")
+        for key, positive in (("evo_scale", True), ("magnet_moment_Am2", True),
+                              ("clock_offset_s", False), ("clock_drift", False)):
+            x = getattr(self, key)
+            if not (_is_real(x) and math.isfinite(x)):
+                raise bad(f"{key} must be a finite number, got {_show(x)}")
+            if positive and not x > 0:
+                raise bad(f"{key} must be > 0, got {_show(x)}")
+        if not abs(self.clock_drift) < MAX_CLOCK_DRIFT:
+            raise bad(f"|clock_drift| must be < {MAX_CLOCK_DRIFT:g}, got {_show(self.clock_drift)}")
+        object.__setattr__(self, "p_BM_m", p_BM)
+        object.__setattr__(self, "m_B", m_B)
 
     def mag_to_cam(self, t_mag: np.ndarray) -> np.ndarray:
         """The true camera-clock time of magnetic timestamps: t_cam = (t_mag - t0) / (1 + d)."""
@@ -337,15 +488,43 @@ class Truth:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Truth:
-        def pose(x: Mapping[str, Any]) -> Pose:
-            return Pose.from_quat(np.array(x["t"]), np.array(x["q_xyzw"]))
+        """The inverse of :meth:`to_dict`; every entry must be there, numbers plain numbers."""
+        def get(x: Any, key: str, where: str = "") -> Any:
+            if not isinstance(x, Mapping) or key not in x:
+                raise ValidationError(f"truth: no '{where}{key}'")
+            return x[key]
+
+        def vector(x: Any, n: int, what: str) -> np.ndarray:
+            ok = isinstance(x, list | tuple | np.ndarray) and len(x) == n and all(
+                _is_real(v) for v in x)
+            if not ok:
+                raise ValidationError(f"truth: {what} must be a list of {n} numbers, got "
+                                      f"{_show(x)}")
+            return np.array(x, dtype=np.float64)
+
+        def number(key: str) -> float:
+            x = get(d, key)
+            if not _is_real(x):
+                raise ValidationError(f"truth: {key} must be a number, got {_show(x)}")
+            return float(x)
+
+        def pose(key: str) -> Pose:
+            x = get(d, key)
+            t = vector(get(x, "t", f"{key}."), 3, f"{key}.t")
+            q = vector(get(x, "q_xyzw", f"{key}."), 4, f"{key}.q_xyzw")
+            if not (np.isfinite(t).all() and np.isfinite(q).all()):
+                raise ValidationError(f"truth: {key} is not finite")
+            norm = float(np.linalg.norm(q))
+            if abs(norm - 1.0) > _UNIT_TOL:
+                raise ValidationError(f"truth: {key} rotation is not a unit quaternion "
+                                      f"(norm {norm:.6g})")
+            return Pose.from_quat(t, q)
 
         return cls(
-            T_BC=pose(d["T_BC"]), T_WS=pose(d["T_WS"]), T_WV=pose(d["T_WV"]),
-            p_BM_m=np.array(d["p_BM_m"]), m_B=np.array(d["m_B"]),
-            evo_scale=float(d["evo_scale"]), clock_offset_s=float(d["clock_offset_s"]),
-            clock_drift=float(d["clock_drift"]),
-            magnet_moment_Am2=float(d["magnet_moment_Am2"]),
+            T_BC=pose("T_BC"), T_WS=pose("T_WS"), T_WV=pose("T_WV"),
+            p_BM_m=vector(get(d, "p_BM_m"), 3, "p_BM_m"), m_B=vector(get(d, "m_B"), 3, "m_B"),
+            evo_scale=number("evo_scale"), clock_offset_s=number("clock_offset_s"),
+            clock_drift=number("clock_drift"), magnet_moment_Am2=number("magnet_moment_Am2"),
         )
 
 
@@ -480,7 +659,15 @@ class Split:
 
 @dataclass(frozen=True, eq=False)
 class Dataset:
-    """Named recordings plus splits (train / validation / test as recording-and-time ranges)."""
+    """Named recordings plus splits (train / validation / test as recording-and-time ranges).
+
+    Every split part names a recording of the dataset and a non-empty range. The three parts of
+    a split are disjoint in time on each recording: a training (or validation) range that
+    overlaps a test range, or a training range that overlaps a validation range, would score a
+    method on data it was fitted or tuned on. Such a leak is refused (:class:`ValidationError`
+    naming the split, the recording and both ranges), not warned about: a report computed on a
+    leaking split is wrong, and a warning is easily lost in a long run's output.
+    """
 
     name: str
     recordings: Mapping[str, Recording]
@@ -502,6 +689,7 @@ class Dataset:
                 if not part.t_start < part.t_end:
                     raise ValidationError(f"split '{split.name}' has an empty time range",
                                           recording=part.recording)
+            _check_no_leak(split)
         object.__setattr__(self, "recordings", MappingProxyType(recs))
         object.__setattr__(self, "splits", MappingProxyType(dict(self.splits)))
         object.__setattr__(self, "attrs", MappingProxyType(dict(self.attrs)))
@@ -565,6 +753,22 @@ class Dataset:
             splits[s.name] = sizes
         return {"name": self.name, "fingerprint": self.fingerprint(), "recordings": recs,
                 "splits": splits, "frames": sum(x["frames"] for x in recs)}
+
+
+def _check_no_leak(split: Split) -> None:
+    """Refuse a split whose parts overlap in time on one recording (see :class:`Dataset`)."""
+    by_rec: dict[str, list[tuple[str, SplitPart]]] = {}
+    for role in ("train", "validation", "test"):
+        for part in getattr(split, role):
+            by_rec.setdefault(part.recording, []).append((role, part))
+    for rec, parts in by_rec.items():
+        for i, (role_a, a) in enumerate(parts):
+            for role_b, b in parts[i + 1:]:
+                if role_a != role_b and a.t_start < b.t_end and b.t_start < a.t_end:
+                    raise ValidationError(
+                        f"split '{split.name}' leaks: its {role_a} part [{a.t_start!r}, "
+                        f"{a.t_end!r}) overlaps its {role_b} part [{b.t_start!r}, {b.t_end!r}) "
+                        "(camera clock, s)", recording=rec)
 
 
 def concat_streams(parts: Sequence[Stream]) -> Stream:

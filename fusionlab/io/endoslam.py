@@ -4,7 +4,8 @@ Columns are found by their header names, in any order; names are matched ignorin
 whitespace (``" time (s) "`` is ``time(s)``), and other columns are ignored. ``tX, tY, tZ`` are
 the position in the unit given to :func:`read_endoslam_csv` (converted to metres), ``rX..rW`` the
 scalar-last quaternion, ``time(s)`` the timestamp in seconds. Errors name the file and the 1-based
-line, as in :mod:`fusionlab.io.tum`.
+line, as in :mod:`fusionlab.io.tum`, and numbers and files are checked as there (plain decimals
+only; only regular files are read).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import numpy as np
 
 from ..errors import ConfigError, DatasetFormatError
 from ..types import Trajectory
-from .tum import read_text, trajectory_from_rows
+from .tum import parse_number, read_text, trajectory_from_rows
 
 __all__ = ["ENDOSLAM_COLUMNS", "LengthUnit", "read_endoslam_csv"]
 
@@ -119,7 +120,7 @@ def _find_columns(header: list[str], file: str, line_no: int) -> list[int]:
 
 def _parse(token: str, column: str, line_no: int, file: str) -> float:
     try:
-        return float(token.strip())
+        return parse_number(token)
     except ValueError:
         raise DatasetFormatError(f"line {line_no}: column '{column}' is not a number: "
                                  f"{token!r}", file=file) from None

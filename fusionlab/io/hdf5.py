@@ -26,6 +26,21 @@ supported schema raises :class:`DatasetFormatError`; content that violates the d
 ``evo``/``mag``, wrong shapes, NaN in valid samples, unsorted or duplicate timestamps, non-unit
 quaternions) raises the core's :class:`ValidationError`. Both name the file, and where they apply
 the recording, stream and first bad index.
+
+The reader never leaves the file it was given and never reads more than the file holds:
+
+- only a regular file is opened (a directory, FIFO, device or socket is refused before any
+  ``open``, so nothing blocks), and one that cannot be read is refused;
+- the file may hold hard links only: a soft link, an external link (to another file, a FIFO,
+  ...) or a user-defined link anywhere in it is refused, nothing is followed; a dataset whose
+  data lie outside the file (external storage, virtual datasets) is refused before it is read;
+- every stream's attributes ``frame``, ``units``, ``rate_hz``, ``dof`` and ``columns`` must be
+  there; the documented streams must have their documented columns and ``dof``
+  (:data:`fusionlab.types.STREAM_SPECS`), and every rate must be finite and > 0;
+- the shapes of a stream's (or the ground truth's) arrays are checked against each other, and
+  the size each array declares against the bytes the file stores for it (gzip expands at most
+  about 1000:1), before any array is read: a header that declares 10^12 rows is refused, not
+  allocated.
 """
 
 from __future__ import annotations
@@ -33,6 +48,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import stat
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -43,8 +59,18 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ..errors import DatasetFormatError, FusionlabError, ValidationError
-from ..types import Dataset, Recording, RecordingMeta, Split, Stream, Trajectory, Truth
+from ..errors import ConfigError, DatasetFormatError, FusionlabError, ValidationError
+from ..types import (
+    Dataset,
+    Recording,
+    RecordingMeta,
+    Split,
+    Stream,
+    Trajectory,
+    Truth,
+    _show,
+    check_stream_contract,
+)
 from .atomic import atomic_write
 
 __all__ = [
@@ -66,6 +92,12 @@ _FILTERS: dict[str, Any] = {
     "compression": "gzip", "compression_opts": 4, "shuffle": True, "fletcher32": True,
 }
 _GT_ARRAYS = ("t", "positions_m", "quats_xyzw")
+_STREAM_ATTRS = ("frame", "units", "rate_hz", "dof", "columns")
+#: A stored array may declare at most this many times the bytes the file holds for it (deflate's
+#: largest ratio is 1032:1) ...
+_MAX_EXPANSION = 1100
+#: ... unless it declares at most this many bytes (small arrays are harmless to read anyway).
+_SMALL_ARRAY_BYTES = 1 << 20
 
 PathLike = str | os.PathLike[str]
 
@@ -105,12 +137,18 @@ def save_dataset(dataset: Dataset, path: PathLike) -> None:
     """Write ``dataset`` to ``path`` (HDF5, schema :data:`SCHEMA_VERSION`), atomically.
 
     Raises :class:`ValidationError` (before anything is written) for a recording or stream name
-    that cannot be an HDF5 group name, or attributes that are not JSON-serialisable.
+    that cannot be an HDF5 group name, a stream that :func:`load_dataset` would refuse
+    (:func:`~fusionlab.types.check_stream_contract`), or attributes that are not
+    JSON-serialisable; :class:`ConfigError` for a ``path`` that is a directory or another
+    non-regular file, or whose directory does not exist. Errors name ``path``, never the
+    temporary file.
     """
+    _check_output_path(path)
     for rec_name, rec in dataset.recordings.items():
         _check_name(rec_name, recording=rec_name)
-        for key in rec.streams:
+        for key, stream in rec.streams.items():
             _check_name(key, recording=rec_name, stream=key)
+            check_stream_contract(stream)
     root_attrs = {
         "format": FORMAT,
         "schema_version": np.int64(SCHEMA_VERSION),
@@ -119,15 +157,46 @@ def save_dataset(dataset: Dataset, path: PathLike) -> None:
         "attrs": _to_json(dict(dataset.attrs), "dataset attrs"),
     }
     splits = {k: _to_json(s.to_dict(), f"split '{k}'") for k, s in dataset.splits.items()}
-    with atomic_write(path) as tmp, h5py.File(tmp, "w", track_order=True) as f:
-        for key, value in root_attrs.items():
-            f.attrs[key] = value
-        g_splits = f.create_group("splits", track_order=True)
-        for key, text in splits.items():
-            g_splits.attrs[key] = text
-        g_recs = f.create_group("recordings", track_order=True)
-        for rec in dataset.recordings.values():
-            _write_recording(g_recs, rec)
+    tmp_name = None
+    try:
+        with atomic_write(path) as tmp:
+            tmp_name = str(tmp)
+            with h5py.File(tmp, "w", track_order=True) as f:
+                for key, value in root_attrs.items():
+                    f.attrs[key] = value
+                g_splits = f.create_group("splits", track_order=True)
+                for key, text in splits.items():
+                    g_splits.attrs[key] = text
+                g_recs = f.create_group("recordings", track_order=True)
+                for rec in dataset.recordings.values():
+                    _write_recording(g_recs, rec)
+    except OSError as e:  # name the user's path, not the temporary file beside it
+        text = _reason(e) if e.strerror is None else e.strerror
+        if tmp_name is not None:
+            text = text.replace(tmp_name, str(path))
+        raise OSError(e.errno or errno.EIO, text, str(path)) from None
+
+
+def _check_output_path(path: PathLike) -> None:
+    """Refuse a target that is a directory (``--out ""`` is ``.``), a FIFO or device, or lies in a
+    directory that does not exist, before anything is written."""
+    file = str(path)
+    target = Path(path)
+    try:
+        mode = os.stat(target).st_mode
+    except FileNotFoundError:
+        mode = None
+    except OSError as e:
+        raise ConfigError(f"cannot write here ({e.strerror or e})", file=file) from None
+    if mode is not None and stat.S_ISDIR(mode):
+        raise ConfigError("is a directory; give the path of the dataset file to write",
+                          file=file)
+    if mode is not None and not stat.S_ISREG(mode):
+        raise ConfigError(f"is {_file_kind(mode)}, not a regular file; refusing to replace it",
+                          file=file)
+    directory = target.parent if str(target.parent) else Path(".")
+    if not directory.is_dir():
+        raise ConfigError(f"directory '{directory}' does not exist", file=file)
 
 
 def _write_recording(parent: h5py.Group, rec: Recording) -> None:
@@ -209,7 +278,9 @@ def load_dataset(path: PathLike, *, verify_fingerprint: bool = True) -> Dataset:
     ``verify_fingerprint`` recomputes :meth:`Dataset.fingerprint` and refuses a file whose stored
     fingerprint differs (it was edited after it was written). Raises ``FileNotFoundError`` for a
     missing file, :class:`DatasetFormatError` for a file that is not a readable fusionlab dataset
-    of this schema, :class:`ValidationError` for content that breaks the data model.
+    of this schema (a directory, FIFO or device, an unreadable file, links, external data, sizes
+    the file does not hold: see the module's docstring), :class:`ValidationError` for content
+    that breaks the data model.
     """
     file = str(path)
     with _open(path) as f:
@@ -230,7 +301,7 @@ def read_dataset_attrs(path: PathLike) -> DatasetHeader:
         names = tuple(g_recs.keys())
         n_frames = 0
         for name in names:
-            evo = g_recs.get(f"{name}/streams/evo/t")
+            evo = g_recs.get(f"{name}/streams/evo/t")  # only hard links: _open checked them
             if isinstance(evo, h5py.Dataset) and evo.ndim == 1:
                 n_frames += int(evo.shape[0])
         splits = tuple(_group(f, "splits").attrs.keys())
@@ -244,24 +315,85 @@ def read_dataset_attrs(path: PathLike) -> DatasetHeader:
 def _open(path: PathLike) -> Iterator[h5py.File]:
     """Open for reading; every failure inside is re-raised as a FusionlabError naming the file.
 
-    The file is closed (``with``) before any error leaves, so a failed read holds no handle.
+    Only a regular file that this process can read is opened (checked with ``os.stat`` and a
+    non-blocking ``os.open`` first, so a FIFO or device never blocks the reader), and only when
+    it holds no links and no external data (:func:`_check_self_contained`). The file is closed
+    (``with``) before any error leaves, so a failed read holds no handle.
     """
     p = Path(path)
     file = str(path)
-    if not p.exists():
-        raise FileNotFoundError(errno.ENOENT, "no such dataset file", file)
+    try:
+        mode = os.stat(p).st_mode
+    except FileNotFoundError:
+        raise FileNotFoundError(errno.ENOENT, "no such dataset file", file) from None
+    except OSError as e:
+        raise DatasetFormatError(f"cannot be read ({_strerror(e)})", file=file) from None
+    if stat.S_ISDIR(mode):
+        raise DatasetFormatError("is a directory, not a dataset file", file=file)
+    if not stat.S_ISREG(mode):
+        raise DatasetFormatError(f"is {_file_kind(mode)}, not a regular file: only regular "
+                                 "files are read", file=file)
+    try:  # can we read it? (root reads anything; O_NONBLOCK: never wait on a swapped-in FIFO)
+        os.close(os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)))
+    except OSError as e:
+        raise DatasetFormatError(f"cannot be read ({_strerror(e)})", file=file) from None
     try:
         f = h5py.File(p, "r")
     except OSError as e:
         raise DatasetFormatError(f"not a readable HDF5 file ({_reason(e)})", file=file) from None
     try:
         with f:
+            _check_self_contained(f)
             yield f
     except FusionlabError as e:
         raise e.located(file=file).with_traceback(e.__traceback__) from None
-    except (OSError, RuntimeError, KeyError) as e:
+    except (OSError, RuntimeError, KeyError, ValueError, MemoryError) as e:
         # h5py's own failures while reading: corrupt chunk, checksum, truncated data, ...
         raise DatasetFormatError(f"cannot read the file ({_reason(e)})", file=file) from e
+
+
+def _strerror(e: OSError) -> str:
+    return e.strerror or _reason(e)
+
+
+def _file_kind(mode: int) -> str:
+    for test, what in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return what
+    return "a special file"
+
+
+def _check_self_contained(f: h5py.File) -> None:
+    """Refuse any link other than a hard link (soft, external, user-defined), anywhere in ``f``.
+
+    The walk is HDF5's own link iteration (H5Lvisit, low level for speed): it recurses through
+    hard links only, each group once (so a hard-link cycle ends), and resolves no soft or
+    external link, so an external link to a FIFO cannot block it. Datasets whose data lie
+    outside the file (external storage, virtual) are refused by :func:`_dataset`, before they
+    are read.
+    """
+    found: list[tuple[bytes, int]] = []
+
+    def visit(name: bytes, info: Any) -> int | None:
+        if info.type != h5py.h5l.TYPE_HARD:
+            found.append((name, info.type))
+            return 1  # stop at the first
+        return None
+
+    f.id.links.visit(visit, info=True)
+    if not found:
+        return
+    name, kind = found[0]
+    where = "/" + name.decode("utf-8", "replace")
+    if kind == h5py.h5l.TYPE_SOFT:
+        what = f"a soft link to '{f.id.links.get_val(name).decode('utf-8', 'replace')}'"
+    elif kind == h5py.h5l.TYPE_EXTERNAL:
+        file, path = (x.decode("utf-8", "replace") for x in f.id.links.get_val(name))
+        what = f"an external link to '{path}' in file '{file}'"
+    else:
+        what = "a user-defined link"
+    raise DatasetFormatError(f"'{where}' is {what}; a dataset file holds hard links only")
 
 
 def _reason(e: BaseException) -> str:
@@ -273,7 +405,7 @@ def _read_header(f: h5py.File) -> dict[str, Any]:
     attrs = f.attrs
     if "format" not in attrs:
         raise DatasetFormatError("not a fusionlab dataset (no 'format' attribute)")
-    fmt = _as_str(attrs["format"])
+    fmt = _as_str(attrs["format"], "format")
     if fmt != FORMAT:
         raise DatasetFormatError(f"not a fusionlab dataset (format is {fmt!r}, "
                                  f"expected {FORMAT!r})")
@@ -281,7 +413,7 @@ def _read_header(f: h5py.File) -> dict[str, Any]:
         raise DatasetFormatError("no 'schema_version' attribute")
     version = attrs["schema_version"]
     if not (isinstance(version, (int, np.integer)) and not isinstance(version, (bool, np.bool_))):
-        raise DatasetFormatError(f"schema_version must be an integer, got {version!r}")
+        raise DatasetFormatError(f"schema_version must be an integer, got {_show(version)}")
     version = int(version)
     if version != SCHEMA_VERSION:
         newer = " (written by a newer fusionlab)" if version > SCHEMA_VERSION else ""
@@ -318,12 +450,17 @@ def _read_dataset(f: h5py.File, header: Mapping[str, Any]) -> Dataset:
 
 def _read_recording(g: h5py.Group, name: str) -> Recording:
     meta_d = _json_attr(g.attrs, "meta", dict, "meta", recording=name)
-    meta = RecordingMeta.from_dict(meta_d)
+    try:
+        meta = RecordingMeta.from_dict(meta_d)
+    except FusionlabError as e:
+        raise e.located(recording=name) from None
     truth = None
     if "truth" in g.attrs:
         truth_d = _json_attr(g.attrs, "truth", dict, "truth", recording=name)
         try:
             truth = Truth.from_dict(truth_d)
+        except FusionlabError as e:
+            raise e.located(recording=name) from None
         except (KeyError, TypeError, ValueError) as e:
             raise DatasetFormatError(f"truth is malformed ({type(e).__name__}: {e})",
                                      recording=name) from None
@@ -336,34 +473,57 @@ def _read_recording(g: h5py.Group, name: str) -> Recording:
 
 def _read_stream(g: h5py.Group, key: str, rec: str) -> Stream:
     loc = {"recording": rec, "stream": key}
-    t = _read_array(g, "t", "f", **loc)
-    values = _read_array(g, "values", "f", **loc)
-    if values.ndim != 2:
-        raise ValidationError(f"values must have shape (N, D), got {values.shape}", **loc)
-    valid = _read_array(g, "valid", "biu", **loc)
+    a = g.attrs
+    for attr in _STREAM_ATTRS:
+        if attr not in a:
+            raise DatasetFormatError(f"missing attribute '{attr}'", **loc)
+    columns: list[Any] = _json_attr(a, "columns", list, "columns", **loc)
+    if not all(isinstance(c, str) for c in columns):
+        raise DatasetFormatError("columns must be a JSON list of strings", **loc)
+    frame = _as_str(a["frame"], "frame", **loc)
+    units = _as_str(a["units"], "units", **loc)
+    rate_hz = _as_number(a["rate_hz"], "rate_hz", float, **loc)
+    dof = int(_as_number(a["dof"], "dof", int, **loc))
+    # shapes and sizes first, so nothing is read that does not fit (or is not there)
+    t_ds, v_ds, m_ds = (_dataset(g, k, kinds, **loc)
+                        for k, kinds in (("t", "f"), ("values", "f"), ("valid", "biu")))
+    if t_ds.ndim != 1:
+        raise ValidationError(f"timestamps must be 1-D, got shape {t_ds.shape}", **loc)
+    n = t_ds.shape[0]
+    if v_ds.ndim != 2 or v_ds.shape[0] != n:
+        raise ValidationError(f"values must have shape (N, D) with N = {n} timestamps, got "
+                              f"{v_ds.shape}", **loc)
+    if m_ds.shape != (n,):
+        raise ValidationError(f"valid mask must have shape ({n},), got {m_ds.shape}", **loc)
+    if columns and len(columns) != v_ds.shape[1]:  # no names: raw readings (hall)
+        raise ValidationError(f"{len(columns)} column names for {v_ds.shape[1]} value columns",
+                              **loc)
+    t, values, valid = (_read(ds, **loc) for ds in (t_ds, v_ds, m_ds))
     if valid.dtype.kind != "b":
         if not np.isin(valid, (0, 1)).all():
             raise ValidationError("valid mask holds values other than 0 and 1", **loc)
         valid = valid.astype(bool)
-    a = g.attrs
-    columns: list[Any] = _json_attr(a, "columns", list, "columns", **loc) if "columns" in a else []
-    if not all(isinstance(c, str) for c in columns):
-        raise DatasetFormatError("columns must be a JSON list of strings", **loc)
-    return Stream(
-        key, t, values, valid,
-        frame=_as_str(a.get("frame", ""), "frame", **loc),
-        units=_as_str(a.get("units", ""), "units", **loc),
-        rate_hz=_as_number(a.get("rate_hz", 0.0), "rate_hz", float, **loc),
-        dof=int(_as_number(a.get("dof", 0), "dof", int, **loc)),
-        columns=tuple(columns),
-        recording=rec,
-    )
+    stream = Stream(key, t, values, valid, frame=frame, units=units, rate_hz=rate_hz, dof=dof,
+                    columns=tuple(columns), recording=rec)
+    check_stream_contract(stream)
+    return stream
 
 
 def _read_gt(g: h5py.Group, rec: str) -> Trajectory:
     loc = {"recording": rec, "stream": "gt"}
-    t, p, q = (_read_array(g, k, "f", **loc) for k in _GT_ARRAYS)
-    cov = _read_array(g, "covariances", "f", **loc) if "covariances" in g else None
+    keys = [*_GT_ARRAYS, *(("covariances",) if "covariances" in g else ())]
+    shapes = {"t": (), "positions_m": (3,), "quats_xyzw": (4,), "covariances": (6, 6)}
+    datasets = {k: _dataset(g, k, "f", **loc) for k in keys}
+    if datasets["t"].ndim != 1:
+        raise ValidationError(f"timestamps must be 1-D, got shape {datasets['t'].shape}", **loc)
+    n = datasets["t"].shape[0]
+    for k, ds in datasets.items():
+        want = (n, *shapes[k])
+        if ds.shape != want:
+            raise ValidationError(f"{k} must have shape {want}, got {ds.shape}", **loc)
+    arrays = {k: _read(ds, **loc) for k, ds in datasets.items()}
+    t, p, q = (arrays[k] for k in _GT_ARRAYS)
+    cov = arrays.get("covariances")
     name = _as_str(g.attrs.get("name", "gt"), "name", **loc)
     try:
         return Trajectory(t, p, q, covariances=cov, name=name, recording=rec)
@@ -383,9 +543,9 @@ def _group(parent: h5py.Group, key: str, *, recording: str | None = None,
     return obj
 
 
-def _read_array(g: h5py.Group, key: str, kinds: str, *, recording: str | None,
-                stream: str | None) -> np.ndarray:
-    """A whole numeric dataset, after checking it exists and has a plain numeric dtype."""
+def _dataset(g: h5py.Group, key: str, kinds: str, *, recording: str | None,
+             stream: str | None) -> h5py.Dataset:
+    """A numeric dataset, checked (exists, plain numeric dtype, a shape) but not read."""
     loc = {"recording": recording, "stream": stream}
     if key not in g:
         raise DatasetFormatError(f"missing dataset '{key}'", **loc)
@@ -395,6 +555,29 @@ def _read_array(g: h5py.Group, key: str, kinds: str, *, recording: str | None,
     if ds.dtype.kind not in kinds or ds.dtype.names is not None or ds.dtype.subdtype is not None:
         want = {"f": "floating point", "biu": "bool or integer 0/1"}.get(kinds, kinds)
         raise DatasetFormatError(f"dataset '{key}' has dtype {ds.dtype}, expected {want}", **loc)
+    if ds.shape is None:
+        raise DatasetFormatError(f"dataset '{key}' is empty (no dataspace)", **loc)
+    dcpl = ds.id.get_create_plist()
+    if dcpl.get_layout() == h5py.h5d.VIRTUAL:
+        raise DatasetFormatError(f"dataset '{key}' is virtual (its data lie in other files); a "
+                                 "dataset file holds its own data", **loc)
+    if dcpl.get_external_count() > 0:
+        raise DatasetFormatError(f"dataset '{key}' has external storage (its data lie in other "
+                                 "files); a dataset file holds its own data", **loc)
+    return ds
+
+
+def _read(ds: h5py.Dataset, *, recording: str | None, stream: str | None) -> np.ndarray:
+    """Read a dataset whole, once the file is known to hold the bytes its shape declares."""
+    declared = int(ds.size) * ds.dtype.itemsize
+    if declared > _SMALL_ARRAY_BYTES:
+        stored = int(ds.id.get_storage_size())
+        if declared > _MAX_EXPANSION * stored:
+            key = ds.name.rsplit("/", 1)[-1]
+            raise DatasetFormatError(
+                f"dataset '{key}' declares shape {ds.shape} ({declared} bytes) but the file "
+                f"holds only {stored} bytes of it (unwritten or cut off)",
+                recording=recording, stream=stream)
     arr = ds[()]
     if arr.dtype.kind == "f" and arr.dtype != np.float64:
         arr = arr.astype(np.float64)
@@ -410,7 +593,7 @@ def _as_str(value: Any, what: str = "attribute", *, recording: str | None = None
             pass
     elif isinstance(value, str):
         return value
-    raise DatasetFormatError(f"attribute '{what}' must be a string, got {value!r}",
+    raise DatasetFormatError(f"attribute '{what}' must be a string, got {_show(value)}",
                              recording=recording, stream=stream)
 
 
@@ -420,7 +603,7 @@ def _as_number(value: Any, what: str, kind: type, *, recording: str | None,
     if isinstance(value, ok) and not isinstance(value, bool | np.bool_):
         return kind(value)
     want = "an integer" if kind is int else "a number"
-    raise DatasetFormatError(f"attribute '{what}' must be {want}, got {value!r}",
+    raise DatasetFormatError(f"attribute '{what}' must be {want}, got {_show(value)}",
                              recording=recording, stream=stream)
 
 

@@ -7,12 +7,16 @@ strictly increasing. :func:`write_tum` writes every number with Python's shortes
 
 Errors name the file and the 1-based line: malformed lines and wrong column counts raise
 :class:`DatasetFormatError`; non-finite numbers, quaternions further than ``1e-3`` from unit norm
-and timestamps that do not increase raise :class:`ValidationError`.
+and timestamps that do not increase raise :class:`ValidationError`. A number is a plain decimal
+(``-1.5``, ``2e-3``, ``.5``; ``nan`` and ``inf`` parse, then fail as not finite): Python's extras
+such as ``1_000`` or non-ASCII digits are refused. Only regular files are read: a directory,
+FIFO or device is refused before it is opened, so nothing blocks.
 """
 
 from __future__ import annotations
 
 import os
+import stat
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -79,8 +83,22 @@ def read_tum(path: PathLike, name: str | None = None) -> Trajectory:
 
 
 def read_text(path: PathLike) -> str:
-    """A text file's content as UTF-8 (a leading BOM is dropped); binary files are an error."""
+    """A text file's content as UTF-8 (a leading BOM is dropped); binary files are an error.
+
+    Only a regular file is opened: a directory, FIFO, device or socket is refused first.
+    """
     file = str(path)
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise
+    except OSError as e:
+        raise DatasetFormatError(f"cannot be read ({e.strerror or e})", file=file) from None
+    if stat.S_ISDIR(mode):
+        raise DatasetFormatError("is a directory, not a file", file=file)
+    if not stat.S_ISREG(mode):
+        raise DatasetFormatError("is not a regular file (a FIFO, device or socket): only "
+                                 "regular files are read", file=file)
     try:
         with open(path, encoding="utf-8-sig") as f:
             return f.read()
@@ -90,9 +108,21 @@ def read_text(path: PathLike) -> str:
         raise DatasetFormatError("is a directory, not a file", file=file) from None
 
 
+def parse_number(token: str) -> float:
+    """A plain decimal number (see the module docstring); ``ValueError`` for anything else.
+
+    On ASCII text without ``_``, :func:`float` accepts exactly the decimal literals, ``nan`` and
+    ``inf``/``infinity`` (signed): refusing the rest first keeps this as fast as ``float``.
+    """
+    text = token.strip()
+    if "_" in text or not text.isascii():
+        raise ValueError(f"not a number: {token!r}")
+    return float(text)
+
+
 def _parse_float(token: str, column: str, line_no: int, file: str) -> float:
     try:
-        return float(token)
+        return parse_number(token)
     except ValueError:
         raise DatasetFormatError(f"line {line_no}: column '{column}' is not a number: "
                                  f"{token!r}", file=file) from None
@@ -118,7 +148,7 @@ def trajectory_from_rows(
     if bad.any():
         i, j = np.argwhere(bad)[0]
         raise ValidationError(f"line {line_nos[i]}: column '{columns[j]}' is not finite "
-                              f"({data[i, j]!r})", file=file)
+                              f"({float(data[i, j])!r})", file=file)
     norm = np.linalg.norm(quats_xyzw, axis=1)
     off = np.abs(norm - 1.0)
     if (off > QUAT_NORM_TOL).any():
@@ -134,8 +164,8 @@ def trajectory_from_rows(
         if (d <= 0).any():
             i = int(np.flatnonzero(d <= 0)[0]) + 1
             what = "duplicate timestamp" if d[i - 1] == 0 else "timestamp goes backwards"
-            raise ValidationError(f"line {line_nos[i]}: {what} ({t[i]!r} after {t[i - 1]!r} on "
-                                  f"line {line_nos[i - 1]})", file=file)
+            raise ValidationError(f"line {line_nos[i]}: {what} ({float(t[i])!r} after "
+                                  f"{float(t[i - 1])!r} on line {line_nos[i - 1]})", file=file)
     try:
         return Trajectory(t, positions_m, q, name=name)
     except ValidationError as e:  # not expected after the checks above; still name the file
