@@ -9,14 +9,14 @@ Public API (imported lazily: ``import deep`` imports no torch):
 - :class:`~deep.config.DeepConfig`, :class:`~deep.config.RotationRep`,
   :class:`~deep.config.AnchorMode` — options.
 - :func:`~deep.train.train_model` -> :class:`~deep.train.TrainResult` — training;
-  :func:`~deep.cli.train_command` is ``fusionlab train``.
+  ``fusionlab train`` (``fusionlab_cli.train``) calls it.
 - :func:`~deep.checkpoint.save_checkpoint`, :func:`~deep.checkpoint.load_checkpoint`.
 - :func:`~deep.infer.predict_recordings`, :class:`~deep.infer.DeepStream` — inference.
 - :func:`~deep.bench.bench_deep` — speed (and accuracy) figures.
 
 Modules: ``config`` (options), ``features`` (what the network sees), ``model`` (the network),
 ``data`` (windows, batches, normalisation), ``train``, ``checkpoint``, ``infer``, ``fuser``,
-``cli``, ``bench``, ``testing`` (tiny hand-made recordings for tests).
+``bench``, ``testing`` (tiny hand-made recordings for tests).
 """
 
 from __future__ import annotations

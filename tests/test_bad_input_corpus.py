@@ -2,8 +2,8 @@
 
 Every bad dataset is a copy of one valid smoke dataset with one thing broken (with h5py); every
 TUM / CSV file is a few lines of text. Each case runs through the real command line: in process
-(``fusionlab.cli.main``) for speed and, for at least one case of every family (and for every
-case that involves a FIFO), as a subprocess (``python -m fusionlab.cli``) with a timeout, so a
+(``fusionlab_cli.main``) for speed and, for at least one case of every family (and for every
+case that involves a FIFO), as a subprocess (``python -m fusionlab_cli``) with a timeout, so a
 hang fails the test instead of blocking it. For each case: exit code 2, exactly one non-empty
 line on stderr that names the user's path, no traceback, no numpy repr (``np.float64(...)``),
 and nothing written beside the input (a sentinel file stays byte-identical, no file appears).
@@ -31,7 +31,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fusionlab.cli import main
 from fusionlab.errors import ValidationError
 from fusionlab.geometry import Pose
 from fusionlab.types import (
@@ -45,6 +44,7 @@ from fusionlab.types import (
     Truth,
     check_stream_contract,
 )
+from fusionlab_cli import main
 
 REC = "s1-cam1"
 RG = f"recordings/{REC}"
@@ -656,7 +656,7 @@ def snapshot(folder: Path) -> dict[str, tuple[int, str | None]]:
 def run(argv: list[str], *, as_subprocess: bool, capsys: pytest.CaptureFixture[str],
         cwd: Path) -> tuple[int, str]:
     if as_subprocess:
-        p = subprocess.run([sys.executable, "-m", "fusionlab.cli", *argv], capture_output=True,
+        p = subprocess.run([sys.executable, "-m", "fusionlab_cli", *argv], capture_output=True,
                            text=True, timeout=60, cwd=cwd)  # a hang fails (TimeoutExpired)
         return p.returncode, p.stderr
     capsys.readouterr()
@@ -757,7 +757,7 @@ def test_unreadable_file_is_refused_for_real(tmp_path: Path) -> None:
     path = _smoke_copy(tmp_path)
     path.chmod(0)
     try:
-        p = subprocess.run([sys.executable, "-m", "fusionlab.cli", "info", str(path)],
+        p = subprocess.run([sys.executable, "-m", "fusionlab_cli", "info", str(path)],
                            capture_output=True, text=True, timeout=60)
     finally:
         path.chmod(0o644)

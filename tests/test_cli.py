@@ -10,13 +10,13 @@ import h5py
 import numpy as np
 import pytest
 
-from fusionlab.cli import main
 from fusionlab.io import load_dataset, save_dataset, write_tum
 from fusionlab.types import Trajectory
+from fusionlab_cli import main
 
 
 def run_cli(*args: str) -> tuple[int, str, str]:
-    p = subprocess.run([sys.executable, "-m", "fusionlab.cli", *args], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "fusionlab_cli", *args], capture_output=True,
                        text=True, timeout=300)
     return p.returncode, p.stdout, p.stderr
 

@@ -16,7 +16,7 @@ import pytest
 
 
 def run_cli(*args: str, code: str | None = None) -> tuple[int, str, str]:
-    cmd = [sys.executable, "-m", "fusionlab.cli", *args] if code is None else [
+    cmd = [sys.executable, "-m", "fusionlab_cli", *args] if code is None else [
         sys.executable, "-c", code, *args]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     return p.returncode, p.stdout, p.stderr
@@ -111,6 +111,6 @@ def test_no_arguments_prints_the_help_not_an_error() -> None:
 def test_usage_errors_need_no_click_package() -> None:
     """Even where ``click`` is installed beside a typer that vendors it, it is never imported."""
     code = ("import sys; sys.modules['click'] = None; sys.argv[0] = 'fusionlab'; "
-            "from fusionlab.cli import main; sys.exit(main(sys.argv[1:]))")
+            "from fusionlab_cli import main; sys.exit(main(sys.argv[1:]))")
     assert_usage_error(["info"], "info", "path", code=code)
     assert_usage_error(["compare", "--workers", "abc"], "compare", "--workers", code=code)

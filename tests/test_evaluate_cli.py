@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from fusionlab.cli import main
+from fusionlab_cli import main
 
 # Ground truth: four poses 1 m apart along x, identity rotations.
 GT = """# t x y z qx qy qz qw
@@ -95,7 +95,7 @@ def test_error_against_length_by_hand(tmp_path: Path,
 
 
 def run_cli(*args: str) -> tuple[int, str, str]:
-    p = subprocess.run([sys.executable, "-m", "fusionlab.cli", *args], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "fusionlab_cli", *args], capture_output=True,
                        text=True, timeout=120)
     return p.returncode, p.stdout, p.stderr
 

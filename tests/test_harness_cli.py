@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from fusionlab.cli import main
 from fusionlab.io import save_dataset
 from fusionlab.types import Dataset
+from fusionlab_cli import main
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +22,7 @@ def smoke_file(smoke: Dataset, tmp_path_factory: pytest.TempPathFactory) -> Path
 
 
 def run_cli(*args: str) -> tuple[int, str, str]:
-    p = subprocess.run([sys.executable, "-m", "fusionlab.cli", *args], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "fusionlab_cli", *args], capture_output=True,
                        text=True, timeout=120)
     return p.returncode, p.stdout, p.stderr
 

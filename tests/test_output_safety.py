@@ -28,7 +28,7 @@ METHODS = "evo-only,magnetic-only"
 
 def run_cli(*args: str, cwd: Path | None = None,
             env: dict[str, str] | None = None) -> tuple[int, str, str]:
-    p = subprocess.run([sys.executable, "-m", "fusionlab.cli", *args], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "fusionlab_cli", *args], capture_output=True,
                        text=True, timeout=300, cwd=cwd, env=env)
     return p.returncode, p.stdout, p.stderr
 

@@ -151,7 +151,7 @@ def test_bad_sweep_arguments_are_config_errors(tmp_path: Path) -> None:
 
 
 def test_cli_rejects_bad_kind_and_values(tmp_path: Path) -> None:
-    from evaluation.sweep_cli import parse_values, sweep_command
+    from fusionlab_cli.sweep import parse_values, sweep_command
 
     with pytest.raises(ConfigError):
         sweep_command("bogus", out=tmp_path / "x")
@@ -256,7 +256,7 @@ def test_cli_end_to_end(tmp_path: Path) -> None:
     import typer
     from typer.testing import CliRunner
 
-    from evaluation.sweep_cli import sweep_command
+    from fusionlab_cli.sweep import sweep_command
 
     app = typer.Typer()
     app.command("sweep")(sweep_command)

@@ -113,16 +113,17 @@ def train_command(
         TimeRemainingColumn,
     )
 
+    from deep.config import ANCHORED_CONFIG, DeepConfig, resolve_device
+    from deep.train import EpochLog, train_model
     from fusionlab.errors import ConfigError
     from fusionlab.provenance import generator_identity
-
-    from .config import ANCHORED_CONFIG, DeepConfig, resolve_device
-    from .train import EpochLog, train_model
 
     device = resolve_device(device)  # a bad device fails before minutes of simulation
     variants = {"paper": DeepConfig(), "anchored": ANCHORED_CONFIG}
     if variant not in variants:
         raise ConfigError(f"unknown --variant '{variant}' (paper or anchored)")
+    if seed < 0:
+        raise ConfigError(f"--seed must be >= 0, got {seed}")
 
     out = out or Path(f"endo-vmfusenet-{preset if dataset is None else dataset.stem}.pt")
     console = Console(stderr=True)
@@ -171,7 +172,7 @@ def train_command(
                   f"beta {result.beta:.4g}, {result.train_seconds:.0f} s "
                   f"({result.seconds_per_epoch:.1f} s/epoch)")
     if plot:
-        from .plots import plot_checkpoint
+        from deep.plots import plot_checkpoint
 
         console.print(f"training curve: {plot_checkpoint(out)}")
     typer.echo(str(out))

@@ -15,7 +15,7 @@ from typing import Annotated
 
 import typer
 
-from .errors import FusionlabError
+from fusionlab.errors import FusionlabError
 
 __all__ = ["app", "main"]
 
@@ -44,10 +44,10 @@ def simulate(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Simulate a dataset (EVO + magnetic streams with ground truth) and write it as HDF5."""
-    from .errors import ConfigError
-    from .io import save_dataset
-    from .progress import progress_bar
-    from .sim import simulate_from_trajectory, simulate_preset
+    from fusionlab.errors import ConfigError
+    from fusionlab.io import save_dataset
+    from fusionlab.progress import progress_bar
+    from fusionlab.sim import simulate_from_trajectory, simulate_preset
 
     if seed < 0:
         raise ConfigError(f"--seed must be >= 0, got {seed}")
@@ -69,7 +69,7 @@ def info(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Summarize a dataset: recordings, rates, frames, split sizes."""
-    from .io import load_dataset
+    from fusionlab.io import load_dataset
 
     s = load_dataset(path).summary()
     if as_json:
@@ -94,7 +94,7 @@ def info(
 @app.command()
 def methods() -> None:
     """List the registered methods."""
-    from .registry import METHODS, UNCALIBRATED_SUFFIX
+    from fusionlab.registry import METHODS, UNCALIBRATED_SUFFIX
 
     width = max(len(name) for name in METHODS)
     for name, spec in METHODS.items():
@@ -123,9 +123,10 @@ def _register_package_commands() -> None:
     import importlib
 
     for module_name, commands in (
-        ("deep.cli", {"train": "train_command"}),
-        ("evaluation.cli", {"compare": "compare_command", "evaluate": "evaluate_command"}),
-        ("evaluation.sweep_cli", {"sweep": "sweep_command"}),
+        ("fusionlab_cli.train", {"train": "train_command"}),
+        ("fusionlab_cli.compare", {"compare": "compare_command", "evaluate": "evaluate_command"}),
+        ("fusionlab_cli.sweep", {"sweep": "sweep_command"}),
+        ("evaluation.faults_cli", {"faults": "faults_command"}),
     ):
         try:
             module = importlib.import_module(module_name)

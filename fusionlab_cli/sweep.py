@@ -19,9 +19,8 @@ DEFAULT_OUT_ROOT = Path("reports/sweeps")
 
 def parse_values(text: str | None, kind: str) -> list[float] | None:
     """``"0,50,100"`` in the kind's display unit (ms, deg/mm, factor) -> library units."""
+    from evaluation.sweeps import FACTORS, SweepKind
     from fusionlab.errors import ConfigError
-
-    from .sweeps import FACTORS, SweepKind
 
     if kind not in {k.value for k in SweepKind}:
         raise ConfigError(f"unknown sweep kind {kind!r}; known: "
@@ -102,13 +101,19 @@ def sweep_command(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Re-simulate with one factor varied, run the methods, plot RMSE against it, save JSON."""
+    from evaluation.report import LEGACY_FORMATS
+    from evaluation.sweeps import (
+        FACTORS,
+        SweepOptions,
+        check_values,
+        resolve_preset,
+        run_sweep,
+        write_sweep,
+    )
     from fusionlab.errors import ConfigError
     from fusionlab.io.atomic import check_publish_target
     from fusionlab.progress import progress_bar
-
-    from .cli import parse_methods
-    from .report import LEGACY_FORMATS
-    from .sweeps import FACTORS, SweepOptions, check_values, resolve_preset, run_sweep, write_sweep
+    from fusionlab_cli.compare import parse_methods
 
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")

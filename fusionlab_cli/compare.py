@@ -1,6 +1,6 @@
 """``fusionlab compare`` and ``fusionlab evaluate``: thin commands over the evaluation library.
 
-Registered by :mod:`fusionlab.cli`. Only typer and the standard library are imported here at
+Registered by :mod:`fusionlab_cli.app`. Only typer and the standard library are imported here at
 module level (``fusionlab --help`` stays fast); every command imports what it needs when it runs.
 Bad input raises a :class:`~fusionlab.errors.FusionlabError`, which the CLI prints as one line
 with exit code 2.
@@ -109,13 +109,12 @@ def compare_command(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Fit and run every method on a split, score them, write the report (Markdown, JSON, PNG)."""
+    from evaluation.datasets import cached_preset
+    from evaluation.harness import CompareOptions, DeepPolicy, compare
+    from evaluation.report import LEGACY_FORMATS, write_report
     from fusionlab.errors import ConfigError
     from fusionlab.io.atomic import check_publish_target
     from fusionlab.progress import progress_bar
-
-    from .datasets import cached_preset
-    from .harness import CompareOptions, DeepPolicy, compare
-    from .report import LEGACY_FORMATS, write_report
 
     names = parse_methods(methods)
     try:
@@ -150,7 +149,7 @@ def compare_command(
     if sweep_path is None and not quick and (DEFAULT_OFFSET_SWEEP / "results.json").exists():
         sweep_path = DEFAULT_OFFSET_SWEEP
     if sweep_path is not None:
-        from .sweeps import read_offset_sweep
+        from evaluation.sweeps import read_offset_sweep
 
         sweep = read_offset_sweep(sweep_path)
     options = CompareOptions(deep=DeepPolicy.RETRAIN if retrain else policy)
@@ -195,9 +194,8 @@ def evaluate_command(
     """Translational, rotational and direction errors of any TUM estimate against ground truth."""
     import math
 
+    from evaluation.tum_eval import evaluate_tum_pair
     from fusionlab.errors import ConfigError
-
-    from .tum_eval import evaluate_tum_pair
 
     if not (math.isfinite(max_diff) and max_diff >= 0):
         raise ConfigError(f"--max-diff must be a finite number >= 0, got {max_diff}")
