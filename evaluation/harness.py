@@ -266,7 +266,7 @@ def _fit_deep(fuser: Fuser, dataset: Dataset, train: list[Recording],
     def on_epoch(log: Any) -> None:
         per = (time.perf_counter() - t0) / max(log.epoch, 1)
         left = "" if max_epochs is None else \
-            f", at most {_minutes(per * (max_epochs - log.epoch))} left"
+            f", at most {_minutes(per * (max_epochs - log.epoch))} left, less if it stops early"
         emit(f"{name}: training epoch {log.epoch}/{max_epochs or '?'} "
              f"(val {log.val_trans_rmse_mm:.2f} mm, {per:.1f} s/epoch{left})", advance=False)
 

@@ -72,7 +72,9 @@ def _plain_lines(title: str) -> Iterator[ProgressFn]:
     def line(done: int, total: int, what: str) -> str:
         elapsed = time.monotonic() - t0
         left = ""
-        if total and 0 < done < total:
+        # a step that carries its own estimate (a training epoch) knows better than the rate
+        # of finished steps, which stalls while one long step runs
+        if total and 0 < done < total and "left" not in what:
             left = f", ~{elapsed * (total - done) / done:.0f} s left"
         count = f"{done}/{total} " if total else ""
         return f"{title}: {count}{what} ({elapsed:.0f} s{left})"
