@@ -59,7 +59,7 @@ from fusionlab.geometry import Pose, align_kabsch, angle_between
 from fusionlab.types import Recording, Truth
 
 from .calibration_types import Calibration, ClockModel, NoiseModel
-from .common import evo_body_increments, evo_body_poses_V
+from .evo_body import evo_body_increments, evo_body_poses_V
 
 __all__ = [
     "CalibrationError",
@@ -74,6 +74,7 @@ __all__ = [
     "MotionPairs",
     "motion_pairs",
     "calibrate",
+    "clock_for",
     "calibrate_hand_eye",
     "calibrate_magnetic",
     "estimate_clock_xcorr",
@@ -844,6 +845,16 @@ def _mag_valid(rec: Recording) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     m = rec.mag
     v = m.valid
     return np.array(m.t[v]), np.array(m.values[v, :3]), np.array(m.values[v, 3:6])
+
+
+def clock_for(calib: Calibration, recording: Recording) -> ClockModel:
+    """The clock of a recording: fitted on it, estimated online from its own streams (a
+    calibrated calibration with ``estimate_unseen_clock``), or the raw clock."""
+    if recording.name in calib.clocks:
+        return calib.clocks[recording.name]
+    if calib.calibrated and calib.estimate_unseen_clock:
+        return estimate_clock_online(recording, calib)
+    return ClockModel()
 
 
 def estimate_clock_online(recording: Recording, calib: Calibration,

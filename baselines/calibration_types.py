@@ -140,16 +140,6 @@ class Calibration:
     def scale(self, camera: str) -> float:
         return float(self.evo_scale.get(camera, 1.0))
 
-    def clock_for(self, recording: Recording) -> ClockModel:
-        """The clock of a recording: fitted, estimated from its own streams, or raw."""
-        if recording.name in self.clocks:
-            return self.clocks[recording.name]
-        if self.calibrated and self.estimate_unseen_clock:
-            from .calibration import estimate_clock_online
-
-            return estimate_clock_online(recording, self)
-        return ClockModel()
-
     def with_(self, **changes: Any) -> Calibration:
         return replace(self, **changes)
 

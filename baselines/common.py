@@ -9,35 +9,41 @@ loss (the relocalization jump hides in the increment across the gap).
 Magnetic samples (``p_S``, ``m_S``) become ``p_WM = T_WS p_S`` and ``m_W = R_WS m_S`` at camera
 times ``t_cam = clock.mag_to_cam(t_mag)``. The measurement model of both is
 ``p_WM = p_WB + R_WB p_BM`` and ``m_W = R_WB m_B``.
+
+Sensor faults are screened here for every classical fuser alike, in the batch and the streaming
+forms: :func:`usable_mask` / :func:`clean_sample` (samples no sensor can produce, and exact
+repeats of the previous sample: a frozen or stuck output), :class:`EvoTrack` (EVO increments
+beyond the capsule's physical limits: unflagged relocalization jumps and wrong matches) and
+:class:`MagGuard` (a magnetic output stuck while EVO says the capsule moves; magnetic clock
+jumps, re-locked online against EVO).
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from fusionlab.fuser import Fuser, Measurement
-from fusionlab.geometry import Pose
+from fusionlab.fuser import (
+    MAX_ABS_POSITION,
+    UNIT_NORM_TOL,
+    Fuser,
+    Measurement,
+    screen_measurement,
+)
 from fusionlab.types import Recording, Stream
 
+from .calibration import clock_for
 from .calibration_types import Calibration, ClockModel
+from .evo_body import BodyIncrements, evo_body_increments, evo_body_poses_V
 
 __all__ = ["BodyIncrements", "MagMeasurements", "evo_body_poses_V", "evo_body_increments",
            "mag_measurements_W", "prepare", "Prepared", "recording_measurements",
-           "CalibratedFuser"]
-
-
-@dataclass(frozen=True, eq=False)
-class BodyIncrements:
-    """Per camera frame i: the body motion from frame i-1 to i (``inc[0]`` is the identity)."""
-
-    t: np.ndarray  #: (N,) camera-clock frame times
-    poses_V: Pose  #: (N,) body poses in V (invalid frames hold the identity)
-    frame_valid: np.ndarray  #: (N,) EVO tracked at this frame
-    inc: Pose  #: (N,) dT_i = T_VB(i-1)^-1 T_VB(i), identity where unusable
-    inc_valid: np.ndarray  #: (N,) the increment is usable
+           "CalibratedFuser", "SampleLimits", "clean_sample", "usable_mask", "RepeatFilter",
+           "MagGuard", "GuardConfig", "increment_plausible", "EvoTrack", "rotation_angle"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,32 +66,6 @@ class Prepared:
     clock: ClockModel
 
 
-def evo_body_poses_V(evo: Stream, T_BC: Pose, scale: float) -> tuple[Pose, np.ndarray]:
-    """Body poses in V from the EVO stream: ``T_VB = T_VC(t/s) @ T_BC^-1``; (poses, valid)."""
-    T_VC = evo.poses()
-    T_VC = Pose(np.asarray(T_VC.translation) / scale, T_VC.rotation)
-    T_CB = T_BC.inv()
-    T_CB_n = Pose(np.tile(T_CB.translation, (len(evo), 1)),
-                  Rotation.concatenate([T_CB.rotation] * len(evo)))
-    return T_VC @ T_CB_n, evo.valid.copy()
-
-
-def evo_body_increments(evo: Stream, T_BC: Pose, scale: float) -> BodyIncrements:
-    poses, valid = evo_body_poses_V(evo, T_BC, scale)
-    n = len(evo)
-    inc_t = np.zeros((n, 3))
-    inc_r = Rotation.identity(n)
-    inc_valid = np.zeros(n, dtype=bool)
-    if n > 1:
-        d = poses[:-1].inv() @ poses[1:]
-        ok = valid[:-1] & valid[1:]
-        inc_t[1:] = np.where(ok[:, None], d.translation, 0.0)
-        rv = np.where(ok[:, None], d.rotation.as_rotvec(), 0.0)
-        inc_r = Rotation.from_rotvec(np.vstack([np.zeros((1, 3)), rv]))
-        inc_valid[1:] = ok
-    return BodyIncrements(evo.t.copy(), poses, valid, Pose(inc_t, inc_r), inc_valid)
-
-
 def mag_measurements_W(mag: Stream, calib: Calibration, clock: ClockModel) -> MagMeasurements:
     v = mag.values
     valid = mag.valid.copy()
@@ -97,12 +77,99 @@ def mag_measurements_W(mag: Stream, calib: Calibration, clock: ClockModel) -> Ma
     return MagMeasurements(clock.mag_to_cam(mag.t), p_W, m_W, valid)
 
 
-def prepare(recording: Recording, calib: Calibration) -> Prepared:
-    """EVO increments and magnetic measurements of one recording under one calibration."""
+def prepare(recording: Recording, calib: Calibration,
+            limits: SampleLimits | None = None) -> Prepared:
+    """EVO increments and magnetic measurements of one recording under one calibration.
+
+    Samples that no sensor can produce are treated as invalid first (:func:`usable_mask`):
+    implausible values, and a sample that exactly repeats the one before it (a frozen or
+    stuck output: a live sensor's noise never repeats bit for bit)."""
+    limits = limits or SampleLimits()
+    evo_s = _masked(recording.evo, usable_mask(recording.evo, "evo", limits))
+    mag_s = _masked(recording.mag, usable_mask(recording.mag, "mag", limits))
     cam = recording.meta.camera
-    evo = evo_body_increments(recording.evo, calib.hand_eye(cam), calib.scale(cam))
-    clock = calib.clock_for(recording)
-    return Prepared(evo, mag_measurements_W(recording.mag, calib, clock), calib, clock)
+    evo = evo_body_increments(evo_s, calib.hand_eye(cam), calib.scale(cam))
+    clock = clock_for(calib, recording)
+    return Prepared(evo, mag_measurements_W(mag_s, calib, clock), calib, clock)
+
+
+# --- sample sanity (every path, batch and streaming) ------------------------------------------
+@dataclass(frozen=True)
+class SampleLimits:
+    """What a sample must satisfy to be used at all (else it is skipped and counted): the
+    streaming rule of :func:`fusionlab.fuser.screen_measurement`, for the batch forms too.
+
+    ``max_mag_range_m``, ``max_evo_range_m``: largest plausible |position| (the core's
+    ``MAX_ABS_POSITION``); ``unit_tol``: quaternions and axes must have unit norm within this
+    (``UNIT_NORM_TOL``); ``repeats``: a sample equal to the one before it in every value is a
+    frozen or stuck output, not a measurement (a live sensor's noise never repeats bit for
+    bit)."""
+
+    max_mag_range_m: float = MAX_ABS_POSITION["mag"]
+    max_evo_range_m: float = MAX_ABS_POSITION["evo"]
+    unit_tol: float = UNIT_NORM_TOL
+    repeats: bool = True
+
+
+def clean_sample(stream: str, values: np.ndarray) -> np.ndarray | None:
+    """A streamed *valid* sample's values as :func:`fusionlab.fuser.screen_measurement` makes
+    them safe (``evo``: 7 values, ``mag``: 6; unit vectors renormalized), or None when the
+    sample cannot be used (wrong length, non-finite, zero quaternion or axis, absurd
+    position)."""
+    screened, _ = screen_measurement(Measurement(stream, 0.0, values, True))
+    if not screened.valid:
+        return None
+    return np.array(screened.values, dtype=np.float64).reshape(-1)
+
+
+def usable_mask(stream: Stream, kind: str, limits: SampleLimits | None = None) -> np.ndarray:
+    """Valid samples of a recording's ``evo`` or ``mag`` stream that :func:`clean_sample`
+    accepts and that do not repeat the sample before them exactly (vectorized)."""
+    limits = limits or SampleLimits()
+    v = stream.values
+    ok = stream.valid.copy()
+    rng = limits.max_evo_range_m if kind == "evo" else limits.max_mag_range_m
+    n = 7 if kind == "evo" else 6
+    if v.shape[1] < n:
+        return np.zeros(len(stream), bool)
+    with np.errstate(invalid="ignore"):
+        ok &= np.isfinite(v[:, :n]).all(axis=1)
+        ok &= np.linalg.norm(np.where(ok[:, None], v[:, :3], 0.0), axis=1) <= rng
+        unit = np.linalg.norm(np.where(ok[:, None], v[:, 3:n], 1.0), axis=1)
+        ok &= np.abs(unit - 1.0) <= limits.unit_tol
+    if limits.repeats and len(v) > 1:
+        same = np.all(v[1:, :n] == v[:-1, :n], axis=1)
+        ok[1:] &= ~same
+    return ok
+
+
+def _masked(stream: Stream, ok: np.ndarray) -> Stream:
+    if np.array_equal(ok, stream.valid):
+        return stream
+    return stream.with_(valid=ok)
+
+
+class RepeatFilter:
+    """The streaming form of the repeat rule of :func:`usable_mask`: remembers the previous
+    sample of each stream (valid or not) and says whether a new one repeats it exactly."""
+
+    def __init__(self, limits: SampleLimits | None = None) -> None:
+        self.limits = limits or SampleLimits()
+        self._last: dict[str, np.ndarray | None] = {}
+
+    def repeats(self, stream: str, values: Any) -> bool:
+        try:
+            v = np.array(values, dtype=np.float64).ravel()
+        except (TypeError, ValueError):
+            v = None
+        n = 7 if stream == "evo" else 6
+        prev = self._last.get(stream)
+        self._last[stream] = v
+        if not self.limits.repeats or v is None or prev is None:
+            return False
+        if v.shape[0] < n or prev.shape[0] < n:
+            return False
+        return bool(np.all(v[:n] == prev[:n]))
 
 
 def recording_measurements(recording: Recording, clock: ClockModel | None = None
@@ -153,3 +220,403 @@ class CalibratedFuser(Fuser):
         from .calibration import calibrate  # imported only when fitting
 
         self.calibration = calibrate(train)
+
+
+# --- EVO jumps --------------------------------------------------------------------------------
+#: Fastest plausible capsule motion: 0.1 m/s and 90 deg/s, about 3x the fastest motion in the
+#: simulator's ground truth (35 mm/s, 27 deg/s) and far above a capsule moved by peristalsis
+#: or an external magnet; an EVO increment beyond it (plus one relocalization error) is a jump.
+MAX_SPEED_M_S = 0.1
+MAX_RATE_RAD_S = math.radians(90.0)
+
+
+def increment_plausible(rotvec: np.ndarray, trans: np.ndarray, dt: float | np.ndarray,
+                        max_speed_m_s: float = MAX_SPEED_M_S,
+                        max_rate_rad_s: float = MAX_RATE_RAD_S,
+                        margin_m: float = 0.0, margin_rad: float = 0.0) -> np.ndarray:
+    """Whether body increments (rotation vector, translation; one or (N, 3)) over ``dt`` s are
+    within the capsule's physical limits (an unflagged EVO relocalization jump is not)."""
+    rv = np.atleast_2d(np.asarray(rotvec, dtype=np.float64))
+    tr = np.atleast_2d(np.asarray(trans, dtype=np.float64))
+    dt = np.asarray(dt, dtype=np.float64)
+    ok = ((np.linalg.norm(tr, axis=1) <= max_speed_m_s * dt + margin_m)
+          & (np.linalg.norm(rv, axis=1) <= max_rate_rad_s * dt + margin_rad))
+    return ok
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle (rad) of a rotation matrix."""
+    return math.acos(max(-1.0, min(1.0, (float(R[0, 0] + R[1, 1] + R[2, 2]) - 1.0) / 2.0)))
+
+
+class EvoTrack:
+    """Sorts EVO frames, one at a time, into a trusted chain: unflagged jumps and wrong matches
+    are kept out of it.
+
+    The *anchor* is the last trusted frame. A new tracked frame is trusted when EVO's increment
+    from the anchor is physically plausible (:func:`increment_plausible` over the time since
+    the anchor, plus 5 relocalization sigmas when EVO lost track in between). Otherwise it is
+    a *suspect*: a one-frame wrong match (the next frame returns to the chain: the increment
+    from the anchor across it is plausible again) or a jump EVO keeps (after ``max_suspects``
+    suspects in a row the chain restarts at the current frame: a new segment, EVO's frame has
+    changed). After a tracking loss an implausible first frame starts a new segment at once.
+
+    :meth:`step` returns ``(increment_ok, span)``: whether the plain increment from the
+    previous frame may be used, and, when the frame links back to an anchor older than the
+    previous frame (across a loss or a wrong match), ``(a, dR, dp, lost)``: the anchor's frame
+    index, EVO's increment from it and whether a loss lies in between. ``segment`` numbers
+    the chains; ``trusted`` says whether the last frame joined the chain.
+    """
+
+    def __init__(self, *, max_speed_m_s: float = MAX_SPEED_M_S,
+                 max_rate_rad_s: float = MAX_RATE_RAD_S, reloc_trans_m: float = 1.5e-3,
+                 reloc_rot_rad: float = math.radians(2.0), max_span_s: float = 10.0,
+                 max_suspects: int = 3) -> None:
+        self.max_speed, self.max_rate = max_speed_m_s, max_rate_rad_s
+        self.margin_m = 5.0 * math.sqrt(3.0) * reloc_trans_m
+        self.margin_rad = 5.0 * math.sqrt(3.0) * reloc_rot_rad
+        self.max_span_s, self.max_suspects = max_span_s, max_suspects
+        self._anchor: tuple[int, float, np.ndarray, np.ndarray] | None = None
+        self._prev: tuple[int, float, np.ndarray, np.ndarray] | None = None
+        self._lost = False
+        self._suspects = 0
+        self._i = -1
+        self.segment = 0
+        self.trusted = False
+        self.n_jumps = 0  #: frames kept out of the chain (wrong matches, jumps)
+
+    def _plausible(self, a: tuple[int, float, np.ndarray, np.ndarray], t: float,
+                   R: np.ndarray, p: np.ndarray, lost: bool
+                   ) -> tuple[bool, np.ndarray, np.ndarray]:
+        _, ta, Ra, pa = a
+        dR = Ra.T @ R
+        dp = Ra.T @ (p - pa)
+        dt = t - ta
+        m_t, m_r = (self.margin_m, self.margin_rad) if lost else (0.0, 0.0)
+        ok = (dt <= self.max_span_s
+              and math.sqrt(float(dp @ dp)) <= self.max_speed * dt + m_t
+              and rotation_angle(dR) <= self.max_rate * dt + m_r)
+        return ok, dR, dp
+
+    def step(self, t: float, R: np.ndarray | None, p: np.ndarray | None
+             ) -> tuple[bool, tuple[int, np.ndarray, np.ndarray, bool] | None]:
+        self._i += 1
+        i = self._i
+        if R is None or p is None:
+            self._lost = self._lost or self._anchor is not None
+            self._prev = None
+            self.trusted = False
+            return False, None
+        cur = (i, float(t), np.asarray(R, dtype=np.float64), np.asarray(p, dtype=np.float64))
+        prev, self._prev = self._prev, cur
+        a = self._anchor
+        if a is None:
+            self._anchor, self._lost, self._suspects = cur, False, 0
+            self.segment += 1
+            self.trusted = True
+            return False, None
+        ok, dR, dp = self._plausible(a, t, cur[2], cur[3], self._lost)
+        if ok:
+            span = None if a[0] == i - 1 else (a[0], dR, dp, self._lost)
+            self._anchor, self._lost, self._suspects = cur, False, 0
+            self.trusted = True
+            return a[0] == i - 1, span
+        self.n_jumps += 1
+        if self._lost:  # relocalized elsewhere: a new chain starts here
+            self._anchor, self._lost, self._suspects = cur, False, 0
+            self.segment += 1
+            self.trusted = True
+            return False, None
+        self._suspects += 1
+        inc_ok = False
+        if prev is not None and prev[0] == i - 1 and prev[0] != a[0]:
+            inc_ok = self._plausible(prev, t, cur[2], cur[3], False)[0]
+        if self._suspects >= self.max_suspects:  # EVO keeps the jump: restart the chain here
+            self._anchor, self._suspects = cur, 0
+            self.segment += 1
+            self.trusted = True
+        else:
+            self.trusted = False
+        return inc_ok, None
+
+
+# --- the magnetic guard: stuck outputs, clock jumps -------------------------------------------
+@dataclass(frozen=True)
+class GuardConfig:
+    """Options of :class:`MagGuard` (distances in m, times in s).
+
+    Stuck output: the magnet's displacement over ``stuck_lags_s`` as the magnetic samples show
+    it (means over ``average_s``) against EVO's (the magnet's path in EVO's frame through the
+    calibrated hand-eye and lever arm; distances need no frame alignment). Judged only when
+    EVO moved the magnet by at least ``stuck_min_motion_m`` (3 mm: about 7 sigma of the
+    difference of two 10-sample means at the benchmark's 1 mm noise); below ``stuck_ratio``
+    of EVO's displacement the sensor is stuck (its samples are dropped until it moves again:
+    above ``moving_ratio``). The run is taken to have started at the earliest sample that stays
+    within ``stuck_radius_m`` of the stuck value. Chosen on the benchmark's *training* parts:
+    0.04 % of the clean samples dropped, a stuck output with 0.5 mm noise found within
+    1-2 s (40-100 samples).
+
+    Clock jump: a step between consecutive magnetic timestamps above ``clock_gap_s`` is either
+    a dropout (samples lost) or the clock jumping by the step less one period (nothing lost).
+    The samples after it are tested against both, by their distances to the samples of the
+    ``clock_anchor_s`` before the step compared with EVO's (a sequential likelihood ratio,
+    ``clock_llr``, after at least ``clock_min_samples``), and held back until one wins (at most
+    ``clock_decide_s``, then the likelier one); the test goes on for ``clock_monitor_s`` and may
+    still switch. ``sigma_m``: the magnetic position noise of the test (None: the
+    calibration's)."""
+
+    enabled: bool = True
+    stuck_lags_s: tuple[float, ...] = (1.0, 2.0, 4.0, 8.0)
+    stuck_min_motion_m: float = 3.0e-3
+    stuck_ratio: float = 0.25
+    stuck_radius_m: float = 2.0e-3
+    moving_ratio: float = 0.6
+    average_s: float = 0.2
+    stuck_every: int = 5
+    clock_gap_s: float = 0.1
+    clock_anchor_s: float = 2.0
+    clock_min_samples: int = 5
+    clock_decide_s: float = 1.0
+    clock_monitor_s: float = 5.0
+    clock_llr: float = 16.0
+    history_s: float = 10.0
+    sigma_m: float | None = None
+
+
+class MagGuard:
+    """Screens magnetic samples against EVO, causally, one camera frame at a time.
+
+    Call :meth:`frame` for every camera frame (EVO's body pose in V, None when not tracked),
+    then :meth:`samples` with the magnetic samples released at that frame ``(t_cam, p_W,
+    m_W)``; it returns the samples to use, each ``(t_cam, p_W, m_W)`` with ``t_cam``
+    corrected for a detected clock jump (such a sample then lies in the past: a delayed
+    measurement). Both use only data up to the frame. The same object serves the batch and
+    the streaming forms of every classical fuser, so both see the same samples.
+    """
+
+    def __init__(self, p_BM: np.ndarray, sigma_m: float, config: GuardConfig | None = None
+                 ) -> None:
+        from collections import deque
+
+        self.cfg = config or GuardConfig()
+        self.p_BM = np.asarray(p_BM, dtype=np.float64)
+        self.sigma = float(self.cfg.sigma_m or sigma_m)
+        self._evo_t: deque[float] = deque()
+        self._evo_p: deque[np.ndarray] = deque()
+        self._evo_seg: deque[int] = deque()
+        self._track = EvoTrack()
+        self._mag: deque[tuple[float, float, np.ndarray, bool]] = deque()  # t_base, t, p, used
+        self._periods: deque[float] = deque(maxlen=25)
+        self._t_last: float | None = None
+        self.offset = 0.0  #: correction subtracted from the camera-clock times (s)
+        self.stuck = False
+        #: (onset, detection) camera times of each stuck run found; ``new_stuck``: the onset of
+        #: a run found at the last call, for the fuser to take back what it used since
+        self.stuck_runs: list[tuple[float, float]] = []
+        self.new_stuck: float | None = None
+        self._test: dict[str, Any] | None = None
+        self._n = 0
+        self.counters = {"stuck_dropped": 0, "clock_held": 0, "clock_jumps": 0,
+                         "clock_tests": 0}
+
+    # -- EVO ---------------------------------------------------------------------------------
+    def frame(self, t: float, R_VB: np.ndarray | None, p_VB: np.ndarray | None) -> None:
+        if not self.cfg.enabled:
+            return
+        self._track.step(t, R_VB, p_VB)
+        if not self._track.trusted or R_VB is None or p_VB is None:
+            return
+        self._evo_t.append(t)
+        self._evo_p.append(p_VB + R_VB @ self.p_BM)
+        self._evo_seg.append(self._track.segment)
+        while self._evo_t and self._evo_t[0] < t - self.cfg.history_s:
+            self._evo_t.popleft()
+            self._evo_p.popleft()
+            self._evo_seg.popleft()
+
+    def _evo_at(self, t: float) -> np.ndarray | None:
+        """EVO's magnet position at t in the current segment (linear between frames)."""
+        ts = self._evo_t
+        if not ts or self._evo_seg[-1] != self._track.segment:
+            return None
+        import bisect
+
+        k = bisect.bisect_left(ts, t)
+        if k >= len(ts):
+            return self._evo_p[-1] if t - ts[-1] < 1e-9 else None
+        if ts[k] == t:
+            return self._evo_p[k] if self._evo_seg[k] == self._track.segment else None
+        if k == 0 or self._evo_seg[k - 1] != self._track.segment:
+            return None
+        a = (t - ts[k - 1]) / (ts[k] - ts[k - 1])
+        return (1.0 - a) * self._evo_p[k - 1] + a * self._evo_p[k]
+
+    # -- samples -------------------------------------------------------------------------------
+    def samples(self, mags: Sequence[tuple[Any, ...]]) -> list[tuple[Any, ...]]:
+        """The samples released at a frame, each ``(t_cam, p_W, ...)`` (anything after ``p_W``
+        is passed through): those to use now, ``(corrected t_cam, p_W, ...)``. A sample held
+        back during a clock test is returned later, at the frame the test decides, with the
+        decided time (a delayed measurement); a stuck one never."""
+        if not self.cfg.enabled or not mags:
+            return list(mags)
+        out: list[tuple[Any, ...]] = []
+        for item in mags:
+            out.extend(self._sample(item))
+        return out
+
+    def _sample(self, item: tuple[Any, ...]) -> list[tuple[Any, ...]]:
+        cfg = self.cfg
+        t_base = float(item[0])
+        p = np.asarray(item[1], dtype=np.float64)
+        out: list[tuple[Any, ...]] = []
+        if self._t_last is not None:
+            step = t_base - self._t_last
+            if step > cfg.clock_gap_s:
+                out += self._start_test(t_base, step)
+            elif step > 0:
+                self._periods.append(step)
+        self._t_last = t_base if self._t_last is None else max(self._t_last, t_base)
+        held = False
+        if self._test is not None:
+            held, released = self._update_test(t_base, p, item)
+            out += released
+        t = t_base - self.offset
+        used = not held
+        if used:
+            self._n += 1
+            if self._n % max(1, cfg.stuck_every) == 0 or self.stuck:
+                self._check_stuck(t, p)
+            if self.stuck:
+                used = False
+                self.counters["stuck_dropped"] += 1
+        self._mag.append((t_base, t, p, used))
+        while self._mag and self._mag[0][1] < t - cfg.history_s:
+            self._mag.popleft()
+        if used:
+            out.append((t, *item[1:]))
+        return out
+
+    # -- stuck output ----------------------------------------------------------------------------
+    def _mean_p(self, t: float) -> np.ndarray | None:
+        """Mean position of the received samples within average_s before t (corrected times)."""
+        h = self.cfg.average_s
+        pts = [p for _, ts, p, _ in reversed(self._mag) if t - h - 1e-9 <= ts <= t + 1e-9]
+        return np.mean(pts, axis=0) if pts else None
+
+    def _check_stuck(self, t: float, p: np.ndarray) -> None:
+        cfg = self.cfg
+        h = cfg.average_s
+        e_now = self._evo_at(t - h / 2)
+        if e_now is None:
+            return
+        recent = [q for _, ts, q, _ in reversed(self._mag) if t - h <= ts]
+        m_now = np.mean(recent + [p], axis=0)
+        for lag in cfg.stuck_lags_s:
+            e_then = self._evo_at(t - lag - h / 2)
+            if e_then is None:
+                continue
+            d_evo = float(np.linalg.norm(e_now - e_then))
+            if d_evo < cfg.stuck_min_motion_m:
+                continue
+            m_then = self._mean_p(t - lag)
+            if m_then is None:
+                continue
+            d_mag = float(np.linalg.norm(m_now - m_then))
+            if d_mag < cfg.stuck_ratio * d_evo:
+                if not self.stuck:
+                    self._onset(t, m_now)
+                self.stuck = True
+                return
+            if d_mag > cfg.moving_ratio * d_evo:
+                self.stuck = False
+                return
+
+    def _onset(self, t: float, m_now: np.ndarray) -> None:
+        """When the output got stuck: the earliest received sample of the run that stays
+        within ``stuck_radius_m`` of the stuck value (the samples since then were used before
+        the detection; :attr:`stuck_runs` and :attr:`new_stuck` tell the fuser)."""
+        r2 = self.cfg.stuck_radius_m ** 2
+        t_on = t
+        for _, ts, q, _ in reversed(self._mag):
+            d = q - m_now
+            if float(d @ d) > r2:
+                break
+            t_on = ts
+        self.stuck_runs.append((t_on, t))
+        self.new_stuck = t_on
+
+    # -- clock jumps -----------------------------------------------------------------------------
+    def _release(self, T: dict[str, Any]) -> list[tuple[Any, ...]]:
+        out = [(tb - self.offset, *it[1:]) for tb, it in T["held"]]
+        T["held"] = []
+        return out
+
+    def _start_test(self, t_base: float, step: float) -> list[tuple[Any, ...]]:
+        """A new step in the timestamps: a new test (samples held by a running one are
+        released, with its current verdict)."""
+        out: list[tuple[Any, ...]] = []
+        if self._test is not None and not self._test["decided"]:
+            T = self._test
+            T["decided"] = True
+            self._set_jump(T, T["llr"] >= self.cfg.clock_llr / 4.0)
+            out = self._release(T)
+        period = float(np.median(self._periods)) if self._periods else 0.02
+        t_gap = self._t_last - self.offset if self._t_last is not None else t_base
+        anchors = [(ts, p) for _, ts, p, used in self._mag
+                   if used and t_gap - self.cfg.clock_anchor_s <= ts <= t_gap]
+        self.counters["clock_tests"] += 1
+        self._test = {"delta": step - period, "t_gap": t_base, "anchors": anchors,
+                      "llr": 0.0, "n": 0, "decided": False, "jumped": False, "held": []}
+        return out
+
+    def _update_test(self, t_base: float, p: np.ndarray, item: tuple[Any, ...]
+                     ) -> tuple[bool, list[tuple[Any, ...]]]:
+        """Feed one sample to the running test: (hold it back?, samples released now)."""
+        cfg, T = self.cfg, self._test
+        assert T is not None
+        # times of this sample under "dropout" (the offset before the step) and "jump"
+        base_off = self.offset - (T["delta"] if T["jumped"] else 0.0)
+        r = []
+        for off in (base_off, base_off + T["delta"]):
+            e = self._evo_at(t_base - off)
+            if e is None:
+                r = []
+                break
+            anchors = [(a, self._evo_at(ta)) for ta, a in T["anchors"]]
+            anchors = [(a, ea) for a, ea in anchors if ea is not None]
+            if len(anchors) < 5:
+                r = []
+                break
+            d = [np.linalg.norm(p - a) - np.linalg.norm(e - ea) for a, ea in anchors]
+            r.append(float(np.mean(np.square(d))))
+        if r:
+            T["llr"] += (r[0] - r[1]) / (2.0 * 2.0 * self.sigma ** 2)
+            T["n"] += 1
+        elapsed = t_base - T["t_gap"]
+        if not r and not T["anchors"]:
+            elapsed = math.inf  # nothing to test against: keep the clock
+        if not T["decided"]:
+            lim = cfg.clock_llr
+            sure = T["n"] >= cfg.clock_min_samples and abs(T["llr"]) >= lim
+            if sure or elapsed >= cfg.clock_decide_s:
+                T["decided"] = True
+                self._set_jump(T, T["llr"] >= (lim if sure else lim / 4.0))
+                return False, self._release(T)
+            T["held"].append((t_base, item))
+            self.counters["clock_held"] += 1
+            return True, []
+        # decided: monitor, switch on strong contrary evidence
+        if T["jumped"] and T["llr"] <= -cfg.clock_llr:
+            self._set_jump(T, False)
+        elif not T["jumped"] and T["llr"] >= cfg.clock_llr:
+            self._set_jump(T, True)
+        if elapsed >= cfg.clock_monitor_s:
+            self._test = None
+        return False, []
+
+    def _set_jump(self, T: dict[str, Any], jumped: bool) -> None:
+        if jumped == T["jumped"]:
+            return
+        self.offset += T["delta"] if jumped else -T["delta"]
+        T["jumped"] = jumped
+        self.counters["clock_jumps"] += 1 if jumped else -1

@@ -1,4 +1,4 @@
-"""Error-state EKF and manifold-aware UKF on SE(3), on filterpy (DESIGN.md section 6).
+"""Error-state EKF and manifold-aware UKF on SE(3), on filterpy (docs/architecture.md, section 4).
 
 ``ekf`` and ``ukf`` fuse EVO increments (motion) with 5-DoF magnetic samples (updates), in the
 calibrated mode (:func:`baselines.calibration.calibrate` on the training recordings) or the
@@ -43,7 +43,7 @@ The samples released at one frame are applied as one stacked update (filterpy's 
 5k-vector; the same posterior as one after the other in the linear case) when each surely
 passes its gate (``y_j^T R_j^-1 y_j <= gate``, an upper bound of its NIS); otherwise one by one.
 
-Robustness (DESIGN.md section 8): chi-square gating of every sample (NIS against
+Robustness (docs/architecture.md, section 4): chi-square gating of every sample (NIS against
 ``scipy.stats.chi2.ppf(gate_probability, dof)``); when ``recovery_count`` consecutive samples are
 rejected *and agree with each other* (each within the gate of their mean under ``R``), the
 filter, not the sensor, is wrong: ``P`` is inflated by the size of the mean innovation and the
@@ -53,6 +53,16 @@ Joseph form (filterpy); the UKF's is filterpy's ``P - K S K^T``; every posterior
 and once per frame ``P`` is checked positive-definite (Cholesky) and repaired if not; a
 non-finite step is discarded; invalid or non-finite samples are skipped, so a valid frame never
 holds NaN.
+
+Sensor faults (``fusionlab faults``): samples are sanity-checked first (non-finite, non-unit,
+absurdly far or wrongly sized samples and bit-identical repeats of the previous sample are
+skipped and counted: ``info['skipped']``, :attr:`FilterStream.skipped`); magnetic samples pass
+:class:`baselines.common.MagGuard` (a stuck output against EVO's motion is dropped; a magnetic
+clock jump is re-locked online, the samples after it then being *delayed* measurements, applied
+through the filter's own past pose at their time); a sample whose axis is more than
+``max_axis_residual_rad`` from the predicted one (a flipped axis) is rejected and never counts
+toward a recovery, and a recovery needs the rejected run to last ``recovery_min_s`` (a burst
+of a solver locked on a wrong solution does not re-open the gate).
 
 Initialisation: ``initial_pose`` (the protocol grants the ground-truth body pose at the first
 test frame) with a small covariance; without it, from the first valid magnetic sample (axis
@@ -67,6 +77,7 @@ tests check that both give the same trajectory.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from enum import Enum
@@ -83,8 +94,18 @@ from fusionlab.options import config_from
 from fusionlab.types import Recording, Trajectory
 
 from ._filterpy_adapter import GaussianStep, TangentUKF, ensure_pd, kf_predict, kf_update
+from .calibration import clock_for
 from .calibration_types import Calibration, ClockModel, NoiseModel
-from .common import CalibratedFuser, MagMeasurements, prepare, recording_measurements
+from .common import (
+    CalibratedFuser,
+    GuardConfig,
+    MagGuard,
+    MagMeasurements,
+    RepeatFilter,
+    clean_sample,
+    prepare,
+    recording_measurements,
+)
 
 __all__ = [
     "FilterConfig",
@@ -164,7 +185,29 @@ class FilterConfig:
     init_roll_sigma_rad:
         Roll variance about ``m_B`` when initialising from a magnetic sample (unobservable).
     max_mag_lag_s:
-        Samples older than this at the frame where they are processed are dropped.
+        Samples older than this at the frame where they are processed are delayed
+        measurements: applied through the filter's own past pose at their time (the motion
+        since then compensated as a lever arm), up to ``max_delay_s`` (2 s: a magnetic clock
+        test holds samples back for at most 1 s, after a 0.5 s jump); older ones are dropped.
+    recovery_min_s:
+        The recovery also needs the rejected run to last this long (1 s: longer than a burst of
+        a solver locked on a wrong solution; the filter, while EVO tracks, cannot become wrong
+        by many sigma within a second).
+    max_axis_residual_rad:
+        A sample whose axis is farther than this (90 deg) from the predicted one is rejected
+        outright (a flipped axis: no motion flips the capsule between samples) and never counts
+        toward a recovery.
+    mag_guard:
+        Screen the magnetic samples with :class:`baselines.common.MagGuard` (stuck output
+        against EVO's motion, magnetic clock jumps re-locked online).
+    max_valid_pos_sigma_m:
+        A frame whose position standard deviation (largest axis) exceeds this (10 mm) is
+        reported invalid: the filter has had neither sensor for seconds and does not vouch
+        for it (never while a sensor works: with magnetic samples it stays near their noise).
+    stuck_takeback_s:
+        When the guard finds the output stuck, the state goes back to the last frame before
+        the run began (at most this long ago) and on by the motion since: the stuck samples
+        used before the detection are taken back.
     ukf_alpha, ukf_beta, ukf_kappa:
         Merwe scaled sigma points; the default (1, 2, 0) puts the 12 outer points at
         ``sqrt(6) sigma`` with non-negative covariance weights.
@@ -193,6 +236,12 @@ class FilterConfig:
     init_pos_sigma_m: float = 1.0e-4
     init_roll_sigma_rad: float = 1.0
     max_mag_lag_s: float = 0.1
+    recovery_min_s: float = 1.0
+    max_axis_residual_rad: float = float(np.deg2rad(90.0))
+    mag_guard: bool = True
+    max_valid_pos_sigma_m: float = 0.01
+    max_delay_s: float = 2.0
+    stuck_takeback_s: float = 5.0
     ukf_alpha: float = 1.0
     ukf_beta: float = 2.0
     ukf_kappa: float = 0.0
@@ -210,6 +259,8 @@ class FilterConfig:
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"FilterConfig.{name} must be finite and > 0, got {v!r}")
         for name in ("loss_rot_sigma_rad_sqrt_s", "loss_trans_sigma_m_sqrt_s", "max_mag_lag_s",
+                     "recovery_min_s", "max_axis_residual_rad", "max_delay_s",
+                     "stuck_takeback_s", "max_valid_pos_sigma_m",
                      "evo_outlier_rot_rad", "evo_outlier_trans_m", "reloc_rot_sigma_rad",
                      "reloc_trans_sigma_m", "max_bridge_s"):
             v = getattr(self, name)
@@ -818,6 +869,9 @@ class _Counters:
     replays: int = 0
     bridges: int = 0
     bridges_rejected: int = 0
+    mag_axis_flips: int = 0
+    mag_delayed: int = 0
+    mag_taken_back: int = 0
     nis_sum: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
@@ -867,6 +921,18 @@ class _Engine:
         self.hist: list[tuple[float, list[tuple[float, np.ndarray, np.ndarray]]]] = []
         self.initial_pose = initial_pose
         self.counters = _Counters()
+        self.guard = MagGuard(self.p_BM, nm.mag_pos_m, GuardConfig(enabled=cfg.mag_guard))
+        #: (t, dead-reckoned R, p, accumulated process noise) per frame, for delayed samples:
+        #: the motions applied, composed (no updates), so that relative motions between two
+        #: frames do not change when later samples correct the state
+        self.past: deque[tuple[float, np.ndarray, np.ndarray, np.ndarray, FilterState]] = \
+            deque()
+        self._dr_R, self._dr_p = _I3.copy(), np.zeros(3)
+        self._snap_dr = (_I3.copy(), np.zeros(3))
+        self._qsum = np.zeros(6)
+        self._t_now = 0.0
+        self._rej_t0: float | None = None
+        self._cos_axis = math.cos(cfg.max_axis_residual_rad)
 
     # -- public step -------------------------------------------------------------------------
     def frame(self, t: float, R_VB: np.ndarray | None, p_VB: np.ndarray | None,
@@ -880,7 +946,19 @@ class _Engine:
         stay as they were (causal), the state from now on has EVO's rotation (roll) back.
         """
         t_prev = self.ms.t
+        self._t_now = t
+        self.guard.frame(t, R_VB, p_VB)
+        mags = self.guard.samples(mags)
+        if self.guard.new_stuck is not None:
+            self._take_back(self.guard.new_stuck)
+            self.guard.new_stuck = None
+        delayed = [m for m in mags if t - m[0] > self.cfg.max_mag_lag_s]
+        if delayed:
+            mags = [m for m in mags if t - m[0] <= self.cfg.max_mag_lag_s]
         self.ms, motion = advance_motion(self.ms, t, R_VB, p_VB, self.cfg, self.q_evo)
+        if motion.kind is not MotionKind.NONE:  # the dead-reckoned chain of the motions
+            self._dr_p = self._dr_p + self._dr_R @ motion.dp
+            self._dr_R = self._dr_R @ motion.dR
         c = self.counters
         if motion.kind is MotionKind.EVO:
             c.evo_frames += 1
@@ -901,8 +979,14 @@ class _Engine:
                 if self._bridge_consistent(fs, span):
                     fs = self._replay(span, t, mags)
                     c.bridges += 1
+                    sR, sp = self._snap_dr  # the motion since the snapshot is EVO's span now
+                    self._dr_R, self._dr_p = sR @ span.dR, sp + sR @ span.dp
                 else:
                     c.bridges_rejected += 1
+        if fs is not None and delayed:
+            fs = self._delayed(fs, t, delayed)
+        elif delayed:
+            c.mag_dropped_late += len(delayed)
         if fs is not None:  # once per frame: P symmetric positive-definite, repaired if not
             P, repaired = ensure_pd(fs.P)
             if repaired:
@@ -911,11 +995,68 @@ class _Engine:
         # the state at the last accepted EVO frame, and what came after it, for a replay
         if fs is not None and self.ms.ref_i == self.ms.i - 1:
             self.snap, self.snap_t, self.hist = fs, t, []
+            self._snap_dr = (self._dr_R, self._dr_p)
         elif self.snap is not None:
             self.hist.append((t, list(mags)))
             if t - self.snap_t > self.cfg.max_bridge_s:
                 self.snap, self.hist = None, []
         self.fs = fs
+        self._qsum = self._qsum + motion.q
+        if fs is not None:
+            self.past.append((t, self._dr_R, self._dr_p, self._qsum, fs))
+            keep = max(self.cfg.max_delay_s, self.cfg.stuck_takeback_s) + 0.1
+            while self.past and self.past[0][0] < t - keep:
+                self.past.popleft()
+        return fs
+
+    def _take_back(self, t_on: float) -> None:
+        """The magnetic output was stuck since ``t_on`` (found now): go back to the state of the
+        last frame before it (within ``stuck_takeback_s``) and move it by the motion applied
+        since (the dead-reckoned chain), its covariance grown by the process noise since; the
+        poses already reported stay (causal)."""
+        past = self.past
+        k = next((j for j in range(len(past) - 1, -1, -1) if past[j][0] < t_on), None)
+        if k is None or self.fs is None or len(past) - 1 == k:
+            return
+        _, Rk, pk, qk, fk = past[k]
+        D_R = Rk.T @ self._dr_R
+        D_p = Rk.T @ (self._dr_p - pk)
+        P = fk.P + np.diag(np.maximum(self._qsum - qk, 0.0))
+        self.fs = FilterState(fk.R @ D_R, fk.p + fk.R @ D_p, 0.5 * (P + P.T))
+        if self.snap is not None and self.snap_t >= t_on:
+            self.snap, self.hist = None, []  # the saved state used stuck samples
+        else:  # a replay (bridge) from the saved state goes on without the stuck samples
+            self.hist = [(tj, [m for m in ms if m[0] < t_on]) for tj, ms in self.hist]
+        self.counters.mag_taken_back += 1
+
+    def _delayed(self, fs: FilterState, t: float,
+                 mags: Sequence[tuple[float, np.ndarray, np.ndarray]]) -> FilterState:
+        """Samples older than ``max_mag_lag_s``: the pose at the sample's time is ``T_s =
+        T_now Dinv``, ``Dinv`` the inverse of the motion the filter applied since then (its
+        dead-reckoned chain, interpolated between two past frames; no updates in it, so a
+        correction of the current state moves the prediction of every later sample too):
+        lever ``t_Dinv + R_Dinv p_BM``, axis ``R_Dinv m_B``, and the process noise accumulated
+        since then added to the sample's noise."""
+        past = self.past
+        for t_s, z_p, z_m in mags:
+            if t - t_s > self.cfg.max_delay_s or not past or t_s < past[0][0]:
+                self.counters.mag_dropped_late += 1
+                continue
+            k = next((j for j in range(len(past) - 1, -1, -1) if past[j][0] <= t_s), 0)
+            ta, Ra, pa, qa, _ = past[k]
+            if k + 1 < len(past):
+                tb, Rb, pb, qb, _ = past[k + 1]
+                a = (t_s - ta) / (tb - ta) if tb > ta else 0.0
+                R_s = Ra @ so3_exp(a * so3_log(Ra.T @ Rb))
+                p_s, q_s = pa + a * (pb - pa), qa + a * (qb - qa)
+            else:
+                R_s, p_s, q_s = Ra, pa, qa
+            R_D = self._dr_R.T @ R_s
+            lever = self._dr_R.T @ (p_s - self._dr_p) + R_D @ self.p_BM
+            dq = np.maximum(self._qsum - q_s, 0.0)
+            s = MagSample(z_p, z_m, lever, R_D @ self.m_B, (float(dq[3]), float(dq[0])))
+            self.counters.mag_delayed += 1
+            fs = self._measure(fs, s)
         return fs
 
     def _causal(self, motion: Motion, t: float, t_prev: float | None,
@@ -971,6 +1112,7 @@ class _Engine:
         try:
             tau_prev, t_prev = 0.0, t_a
             for t_j, mags_j in [*self.hist, (t, mags)]:
+                self._t_now = t_j
                 tau = (t_j - t_a) / T
                 dtau = tau - tau_prev
                 dp = so3_exp(-tau_prev * span.phi) @ (dtau * span.dp)
@@ -1050,6 +1192,10 @@ class _Engine:
     def _measure(self, fs: FilterState, s: MagSample) -> FilterState:
         """One sample, chi-square gated; recovery after agreeing consecutive rejections."""
         c = self.counters
+        if self.cfg.use_mag_axis and float(s.z_m @ (fs.R @ s.axis)) < self._cos_axis:
+            c.mag_axis_flips += 1  # a flipped axis: rejected, and no evidence for a recovery
+            c.mag_rejected += 1
+            return fs
         r = np.array(self._noise(s))
         step = self.core.propose(fs, (s,), r)
         if not _finite(step):
@@ -1058,12 +1204,16 @@ class _Engine:
         if step.nis <= self.gate:
             c.mag_accepted += 1
             c.nis_sum += step.nis
+            self._rej_t0 = None
             return _inject(FilterState(fs.R, fs.p, fs.P), step.dx, step.P)
         c.mag_rejected += 1
         K = self.cfg.recovery_count
         rejected = (fs.rejected + (step.y,))[-K:]
         n_rej = fs.n_rejected + 1
-        if n_rej >= K and self._agree(rejected, r):
+        if fs.n_rejected == 0 or self._rej_t0 is None:
+            self._rej_t0 = self._t_now
+        if (n_rej >= K and self._t_now - self._rej_t0 >= self.cfg.recovery_min_s
+                and self._agree(rejected, r)):
             # the filter is wrong, not the sensor: inflate P by the mean innovation (position;
             # tilt only, as the axis says nothing about roll about m_B), then apply the sample
             y_mean = np.mean(rejected, axis=0)
@@ -1075,6 +1225,7 @@ class _Engine:
             step = self.core.propose(inflated, (s,), r)
             if _finite(step):
                 c.mag_recoveries += 1
+                self._rej_t0 = None
                 return _inject(inflated, step.dx, step.P)
             c.mag_numerical += 1
         return FilterState(fs.R, fs.p, fs.P, n_rej, rejected)
@@ -1128,6 +1279,8 @@ class KalmanFuser(CalibratedFuser):
         calib = self.calibration
         _check_camera(calib, recording.meta.camera, recording.name)
         prep = prepare(recording, calib)
+        skipped = int((recording.evo.valid & ~prep.evo.frame_valid).sum()
+                      + (recording.mag.valid & ~prep.mag.valid).sum())
         t_f = recording.frame_times
         R_V = prep.evo.poses_V.rotation.as_matrix()
         p_V = np.asarray(prep.evo.poses_V.translation)
@@ -1135,6 +1288,7 @@ class KalmanFuser(CalibratedFuser):
         t_m, p_m, m_m = _mag_arrays(prep.mag)
         release = np.searchsorted(t_m, t_f, side="right")  # samples t_cam <= t_i
         eng = self._engine(initial_pose)
+        max_var = self.config.max_valid_pos_sigma_m ** 2
         Rs, ps = np.tile(_I3, (n, 1, 1)), np.zeros((n, 3))
         covs = np.tile(_I6, (n, 1, 1))
         valid = np.zeros(n, dtype=bool)
@@ -1146,29 +1300,33 @@ class KalmanFuser(CalibratedFuser):
             ok = bool(tracked[i])
             fs = eng.frame(float(t_f[i]), R_V[i] if ok else None, p_V[i] if ok else None, mags)
             if fs is not None:
-                Rs[i], ps[i], covs[i], valid[i] = fs.R, fs.p, fs.P, True
-        return _estimate_from(self.name, recording.name, t_f, Rs, ps, covs, valid,
-                              self._info(eng, prep.clock))
+                Rs[i], ps[i], covs[i] = fs.R, fs.p, fs.P
+                # vouched for unless its position is that uncertain (no sensor for a while)
+                valid[i] = float(np.linalg.eigvalsh(fs.P[3:, 3:])[-1]) <= max_var
+        info = self._info(eng, prep.clock)
+        info["skipped"] = skipped
+        return _estimate_from(self.name, recording.name, t_f, Rs, ps, covs, valid, info)
 
     def _info(self, eng: _Engine, clock: ClockModel) -> dict[str, Any]:
         assert self.calibration is not None
         return {"calibrated": self.calibration.calibrated, "clock_offset_s": clock.offset_s,
                 "clock_drift": clock.drift, "covariance_order": "dtheta_body, dp_world",
-                **eng.counters.to_dict(), "config": self.config.to_dict()}
+                **eng.counters.to_dict(), **eng.guard.counters,
+                "config": self.config.to_dict()}
 
     def stream(self, *, initial_pose: Pose | None = None, recording: Recording | None = None,
                camera: str | None = None, clock: ClockModel | None = None) -> FilterStream:
         """A streaming form: push ``evo`` and ``mag`` measurements in time order.
 
         The camera (hand-eye, EVO scale) and the magnetic clock come from ``recording`` (its
-        ``meta.camera`` and ``calibration.clock_for(recording)``) or are given; without either,
+        ``meta.camera`` and ``baselines.calibration.clock_for``) or are given; without either,
         the camera is unknown (identity hand-eye) and the clock raw.
         """
         if not self._fitted or self.calibration is None:
             raise MethodError(f"method '{self.name}' is not fitted: call fit() first")
         if recording is not None:
             camera = recording.meta.camera if camera is None else camera
-            clock = self.calibration.clock_for(recording) if clock is None else clock
+            clock = clock_for(self.calibration, recording) if clock is None else clock
         _check_camera(self.calibration, camera or "", None)
         return FilterStream(self._engine(initial_pose), self.calibration, camera=camera or "",
                             clock=clock or ClockModel())
@@ -1227,6 +1385,10 @@ class FilterStream(StreamingFuser):
         self._t_WS = np.array(calib.T_WS.translation, dtype=np.float64)
         self._pending: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._t_last: float | None = None
+        self._repeats = RepeatFilter()
+        #: samples flagged valid that could not be used (bad values, repeats, bad timestamps):
+        #: skipped, never raised, never fed to the filter
+        self.skipped = 0
 
     @property
     def state(self) -> FilterState | None:
@@ -1234,7 +1396,8 @@ class FilterStream(StreamingFuser):
 
     @property
     def counters(self) -> dict[str, Any]:
-        return self._engine.counters.to_dict()
+        return {**self._engine.counters.to_dict(), **self._engine.guard.counters,
+                "skipped": self.skipped}
 
     def push(self, m: Measurement) -> Pose | None:
         if m.stream == "mag":
@@ -1242,17 +1405,27 @@ class FilterStream(StreamingFuser):
             return None
         if m.stream != "evo":
             return None
-        if self._t_last is not None and not m.t > self._t_last:
+        try:
+            t = float(m.t)
+        except (TypeError, ValueError):
+            t = math.nan
+        if not math.isfinite(t):
+            self.skipped += 1  # a frame without a usable time: nothing to report it at
+            return None
+        if self._t_last is not None and not t > self._t_last:
             raise MethodError(f"evo sample at t = {m.t!r} s is not after the previous frame",
                               stream="evo")
-        self._t_last = float(m.t)
-        v = np.asarray(m.values, dtype=np.float64)
+        self._t_last = t
+        repeated = self._repeats.repeats("evo", m.values)
+        v = clean_sample("evo", m.values) if m.valid else None
+        if m.valid and (v is None or repeated):
+            self.skipped += 1  # a bad or frozen sample: this frame is untracked
+            v = None
         R_VB = p_VB = None
-        if m.valid and v.shape[0] >= 7 and np.isfinite(v[:7]).all():
+        if v is not None:
             R_VC = Rotation.from_quat(v[3:7]).as_matrix()
             R_VB = R_VC @ self._R_CB  # T_VB = T_VC(t / s) T_BC^-1
             p_VB = R_VC @ self._t_CB + v[:3] / self._scale
-        t = float(m.t)
         ready = [s for s in self._pending if s[0] <= t]
         self._pending = [s for s in self._pending if s[0] > t]
         fs = self._engine.frame(t, R_VB, p_VB, ready)
@@ -1261,10 +1434,18 @@ class FilterStream(StreamingFuser):
         return Pose(fs.p.copy(), Rotation.from_matrix(fs.R))
 
     def _push_mag(self, m: Measurement) -> None:
-        v = np.asarray(m.values, dtype=np.float64)
-        if not m.valid or v.shape[0] < 6 or not np.isfinite(v[:6]).all():
+        repeated = self._repeats.repeats("mag", m.values)
+        if not m.valid:
             return
-        t_cam = float(self.clock.mag_to_cam(m.t))
+        v = clean_sample("mag", m.values)
+        try:
+            t_mag = float(m.t)
+        except (TypeError, ValueError):
+            t_mag = math.nan
+        if v is None or repeated or not math.isfinite(t_mag):
+            self.skipped += 1
+            return
+        t_cam = float(self.clock.mag_to_cam(t_mag))
         p_W = self._R_WS @ v[:3] + self._t_WS
         m_W = self._R_WS @ v[3:6]
         self._pending.append((t_cam, p_W, m_W / math.sqrt(m_W @ m_W)))

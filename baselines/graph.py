@@ -1,4 +1,5 @@
-"""GTSAM factor-graph fusion of EVO and 5-DoF magnetic localization (DESIGN.md section 6).
+"""GTSAM factor-graph fusion of EVO and 5-DoF magnetic localization (docs/architecture.md,
+section 4).
 
 One ``Pose3`` variable ``X(i) = T_WB(i)`` per camera frame. Factors (all built-in C++ factors):
 
@@ -24,6 +25,22 @@ and a body axis ``b_B = R_D m_B``. The compensation is exact up to EVO noise and
 velocity state. :class:`MagAssociation` picks ``j``: the next frame (causal, default), the nearer
 frame, or both with the information split as ``(1 - beta, beta)`` (interpolation).
 
+Robustness (``fusionlab faults``). Every sample is sanity-checked first
+(:func:`baselines.common.prepare`, :func:`baselines.common.clean_sample`: non-finite, non-unit,
+absurdly far or wrongly sized samples, and bit-identical repeats of the previous sample, are
+skipped and counted in ``info['skipped']`` / the stream's ``skipped``). EVO frames pass
+:class:`baselines.common.EvoTrack`: an increment beyond the capsule's physical speed (an
+unflagged relocalization jump, a one-frame wrong match) is not an EVO factor but a bridge, and a
+robust **span** factor of EVO's increment from the last trusted frame ties the frame after a
+tracking loss or a wrong match (EVO's noise plus the relocalization error), with no bridge into
+it. Magnetic samples pass :class:`baselines.common.MagGuard` (a stuck output against EVO's
+motion is dropped; a magnetic clock jump is detected and re-locked online, the samples then
+attached to the frames of their corrected times). Magnetic and EVO factors are Huber-robust.
+Levenberg-Marquardt starts from a causal complementary estimate (EVO pulled toward the magnetic
+samples) instead of EVO dead reckoning, and a consistency check flags frames whose pose the
+magnetic samples contradict (invalid, not a confident wrong pose). iSAM2 retries an update that
+GTSAM finds indeterminate without that frame's magnetic factors.
+
 Solvers. :class:`GraphBatch` builds the whole graph and runs Levenberg-Marquardt (a smoother).
 :class:`GraphISAM2` adds each frame's factors as the frame arrives (a sample is released at the
 first frame at or after it) and records the newest pose right after each update: causal, earlier
@@ -37,6 +54,7 @@ Speed (this 2-core machine, 3000 frames, ~14 800 factors): batch 0.3-0.5 s per r
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -55,8 +73,21 @@ from fusionlab.geometry import Pose, angle_between, axis_to_rotation, interpolat
 from fusionlab.options import config_from
 from fusionlab.types import Recording, Trajectory
 
+from .calibration import clock_for
 from .calibration_types import Calibration, ClockModel, NoiseModel
-from .common import CalibratedFuser, Prepared, prepare, recording_measurements
+from .common import (
+    MAX_RATE_RAD_S,
+    MAX_SPEED_M_S,
+    CalibratedFuser,
+    EvoTrack,
+    GuardConfig,
+    MagGuard,
+    Prepared,
+    RepeatFilter,
+    clean_sample,
+    prepare,
+    recording_measurements,
+)
 
 __all__ = [
     "RobustKernel",
@@ -157,6 +188,35 @@ class GraphConfig:
     isam2_smoothed_updates:
         Extra iSAM2 updates after the last frame for ``info['smoothed']`` (not causal output);
         0 disables the smoothed trajectory.
+    evo_max_speed_m_s, evo_max_rate_rad_s:
+        An EVO increment faster than this (0.1 m/s, 90 deg/s: about 3x the fastest capsule
+        motion in the ground truth) is an unflagged relocalization jump: treated as a tracking
+        break (a bridge factor instead of the increment).
+    span_losses, max_span_s, reloc_rot_sigma_rad, reloc_trans_sigma_m:
+        Across a tracking loss of at most ``max_span_s``, a robust between factor of EVO's
+        increment from the last tracked frame before the loss to the first one after it, with
+        EVO's noise plus its relocalization error (2 deg, 1.5 mm per axis, as the filters'),
+        unless that increment is itself a jump. The span alone ties the loss's last frame (no
+        bridge factor into it: the bridges' free roll would leak into it).
+    mag_guard:
+        Screen the magnetic samples with :class:`baselines.common.MagGuard` (a stuck output
+        against EVO's motion; magnetic clock jumps re-locked online, the samples then attached
+        to the frames of their corrected times).
+    causal_init, init_gain_tracked, init_gain_lost:
+        Start Levenberg-Marquardt (batch) from a causal complementary estimate: EVO increments
+        (or the span across a loss), each frame pulled toward its magnetic samples by a gain
+        (0.05 while EVO tracks, 0.5 across a loss, in position and tilt), instead of EVO dead
+        reckoning alone, whose zero-motion guess across a long loss can fall into a wrong basin
+        (e.g. the magnet axis flipped).
+    consistency_check, consistency_axis_rad, consistency_pos_sigmas, consistency_window_s:
+        A frame is reported invalid when most (at least 3, more than half) of the magnetic
+        samples of the trailing ``consistency_window_s`` disagree with the solution by more
+        than ``consistency_axis_rad`` in axis or ``consistency_pos_sigmas`` magnetic sigmas in
+        position and EVO does not support the frame (a tracking loss), or when they disagree
+        over three such windows whatever EVO says: a confidently wrong pose is flagged instead
+        of returned as valid, a short magnetic burst against a tracked pose is not. A frame
+        that EVO does not support and that no magnetic sample of the trailing window reaches
+        is invalid too (neither sensor).
     """
 
     robust: RobustKernel = RobustKernel.HUBER
@@ -184,6 +244,20 @@ class GraphConfig:
     isam2_relinearize_skip: int = 1
     isam2_partial_relinearization_check: bool = True
     isam2_smoothed_updates: int = 0
+    evo_max_speed_m_s: float = MAX_SPEED_M_S
+    evo_max_rate_rad_s: float = MAX_RATE_RAD_S
+    span_losses: bool = True
+    max_span_s: float = 10.0
+    reloc_rot_sigma_rad: float = math.radians(2.0)
+    reloc_trans_sigma_m: float = 1.5e-3
+    mag_guard: bool = True
+    causal_init: bool = True
+    init_gain_tracked: float = 0.05
+    init_gain_lost: float = 0.5
+    consistency_check: bool = True
+    consistency_axis_rad: float = math.radians(60.0)
+    consistency_pos_sigmas: float = 20.0
+    consistency_window_s: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("robust", "association", "bridge"):
@@ -200,7 +274,11 @@ class GraphConfig:
         positive = ("robust_k", "evo_sigma_scale", "mag_pos_sigma_scale", "mag_axis_sigma_scale",
                     "bridge_speed_m_s", "bridge_rate_rad_s", "prior_trans_m", "prior_rot_rad",
                     "free_prior_trans_m", "free_prior_tilt_rad", "free_prior_roll_rad",
-                    "lm_relative_tol", "isam2_relinearize_rot_rad", "isam2_relinearize_trans_m")
+                    "lm_relative_tol", "isam2_relinearize_rot_rad", "isam2_relinearize_trans_m",
+                    "evo_max_speed_m_s", "evo_max_rate_rad_s", "max_span_s",
+                    "reloc_rot_sigma_rad", "reloc_trans_sigma_m", "init_gain_tracked",
+                    "init_gain_lost", "consistency_axis_rad", "consistency_pos_sigmas",
+                    "consistency_window_s")
         for name in positive:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0):
@@ -244,6 +322,12 @@ class GraphInputs:
     axis_B: np.ndarray  #: (K, 3) compensated body axis b_B = R_D m_B
     weight: np.ndarray  #: (K,) information weight (1, or the interpolation split)
     n_dropped: int = 0  #: valid magnetic samples outside the frames' time span
+    #: per frame b: (a, rotvec, trans, lost) of EVO's increment from the last trusted frame a
+    #: into b across a tracking loss (lost) or a wrong match, or None (see EvoTrack)
+    spans: tuple[tuple[int, np.ndarray, np.ndarray, bool] | None, ...] = ()
+    n_jumps: int = 0  #: EVO increments refused as jumps
+    guard: dict[str, int] | None = None  #: the magnetic guard's counters
+    n_skipped: int = 0  #: samples flagged valid that could not be used (bad values, repeats)
 
     def __len__(self) -> int:
         return len(self.t)
@@ -317,21 +401,83 @@ def associate_magnetic(t_frames: np.ndarray, inc_rotvec: np.ndarray, inc_trans_m
             "axis_B": axis[order], "weight": weight[order]}
 
 
-def graph_inputs(prep: Prepared, config: GraphConfig) -> GraphInputs:
-    """The graph's inputs from a prepared recording (:func:`baselines.common.prepare`)."""
+def _evo_track(config: GraphConfig) -> EvoTrack:
+    return EvoTrack(max_speed_m_s=config.evo_max_speed_m_s,
+                    max_rate_rad_s=config.evo_max_rate_rad_s,
+                    reloc_trans_m=config.reloc_trans_sigma_m,
+                    reloc_rot_rad=config.reloc_rot_sigma_rad, max_span_s=config.max_span_s)
+
+
+def _span_of(span: tuple[int, np.ndarray, np.ndarray, bool] | None, config: GraphConfig
+             ) -> tuple[int, np.ndarray, np.ndarray, bool] | None:
+    """EvoTrack's span as a factor's data: (a, rotvec, trans, lost), or None (disabled)."""
+    if span is None or not config.span_losses:
+        return None
+    a, dR, dp, lost = span
+    return a, Rotation.from_matrix(dR).as_rotvec(), np.asarray(dp, dtype=np.float64), lost
+
+
+def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
+                 ) -> GraphInputs:
+    """The graph's inputs from a prepared recording (:func:`baselines.common.prepare`): EVO
+    increments (jumps refused), spans across tracking losses, and the magnetic samples as the
+    guard lets them through, attached to frames (the frame order of
+    :class:`GraphISAM2Stream`, sample by sample, so both see the same graph). ``hindsight``
+    (the batch smoother): the samples of a stuck run used before its detection are dropped
+    too."""
     evo, mag, calib = prep.evo, prep.mag, prep.calibration
+    n = len(evo.t)
     inc_rv = np.where(evo.inc_valid[:, None], evo.inc.rotation.as_rotvec(), 0.0)
     inc_t = np.where(evo.inc_valid[:, None], evo.inc.translation, 0.0)
+    inc_valid = evo.inc_valid.copy()
+    spans: list[tuple[int, np.ndarray, np.ndarray, bool] | None] = [None] * n
+    fv = evo.frame_valid
+    R_V = evo.poses_V.rotation.as_matrix()
+    p_V = np.asarray(evo.poses_V.translation)
+    track = _evo_track(config)
+    for i in range(n):
+        ok, span = track.step(float(evo.t[i]), R_V[i] if fv[i] else None,
+                              p_V[i] if fv[i] else None)
+        inc_valid[i] &= ok
+        spans[i] = _span_of(span, config)
+    inc_rv = np.where(inc_valid[:, None], inc_rv, 0.0)
+    inc_t = np.where(inc_valid[:, None], inc_t, 0.0)
     valid = np.flatnonzero(mag.valid)
-    a = associate_magnetic(evo.t, inc_rv, inc_t, mag.t_cam[valid], calib.p_BM_m, calib.m_B,
+    valid = valid[np.argsort(mag.t_cam[valid], kind="stable")]
+    t_base = mag.t_cam[valid]
+    t_used = t_base.copy()
+    min_release = np.searchsorted(evo.t, t_base, side="left")
+    guard_counts = None
+    if config.mag_guard and len(valid):
+        guard = MagGuard(calib.p_BM_m, calib.noise.mag_pos_m)
+        keep = np.zeros(len(valid), bool)
+        bounds = np.searchsorted(min_release, np.arange(n + 1), side="left")
+        for i in range(n):
+            guard.frame(float(evo.t[i]), R_V[i] if fv[i] else None, p_V[i] if fv[i] else None)
+            if bounds[i] == bounds[i + 1]:
+                continue
+            released = guard.samples([(float(t_base[q]), mag.p_WM[valid[q]], q)
+                                      for q in range(bounds[i], bounds[i + 1])])
+            for tq, _, q in released:
+                keep[q], t_used[q], min_release[q] = True, tq, i
+        keep[bounds[n]:] = True  # after the last frame: dropped by the association anyway
+        if hindsight:  # a smoother: the stuck samples used before each detection go too
+            for t_on, t_det in guard.stuck_runs:
+                keep &= ~((t_used >= t_on) & (t_used <= t_det))
+        valid, t_used, min_release = valid[keep], t_used[keep], min_release[keep]
+        guard_counts = dict(guard.counters)
+    a = associate_magnetic(evo.t, inc_rv, inc_t, t_used, calib.p_BM_m, calib.m_B,
                            config.association, config.max_lead_s)
     s = valid[a["sample"]]
+    release = np.maximum(a["release"], np.minimum(min_release[a["sample"]], n - 1))
     n_used = len(np.unique(a["sample"]))
+    order = np.argsort(release, kind="stable")  # release order (late samples: their frame)
     return GraphInputs(
-        t=evo.t, inc_rotvec=inc_rv, inc_trans_m=inc_t, inc_valid=evo.inc_valid.copy(),
-        mag_frame=a["frame"], mag_release=a["release"], mag_p_W=mag.p_WM[s], mag_m_W=mag.m_W[s],
-        lever_B=a["lever_B"], axis_B=a["axis_B"], weight=a["weight"],
-        n_dropped=len(valid) - n_used,
+        t=evo.t, inc_rotvec=inc_rv, inc_trans_m=inc_t, inc_valid=inc_valid,
+        mag_frame=a["frame"][order], mag_release=release[order], mag_p_W=mag.p_WM[s][order],
+        mag_m_W=mag.m_W[s][order], lever_B=a["lever_B"][order], axis_B=a["axis_B"][order],
+        weight=a["weight"][order], n_dropped=int(mag.valid.sum()) - n_used,
+        spans=tuple(spans), n_jumps=track.n_jumps, guard=guard_counts,
     )
 
 
@@ -358,6 +504,7 @@ class _Frame:
     trans: np.ndarray
     inc_valid: bool
     mag: tuple[_MagFactor, ...]  #: the magnetic factors released at this frame
+    span: tuple[int, np.ndarray, np.ndarray, bool] | None = None  #: see GraphInputs.spans
 
 
 def _mag_factors(inp: GraphInputs, idx: Sequence[int] | np.ndarray) -> tuple[_MagFactor, ...]:
@@ -370,9 +517,11 @@ def _frames(inp: GraphInputs) -> list[_Frame]:
     order = np.argsort(inp.mag_release, kind="stable")
     bounds = np.searchsorted(inp.mag_release[order], np.arange(len(inp) + 1))
     dt = np.concatenate([[0.0], np.diff(inp.t)])
+    spans = inp.spans or (None,) * len(inp)
     return [_Frame(i, float(dt[i]), inp.inc_rotvec[i], inp.inc_trans_m[i],
                    bool(inp.inc_valid[i]) if i > 0 else False,
-                   _mag_factors(inp, order[bounds[i]:bounds[i + 1]])) for i in range(len(inp))]
+                   _mag_factors(inp, order[bounds[i]:bounds[i + 1]]), spans[i])
+            for i in range(len(inp))]
 
 
 def _pose3(rotvec: np.ndarray, trans: np.ndarray) -> gtsam.Pose3:
@@ -411,6 +560,28 @@ class _Factors:
         self.sig_axis = nm.mag_axis_rad * c.mag_axis_sigma_scale
         self._mag: dict[float, tuple[gtsam.noiseModel.Base, gtsam.noiseModel.Base]] = {}
         self._bridge: dict[float, gtsam.noiseModel.Base] = {}
+        self._evo_sig = (nm.evo_rot_rad * c.evo_sigma_scale, nm.evo_trans_m * c.evo_sigma_scale)
+
+    def span(self, fr: _Frame) -> gtsam.BetweenFactorPose3 | None:
+        """EVO's increment from the last trusted frame, X(a) -> X(b), across a tracking loss
+        or a wrong match: EVO's noise over the frames spanned (plus the relocalization error
+        across a loss), Huber-robust (a wrong relocalization)."""
+        if fr.span is None:
+            return None
+        a, rv, tr, _ = fr.span
+        model = self.span_model(fr.span, max(fr.i - a, 1))
+        return gtsam.BetweenFactorPose3(X(a), X(fr.i), _pose3(rv, tr), model)
+
+    def span_model(self, span: tuple[int, np.ndarray, np.ndarray, bool], k: int
+                   ) -> gtsam.noiseModel.Base:
+        """Noise of a span over k frames (EVO's per-frame noise times sqrt(k), plus the
+        relocalization error across a loss), Huber-robust."""
+        c = self.config
+        lost = span[3]
+        s_rot = math.hypot(self._evo_sig[0] * math.sqrt(k), c.reloc_rot_sigma_rad * lost)
+        s_tr = math.hypot(self._evo_sig[1] * math.sqrt(k), c.reloc_trans_sigma_m * lost)
+        return _robust(RobustKernel.HUBER if c.robust is RobustKernel.NONE else c.robust,
+                       c.robust_k, _diag6(s_rot, s_tr))
 
     def _mag_models(self, w: float) -> tuple[gtsam.noiseModel.Base, gtsam.noiseModel.Base]:
         if w not in self._mag:
@@ -423,9 +594,10 @@ class _Factors:
                         gtsam.noiseModel.Isotropic.Sigma(2, self.sig_axis * f)))
         return self._mag[w]
 
-    def odometry(self, fr: _Frame, last: _Frame | None
+    def odometry(self, fr: _Frame, last: _Frame | None, bridge: gtsam.Pose3 | None = None
                  ) -> tuple[gtsam.BetweenFactorPose3, gtsam.Pose3]:
-        """The factor between X(i-1) and X(i), and the increment that predicts X(i)."""
+        """The factor between X(i-1) and X(i), and the increment that predicts X(i).
+        ``bridge``: the motion a bridge factor assumes (default: the config's)."""
         i = fr.i
         if fr.inc_valid:
             dT = _pose3(fr.rotvec, fr.trans)
@@ -434,7 +606,9 @@ class _Factors:
         key = round(fr.dt, 9)
         if key not in self._bridge:  # sigma = rate * dt: a random walk across the loss
             self._bridge[key] = _diag6(c.bridge_rate_rad_s * fr.dt, c.bridge_speed_m_s * fr.dt)
-        if c.bridge is LossBridge.LAST_INCREMENT and last is not None:
+        if bridge is not None:
+            dT = bridge
+        elif c.bridge is LossBridge.LAST_INCREMENT and last is not None:
             dT = _pose3(last.rotvec, last.trans)
         else:
             dT = gtsam.Pose3()
@@ -475,6 +649,16 @@ class _Factors:
         return gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Gaussian.Covariance(cov)), pose
 
 
+def _rodrigues(u: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation matrix of ``angle`` about the unit vector ``u``."""
+    x, y, z = float(u[0]), float(u[1]), float(u[2])
+    c, s_ = math.cos(angle), math.sin(angle)
+    k = 1.0 - c
+    return np.array([[c + x * x * k, x * y * k - z * s_, x * z * k + y * s_],
+                     [y * x * k + z * s_, c + y * y * k, y * z * k - x * s_],
+                     [z * x * k - y * s_, z * y * k + x * s_, c + z * z * k]])
+
+
 def _trajectory(t: np.ndarray, R: np.ndarray, p: np.ndarray, name: str, rec: str) -> Trajectory:
     return Trajectory(t, p, Rotation.from_matrix(R).as_quat(), name=name, recording=rec)
 
@@ -506,6 +690,8 @@ class _Isam2Engine:
         self.n = 0  #: frames added so far
         self._last_pose: gtsam.Pose3 | None = None
         self._last_inc: _Frame | None = None
+        self._poses: dict[int, gtsam.Pose3] = {}  #: recent outputs (the guess after a loss)
+        self.failed_updates = 0
         self.update_s: list[float] = []  #: wall time of each add_frame (s)
         #: CPU time of each add_frame (s): on a shared machine, free of time-slice preemption
         self.update_cpu_s: list[float] = []
@@ -517,8 +703,16 @@ class _Isam2Engine:
             raise MethodError(f"frame {fr.i} added out of order (expected {self.n})")
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
+        span = None
+        if fr.i > 0 and fr.span is not None and fr.span[0] in self._poses:
+            span = self.factors.span(fr)
         if fr.i == 0:
             factor, guess = self.factors.prior(self.initial_pose, first_mag)
+        elif span is not None:
+            # EVO's increment from the last trusted frame ties this frame, the bridges across
+            # the loss do not (their free roll would leak into it)
+            factor = span
+            guess = self._poses[fr.span[0]].compose(_pose3(fr.span[1], fr.span[2]))
         else:
             factor, dT = self.factors.odometry(fr, self._last_inc)
             guess = self._last_pose.compose(dT)
@@ -528,8 +722,16 @@ class _Isam2Engine:
         values.insert(X(fr.i), guess)
         for f in fr.mag:
             self.factors.add_magnetic(graph, f)
-        self.isam.update(graph, values)
+        try:
+            self.isam.update(graph, values)
+        except RuntimeError:  # an indeterminate system: this frame without its magnetic data
+            self.failed_updates += 1
+            graph = gtsam.NonlinearFactorGraph()
+            graph.add(factor)
+            self.isam.update(graph, values)
         pose = self.isam.calculateEstimatePose3(X(fr.i))
+        self._poses[fr.i] = pose
+        self._poses.pop(fr.i - int(self.config.max_span_s * 200) - 1, None)
         self._last_pose = pose
         self.n += 1
         self.update_s.append(time.perf_counter() - t0)
@@ -548,6 +750,9 @@ class _Isam2Engine:
 class _GraphFuser(CalibratedFuser):
     """Shared parts: configuration, calibration (fitted, nominal or injected), preparation."""
 
+    #: a smoother may drop, with hindsight, the stuck samples used before a detection
+    _hindsight = False
+
     def __init__(self, config: GraphConfig | Mapping[str, Any] | None = None, *,
                  calibrated: bool = True, calibration: Calibration | None = None) -> None:
         super().__init__(GraphConfig.from_any(config), calibrated=calibrated,
@@ -564,10 +769,61 @@ class _GraphFuser(CalibratedFuser):
         if len(recording.evo) == 0:
             raise MethodError("recording has no camera frames", recording=recording.name)
         prep = prepare(recording, self.calibration)
-        return graph_inputs(prep, self.config), prep
+        inp = graph_inputs(prep, self.config, hindsight=self._hindsight)
+        skipped = int((recording.evo.valid & ~prep.evo.frame_valid).sum()
+                      + (recording.mag.valid & ~prep.mag.valid).sum())
+        return dataclasses.replace(inp, n_skipped=skipped), prep
+
+    def _consistent(self, inp: GraphInputs, R: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Frames whose pose the magnetic samples do not contradict (see
+        :attr:`GraphConfig.consistency_check`): per frame, the samples available by then
+        (released at or before it) whose own frame lies in the trailing window."""
+        n = len(inp)
+        cfg = self.config
+        if not cfg.consistency_check or not len(inp.mag_frame) or self.calibration is None:
+            return np.ones(n, bool)
+        j = inp.mag_frame
+        Rj = R[j]
+        axis = np.einsum("kab,kb->ka", Rj, inp.axis_B)
+        cos = np.sum(axis * inp.mag_m_W, axis=1)
+        pos = p[j] + np.einsum("kab,kb->ka", Rj, inp.lever_B) - inp.mag_p_W
+        lim = cfg.consistency_pos_sigmas * self.calibration.noise.mag_pos_m
+        bad = (cos < math.cos(cfg.consistency_axis_rad)) | (np.sum(pos * pos, axis=1) > lim ** 2)
+        t_frame = inp.t[j]
+        t_avail = np.maximum(t_frame, inp.t[inp.mag_release])
+        start = np.searchsorted(inp.t, t_avail, side="left")
+
+        def windowed(window_s: float) -> tuple[np.ndarray, np.ndarray]:
+            stop = np.searchsorted(inp.t, t_frame + window_s, side="right")
+            live = start < stop
+            count = np.zeros(n + 1)
+            nbad = np.zeros(n + 1)
+            np.add.at(count, start[live], 1.0)
+            np.add.at(count, stop[live], -1.0)
+            np.add.at(nbad, start[live & bad], 1.0)
+            np.add.at(nbad, stop[live & bad], -1.0)
+            return np.cumsum(count)[:n], np.cumsum(nbad)[:n]
+
+        def contradicted(window_s: float) -> np.ndarray:
+            count, nbad = windowed(window_s)
+            return (count >= 3) & (nbad > 0.5 * count)
+
+        # EVO supports a frame it tracked into (an increment, or a span across a loss): there
+        # a short contradiction is the magnetic sensor's fault (a burst), a long one is not
+        spans = inp.spans or (None,) * n
+        supported = inp.inc_valid | np.array([x is not None for x in spans], bool)
+        supported[0] = True  # the prior
+        short = contradicted(cfg.consistency_window_s)
+        long = contradicted(3.0 * cfg.consistency_window_s)
+        # neither sensor: EVO lost and no magnetic sample for a window (e.g. also stuck)
+        blind = (windowed(cfg.consistency_window_s)[0] == 0) & ~supported
+        return ~((short & ~supported) | long | blind)
 
     def _info(self, inp: GraphInputs, prep: Prepared) -> dict[str, Any]:
         return {
+            "skipped": inp.n_skipped, "n_jumps": inp.n_jumps,
+            "n_span_factors": sum(x is not None for x in inp.spans),
+            **(inp.guard or {}),
             "calibrated": prep.calibration.calibrated,
             "clock_offset_s": prep.clock.offset_s, "clock_drift": prep.clock.drift,
             "n_frames": len(inp), "n_evo_factors": int(inp.inc_valid[1:].sum()),
@@ -590,32 +846,84 @@ class GraphBatch(_GraphFuser):
 
     name = "graph-batch"
     causal = False
+    _hindsight = True
 
     def build(self, inp: GraphInputs, initial_pose: Pose | None
               ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
-        """The full graph and its initial values (EVO dead reckoning from the prior pose)."""
+        """The full graph and its initial values: the causal complementary estimate of
+        :attr:`GraphConfig.causal_init` (EVO increments or spans, pulled toward the magnetic
+        samples), or EVO dead reckoning from the prior pose."""
         if self.calibration is None:
             raise MethodError(f"method '{self.name}' has no calibration: call fit() first")
-        f = _Factors(self.config, self.calibration)
+        cfg = self.config
+        f = _Factors(cfg, self.calibration)
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         prior, pose = f.prior(initial_pose, _first(inp))
         graph.add(prior)
-        values.insert(X(0), pose)
+        n = len(inp)
+        by_frame: list[list[int]] = [[] for _ in range(n)]
+        if cfg.causal_init:
+            for j, fr_j in enumerate(inp.mag_frame.tolist()):
+                by_frame[fr_j].append(j)
+        poses: list[gtsam.Pose3] = [self._pull(pose, inp, by_frame[0], cfg.init_gain_lost)
+                                    if cfg.causal_init else pose]
         last: _Frame | None = None
         dt = np.concatenate([[0.0], np.diff(inp.t)])
-        for i in range(1, len(inp)):
+        spans = inp.spans or (None,) * n
+        # the initial guess across a loss follows its span at a constant body twist (the
+        # factors are iSAM2's: bridges inside, the span alone into the loss's last frame)
+        along: dict[int, gtsam.Pose3] = {}
+        for b, sp in enumerate(spans):
+            if sp is not None:
+                a = sp[0]
+                step = gtsam.Pose3.Expmap(gtsam.Pose3.Logmap(_pose3(sp[1], sp[2])) / (b - a))
+                along.update({j: step for j in range(a + 1, b + 1)})
+        for i in range(1, n):
             fr = _Frame(i, float(dt[i]), inp.inc_rotvec[i], inp.inc_trans_m[i],
-                        bool(inp.inc_valid[i]), ())
+                        bool(inp.inc_valid[i]), (), spans[i])
             factor, dT = f.odometry(fr, last)
+            if fr.span is not None:  # no bridge into it: the bridges' free roll would leak in
+                factor = f.span(fr)
             if fr.inc_valid:
                 last = fr
             graph.add(factor)
-            pose = pose.compose(dT)
-            values.insert(X(i), pose)
+            pose = poses[-1].compose(along.get(i, dT))
+            if cfg.causal_init and by_frame[i]:
+                tracked = fr.inc_valid or fr.span is not None
+                pose = self._pull(pose, inp, by_frame[i],
+                                  cfg.init_gain_tracked if tracked else cfg.init_gain_lost,
+                                  tracked)
+            poses.append(pose)
+        for i, pose_i in enumerate(poses):
+            values.insert(X(i), pose_i)
         for m in _mag_factors(inp, range(len(inp.mag_frame))):
             f.add_magnetic(graph, m)
         return graph, values
+
+    @staticmethod
+    def _pull(pose: gtsam.Pose3, inp: GraphInputs, idx: list[int], gain: float,
+              tracked: bool = False) -> gtsam.Pose3:
+        """A pose pulled toward its frame's magnetic samples by ``gain`` (a complementary
+        filter step): position by the position residual, tilt by the axis residual. Samples
+        with a flipped axis (more than 90 deg off) are ignored, and, while EVO tracks, those
+        more than 30 mm off."""
+        R = pose.rotation().matrix()
+        p = np.array(pose.translation(), dtype=np.float64)
+        for j in idx:
+            a = R @ inp.axis_B[j]
+            m = inp.mag_m_W[j]
+            cos = float(a @ m)
+            err = inp.mag_p_W[j] - (p + R @ inp.lever_B[j])
+            if cos < 0.0 or (tracked and float(err @ err) > 0.03 ** 2):
+                continue
+            p = p + gain * err
+            c = np.array([a[1] * m[2] - a[2] * m[1], a[2] * m[0] - a[0] * m[2],
+                          a[0] * m[1] - a[1] * m[0]])
+            sn = math.sqrt(float(c @ c))
+            if sn > 1e-12:
+                R = _rodrigues(c / sn, gain * math.atan2(sn, cos)) @ R
+        return gtsam.Pose3(gtsam.Rot3(R), p)
 
     def _estimate(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
         inp, prep = self._inputs(recording)
@@ -630,8 +938,9 @@ class GraphBatch(_GraphFuser):
         info = self._info(inp, prep)
         info.update(lm_iterations=int(opt.iterations()), initial_error=float(graph.error(values)),
                     final_error=float(graph.error(result)))
-        return Estimate(self.name, recording.name, traj, np.ones(len(inp), bool), 0.0, 6,
-                        info=info)
+        valid = self._consistent(inp, R, p)
+        info["n_inconsistent"] = int((~valid).sum())
+        return Estimate(self.name, recording.name, traj, valid, 0.0, 6, info=info)
 
 
 class GraphISAM2(_GraphFuser):
@@ -669,6 +978,10 @@ class GraphISAM2(_GraphFuser):
             p[fr.i] = pose.translation()
         traj = _trajectory(inp.t, R, p, self.name, recording.name)
         info = self._info(inp, prep)
+        consistent = self._consistent(inp, R, p)
+        info["n_inconsistent"] = int((valid & ~consistent).sum())
+        info["failed_updates"] = engine.failed_updates
+        valid &= consistent
         ms = np.asarray(engine.update_s[start:]) * 1e3
         cpu = np.asarray(engine.update_cpu_s[start:]) * 1e3
         info.update(update_ms_mean=float(ms.mean()), update_ms_p99=float(np.percentile(ms, 99)),
@@ -685,14 +998,14 @@ class GraphISAM2(_GraphFuser):
         """A streaming form: push ``evo`` and ``mag`` measurements in time order.
 
         The camera (hand-eye, EVO scale) and the magnetic clock come from ``recording`` (its
-        ``meta.camera`` and ``calibration.clock_for(recording)``) or are given; without either,
+        ``meta.camera`` and ``baselines.calibration.clock_for``) or are given; without either,
         the camera is unknown (identity hand-eye, unit scale) and the clock raw.
         """
         if not self._fitted or self.calibration is None:
             raise MethodError(f"method '{self.name}' is not fitted: call fit() first")
         if recording is not None:
             camera = recording.meta.camera if camera is None else camera
-            clock = self.calibration.clock_for(recording) if clock is None else clock
+            clock = clock_for(self.calibration, recording) if clock is None else clock
         return GraphISAM2Stream(self.config, self.calibration, initial_pose=initial_pose,
                                 camera=camera or "", clock=clock or ClockModel())
 
@@ -731,6 +1044,19 @@ class GraphISAM2Stream(StreamingFuser):
         self._held: list[_Frame] = []  # frames waiting for the solver to start
         self._times: list[float] = []  # every frame's camera time (for late samples)
         self._incs: list[tuple[np.ndarray, np.ndarray]] = []  # every frame's increment
+        self._repeats = RepeatFilter()
+        self._guard = MagGuard(self._p_BM, calib.noise.mag_pos_m,
+                               GuardConfig(enabled=config.mag_guard))
+        self._track = _evo_track(config)
+        #: samples flagged valid that could not be used (bad values, repeats, bad times):
+        #: skipped and counted, never raised, never fed to the solver
+        self.skipped = 0
+        self.n_jumps = 0
+
+    @property
+    def counters(self) -> dict[str, Any]:
+        return {"skipped": self.skipped, "n_jumps": self.n_jumps,
+                "failed_updates": self._engine.failed_updates, **self._guard.counters}
 
     @property
     def update_s(self) -> list[float]:
@@ -746,34 +1072,61 @@ class GraphISAM2Stream(StreamingFuser):
         return self._push_frame(m)
 
     def _push_mag(self, m: Measurement) -> None:
-        v = np.array(m.values, dtype=np.float64).ravel()
-        if not m.valid or v.shape[0] < 6 or not np.isfinite(v[:6]).all():
+        repeated = self._repeats.repeats("mag", m.values)
+        if not m.valid:
+            return
+        v = clean_sample("mag", m.values)
+        try:
+            t_mag = float(m.t)
+        except (TypeError, ValueError):
+            t_mag = math.nan
+        if v is None or repeated or not math.isfinite(t_mag):
+            self.skipped += 1
             return
         c = self.clock
-        t_cam = (float(m.t) - c.offset_s) / (1.0 + c.drift)  # ClockModel.mag_to_cam
+        t_cam = (t_mag - c.offset_s) / (1.0 + c.drift)  # ClockModel.mag_to_cam
         p_W = self._T_WS.transformFrom(v[:3])  # p_W = T_WS p_S
         m_W = self._T_WS.rotation().rotate(v[3:6])  # m_W = R_WS m_S
         self._pending.append((t_cam, p_W, m_W / np.linalg.norm(m_W)))
 
     def _push_frame(self, m: Measurement) -> Pose | None:
-        i, t_i = self._n, float(m.t)
+        i = self._n
+        try:
+            t_i = float(m.t)
+        except (TypeError, ValueError):
+            t_i = math.nan
+        if not math.isfinite(t_i):
+            self.skipped += 1  # a frame without a usable time: nothing to report it at
+            return None
         if self._t_prev is not None and not t_i > self._t_prev:
             raise MethodError(f"evo sample at t = {t_i!r} s is not after the previous frame",
                               stream="evo", index=i)
-        v = np.array(m.values, dtype=np.float64).ravel()
+        repeated = self._repeats.repeats("evo", m.values)
+        v = clean_sample("evo", m.values) if m.valid else None
+        if m.valid and (v is None or repeated):
+            self.skipped += 1  # a bad or frozen sample: this frame is untracked
+            v = None
         T_VB = None
-        if m.valid and v.shape[0] >= 7 and np.isfinite(v[:7]).all():
-            q = v[3:7] / np.linalg.norm(v[3:7])
+        if v is not None:
+            q = v[3:7]
             T_VC = gtsam.Pose3(gtsam.Rot3.Quaternion(q[3], q[0], q[1], q[2]), v[:3] / self._scale)
             T_VB = T_VC.compose(self._T_CB)  # T_VB = T_VC(t / s) T_BC^-1
+        R_np = p_np = None
+        if T_VB is not None:
+            R_np, p_np = T_VB.rotation().matrix(), np.array(T_VB.translation())
+        inc_ok, span = self._track.step(t_i, R_np, p_np)
+        span = _span_of(span, self.config)
+        self.n_jumps = self._track.n_jumps
         rv, tr, ok = np.zeros(3), np.zeros(3), False
-        if T_VB is not None and self._T_VB_prev is not None:
+        if T_VB is not None and self._T_VB_prev is not None and inc_ok:
             d = self._T_VB_prev.between(T_VB)  # dT_i = T_VB(i-1)^-1 T_VB(i)
             rv, tr, ok = gtsam.Rot3.Logmap(d.rotation()), np.array(d.translation()), True
+        self._guard.frame(t_i, R_np, p_np)
         mags = self._release(i, t_i, rv, tr)
         if self._first is None and mags:
             self._first = mags[0]
-        fr = _Frame(i, 0.0 if self._t_prev is None else t_i - self._t_prev, rv, tr, ok, mags)
+        fr = _Frame(i, 0.0 if self._t_prev is None else t_i - self._t_prev, rv, tr, ok, mags,
+                    span)
         self._T_VB_prev, self._t_prev, self._n = T_VB, t_i, i + 1
         if not self._started:
             if self._first is None:
@@ -816,7 +1169,7 @@ class GraphISAM2Stream(StreamingFuser):
         self._pending = [s for s in self._pending if s[0] > t_i]
         out: list[_MagFactor] = []
         assoc = self.config.association
-        for t_s, p_W, m_W in ready:
+        for t_s, p_W, m_W in self._guard.samples(ready):
             k = bisect.bisect_left(self._times, t_s)  # first frame with t_k >= t_s
             if k == 0:  # before the first frame: attach uncompensated, or drop
                 if self._times[0] - t_s <= self.config.max_lead_s:
@@ -929,7 +1282,7 @@ def bench_graph(recording: Recording, *, calibration: Calibration | None = None,
                 "update_ms_mean", "update_ms_p99", "update_ms_max", "update_cpu_ms_mean",
                 "update_cpu_ms_p99")})
         keep("isam2_total_s", ei.runtime_s)
-        clock = calibration.clock_for(test)
+        clock = clock_for(calibration, test)
         measurements = recording_measurements(test, clock)
         stream = isam.stream(initial_pose=initial_pose, recording=test)
         t3 = time.perf_counter()

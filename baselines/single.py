@@ -40,7 +40,7 @@ from fusionlab.fuser import Estimate, Fuser
 from fusionlab.geometry import Pose, axis_to_rotation
 from fusionlab.types import Recording, Trajectory
 
-from .calibration import CalibrationConfig, calibrate
+from .calibration import CalibrationConfig, calibrate, clock_for
 from .calibration_types import Calibration
 from .common import evo_body_poses_V
 
@@ -170,7 +170,7 @@ class MagneticOnly(_Calibrated):
     def _estimate(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
         cfg: MagneticOnlyConfig = self.config
         calib = self._calib()
-        clock = calib.clock_for(recording)
+        clock = clock_for(calib, recording)
         mag = recording.mag
         v = mag.valid
         t_frames = np.asarray(recording.frame_times)

@@ -3,8 +3,8 @@
 A fitted method that exposes a :class:`~baselines.calibration_types.Calibration` as its
 ``calibration`` attribute (the classical fusers do) is checked here: hand-eye ``T_BC`` and EVO
 scale per camera, array pose ``T_WS``, magnet lever arm ``p_BM`` and axis ``m_B``, and the clock
-of every test recording (``Calibration.clock_for``: fitted on the training part of the same
-recording, or estimated online from the recording's own streams).
+of every test recording (``baselines.calibration.clock_for``: fitted on the training part of
+the same recording, or estimated online from the recording's own streams).
 
 Errors (all against :class:`~fusionlab.types.Truth`):
 
@@ -104,7 +104,7 @@ def check_calibration(calibration: Calibration, test_recordings: Mapping[str, Re
     """Errors of ``calibration`` against the truth carried by ``test_recordings``.
 
     ``test_clocks`` are the clocks the method used on each test recording (from
-    ``calibration.clock_for(recording.stripped())``); recordings without one are skipped. None when
+    ``clock_for(calibration, recording.stripped())``); recordings without one are skipped. None when
     no recording carries truth (real data).
     """
     recs = [r for r in test_recordings.values() if r.truth is not None]

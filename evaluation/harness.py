@@ -378,6 +378,7 @@ def _fit_and_estimate(dataset: Dataset, task: _Task, emit: Callable[..., None],
     elif out.recording_errors:
         out.status = MethodStatus.PARTIAL
         out.error = f"failed on {len(out.recording_errors)} of {len(test)} test recordings"
+    from baselines.calibration import clock_for
     from baselines.calibration_types import Calibration
 
     learnt = getattr(fuser, "learnt_extrinsics", None)
@@ -391,7 +392,7 @@ def _fit_and_estimate(dataset: Dataset, task: _Task, emit: Callable[..., None],
         out.calibration = calib
         for rec in test:
             try:
-                out.test_clocks[rec.name] = calib.clock_for(rec.stripped())
+                out.test_clocks[rec.name] = clock_for(calib, rec.stripped())
             except Exception as e:  # a missing online clock estimator must not sink the run
                 out.notes.append(f"clock of {rec.name}: {_one_line(e)}")
     return out

@@ -126,7 +126,7 @@ def _register_package_commands() -> None:
         ("fusionlab_cli.train", {"train": "train_command"}),
         ("fusionlab_cli.compare", {"compare": "compare_command", "evaluate": "evaluate_command"}),
         ("fusionlab_cli.sweep", {"sweep": "sweep_command"}),
-        ("evaluation.faults_cli", {"faults": "faults_command"}),
+        ("fusionlab_cli.faults", {"faults": "faults_command"}),
     ):
         try:
             module = importlib.import_module(module_name)

@@ -27,6 +27,7 @@ from baselines.calibration import (
     calibrate,
     calibrate_hand_eye,
     calibration_report,
+    clock_for,
     estimate_clock_online,
     estimate_clock_online_detailed,
 )
@@ -218,8 +219,8 @@ def test_estimate_clock_online_recovers_a_known_offset(offset: float, drift: flo
     tt = unseen.frame_times
     true = offset + (1 + drift) * tt
     assert np.max(np.abs(clock.cam_to_mag(tt) - true)) < 2e-3
-    # Calibration.clock_for uses the same rule for an unseen recording
-    assert calib.clock_for(unseen).offset_s == pytest.approx(clock.offset_s, abs=1e-9)
+    # clock_for uses the same rule for an unseen recording
+    assert clock_for(calib, unseen).offset_s == pytest.approx(clock.offset_s, abs=1e-9)
     # with the drift fitted as well (prior 50 ppm) the mapping is as good
     with_drift = estimate_clock_online(unseen, calib, ClockSearchConfig(fit_drift_online=True))
     assert np.max(np.abs(with_drift.cam_to_mag(tt) - true)) < 2e-3
@@ -331,4 +332,4 @@ def test_config_rejects_nonsense() -> None:
 
 def test_nominal_calibration_keeps_raw_clocks() -> None:
     r = handmade().stripped()
-    assert Calibration.nominal().clock_for(r) == ClockModel()
+    assert clock_for(Calibration.nominal(), r) == ClockModel()

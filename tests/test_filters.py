@@ -22,6 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from baselines import _filterpy_adapter as fa
 from baselines import filters as F
+from baselines.calibration import clock_for
 from baselines.calibration_types import Calibration, ClockModel, NoiseModel
 from baselines.common import prepare
 from evaluation.bench_filters import bench_filters
@@ -555,7 +556,7 @@ def test_streaming_equals_batch(smoke_setup, cls: type[F.KalmanFuser]) -> None:
     test = rec.stripped()
     batch = fuser.estimate(test, initial_pose=T0)
     stream = fuser.stream(initial_pose=T0, recording=test)
-    poses = [p for m in F.recording_measurements(test, calib.clock_for(test))
+    poses = [p for m in F.recording_measurements(test, clock_for(calib, test))
              if (p := stream.push(m)) is not None]
     assert len(poses) == len(rec)
     p = np.array([x.translation for x in poses])

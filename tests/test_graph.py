@@ -18,6 +18,7 @@ import pytest
 from gtsam.symbol_shorthand import X
 from scipy.spatial.transform import Rotation
 
+from baselines.calibration import clock_for
 from baselines.calibration_types import Calibration
 from baselines.common import prepare
 from baselines.graph import (
@@ -211,7 +212,7 @@ def test_streaming_equals_the_batch_api_isam2(test_parts: list[Recording], calib
     fuser = GraphISAM2(GraphConfig(association=association), calibration=calib)
     e = fuser.estimate(s, initial_pose=_t0(rec))
     stream = fuser.stream(initial_pose=_t0(rec), recording=s)
-    out = [p for m in recording_measurements(s, calib.clock_for(s))
+    out = [p for m in recording_measurements(s, clock_for(calib, s))
            if (p := stream.push(m)) is not None]
     assert len(out) == len(s.evo)
     P = np.array([p.translation for p in out])
@@ -245,7 +246,7 @@ def test_isam2_outputs_are_causal(test_parts: list[Recording], calib: Calibratio
     evo, mag = rec.evo, rec.mag
     ev = evo.values.copy()
     ev[k + 1:, :3] += rng.normal(scale=5e-3, size=(len(ev) - k - 1, 3))
-    t_cam = calib.clock_for(rec).mag_to_cam(mag.t)
+    t_cam = clock_for(calib, rec).mag_to_cam(mag.t)
     mv = mag.values.copy()
     late = t_cam > t_k
     mv[late, :3] += rng.normal(scale=1e-2, size=(int(late.sum()), 3))
@@ -512,7 +513,7 @@ def test_fit_calls_the_calibration_fitter(monkeypatch: pytest.MonkeyPatch, smoke
 def test_measurements_are_in_camera_time_order(test_parts: list[Recording],
                                                calib: Calibration) -> None:
     rec = test_parts[0].stripped()
-    clock = calib.clock_for(rec)
+    clock = clock_for(calib, rec)
     ms = recording_measurements(rec, clock)
     t = np.array([clock.mag_to_cam(np.array([m.t]))[0] if m.stream == "mag" else m.t
                   for m in ms])

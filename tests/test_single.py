@@ -11,7 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from baselines.calibration import calibrate
+from baselines.calibration import calibrate, clock_for
 from baselines.calibration_types import Calibration
 from baselines.single import (
     EvoOnly,
@@ -142,7 +142,7 @@ def test_magnetic_only_is_five_dof_and_undoes_the_lever_arm(calib, test_parts) -
 
 def test_magnetic_only_marks_frames_without_nearby_samples_invalid(calib, test_parts) -> None:
     r = test_parts[0].stripped()
-    t_cam = calib.clock_for(r).mag_to_cam(r.mag.t)
+    t_cam = clock_for(calib, r).mag_to_cam(r.mag.t)
     gap = (t_cam > r.frame_times[40]) & (t_cam < r.frame_times[60])
     streams = {k: (s.select(~gap) if k in ("mag", "hall", "mag_quality") else s)
                for k, s in r.streams.items()}

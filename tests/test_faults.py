@@ -1,0 +1,283 @@
+"""Tests of the fault-injection benchmark (evaluation/faults.py) and of the estimators'
+robustness to it (baselines: the magnetic guard, EVO jump handling, sample sanity).
+
+Everything runs on the smoke preset (simulated once per session by ``conftest.smoke``). The
+regression thresholds are the ratios measured on the smoke preset's test parts (translation
+RMSE under the fault / clean, valid frames, through the harness) plus a margin; the full grid on
+the benchmark is ``fusionlab faults --preset benchmark`` (reports/faults).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from evaluation import faults as F
+from fusionlab.types import Dataset, Recording
+
+# --- the fault functions ----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def part(smoke: Dataset) -> Recording:
+    """One smoke test part (s1-cam1, 8 s, 200 frames, ~400 magnetic samples)."""
+    return smoke.parts("paper", "test")[0]
+
+
+def _apply(name: str, rec: Recording, seed: int = 0) -> Recording:
+    return F.FAULTS[name].apply(rec, F.fault_rng(seed, name, rec.name))
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    return F._runs(mask)
+
+
+def test_every_fault_keeps_ground_truth_and_is_deterministic(part: Recording) -> None:
+    for name, fault in F.FAULTS.items():
+        if fault.streaming:
+            continue
+        a, b = _apply(name, part), _apply(name, part)
+        assert a.gt is part.gt and a.truth is part.truth and a.name == part.name
+        for k in part.streams:
+            np.testing.assert_array_equal(a.streams[k].t, b.streams[k].t)
+            np.testing.assert_array_equal(a.streams[k].values, b.streams[k].values)
+        changed = any(not np.array_equal(a.streams[k].values, part.streams[k].values,
+                                         equal_nan=True)
+                      or not np.array_equal(a.streams[k].t, part.streams[k].t)
+                      or not np.array_equal(a.streams[k].valid, part.streams[k].valid)
+                      for k in part.streams)
+        assert changed, name
+        other = _apply(name, part, seed=2)
+        assert any(not np.array_equal(other.streams[k].values, a.streams[k].values,
+                                      equal_nan=True)
+                   or not np.array_equal(other.streams[k].t, a.streams[k].t)
+                   or not np.array_equal(other.streams[k].valid, a.streams[k].valid)
+                   for k in part.streams), name
+
+
+def test_mag_stuck_is_constant_and_flagged_valid(part: Recording) -> None:
+    bad = _apply("mag-stuck", part)
+    diff = np.any(bad.mag.values != part.mag.values, axis=1)
+    i0 = int(np.argmax(diff))
+    span = part.mag.t[-1] - part.mag.t[0]
+    assert 0.39 * span <= part.mag.t[i0] - part.mag.t[0] <= 0.61 * span
+    assert (bad.mag.values[i0:] == bad.mag.values[i0]).all()  # bit for bit constant
+    assert bad.mag.valid[i0:].all()
+    np.testing.assert_array_equal(bad.mag.values[:i0], part.mag.values[:i0])
+    noisy = _apply("mag-stuck-noisy", part)
+    d = np.any(noisy.mag.values != part.mag.values, axis=1)
+    j0 = int(np.argmax(d))
+    assert noisy.mag.valid[j0:].all()
+    spread = np.std(noisy.mag.values[j0:, :3], axis=0)
+    assert (spread < 1e-3).all() and (spread > 1e-4).all()  # near-constant, not identical
+    assert np.allclose(np.linalg.norm(noisy.mag.values[j0:, 3:6], axis=1), 1.0)
+
+
+def test_mag_frozen_repeats_samples_exactly(part: Recording) -> None:
+    bad = _apply("mag-frozen", part)
+    rep = np.r_[False, np.all(bad.mag.values[1:] == bad.mag.values[:-1], axis=1)]
+    runs = [r for r in _runs(rep) if r[1] - r[0] > 5]
+    assert len(runs) == 3
+    for a, b in runs:
+        assert bad.mag.valid[a:b].all()
+        length = part.mag.t[b - 1] - part.mag.t[a]
+        assert 0.5 <= length <= 0.66  # 8 % of an 8-s part
+    assert not np.all(part.mag.values[1:] == part.mag.values[:-1], axis=1).any()
+
+
+def test_mag_clock_jump_shifts_every_magnetic_clock_stream(part: Recording) -> None:
+    bad = _apply("mag-clock-jump", part)
+    d = bad.mag.t - part.mag.t
+    i0 = int(np.argmax(d > 0))
+    assert i0 > 0 and np.allclose(d[i0:], 0.5) and (d[:i0] == 0).all()
+    for k in ("hall", "mag_quality"):
+        np.testing.assert_array_equal(bad.streams[k].t, bad.mag.t)
+    np.testing.assert_array_equal(bad.mag.values, part.mag.values)
+    np.testing.assert_array_equal(bad.evo.t, part.evo.t)
+
+
+def test_mag_outlier_bursts_and_axis_flips(part: Recording) -> None:
+    bad = _apply("mag-outlier-bursts", part)
+    off = np.linalg.norm(bad.mag.values[:, :3] - part.mag.values[:, :3], axis=1)
+    runs = _runs(off > 5e-3)
+    assert len(runs) == 4
+    for a, b in runs:
+        assert 18 <= b - a <= 22 and bad.mag.valid[a:b].all()
+        assert 0.010 < np.median(off[a:b]) < 0.035
+    flips = _apply("mag-axis-flips", part)
+    dot = np.sum(flips.mag.values[:, 3:6] * part.mag.values[:, 3:6], axis=1)
+    flipped = dot < -0.999
+    assert len(_runs(flipped)) == 3 and flips.mag.valid[flipped].all()
+    np.testing.assert_array_equal(flips.mag.values[:, :3], part.mag.values[:, :3])
+
+
+def test_invalid_samples_hold_garbage(part: Recording) -> None:
+    mag = _apply("mag-invalid-nan", part)
+    newly = part.mag.valid & ~mag.mag.valid
+    assert 0.06 < newly.mean() < 0.14
+    garbage = mag.mag.values[newly]
+    assert (~np.isfinite(garbage)).any() and (np.abs(garbage[np.isfinite(garbage)]) >= 0).all()
+    assert (np.abs(garbage) == 1e6).any() and (garbage == 0).any()
+    np.testing.assert_array_equal(mag.mag.values[mag.mag.valid], part.mag.values[mag.mag.valid])
+    evo = _apply("evo-invalid-nan", part)
+    lost = part.evo.valid & ~evo.evo.valid
+    assert 0.02 < lost.mean() < 0.08
+    assert not (lost[1:] & lost[:-1]).any()  # isolated frames
+    outage = _apply("mag-outage", part)
+    runs = _runs(part.mag.valid & ~outage.mag.valid)
+    assert len(runs) == 1
+    a, b = runs[0]
+    assert np.isnan(outage.mag.values[a:b]).all()
+    assert 1.1 <= part.mag.t[b - 1] - part.mag.t[a] <= 1.21  # 15 % of 8 s
+
+
+def test_evo_faults(part: Recording) -> None:
+    loss = _apply("evo-loss-30s", part)
+    runs = _runs(part.evo.valid & ~loss.evo.valid)
+    assert len(runs) == 1
+    a, b = runs[0]
+    assert np.isnan(loss.evo.values[a:b]).all()
+    assert 0.69 * 8.0 <= part.evo.t[b - 1] - part.evo.t[a] + 0.04 <= 0.71 * 8.0
+    moved = np.linalg.norm(loss.evo.values[b:, :3] - part.evo.values[b:, :3], axis=1)
+    assert 1e-4 < np.median(moved) < 5e-3  # relocalized with an error of a few mm at most
+    jumps = _apply("evo-silent-jumps", part)
+    np.testing.assert_array_equal(jumps.evo.valid, part.evo.valid)
+    step = np.linalg.norm(np.diff(jumps.evo.values[:, :3], axis=0), axis=1)
+    clean = np.linalg.norm(np.diff(part.evo.values[:, :3], axis=0), axis=1)
+    big = np.flatnonzero(step - clean > 0.015)
+    assert len(big) == 3
+    frozen = _apply("evo-frozen", part)
+    rep = np.r_[False, np.all(frozen.evo.values[1:] == frozen.evo.values[:-1], axis=1)]
+    assert len([r for r in _runs(rep) if r[1] - r[0] > 5]) == 3
+    assert frozen.evo.valid[rep].all()
+
+
+def test_injection_touches_only_the_test_parts(smoke: Dataset) -> None:
+    ds = F.inject_faults(smoke, "paper", F.FAULTS["mag-stuck"], seed=0)
+    for a, b in zip(smoke.parts("paper", "train"), ds.parts("paper", "train"), strict=True):
+        np.testing.assert_array_equal(a.mag.values, b.mag.values)
+        np.testing.assert_array_equal(a.evo.values, b.evo.values, strict=True)
+    for a, b in zip(smoke.parts("paper", "test"), ds.parts("paper", "test"), strict=True):
+        assert not np.array_equal(a.mag.values, b.mag.values, equal_nan=True)
+        np.testing.assert_array_equal(a.gt.positions_m, b.gt.positions_m)
+    jump = F.inject_faults(smoke, "paper", F.FAULTS["mag-clock-jump"], seed=0)
+    for a, b in zip(smoke.parts("paper", "test"), jump.parts("paper", "test"), strict=True):
+        assert len(b.mag) < len(a.mag)  # the shifted samples past the part's end are cut
+
+
+# --- the estimators under the faults ----------------------------------------------------------
+
+#: Translation RMSE ratios (fault / clean, smoke test parts, valid frames) measured after the
+#: robustness work, and the margin a regression may use. (Before it: ekf 8.4x stuck, 16x
+#: outlier bursts, 13.6x axis flips; graph-batch 40x and graph-isam2 35x silent EVO jumps.)
+MEASURED = {
+    ("ekf", "mag-stuck"): 1.11, ("ekf", "mag-stuck-noisy"): 1.16,
+    ("ekf", "mag-clock-jump"): 1.04, ("ekf", "mag-outlier-bursts"): 1.04,
+    ("ekf", "mag-axis-flips"): 1.04, ("ekf", "evo-silent-jumps"): 1.48,
+    ("graph-batch", "mag-stuck"): 1.38, ("graph-batch", "mag-stuck-noisy"): 1.54,
+    ("graph-batch", "mag-clock-jump"): 1.12, ("graph-batch", "mag-outlier-bursts"): 1.18,
+    ("graph-batch", "mag-axis-flips"): 1.00, ("graph-batch", "evo-silent-jumps"): 1.26,
+    ("graph-isam2", "mag-stuck"): 1.13, ("graph-isam2", "mag-stuck-noisy"): 1.11,
+    ("graph-isam2", "mag-clock-jump"): 1.05, ("graph-isam2", "mag-outlier-bursts"): 1.07,
+    ("graph-isam2", "mag-axis-flips"): 1.00, ("graph-isam2", "evo-silent-jumps"): 1.47,
+}
+MARGIN = 0.15
+GRID_METHODS = ("evo-only", "magnetic-only", "ekf", "graph-batch", "graph-isam2")
+GRID_FAULTS = ("mag-stuck", "mag-stuck-noisy", "mag-clock-jump", "mag-outlier-bursts",
+               "mag-axis-flips", "evo-silent-jumps")
+
+
+@pytest.fixture(scope="module")
+def grid(smoke: Dataset) -> F.FaultResults:
+    """The harness run (in this process) of the grid above on the smoke preset."""
+    return F.run_faults(smoke, GRID_METHODS, GRID_FAULTS, workers=1)
+
+
+@pytest.mark.parametrize("method,fault", sorted(MEASURED))
+def test_fault_regression(grid: F.FaultResults, method: str, fault: str) -> None:
+    c = grid.cell(fault, method)
+    assert c["status"] == "ok" and c["n_exceptions"] == 0, c.get("errors")
+    assert c["n_nan"] == 0
+    assert c["coverage"] > 0.9
+    assert c["translation_ratio"] < MEASURED[method, fault] + MARGIN, c
+    assert c["translation_rmse_mm"] <= c["healthy_translation_rmse_mm"], c
+
+
+def test_fault_grid_report(grid: F.FaultResults, tmp_path) -> None:
+    d = grid.to_dict()
+    assert d["format"] == F.FAULTS_FORMAT
+    json.dumps(d, allow_nan=False)
+    text = F.render_markdown(d)
+    assert "| mag-stuck |" in text and "ekf" in text
+    # the single-sensor references: a magnetic fault breaks magnetic-only, not evo-only
+    assert grid.cell("mag-stuck", "magnetic-only")["translation_ratio"] > 2.0
+    assert grid.cell("mag-stuck", "evo-only")["translation_ratio"] == pytest.approx(1.0)
+
+
+# --- the streaming forms ----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def causal_fusers(smoke: Dataset) -> dict[str, object]:
+    return {name: F.fit_method(name, smoke, "paper") for name in ("ekf", "ukf", "graph-isam2")}
+
+
+@pytest.mark.parametrize("kind", [f[0] for f in F.STREAM_FAULTS])
+@pytest.mark.parametrize("method", ["ekf", "ukf", "graph-isam2"])
+def test_streams_skip_bad_samples(smoke: Dataset, causal_fusers: dict[str, object],
+                                  method: str, kind: str) -> None:
+    """A zero axis, a zero quaternion, a 1e6 m position, a 3-value sample, a NaN sample flagged
+    valid: skipped and counted, never raised; every later output equals the run without it."""
+    rec = smoke.parts("paper", "test")[1].slice_frames(0, 120)
+    c = F.run_stream_fault(causal_fusers[method], F.FAULTS[kind], [rec], at=0.4)
+    assert c["n_exceptions"] == 0, c["errors"]
+    assert c["n_nan"] == 0
+    assert c["skipped"] is not None and c["skipped"] >= 1
+    assert c["max_diff_after_mm"] < 1e-6
+    assert math.isfinite(c["translation_rmse_mm"])
+
+
+def test_batch_estimate_skips_implausible_valid_samples(smoke: Dataset,
+                                                        causal_fusers: dict[str, object]) -> None:
+    """A valid sample at 1e6 m is representable in a Recording: the batch forms skip it too."""
+    import dataclasses
+
+    rec = smoke.parts("paper", "test")[1].slice_frames(0, 120)
+    values = rec.mag.values.copy()
+    values[50, :3] = 1e6
+    bad = dataclasses.replace(rec, streams={**rec.streams, "mag": rec.mag.with_(values=values)})
+    for name in ("ekf", "graph-isam2"):
+        fuser = causal_fusers[name]
+        e = fuser.estimate(bad.stripped(), initial_pose=rec.gt.poses[0])
+        ref = fuser.estimate(rec.stripped(), initial_pose=rec.gt.poses[0])
+        assert e.info["skipped"] == 1
+        assert np.isfinite(e.trajectory.positions_m).all()
+        assert np.abs(e.trajectory.positions_m - ref.trajectory.positions_m).max() < 2e-4
+
+
+# --- the command ------------------------------------------------------------------------------
+
+
+def test_cli_writes_the_three_files(tmp_path) -> None:
+    from fusionlab_cli import main
+
+    out = tmp_path / "faults"
+    args = ["faults", "--out", str(out), "--methods", "evo-only,ekf", "--faults",
+            "mag-stuck,stream-mag-zero-axis", "--workers", "1", "--stream-recordings", "1",
+            "--quiet"]
+    assert main(args) == 0
+    for name in ("results.json", "report.md", "faults.png"):
+        assert (out / name).is_file(), name
+    d = json.loads((out / "results.json").read_text())
+    assert d["format"] == "fusionlab-faults"
+    assert d["cells"]["mag-stuck"]["ekf"]["n_exceptions"] == 0
+    assert main(args) == 0  # a previous fault report is refreshed
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "keep.txt").write_text("not a report")
+    assert main(["faults", "--out", str(other), "--methods", "ekf", "--quiet"]) == 2
+    assert (other / "keep.txt").read_text() == "not a report"
+    assert main(["faults", "--out", str(tmp_path / "x"), "--faults", "nope"]) == 2
