@@ -43,7 +43,8 @@ from .evo_body import BodyIncrements, evo_body_increments, evo_body_poses_V
 __all__ = ["BodyIncrements", "MagMeasurements", "evo_body_poses_V", "evo_body_increments",
            "mag_measurements_W", "prepare", "Prepared", "recording_measurements",
            "CalibratedFuser", "SampleLimits", "clean_sample", "usable_mask", "RepeatFilter",
-           "MagGuard", "GuardConfig", "increment_plausible", "EvoTrack", "rotation_angle"]
+           "MagGuard", "GuardConfig", "increment_plausible", "EvoTrack", "rotation_angle",
+           "screened_mag"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,6 +121,24 @@ def clean_sample(stream: str, values: np.ndarray) -> np.ndarray | None:
     if not screened.valid:
         return None
     return np.array(screened.values, dtype=np.float64).reshape(-1)
+
+
+def screened_mag(repeats: RepeatFilter, m: Measurement) -> tuple[int, float, np.ndarray | None]:
+    """A streamed magnetic sample as the classical streams consume it: ``(skipped, t_mag,
+    values)``; ``values`` is None when the sample is not to be used, and ``skipped`` (0 or 1)
+    counts it as a bad sample (corrupt values, a bit-identical repeat, a non-finite
+    timestamp); a sample flagged invalid is simply not used."""
+    repeated = repeats.repeats("mag", m.values)
+    if not m.valid:
+        return 0, math.nan, None
+    v = clean_sample("mag", m.values)
+    try:
+        t_mag = float(m.t)
+    except (TypeError, ValueError):
+        t_mag = math.nan
+    if v is None or repeated or not math.isfinite(t_mag):
+        return 1, t_mag, None
+    return 0, t_mag, v
 
 
 def usable_mask(stream: Stream, kind: str, limits: SampleLimits | None = None) -> np.ndarray:

@@ -105,6 +105,7 @@ from .common import (
     clean_sample,
     prepare,
     recording_measurements,
+    screened_mag,
 )
 
 __all__ = [
@@ -1434,16 +1435,9 @@ class FilterStream(StreamingFuser):
         return Pose(fs.p.copy(), Rotation.from_matrix(fs.R))
 
     def _push_mag(self, m: Measurement) -> None:
-        repeated = self._repeats.repeats("mag", m.values)
-        if not m.valid:
-            return
-        v = clean_sample("mag", m.values)
-        try:
-            t_mag = float(m.t)
-        except (TypeError, ValueError):
-            t_mag = math.nan
-        if v is None or repeated or not math.isfinite(t_mag):
-            self.skipped += 1
+        skipped, t_mag, v = screened_mag(self._repeats, m)
+        self.skipped += skipped
+        if v is None:
             return
         t_cam = float(self.clock.mag_to_cam(t_mag))
         p_W = self._R_WS @ v[:3] + self._t_WS

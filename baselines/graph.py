@@ -87,6 +87,7 @@ from .common import (
     clean_sample,
     prepare,
     recording_measurements,
+    screened_mag,
 )
 
 __all__ = [
@@ -1072,16 +1073,9 @@ class GraphISAM2Stream(StreamingFuser):
         return self._push_frame(m)
 
     def _push_mag(self, m: Measurement) -> None:
-        repeated = self._repeats.repeats("mag", m.values)
-        if not m.valid:
-            return
-        v = clean_sample("mag", m.values)
-        try:
-            t_mag = float(m.t)
-        except (TypeError, ValueError):
-            t_mag = math.nan
-        if v is None or repeated or not math.isfinite(t_mag):
-            self.skipped += 1
+        skipped, t_mag, v = screened_mag(self._repeats, m)
+        self.skipped += skipped
+        if v is None:
             return
         c = self.clock
         t_cam = (t_mag - c.offset_s) / (1.0 + c.drift)  # ClockModel.mag_to_cam
