@@ -185,7 +185,40 @@ def checkpoint_dirs() -> list[Path]:
     return [SHIPPED_DIR, checkpoint_cache_dir()]
 
 
-def match_checkpoint(path: Path | str, train: Sequence[Recording] | None = None, *,
+class _TrainingData:
+    """The training recordings a checkpoint is matched against, with what matching computes
+    from them (their content hash, their signatures as given and as each ``val_fraction``
+    carves them) computed once, however many checkpoints are compared."""
+
+    def __init__(self, recordings: Sequence[Recording]) -> None:
+        self.recordings = list(recordings)
+        self._fingerprint: str | None = None
+        self._signatures: dict[float | None, dict[str, Any] | None] = {}
+
+    @property
+    def fingerprint(self) -> str:
+        if self._fingerprint is None:
+            self._fingerprint = recordings_fingerprint(self.recordings)
+        return self._fingerprint
+
+    def signature(self, val_fraction: float | None = None) -> dict[str, Any] | None:
+        """Signature of the recordings as given (None), or of the training part that carving
+        ``val_fraction`` leaves (None when they are too short to carve)."""
+        from fusionlab.provenance import content_signature
+
+        if val_fraction not in self._signatures:
+            recs: list[Recording] | None = self.recordings
+            if val_fraction is not None:
+                try:
+                    recs = carve_validation(self.recordings, val_fraction)[0]
+                except MethodError:
+                    recs = None
+            self._signatures[val_fraction] = None if recs is None else content_signature(recs)
+        return self._signatures[val_fraction]
+
+
+def match_checkpoint(path: Path | str,
+                     train: Sequence[Recording] | _TrainingData | None = None, *,
                      generator: Mapping[str, Any] | None = None,
                      config: DeepConfig | None = None,
                      dataset_fingerprint: str | None = None) -> CheckpointMatch:
@@ -196,12 +229,7 @@ def match_checkpoint(path: Path | str, train: Sequence[Recording] | None = None,
     as training would). ``generator`` is the dataset's
     :func:`fusionlab.provenance.generator_identity` (None: decide on the content alone).
     """
-    from fusionlab.provenance import (
-        compare_signatures,
-        content_signature,
-        describe_generator,
-        generator_mismatch,
-    )
+    from fusionlab.provenance import compare_signatures, describe_generator, generator_mismatch
 
     path = Path(path)
     try:
@@ -215,8 +243,8 @@ def match_checkpoint(path: Path | str, train: Sequence[Recording] | None = None,
         return CheckpointMatch(path, True, "fingerprint", "trained on this dataset (identical)")
     if train is None:
         return CheckpointMatch(path, False, "", "trained on another dataset")
-    fp = recordings_fingerprint(train)
-    if fp in (p.get("train_fingerprint"), p.get("train_val_fingerprint")):
+    data = train if isinstance(train, _TrainingData) else _TrainingData(train)
+    if data.fingerprint in (p.get("train_fingerprint"), p.get("train_val_fingerprint")):
         return CheckpointMatch(path, True, "fingerprint",
                                "trained on these recordings (identical bytes)")
     td = p.get("training_data")
@@ -228,12 +256,8 @@ def match_checkpoint(path: Path | str, train: Sequence[Recording] | None = None,
     if differs is not None:
         return CheckpointMatch(path, False, "", f"trained on data of another generator "
                                                 f"({differs})")
-    candidates = [list(train)]
-    try:
-        candidates.append(carve_validation(train, ck_config.val_fraction)[0])
-    except MethodError:
-        pass
-    diffs = [compare_signatures(td["train"], content_signature(c)) for c in candidates]
+    candidates = [data.signature(), data.signature(ck_config.val_fraction)]
+    diffs = [compare_signatures(td["train"], c) for c in candidates if c is not None]
     best = min(diffs, key=lambda d: (d.structural is not None, d.max_rel))
     origin = (f"same generator, {describe_generator(stored_gen)}" if stored_gen and generator
               else "generator unknown on one side")
@@ -255,12 +279,13 @@ def find_checkpoint(train: Sequence[Recording] | None = None, *,
     A checkpoint that fits by identical bytes wins over one that fits within tolerance.
     """
     verdicts: list[CheckpointMatch] = []
+    data = None if train is None else _TrainingData(train)  # hashed once for every file
     for d in checkpoint_dirs() if directories is None else directories:
         d = Path(d)
         if not d.is_dir():
             continue
         for path in sorted(d.glob("*.pt")):
-            verdicts.append(match_checkpoint(path, train, generator=generator, config=config,
+            verdicts.append(match_checkpoint(path, data, generator=generator, config=config,
                                              dataset_fingerprint=dataset_fingerprint))
     fits = [v for v in verdicts if v.matches]
     exact = [v for v in fits if v.how == "fingerprint"]

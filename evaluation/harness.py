@@ -282,13 +282,14 @@ def _fit_deep(fuser: Fuser, dataset: Dataset, train: list[Recording],
                      f"({info.get('epochs_run', '?')} epochs, best {info.get('best_epoch', '?')})")
     save = getattr(fuser, "save", None)
     if policy is DeepPolicy.AUTO and callable(save):
-        from deep.data import recordings_fingerprint
         from fusionlab.paths import checkpoint_cache_dir
         from fusionlab.provenance import config_hash
 
         cfg = config.to_dict() if hasattr(config, "to_dict") else {}
+        # the training run hashed its training part already: the checkpoint records it
+        train_fp = getattr(getattr(fuser, "checkpoint", None), "train_fingerprint", None)
         target = checkpoint_cache_dir() / (f"{name}-{config_hash(cfg)[:8]}-"
-                                           f"{recordings_fingerprint(train)}.pt")
+                                           f"{train_fp or 'unknown'}.pt")
         try:
             save(target)
             out.notes.append(f"cached as {_shown_path(target)} for the next run")
