@@ -32,6 +32,7 @@ from fusionlab.fuser import (
     UNIT_NORM_TOL,
     Fuser,
     Measurement,
+    sample_time,
     screen_measurement,
 )
 from fusionlab.types import Recording, Stream
@@ -132,10 +133,7 @@ def screened_mag(repeats: RepeatFilter, m: Measurement) -> tuple[int, float, np.
     if not m.valid:
         return 0, math.nan, None
     v = clean_sample("mag", m.values)
-    try:
-        t_mag = float(m.t)
-    except (TypeError, ValueError):
-        t_mag = math.nan
+    t_mag = sample_time(m)
     if v is None or repeated or not math.isfinite(t_mag):
         return 1, t_mag, None
     return 0, t_mag, v

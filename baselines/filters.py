@@ -88,7 +88,7 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from fusionlab.errors import ConfigError, MethodError
-from fusionlab.fuser import Estimate, Measurement, StreamingFuser
+from fusionlab.fuser import Estimate, Measurement, StreamingFuser, sample_time
 from fusionlab.geometry import Pose
 from fusionlab.options import config_from
 from fusionlab.types import Recording, Trajectory
@@ -1406,10 +1406,7 @@ class FilterStream(StreamingFuser):
             return None
         if m.stream != "evo":
             return None
-        try:
-            t = float(m.t)
-        except (TypeError, ValueError):
-            t = math.nan
+        t = sample_time(m)
         if not math.isfinite(t):
             self.skipped += 1  # a frame without a usable time: nothing to report it at
             return None

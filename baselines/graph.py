@@ -68,7 +68,7 @@ from gtsam.symbol_shorthand import X
 from scipy.spatial.transform import Rotation
 
 from fusionlab.errors import ConfigError, MethodError
-from fusionlab.fuser import Estimate, Measurement, StreamingFuser
+from fusionlab.fuser import Estimate, Measurement, StreamingFuser, sample_time
 from fusionlab.geometry import Pose, angle_between, axis_to_rotation, interpolate_poses
 from fusionlab.options import config_from
 from fusionlab.types import Recording, Trajectory
@@ -1085,10 +1085,7 @@ class GraphISAM2Stream(StreamingFuser):
 
     def _push_frame(self, m: Measurement) -> Pose | None:
         i = self._n
-        try:
-            t_i = float(m.t)
-        except (TypeError, ValueError):
-            t_i = math.nan
+        t_i = sample_time(m)
         if not math.isfinite(t_i):
             self.skipped += 1  # a frame without a usable time: nothing to report it at
             return None

@@ -26,7 +26,7 @@ from .geometry import Pose
 from .types import Recording, Trajectory
 
 __all__ = ["Estimate", "Fuser", "StreamingFuser", "Measurement", "SampleScreen",
-           "screen_measurement", "check_test_recording"]
+           "sample_time", "screen_measurement", "check_test_recording"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,6 +87,14 @@ MAX_ABS_POSITION = {"evo": 1e3, "mag": 1.0}
 #: A quaternion or axis whose norm is within this of 1 is renormalised; beyond it the sample is
 #: corrupt (a zero quaternion, an axis of length 0.5) and dropped.
 UNIT_NORM_TOL = 1e-3
+
+
+def sample_time(m: Measurement) -> float:
+    """A streamed sample's timestamp as a float, NaN when it is not a number."""
+    try:
+        return float(m.t)
+    except (TypeError, ValueError):
+        return float("nan")
 
 
 def screen_measurement(m: Measurement) -> tuple[Measurement, str | None]:
@@ -154,10 +162,7 @@ class SampleScreen:
     def admit(self, m: Measurement) -> Measurement | None:
         """The sample to consume (screened, :func:`screen_measurement`), or None to skip it
         (a timestamp that is not finite or not after the stream's previous one)."""
-        try:
-            t = float(m.t)
-        except (TypeError, ValueError):
-            t = float("nan")
+        t = sample_time(m)
         prev = self._last_t.get(m.stream)
         if not np.isfinite(t) or (prev is not None and not t > prev):
             bad = "not finite" if not np.isfinite(t) else "out of order"
