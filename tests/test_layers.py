@@ -4,12 +4,14 @@
 - ``baselines`` and ``deep`` import the core only (not each other, not ``evaluation``);
 - ``evaluation`` imports the core and the methods, never the command line;
 - ``fusionlab_cli`` is the only package that knows every layer;
-- no two modules import each other, directly or around a cycle.
+- no two modules import each other, directly or around a cycle;
+- every document a module cites is in the repository.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -126,11 +128,15 @@ def test_no_import_cycles(graph: dict[str, set[str]]) -> None:
     assert not cycles, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
 
 
-def test_no_docstring_cites_a_file_outside_the_repository() -> None:
+def test_every_document_a_module_cites_is_in_the_repository() -> None:
+    """A user of the package has the repository, not the documents it was first planned in:
+    each document a module cites (``docs/<name>.md``, or an upper-case ``NAME.md`` such as the
+    README) must be a file here. Lower-case names such as ``report.md`` are outputs the code
+    writes, not citations."""
+    cited = re.compile(r"\b(docs/[\w./-]+\.md|[A-Z][A-Z0-9_]*\.md)\b")
     bad = []
     for f in _modules().values():
-        text = f.read_text(encoding="utf-8")
-        for word in ("DESIGN.md", "STYLE.md"):
-            if word in text:
-                bad.append(f"{f.relative_to(ROOT)}: {word}")
-    assert not bad, "cite docs/ instead:\n" + "\n".join(bad)
+        for name in set(cited.findall(f.read_text(encoding="utf-8"))):
+            if not ((ROOT / name).is_file() or (ROOT / "docs" / name).is_file()):
+                bad.append(f"{f.relative_to(ROOT)}: {name}")
+    assert not bad, "cite files of this repository (docs/, README.md):\n" + "\n".join(bad)
