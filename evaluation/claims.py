@@ -4,40 +4,51 @@ A pure function of the results: :func:`evaluate_claims` takes one :class:`Method
 (built from ``results.json`` by :func:`scores_from_methods`) and, for claim C4, an optional
 :class:`OffsetSweep`; it returns one :class:`ClaimResult` per claim. No I/O, no randomness.
 
-Every number is the pooled RMSE over all test frames of the split: ``T`` translational (mm),
-``R`` rotational (deg, 6-DoF methods), ``D`` direction of the magnet axis (deg, every method),
-``roll`` the twist about the magnet axis (deg, 6-DoF). "deep" is the first method of group
-``deep`` (Endo-VMFuseNet in the paper's configuration; further deep configurations are
-summarised in each claim's notes, check by check, without entering the verdict); "best
-calibrated classical" is, per metric, the lowest among the classical fusers in calibrated mode,
-"best uncalibrated classical" likewise in uncalibrated mode.
+Every number is a pooled RMSE: ``T`` translational (mm), ``R`` rotational (deg, 6-DoF methods),
+``D`` direction of the magnet axis (deg, every method), ``roll`` the twist about the magnet axis
+(deg, 6-DoF), and ``T@10cm`` / ``R@10cm`` the mean RMSE of anchored sub-trajectories of
+:data:`CLAIM_LENGTH_M` of path (error against path length, the paper's Fig. 7). "deep" is the
+first method of group ``deep`` (further deep configurations are summarised in each claim's notes,
+check by check, without entering the verdict); "best calibrated classical" is, per metric, the
+lowest among the classical fusers in calibrated mode, "best uncalibrated classical" likewise in
+uncalibrated mode.
 
-The rules (also printed in the report, see :data:`RULES_TEXT`):
+The rules (also printed in the report, see :data:`RULES_TEXT`). With a unit table (the common-
+frame :class:`evaluation.units.UnitTable` that every comparison now carries: every method scored
+on the same frames of each recording, per recording and dataset seed):
 
-- **A beats B** on a metric: ``A <= (1 - BEATS_MARGIN) * B`` (at least 5 % lower).
-- **A matches B**: ``A <= (1 + MATCH_MARGIN) * B`` (no more than 5 % higher).
-- A method takes part only with scores and coverage >= ``MIN_COVERAGE`` (it estimated at least
-  90 % of the test frames); otherwise its numbers count as missing.
-- Each claim is a list of checks. **Verdict**: every check passes: *holds*; none passes:
-  *does not hold*; some pass: *partly*; a check lacks a number (method missing, failed,
-  unavailable, 5-DoF where a rotation is needed, no sweep where one is needed): *not evaluated*.
+- **A beats B**: over the paired units, the two-sided Wilcoxon signed-rank test of log(A / B) has
+  p < ``ALPHA`` and A is the lower (effect size: rank-biserial r; the check shows the win count).
+- **A matches B**: non-inferiority: the 95 % paired-bootstrap interval of the geometric-mean ratio
+  A / B ends at or below ``1 + MATCH_MARGIN``.
+- **A < x** (C2): the whole 95 % cluster-bootstrap interval of A's pooled RMSE is below x.
+
+Without one (a ``results.json`` written before version 2): ``A beats B`` is
+``A <= (1 - BEATS_MARGIN) * B`` and ``A matches B`` is ``A <= (1 + MATCH_MARGIN) * B`` on pooled
+values. In both, a method takes part only with scores and coverage >= ``MIN_COVERAGE`` (it
+estimated at least 90 % of the test frames); otherwise its numbers count as missing. Each claim is
+a list of checks. **Verdict**: every check passes: *holds*; none passes: *does not hold*; some
+pass: *partly*; a check lacks a number (method missing, failed, unavailable, 5-DoF where a
+rotation is needed, no sweep where one is needed): *not evaluated*.
 
 The claims:
 
 - **C1** fusion beats each sensor alone: T(deep) beats T(evo-only) and T(magnetic-only);
   R(deep) beats R(evo-only); D(deep) beats D(magnetic-only) (magnetic-only has no roll, so the
-  direction is the rotation both report).
-- **C2** sub-millimetre and sub-degree: T(deep) < 1 mm; R(deep) < 1 deg.
+  direction is the rotation both report); and over short paths, where EVO is at its best,
+  T@10cm and R@10cm of deep beat those of evo-only.
+- **C2** sub-millimetre and sub-degree: T(deep) < 1 mm; R(deep) < 1 deg; the same at 10 cm.
 - **C3** no calibration needed: T and R of deep beat those of the best uncalibrated classical fuser
   and match those of the best calibrated one.
 - **C4** no synchronization needed. With an offset sweep (source ``clock-offset sweep``): T and R of
   deep at the largest clock offset are within ``SYNC_TOLERANCE`` (20 %) of their values at the
-  smallest. Without one (source ``fallback``): deep, on raw clocks, matches the best calibrated
-  classical fuser (whose clocks are calibrated) in T and R; this fallback confounds clocks with
-  extrinsics, which the report says.
-- **C5** asymmetric 5-DoF + 6-DoF handled: deep outputs 6-DoF; R(deep) beats D(magnetic-only)
-  (full rotation, roll included, more accurate than the 2-DoF direction magnetic localization
-  gives); roll(deep) matches roll(evo-only) (the roll the magnetic stream cannot see is not lost).
+  smallest, and no worse than a single sensor's at the largest (a method worse than EVO alone
+  everywhere is not "unaffected by the offset"). Without one (source ``fallback``): deep, on raw
+  clocks, matches the best calibrated classical fuser (whose clocks are calibrated) in T and R;
+  this fallback confounds clocks with extrinsics, which the report says.
+- **C5** asymmetric 5-DoF + 6-DoF handled: deep outputs 6-DoF; D(deep) beats D(magnetic-only)
+  (the direction both report, like with like); roll(deep) matches roll(evo-only) (the roll the
+  magnetic stream cannot see is not lost).
 - **C6** (the paper's open question) does deep beat the best calibrated classical fuser: T and R.
 """
 
@@ -46,7 +57,11 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .stats import Interval, PairedComparison
+    from .units import UnitTable
 
 __all__ = [
     "Verdict",
@@ -72,17 +87,27 @@ MIN_COVERAGE = 0.9  #: a method takes part only if it estimated >= 90 % of the t
 SUB_MM = 1.0  #: C2 translational threshold (mm)
 SUB_DEG = 1.0  #: C2 rotational threshold (deg)
 SYNC_TOLERANCE = 0.20  #: C4 with a sweep: largest-offset RMSE <= (1 + 0.2) smallest-offset RMSE
+ALPHA = 0.05  #: significance level of the paired test (and 1 - ALPHA the confidence of intervals)
+#: Path length (m) at which error against path length enters C1 and C2
+CLAIM_LENGTH_M = 0.1
 #: Relative slack of every "<=" rule, so that a value exactly on a boundary (0.95 * 0.7 computed
 #: in floating point) counts as on it
 _REL_EPS = 1e-9
 
 RULES_TEXT = (
-    f"*A beats B*: A <= (1 - {BEATS_MARGIN:g}) B (at least {100 * BEATS_MARGIN:g} % lower). "
-    f"*A matches B*: A <= (1 + {MATCH_MARGIN:g}) B. A method takes part only with coverage >= "
-    f"{100 * MIN_COVERAGE:g} % of the test frames. Verdict: every check passes: **holds**; none "
-    "passes: **does not hold**; some pass: **partly**; a check lacks a number: **not evaluated**. "
-    "T, R, D, roll: pooled RMSE over all test frames of translation (mm), rotation (deg), magnet-"
-    "axis direction (deg), roll about the magnet axis (deg)."
+    "Every method is scored on the **common frames** (those every method with coverage >= "
+    f"{100 * MIN_COVERAGE:g} % marks valid); values are pooled RMSE with their 95 % interval "
+    "(cluster bootstrap over dataset seeds and recordings). *A beats B*: A's RMSE is lower over "
+    f"the recording x seed units by a two-sided Wilcoxon signed-rank test at p < {ALPHA:g} "
+    "(effect: rank-biserial r; wins: units where A is lower). *A matches B*: the 95 % interval "
+    f"of the geometric-mean ratio A / B ends at or below {1 + MATCH_MARGIN:g} (non-inferiority). "
+    "*A < x*: the whole 95 % interval of A below x. Without per-recording data (an old "
+    f"results.json) the margins are used instead: beats A <= {1 - BEATS_MARGIN:g} B, matches "
+    f"A <= {1 + MATCH_MARGIN:g} B. Verdict: every check passes: **holds**; none passes: **does "
+    "not hold**; some pass: **partly**; a check lacks a number: **not evaluated**. T, R, D, roll: "
+    "translation (mm), rotation (deg), magnet-axis direction (deg), roll about the magnet axis "
+    f"(deg); T@{100 * CLAIM_LENGTH_M:g}cm, R@{100 * CLAIM_LENGTH_M:g}cm: mean RMSE of the "
+    f"anchored sub-trajectories of {100 * CLAIM_LENGTH_M:g} cm of path (the paper's Fig. 7)."
 )
 
 
@@ -110,6 +135,9 @@ class MethodScores:
     roll_deg: float | None = None
     coverage: float | None = 1.0
     error: str | None = None
+    #: mean anchored sub-trajectory RMSE at :data:`CLAIM_LENGTH_M` of path (the paper's Fig. 7)
+    translation_at_length_mm: float | None = None
+    rotation_at_length_deg: float | None = None
 
     @property
     def usable(self) -> bool:
@@ -146,9 +174,14 @@ class Check:
     what: str
     numbers: str
     passed: bool | None
+    #: the paired test behind it (:meth:`evaluation.stats.PairedComparison.to_dict`), if any
+    stats: Mapping[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"what": self.what, "numbers": self.numbers, "passed": self.passed}
+        d: dict[str, Any] = {"what": self.what, "numbers": self.numbers, "passed": self.passed}
+        if self.stats is not None:
+            d["stats"] = dict(self.stats)
+        return d
 
 
 @dataclass(frozen=True)
@@ -182,7 +215,12 @@ def verdict_of(checks: Sequence[Check]) -> Verdict:
 # the comparisons
 # ----------------------------------------------------------------------------------------------
 _UNITS = {"translation_mm": ("T", "mm"), "rotation_deg": ("R", "deg"),
-          "direction_deg": ("D", "deg"), "roll_deg": ("roll", "deg")}
+          "direction_deg": ("D", "deg"), "roll_deg": ("roll", "deg"),
+          "translation_at_length_mm": (f"T@{100 * CLAIM_LENGTH_M:g}cm", "mm"),
+          "rotation_at_length_deg": (f"R@{100 * CLAIM_LENGTH_M:g}cm", "deg")}
+#: the metric of a unit table behind each claim metric (and the length index, for the Fig. 7 ones)
+_AT_LENGTH = {"translation_at_length_mm": "translation_mm",
+              "rotation_at_length_deg": "rotation_deg"}
 
 
 def _fmt(x: float, unit: str) -> str:
@@ -190,26 +228,72 @@ def _fmt(x: float, unit: str) -> str:
 
 
 class _Pick:
-    """A method (or the best of a set, per metric) whose numbers a check reads."""
+    """A method (or the best of a set, per metric) whose numbers a check reads.
 
-    def __init__(self, label: str, members: Sequence[MethodScores], missing: str) -> None:
+    With a unit table (:mod:`evaluation.units`) the values are those on the common frames, and
+    "the best of a set" is chosen on them."""
+
+    def __init__(self, label: str, members: Sequence[MethodScores], missing: str,
+                 units: UnitTable | None = None) -> None:
         self.label = label
         self.members = [m for m in members if m.usable]
         self.missing = missing if not members else "; ".join(m.why_not() for m in members
                                                               if not m.usable) or missing
+        self.units = units
+
+    def _of(self, m: MethodScores, metric: str) -> float | None:
+        if self.units is not None and m.name in self.units.methods:
+            return _unit_value(self.units, m.name, metric)
+        v = getattr(m, metric)
+        return None if v is None else float(v)
 
     def value(self, metric: str) -> tuple[float | None, str]:
         """(value, which method) of the best usable member on ``metric``."""
-        vals = [(getattr(m, metric), m.name) for m in self.members
-                if getattr(m, metric) is not None]
+        vals = [(v, m.name) for m in self.members if (v := self._of(m, metric)) is not None]
         if not vals:
             return None, ""
         v, name = min(vals)
         return float(v), name
 
 
+def _length_index(units: UnitTable) -> int | None:
+    for j, L in enumerate(units.lengths_m):
+        if abs(L - CLAIM_LENGTH_M) <= 1e-9:
+            return j
+    return None
+
+
+def _unit_value(units: UnitTable, name: str, metric: str) -> float | None:
+    from .units import pooled_length, pooled_rmse
+
+    if metric in _AT_LENGTH:
+        j = _length_index(units)
+        return None if j is None else pooled_length(units, name, _AT_LENGTH[metric], j)
+    return pooled_rmse(units, name, metric)
+
+
+def _unit_stats(units: UnitTable, na: str, a_metric: str, nb: str, b_metric: str
+                ) -> tuple[Interval | None, Interval | None, PairedComparison | None]:
+    """Both pooled intervals and the paired test (per-unit values) of A against B."""
+    from .units import length_interval, paired, pooled_interval
+
+    if a_metric in _AT_LENGTH or b_metric in _AT_LENGTH:
+        j = _length_index(units)
+        if j is None:
+            return None, None, None
+        ma, mb = _AT_LENGTH.get(a_metric, a_metric), _AT_LENGTH.get(b_metric, b_metric)
+        return (length_interval(units, na, ma, j), length_interval(units, nb, mb, j),
+                paired(units, na, ma, nb, mb, alpha=ALPHA, length=j))
+    return (pooled_interval(units, na, a_metric), pooled_interval(units, nb, b_metric),
+            paired(units, na, a_metric, nb, b_metric, alpha=ALPHA))
+
+
 def _compare(a: _Pick, a_metric: str, b: _Pick, b_metric: str, relation: str) -> Check:
-    """``relation`` 'beats' or 'matches': a's a_metric against b's b_metric."""
+    """``relation`` 'beats' or 'matches': a's a_metric against b's b_metric.
+
+    With a unit table, *beats* is the paired test over units (Wilcoxon p < ALPHA, A better) and
+    *matches* is non-inferiority (the upper end of the 95 % interval of the geometric-mean ratio
+    A / B at most 1 + MATCH_MARGIN); without one, the margins on pooled values."""
     sym_a, unit = _UNITS[a_metric]
     sym_b, _ = _UNITS[b_metric]
     what = f"{sym_a}({a.label}) {relation} {sym_b}({b.label})"
@@ -219,6 +303,16 @@ def _compare(a: _Pick, a_metric: str, b: _Pick, b_metric: str, relation: str) ->
         missing = [p.missing if not p.members else f"no {s} for {p.label}"
                    for p, v, s in ((a, va, sym_a), (b, vb, sym_b)) if v is None]
         return Check(what, "missing: " + "; ".join(missing), None)
+    units = a.units if a.units is not None else b.units
+    if units is not None and na in units.methods and nb in units.methods:
+        ia, ib, pc = _unit_stats(units, na, a_metric, nb, b_metric)
+        if pc is not None and ia is not None and ib is not None:
+            numbers = (f"{ia.format()} {unit} [{na}] vs {ib.format()} {unit} [{nb}]; ratio "
+                       f"{pc.ratio.format('.2f')}, {na} better on {pc.wins_a}/{pc.n_units}, "
+                       f"p = {pc.p_value:.2g}, r = {pc.effect:+.2f}")
+            passed = (pc.verdict == "A" if relation == "beats"
+                      else pc.ratio.high <= (1 + MATCH_MARGIN) * (1 + _REL_EPS))
+            return Check(what, numbers, passed, stats=pc.to_dict())
     limit = (1 - BEATS_MARGIN) * vb if relation == "beats" else (1 + MATCH_MARGIN) * vb
     ratio = f" (ratio {va / vb:.2f})" if vb > 0 else ""
     numbers = f"{_fmt(va, unit)} [{na}] vs {_fmt(vb, unit)} [{nb}]{ratio}"
@@ -226,11 +320,17 @@ def _compare(a: _Pick, a_metric: str, b: _Pick, b_metric: str, relation: str) ->
 
 
 def _below(a: _Pick, metric: str, threshold: float) -> Check:
+    """With a unit table: the upper end of the pooled value's 95 % interval below
+    ``threshold``; without: the pooled value."""
     sym, unit = _UNITS[metric]
     what = f"{sym}({a.label}) < {threshold:g} {unit}"
     v, name = a.value(metric)
     if v is None:
         return Check(what, "missing: " + (a.missing if not a.members else f"no {sym}"), None)
+    if a.units is not None and name in a.units.methods:
+        iv, _, _ = _unit_stats(a.units, name, metric, name, metric)
+        if iv is not None:
+            return Check(what, f"{iv.format()} {unit} [{name}]", iv.high < threshold)
     return Check(what, f"{_fmt(v, unit)} [{name}]", v < threshold)
 
 
@@ -260,20 +360,29 @@ def _sweep_checks(deep: _Pick, sweep: OffsetSweep) -> list[Check]:
                                                      else f"no sweep numbers for {name}"), None))
             continue
         v_lo, v_hi = float(row[lo]), float(row[hi])
-        checks.append(Check(what, f"{_fmt(v_hi, unit)} vs {_fmt(v_lo, unit)}",
-                            v_hi <= (1 + SYNC_TOLERANCE) * v_lo * (1 + _REL_EPS)))
+        numbers = f"{_fmt(v_hi, unit)} vs {_fmt(v_lo, unit)}"
+        passed = v_hi <= (1 + SYNC_TOLERANCE) * v_lo * (1 + _REL_EPS)
+        # a method worse than a single sensor at the offset is not "unaffected by it"
+        singles = ("evo-only", "magnetic-only") if metric == "translation_mm" else ("evo-only",)
+        for single in singles:
+            srow = table.get(single)
+            if srow is not None and srow[hi] is not None and v_hi > float(srow[hi]):
+                numbers += f"; worse than {single} ({_fmt(float(srow[hi]), unit)}) there"
+                passed = False
+        checks.append(Check(what, numbers, passed))
     return checks
 
 
 def _context(methods: Sequence[MethodScores], label: str,
-             checks_for: Callable[[_Pick], list[Check]], *, detail: bool = False) -> str | None:
+             checks_for: Callable[[_Pick], list[Check]], *, detail: bool = False,
+             units: UnitTable | None = None) -> str | None:
     """How each of ``methods`` would fare in a claim's checks (a note, not the verdict); with
     ``detail``, each check's mark and numbers too."""
     parts = []
     for m in methods:
         if not m.usable:
             continue
-        cs = checks_for(_Pick(m.name, [m], m.why_not()))
+        cs = checks_for(_Pick(m.name, [m], m.why_not(), units))
         n_ok = sum(bool(c.passed) for c in cs if c.passed is not None)
         text = f"{m.name} {n_ok}/{len(cs)}"
         if detail:
@@ -284,8 +393,12 @@ def _context(methods: Sequence[MethodScores], label: str,
 
 
 def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
-                    offset_sweep: OffsetSweep | None = None) -> list[ClaimResult]:
-    """The claims table C1-C6 from per-method scores (and, for C4, an offset sweep)."""
+                    offset_sweep: OffsetSweep | None = None, *,
+                    units: UnitTable | None = None) -> list[ClaimResult]:
+    """The claims table C1-C6 from per-method scores (and, for C4, an offset sweep).
+
+    With ``units`` (the common-frame :class:`evaluation.units.UnitTable` of the same methods),
+    every comparison is the paired test over units and every value the common-frame one."""
     ms = list(scores.values()) if isinstance(scores, Mapping) else list(scores)
     by_name = {m.name: m for m in ms}
     deep_group = [m for m in ms if m.group == "deep"]
@@ -293,25 +406,32 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
     cal = [m for m in ms if m.group == "classical" and m.calibrated is True]
     uncal = [m for m in ms if m.group == "classical" and m.calibrated is False]
 
-    deep = _Pick("deep", deep_all, "no deep method in the comparison")
-    evo = _Pick("evo-only", [by_name["evo-only"]] if "evo-only" in by_name else [],
-                "evo-only not in the comparison")
-    mag = _Pick("magnetic-only", [by_name["magnetic-only"]] if "magnetic-only" in by_name else [],
-                "magnetic-only not in the comparison")
-    best_cal = _Pick("best calibrated classical", cal, "no calibrated classical fuser")
-    best_uncal = _Pick("best uncalibrated classical", uncal, "no uncalibrated classical fuser")
+    def pick(label: str, members: Sequence[MethodScores], missing: str) -> _Pick:
+        return _Pick(label, members, missing, units)
+
+    deep = pick("deep", deep_all, "no deep method in the comparison")
+    evo = pick("evo-only", [by_name["evo-only"]] if "evo-only" in by_name else [],
+               "evo-only not in the comparison")
+    mag = pick("magnetic-only", [by_name["magnetic-only"]] if "magnetic-only" in by_name else [],
+               "magnetic-only not in the comparison")
+    best_cal = pick("best calibrated classical", cal, "no calibrated classical fuser")
+    best_uncal = pick("best uncalibrated classical", uncal, "no uncalibrated classical fuser")
 
     def c1(f: _Pick) -> list[Check]:
         return [_compare(f, "translation_mm", evo, "translation_mm", "beats"),
                 _compare(f, "translation_mm", mag, "translation_mm", "beats"),
                 _compare(f, "rotation_deg", evo, "rotation_deg", "beats"),
-                _compare(f, "direction_deg", mag, "direction_deg", "beats")]
+                _compare(f, "direction_deg", mag, "direction_deg", "beats"),
+                _compare(f, "translation_at_length_mm", evo, "translation_at_length_mm", "beats"),
+                _compare(f, "rotation_at_length_deg", evo, "rotation_at_length_deg", "beats")]
 
     def c2(f: _Pick) -> list[Check]:
-        return [_below(f, "translation_mm", SUB_MM), _below(f, "rotation_deg", SUB_DEG)]
+        return [_below(f, "translation_mm", SUB_MM), _below(f, "rotation_deg", SUB_DEG),
+                _below(f, "translation_at_length_mm", SUB_MM),
+                _below(f, "rotation_at_length_deg", SUB_DEG)]
 
     def c5(f: _Pick) -> list[Check]:
-        return [_is_six_dof(f), _compare(f, "rotation_deg", mag, "direction_deg", "beats"),
+        return [_is_six_dof(f), _compare(f, "direction_deg", mag, "direction_deg", "beats"),
                 _compare(f, "roll_deg", evo, "roll_deg", "matches")]
 
     rows: list[ClaimResult] = []
@@ -335,14 +455,14 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
     # configuration in the comparison is summarised beside it, check by check
     def other_deep(checks_for: Callable[[_Pick], list[Check]]) -> str | None:
         return _context(deep_rest, "other deep configurations (checks passed)", checks_for,
-                        detail=True)
+                        detail=True, units=units)
 
     add("C1", "Fusion beats EVO alone and magnetic localization alone", c1(deep),
         notes=[other_deep(c1),
-               _context(cal, "classical calibrated fusers (checks passed)", c1)])
+               _context(cal, "classical calibrated fusers (checks passed)", c1, units=units)])
     add("C2", "Sub-millimetre translational and sub-degree rotational accuracy", c2(deep),
         notes=[other_deep(c2),
-               _context(cal + uncal, "other fusers (checks passed)", c2)])
+               _context(cal + uncal, "other fusers (checks passed)", c2, units=units)])
     need = _compare(best_uncal, "translation_mm", best_cal, "translation_mm", "matches")
     add("C3", "No sensor calibration needed (deep, uncalibrated by design, vs classical "
         "uncalibrated and calibrated)", c3(deep),
@@ -363,7 +483,8 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
                    "clocks (clock and extrinsic calibration confounded)")
     add("C5", "Asymmetric 5-DoF magnetic + 6-DoF EVO handled (full rotation, roll included)",
         c5(deep), notes=[other_deep(c5),
-                         _context(cal + uncal, "classical fusers (checks passed)", c5)])
+                         _context(cal + uncal, "classical fusers (checks passed)", c5,
+                                  units=units)])
     add("C6", "Open question: does the deep fuser beat the best calibrated classical fuser?",
         c6(deep), notes=[other_deep(c6)])
     return rows
@@ -388,5 +509,17 @@ def scores_from_methods(methods: Sequence[Mapping[str, Any]]) -> dict[str, Metho
             rotation_deg=_rmse(p.get("rotation_deg")),
             direction_deg=_rmse(p.get("direction_deg")),
             roll_deg=_rmse(p.get("roll_deg")),
-            coverage=p.get("coverage"), error=m.get("error"))
+            coverage=p.get("coverage"), error=m.get("error"),
+            translation_at_length_mm=_at_length(p, "translation_mm_mean"),
+            rotation_at_length_deg=_at_length(p, "rotation_deg_mean"))
     return out
+
+
+def _at_length(pooled: Mapping[str, Any], key: str) -> float | None:
+    """The pooled error-against-length value at :data:`CLAIM_LENGTH_M` (None if not scored)."""
+    lengths = pooled.get("errors_vs_length") or {}
+    values = lengths.get(key)
+    for L, v in zip(lengths.get("lengths_m") or [], values or [], strict=False):
+        if L is not None and abs(float(L) - CLAIM_LENGTH_M) <= 1e-9:
+            return None if v is None else float(v)
+    return None

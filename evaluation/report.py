@@ -32,6 +32,7 @@ from .claims import RULES_TEXT, ClaimResult, OffsetSweep, evaluate_claims, score
 from .diagnostics import render_sensor_section
 from .results import RESULTS_FORMAT, ComparisonResult
 from .scoring import json_clean
+from .units import UnitTable
 
 __all__ = ["atomic_directory", "write_report", "write_estimates", "render_markdown",
            "GROUND_TRUTH_DIR", "ESTIMATES_DIR", "LEGACY_FORMATS"]
@@ -245,6 +246,40 @@ def _per_recording_table(d: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+def _interval_table(d: Mapping[str, Any]) -> list[str]:
+    """Every scored method on the frames all of them mark valid (:mod:`evaluation.units`):
+    pooled RMSE with its 95 % bootstrap interval over the test recordings, and its win count
+    against each sensor alone (recordings where it is lower, translation)."""
+    from .units import paired, pooled_interval
+
+    units = d.get("units", {}).get("common")
+    if not units or not units["methods"]:
+        return ["(no method has scores)"]
+    table = UnitTable.from_dict(units)
+    n_common = int(next(iter(table.methods.values())).n.sum())
+    lines = [f"{n_common} common frames of {d['protocol']['test_frames']}; a method takes part "
+             "in the common set with coverage >= 90 %. *wins vs X*: test recordings on which its "
+             "T RMSE is lower than X's, of those both have.", "",
+             "| method | T mm | R deg | D deg | roll deg | wins vs evo-only | "
+             "wins vs magnetic-only |", "|---|---|---|---|---|---|---|"]
+
+    def iv(name: str, metric: str) -> str:
+        x = pooled_interval(table, name, metric)
+        return "–" if x is None else x.format()
+
+    def wins(name: str, other: str) -> str:
+        if name == other or other not in table.methods:
+            return "–"
+        pc = paired(table, name, "translation_mm", other)
+        return "–" if pc is None else f"{pc.wins_a}/{pc.n_units}"
+
+    for name in table.methods:
+        lines.append(f"| {name} | {iv(name, 'translation_mm')} | {iv(name, 'rotation_deg')} | "
+                     f"{iv(name, 'direction_deg')} | {iv(name, 'roll_deg')} | "
+                     f"{wins(name, 'evo-only')} | {wins(name, 'magnetic-only')} |")
+    return lines
+
+
 def render_markdown(d: Mapping[str, Any], claims: Sequence[ClaimResult],
                     figures: Sequence[str], *, command: str = "fusionlab compare") -> str:
     """The report text from the results dict (``ComparisonResult.to_dict()``)."""
@@ -266,9 +301,10 @@ def render_markdown(d: Mapping[str, Any], claims: Sequence[ClaimResult],
         + f": {ds['n_recordings']} recordings, {ds['frames']} camera frames"
         + (f" ({attrs['description']})" if "description" in attrs else ""),
         f"- split `{pr['split']}`: {pr.get('description', '')}",
-        f"- {pr['train_frames']} training frames (of which the validation part: "
-        f"{pr['validation_frames']}, given only to methods that ask for it), "
-        f"{pr['test_frames']} test frames in {len(pr['test_recordings'])} test recordings",
+        f"- {pr['train_frames']} training frames, and besides them a validation part of "
+        f"{pr['validation_frames']} frames (given only to methods that ask for it, disjoint "
+        f"from the training part); {pr['test_frames']} test frames in "
+        f"{len(pr['test_recordings'])} test recordings",
         f"- every method: fitted on the training part; at test time {pr['stripped']}; "
         f"initial pose: {pr['initial_pose']}; alignment: {pr['alignment']}; direction axis: "
         f"{pr['direction_axis']}",
@@ -276,7 +312,9 @@ def render_markdown(d: Mapping[str, Any], claims: Sequence[ClaimResult],
         f"{d['options']['length_step']} valid frames",
         f"- run: {run.get('workers')} worker process(es), {_f(run.get('wall_time_s'), 4)} s wall "
         "time (fit, estimate and score; frames/s is per worker core)", "",
-        "## Methods", "",
+        "## Methods on the common frames, with 95 % intervals", "",
+        *_interval_table(d), "",
+        "## Methods (each on its own valid frames)", "",
         *_methods_table(d["methods"]),
         *_problems(d["methods"]), "",
         "## Claims", "",
@@ -316,7 +354,8 @@ def write_report(result: ComparisonResult, out_dir: str | os.PathLike[str], *,
                           protect=[data] if data else []) as tmp:
         tum_paths = write_estimates(result, tmp)
         d = result.to_dict(tum_paths=tum_paths, claims=())  # claims: once, with the sweep
-        claims = evaluate_claims(scores_from_methods(d["methods"]), offset_sweep)
+        claims = evaluate_claims(scores_from_methods(d["methods"]), offset_sweep,
+                                 units=UnitTable.from_dict(d["units"]["common"]))
         d["claims"] = [c.to_dict() for c in claims]
         if offset_sweep is not None:
             d["offset_sweep"] = json_clean({"offsets_s": list(offset_sweep.offsets_s),

@@ -20,6 +20,7 @@ from .scoring import PooledScore, RecordingScore, ScoringOptions, json_clean, js
 
 if TYPE_CHECKING:
     from .claims import ClaimResult
+    from .units import UnitTable
 
 __all__ = [
     "MethodStatus",
@@ -33,7 +34,7 @@ __all__ = [
 ]
 
 RESULTS_FORMAT = "fusionlab-comparison"
-RESULTS_VERSION = 1
+RESULTS_VERSION = 2  #: 2: "units" (per-recording sums, common and own frames), claims on them
 #: Names a method may not take (they name folders of the report).
 RESERVED_NAMES = ("ground-truth",)
 
@@ -159,6 +160,13 @@ class ComparisonResult:
     def method_names(self) -> list[str]:
         return [m.name for m in self.methods]
 
+    def unit_tables(self) -> dict[str, UnitTable]:
+        """Per-recording sums of every scored method, on the common frames (the headline) and
+        on each method's own valid frames (:mod:`evaluation.units`)."""
+        from .units import FRAME_SETS, unit_table
+
+        return {k: unit_table(self, k) for k in FRAME_SETS}
+
     def to_dict(self, *, tum_paths: Mapping[str, Mapping[str, str]] | None = None,
                 claims: Sequence[ClaimResult] | None = None) -> dict[str, Any]:
         """JSON-ready (no NaN: None), claims included: ``claims`` as given (the report
@@ -175,7 +183,9 @@ class ComparisonResult:
             "methods": [m.to_dict(tum_paths=tum_paths.get(m.name)) for m in self.methods],
             "diagnostics": dict(self.diagnostics),
         }
+        tables = self.unit_tables()
+        d["units"] = {k: t.to_dict() for k, t in tables.items()}
         if claims is None:
-            claims = evaluate_claims(scores_from_methods(d["methods"]))
+            claims = evaluate_claims(scores_from_methods(d["methods"]), units=tables["common"])
         d["claims"] = [c.to_dict() for c in claims]
         return json_clean(d)

@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 from scipy import stats as sps
 
-__all__ = ["Interval", "PairedComparison", "bootstrap_rmse", "bootstrap_mean",
+__all__ = ["Interval", "PairedComparison", "bootstrap_rmse", "bootstrap_mean_of_ratio",
+           "bootstrap_mean",
            "paired_comparison", "rank_biserial"]
 
 #: Bootstrap resamples by default (the third significant digit of a 95 % bound is then stable).
@@ -59,21 +60,48 @@ def _as_groups(values: Sequence[Sequence[float]] | np.ndarray) -> list[np.ndarra
     return groups
 
 
-def _two_stage_indices(sizes: Sequence[int], n_boot: int, rng: np.random.Generator
-                       ) -> list[list[tuple[int, np.ndarray]]]:
-    """For each resample: the drawn seeds, each with its drawn recording indices."""
-    out = []
-    n_seeds = len(sizes)
-    for _ in range(n_boot):
-        seeds = rng.integers(0, n_seeds, size=n_seeds)
-        out.append([(int(s), rng.integers(0, sizes[s], size=sizes[s])) for s in seeds])
-    return out
+def _draw_weights(sizes: Sequence[int], n_boot: int, rng: np.random.Generator) -> np.ndarray:
+    """Two-stage resampling as a weight matrix ``W[b, u]``: how often unit ``u`` (units of all
+    seeds laid end to end) is drawn in resample ``b`` (seeds with replacement, then recordings
+    with replacement inside each drawn seed). A resampled sum is ``W @ x``."""
+    n = np.asarray(sizes, dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(n)[:-1]])
+    seeds = rng.integers(0, n.size, size=(n_boot, n.size))
+    size = n[seeds][..., None]  # (B, S, 1)
+    rec = np.floor(rng.random((n_boot, n.size, int(n.max()))) * size).astype(np.int64)
+    keep = np.arange(int(n.max()))[None, None, :] < size
+    rows = np.broadcast_to(np.arange(n_boot)[:, None, None], rec.shape)
+    W = np.zeros((n_boot, int(n.sum())))
+    np.add.at(W, (rows[keep], (offsets[seeds][..., None] + rec)[keep]), 1.0)
+    return W
 
 
 def _percentile(samples: np.ndarray, confidence: float) -> tuple[float, float]:
     alpha = (1.0 - confidence) / 2.0
     lo, hi = np.quantile(samples, [alpha, 1.0 - alpha])
     return float(lo), float(hi)
+
+
+def _ratio_of_sums(sums: Sequence[Sequence[float]], counts: Sequence[Sequence[float]], *,
+                   n_boot: int, confidence: float, seed: int, transform: Any) -> Interval:
+    """``transform(sum(sums) / sum(counts))`` and its two-stage cluster-bootstrap interval."""
+    ss, nn = _as_groups(sums), _as_groups(counts)
+    if [len(g) for g in ss] != [len(g) for g in nn]:
+        raise ValueError("sums and counts must have the same shape")
+    if any((g < 0).any() or not np.isfinite(g).all() for g in ss + nn):
+        raise ValueError("sums and counts must be finite and >= 0")
+    total_n = sum(float(g.sum()) for g in nn)
+    if total_n <= 0:
+        raise ValueError("no scored frames")
+    value = transform(sum(float(g.sum()) for g in ss) / total_n)
+    W = _draw_weights([len(g) for g in ss], n_boot, np.random.default_rng(seed))
+    s_tot, n_tot = W @ np.concatenate(ss), W @ np.concatenate(nn)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        samples = np.array([transform(x) if math.isfinite(x) else math.nan
+                            for x in s_tot / n_tot])
+    samples = samples[np.isfinite(samples)]
+    low, high = _percentile(samples, confidence)
+    return Interval(value, low, high, confidence, sum(len(g) for g in ss))
 
 
 def bootstrap_rmse(sum_sq: Sequence[Sequence[float]], counts: Sequence[Sequence[float]], *,
@@ -83,24 +111,17 @@ def bootstrap_rmse(sum_sq: Sequence[Sequence[float]], counts: Sequence[Sequence[
     ``sum_sq[s][r]`` is recording ``r`` of dataset seed ``s``'s sum of squared errors over its
     scored frames, ``counts[s][r]`` their number (seeds may hold different recordings).
     """
-    ss, nn = _as_groups(sum_sq), _as_groups(counts)
-    if [len(g) for g in ss] != [len(g) for g in nn]:
-        raise ValueError("sum_sq and counts must have the same shape")
-    if any((g < 0).any() or not np.isfinite(g).all() for g in ss + nn):
-        raise ValueError("sums of squares and counts must be finite and >= 0")
-    total_n = sum(float(g.sum()) for g in nn)
-    if total_n <= 0:
-        raise ValueError("no scored frames")
-    value = math.sqrt(sum(float(g.sum()) for g in ss) / total_n)
-    rng = np.random.default_rng(seed)
-    samples = np.empty(n_boot)
-    for b, draw in enumerate(_two_stage_indices([len(g) for g in ss], n_boot, rng)):
-        s_tot = sum(float(ss[s][idx].sum()) for s, idx in draw)
-        n_tot = sum(float(nn[s][idx].sum()) for s, idx in draw)
-        samples[b] = math.sqrt(s_tot / n_tot) if n_tot > 0 else math.nan
-    samples = samples[np.isfinite(samples)]
-    low, high = _percentile(samples, confidence)
-    return Interval(value, low, high, confidence, sum(len(g) for g in ss))
+    return _ratio_of_sums(sum_sq, counts, n_boot=n_boot, confidence=confidence, seed=seed,
+                          transform=math.sqrt)
+
+
+def bootstrap_mean_of_ratio(sums: Sequence[Sequence[float]], counts: Sequence[Sequence[float]],
+                            *, n_boot: int = N_BOOT, confidence: float = 0.95, seed: int = 0
+                            ) -> Interval:
+    """Pooled mean ``sum(sums) / sum(counts)`` (e.g. the mean RMSE of sub-trajectories, summed
+    per recording) and its cluster-bootstrap interval."""
+    return _ratio_of_sums(sums, counts, n_boot=n_boot, confidence=confidence, seed=seed,
+                          transform=float)
 
 
 def bootstrap_mean(values: Sequence[Sequence[float]], *, n_boot: int = N_BOOT,
@@ -108,10 +129,8 @@ def bootstrap_mean(values: Sequence[Sequence[float]], *, n_boot: int = N_BOOT,
     """Mean of per-unit values and its two-stage (seed, recording) bootstrap interval."""
     groups = _as_groups(values)
     value = float(np.mean(np.concatenate(groups)))
-    rng = np.random.default_rng(seed)
-    samples = np.empty(n_boot)
-    for b, draw in enumerate(_two_stage_indices([len(g) for g in groups], n_boot, rng)):
-        samples[b] = float(np.mean(np.concatenate([groups[s][idx] for s, idx in draw])))
+    W = _draw_weights([len(g) for g in groups], n_boot, np.random.default_rng(seed))
+    samples = (W @ np.concatenate(groups)) / W.sum(axis=1)
     low, high = _percentile(samples, confidence)
     return Interval(value, low, high, confidence, sum(len(g) for g in groups))
 

@@ -127,6 +127,7 @@ def _register_package_commands() -> None:
         ("fusionlab_cli.compare", {"compare": "compare_command", "evaluate": "evaluate_command"}),
         ("fusionlab_cli.sweep", {"sweep": "sweep_command"}),
         ("fusionlab_cli.faults", {"faults": "faults_command"}),
+        ("fusionlab_cli.study", {"study": "study_command"}),
     ):
         try:
             module = importlib.import_module(module_name)

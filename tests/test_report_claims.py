@@ -17,18 +17,20 @@ from evaluation.claims import (
 
 def deep(**kw: object) -> MethodScores:
     base = dict(name="endo-vmfusenet", group="deep", calibrated=None, translation_mm=0.8,
-                rotation_deg=0.9, direction_deg=0.5, roll_deg=0.7)
+                rotation_deg=0.9, direction_deg=0.5, roll_deg=0.7, translation_at_length_mm=0.3,
+                rotation_at_length_deg=0.4)
     base.update(kw)
     return MethodScores(**base)  # type: ignore[arg-type]
 
 
 def standard(**deep_kw: object) -> list[MethodScores]:
-    """deep T 0.8 R 0.9 D 0.5 roll 0.7; evo T 2 R 1.5 roll 0.8; magnetic T 2.1 D 6.7;
-    ekf (calibrated) T 0.7 R 0.85; ekf-uncalibrated T 12 R 6."""
+    """deep T 0.8 R 0.9 D 0.5 roll 0.7, at 10 cm T 0.3 R 0.4; evo T 2 R 1.5 roll 0.8, at 10 cm
+    T 0.35 R 0.5; magnetic T 2.1 D 6.7; ekf (calibrated) T 0.7 R 0.85; ekf-uncalibrated T 12 R 6."""
     return [
         deep(**deep_kw),
         MethodScores("evo-only", "single-sensor", None, translation_mm=2.0, rotation_deg=1.5,
-                     direction_deg=1.2, roll_deg=0.8),
+                     direction_deg=1.2, roll_deg=0.8, translation_at_length_mm=0.35,
+                     rotation_at_length_deg=0.5),
         MethodScores("magnetic-only", "single-sensor", None, dof=5, translation_mm=2.1,
                      direction_deg=6.7),
         MethodScores("ekf", "classical", True, translation_mm=0.7, rotation_deg=0.85,
@@ -53,9 +55,10 @@ def test_verdict_rule() -> None:
 
 def test_standard_numbers_give_the_hand_derived_verdicts() -> None:
     c = by_id(standard())
-    # C1: 0.8 <= 0.95*2, 0.8 <= 0.95*2.1, 0.9 <= 0.95*1.5, 0.5 <= 0.95*6.7: all pass
+    # C1: 0.8 <= 0.95*2, 0.8 <= 0.95*2.1, 0.9 <= 0.95*1.5, 0.5 <= 0.95*6.7, and at 10 cm
+    # 0.3 <= 0.95*0.35, 0.4 <= 0.95*0.5: all pass
     assert c["C1"].verdict is Verdict.HOLDS
-    # C2: 0.8 < 1 mm and 0.9 < 1 deg
+    # C2: 0.8 < 1 mm and 0.9 < 1 deg, at 10 cm 0.3 mm and 0.4 deg
     assert c["C2"].verdict is Verdict.HOLDS
     # C3: beats uncalibrated (0.8 vs 12, 0.9 vs 6) but does not match calibrated
     # (0.8 > 1.05*0.7 = 0.735, 0.9 > 1.05*0.85 = 0.8925): partly
@@ -64,7 +67,7 @@ def test_standard_numbers_give_the_hand_derived_verdicts() -> None:
     # C4 without a sweep: the fallback, the same two "matches calibrated" checks: none pass
     assert c["C4"].verdict is Verdict.DOES_NOT_HOLD
     assert c["C4"].source.startswith("fallback")
-    # C5: 6-DoF; R 0.9 <= 0.95*6.7 (magnetic direction); roll 0.7 <= 1.05*0.8
+    # C5: 6-DoF; D 0.5 <= 0.95*6.7 (direction against direction); roll 0.7 <= 1.05*0.8
     assert c["C5"].verdict is Verdict.HOLDS
     # C6: 0.8 vs 0.7 and 0.9 vs 0.85: deep does not beat calibrated ekf
     assert c["C6"].verdict is Verdict.DOES_NOT_HOLD
@@ -90,7 +93,8 @@ def test_a_better_deep_fuser_makes_c3_c4_c6_hold() -> None:
 
 
 def test_a_worse_deep_fuser_makes_c1_fail() -> None:
-    c = by_id(standard(translation_mm=5.0, rotation_deg=3.0, direction_deg=8.0))
+    c = by_id(standard(translation_mm=5.0, rotation_deg=3.0, direction_deg=8.0,
+                       translation_at_length_mm=1.0, rotation_at_length_deg=1.0))
     assert c["C1"].verdict is Verdict.DOES_NOT_HOLD
     assert c["C2"].verdict is Verdict.DOES_NOT_HOLD
 
@@ -127,7 +131,7 @@ def test_missing_unavailable_or_low_coverage_methods_are_not_evaluated() -> None
 def test_five_dof_deep_output_fails_c5_and_leaves_rotation_checks_unevaluated() -> None:
     c = by_id(standard(dof=5, rotation_deg=None, roll_deg=None))
     assert c["C5"].checks[0].passed is False
-    assert c["C5"].verdict is Verdict.NOT_EVALUATED  # R(deep) missing
+    assert c["C5"].verdict is Verdict.NOT_EVALUATED  # roll(deep) missing
 
 
 def test_c4_from_an_offset_sweep() -> None:

@@ -1,0 +1,433 @@
+"""The multi-seed study: every method on several dataset seeds, claims decided with statistics.
+
+One **cell** is (preset, dataset seed, split): it simulates the preset at that seed (or loads it
+from the cache, :func:`evaluation.datasets.cached_preset`), runs :func:`evaluation.harness.compare`
+on the methods in its own process, and returns the comparison reduced to its unit tables
+(:mod:`evaluation.units`: per-recording sums on the common frames and on each method's own
+frames, a few kB). :func:`run_cell` is a pure function of the cell, so the two ways of running the
+grid give identical results (a test):
+
+- ``backend="ray"``: one Ray task per cell (``ray.init()`` on this machine by default, or
+  ``address`` for a running cluster whose nodes have fusionlab installed). Each task holds one
+  dataset, never the grid; the grid's results are the small tables.
+- ``backend="serial"``: a loop in this process (tests, and machines without Ray).
+
+:func:`summarise` joins the cells' tables (:func:`evaluation.units.concat`) and gives per method
+the pooled RMSE with its 95 % cluster-bootstrap interval (dataset seeds, then recordings,
+resampled), the paired comparisons behind the claims (Wilcoxon signed-rank over recording x seed
+units, rank-biserial effect size, win counts) and the claims table itself
+(:func:`evaluation.claims.evaluate_claims` with the joined table).
+
+Seeds (docs/conventions.md, "Seeds and final data"): :data:`DEVELOPMENT_SEEDS` are the seeds any
+design choice may look at (their validation parts); :data:`FINAL_SEEDS` are the seeds no choice
+has looked at: only ``fusionlab study --seeds final`` reads them, and no test, sweep, checkpoint or
+default does (a test checks the shipped checkpoints and the test suite's sources).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fusionlab.errors import ConfigError
+from fusionlab.progress import ProgressFn, noop_progress
+
+from .claims import ClaimResult, MethodScores, evaluate_claims
+from .stats import Interval
+from .units import FRAME_SETS, UnitTable, concat, length_interval, paired, pooled_interval
+
+__all__ = ["DEVELOPMENT_SEEDS", "FINAL_SEEDS", "STUDY_FORMAT", "StudyCell", "StudyResult",
+           "parse_seeds", "run_cell", "run_grid", "summarise", "write_study_report",
+           "check_study_target", "BACKENDS"]
+
+STUDY_FORMAT = "fusionlab-study"
+STUDY_VERSION = 1
+#: Seeds a design choice may look at (seed 0 is the reference benchmark).
+DEVELOPMENT_SEEDS = (0, 1, 2, 3, 4)
+#: Seeds no design choice has looked at: the final evaluation's, and only its.
+FINAL_SEEDS = (1000, 1001, 1002, 1003, 1004)
+BACKENDS = ("ray", "serial")
+_METRICS = ("translation_mm", "rotation_deg", "direction_deg", "roll_deg")
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``final``, ``development``, or seeds separated by commas (``a-b`` a range)."""
+    t = text.strip().lower()
+    if t == "final":
+        return FINAL_SEEDS
+    if t in ("development", "dev"):
+        return DEVELOPMENT_SEEDS
+    out: list[int] = []
+    try:
+        for part in (p.strip() for p in t.split(",")):
+            if not part:
+                continue
+            if "-" in part[1:]:
+                lo, hi = part.split("-", 1) if not part.startswith("-") else (part, "")
+                out.extend(range(int(lo), int(hi) + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise ConfigError(f"--seeds must be 'final', 'development' or integers separated by "
+                          f"commas (a-b for a range), got '{text}'") from None
+    if not out or any(s < 0 for s in out) or len(set(out)) != len(out):
+        raise ConfigError(f"--seeds must name distinct seeds >= 0, got '{text}'")
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class StudyCell:
+    """One task of the grid: ``methods`` on ``split`` of ``preset`` simulated at ``seed``."""
+
+    preset: str
+    seed: int
+    split: str
+    methods: tuple[str, ...]
+    deep: str = "auto"  #: :class:`evaluation.results.DeepPolicy` value
+
+    @property
+    def label(self) -> str:
+        return f"{self.preset} seed {self.seed} {self.split}"
+
+
+def run_cell(cell: StudyCell) -> dict[str, Any]:
+    """Run one cell (in this process) and return its JSON-ready summary."""
+    from .datasets import cached_preset
+    from .harness import compare
+    from .results import CompareOptions, DeepPolicy
+
+    t0 = time.perf_counter()
+    cached = cached_preset(cell.preset, cell.seed)
+    result = compare(cached.path, list(cell.methods), cell.split, workers=1,
+                     options=CompareOptions(deep=DeepPolicy(cell.deep)))
+    tables = result.unit_tables()
+    n_frames = {rec: len(r.frame_times) for rec, r in result.recordings.items()}
+    return {
+        "cell": asdict(cell),
+        "fingerprint": result.dataset.get("fingerprint"),
+        "methods": {m.name: {"status": m.status.value, "error": m.error, "group": m.group,
+                             "calibrated": m.calibrated} for m in result.methods},
+        "n_frames": n_frames,
+        "units": {k: tables[k].to_dict() for k in FRAME_SETS},
+        "wall_time_s": time.perf_counter() - t0,
+    }
+
+
+def _run_serial(cells: Sequence[StudyCell], progress: ProgressFn) -> list[dict[str, Any]]:
+    out = []
+    for i, cell in enumerate(cells):
+        progress(i, len(cells), f"{cell.label}: running")
+        out.append(run_cell(cell))
+        progress(i + 1, len(cells), f"{cell.label}: done")
+    return out
+
+
+def _run_ray(cells: Sequence[StudyCell], progress: ProgressFn, *, address: str | None,
+             workers: int | None) -> list[dict[str, Any]]:
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("the ray backend needs Ray: pip install 'fusionlab[ray]' (or use "
+                          "--backend serial)") from None
+    started = False
+    if not ray.is_initialized():
+        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
+                                  # one thread per task: the grid is the parallelism
+                                  "runtime_env": {"env_vars": {"OMP_NUM_THREADS": "1",
+                                                               "MKL_NUM_THREADS": "1"}}}
+        if address is None:
+            kwargs["num_cpus"] = workers or os.cpu_count() or 1
+            kwargs["object_store_memory"] = 200 * 2**20  # results are kB; datasets stay in tasks
+        try:
+            ray.init(address=address, **kwargs)
+        except Exception as e:  # a cluster that is not there: one line, exit 2
+            raise ConfigError(f"cannot start or reach Ray at {address or 'this machine'}: "
+                              f"{str(e).splitlines()[0] if str(e) else type(e).__name__}"
+                              ) from None
+        started = True
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(run_cell)
+        pending = {task.remote(c): i for i, c in enumerate(cells)}
+        results: dict[int, dict[str, Any]] = {}
+        progress(0, len(cells), f"{len(cells)} cells submitted to Ray")
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            i = pending.pop(done[0])
+            results[i] = ray.get(done[0])
+            progress(len(results), len(cells), f"{cells[i].label}: done")
+        return [results[i] for i in range(len(cells))]
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_grid(cells: Sequence[StudyCell], *, backend: str = "ray", address: str | None = None,
+             workers: int | None = None, progress: ProgressFn = noop_progress
+             ) -> list[dict[str, Any]]:
+    """Run every cell; results in the order of ``cells`` whatever the backend."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}, got '{backend}'")
+    if not cells:
+        raise ConfigError("the study has no cells")
+    if workers is not None and workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    if backend == "serial":
+        return _run_serial(cells, progress)
+    return _run_ray(cells, progress, address=address, workers=workers)
+
+
+# ----------------------------------------------------------------------------------------------
+# summary
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class StudyResult:
+    """The joined tables, per-method intervals, the pairwise tests and the claims."""
+
+    cells: tuple[Mapping[str, Any], ...]
+    tables: Mapping[str, UnitTable]
+    methods: Mapping[str, Mapping[str, Any]]
+    comparisons: tuple[Mapping[str, Any], ...]
+    claims: tuple[ClaimResult, ...]
+    final: bool
+    wall_time_s: float = math.nan
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def to_dict(self) -> dict[str, Any]:
+        from .scoring import json_clean
+
+        seeds = sorted({int(c["cell"]["seed"]) for c in self.cells})
+        return json_clean({
+            "format": STUDY_FORMAT, "version": STUDY_VERSION,
+            "seeds": seeds, "final": self.final,
+            "splits": sorted({c["cell"]["split"] for c in self.cells}),
+            "preset": self.cells[0]["cell"]["preset"] if self.cells else None,
+            "wall_time_s": self.wall_time_s, "notes": list(self.notes),
+            "methods": dict(self.methods),
+            "comparisons": list(self.comparisons),
+            "claims": [c.to_dict() for c in self.claims],
+            "cells": [{k: v for k, v in c.items() if k != "units"} for c in self.cells],
+            "units": {k: t.to_dict() for k, t in self.tables.items()},
+        })
+
+
+def _interval(iv: Interval | None) -> dict[str, Any] | None:
+    return None if iv is None else iv.to_dict()
+
+
+def _method_summary(tables: Mapping[str, UnitTable], name: str, n_frames: float
+                    ) -> dict[str, Any]:
+    common, own = tables["common"], tables["own"]
+    s = own.methods[name]
+    d: dict[str, Any] = {"group": s.group, "calibrated": s.calibrated, "dof": s.dof,
+                         "coverage": float(s.n.sum()) / n_frames if n_frames else None,
+                         "common_frames": int(common.methods[name].n.sum())
+                         if name in common.methods else 0}
+    for view, table in (("common", common), ("own", own)):
+        d[view] = {m: _interval(pooled_interval(table, name, m)) for m in _METRICS}
+        d[view]["at_length"] = {
+            m: [_interval(length_interval(table, name, m, j))
+                for j in range(len(table.lengths_m))] for m in ("translation_mm", "rotation_deg")}
+    return d
+
+
+def _scores_for_claims(tables: Mapping[str, UnitTable], methods: Mapping[str, Any]
+                       ) -> list[MethodScores]:
+    out = []
+    for name, m in methods.items():
+        out.append(MethodScores(name, m["group"], m["calibrated"], "ok", m["dof"],
+                                coverage=m["coverage"]))
+    return out
+
+
+#: The pairs every study reports (beside the claims' own): each fused method against each sensor.
+def _pairs(names: Sequence[str]) -> list[tuple[str, str, str]]:
+    fused = [n for n in names if n not in ("evo-only", "magnetic-only")]
+    out = []
+    for n in fused:
+        if "evo-only" in names:
+            out += [(n, "evo-only", "translation_mm"), (n, "evo-only", "rotation_deg")]
+        if "magnetic-only" in names:
+            out += [(n, "magnetic-only", "translation_mm"),
+                    (n, "magnetic-only", "direction_deg")]
+    return out
+
+
+def summarise(cells: Sequence[Mapping[str, Any]], *, final: bool = False,
+              wall_time_s: float = math.nan) -> StudyResult:
+    """Join the cells' tables and decide (see the module docstring)."""
+    if not cells:
+        raise ConfigError("no cells to summarise")
+    tables = {k: concat([UnitTable.from_dict(c["units"][k]) for c in cells])
+              for k in FRAME_SETS}
+    n_frames = float(sum(sum(c["n_frames"].values()) for c in cells))
+    names = list(tables["own"].methods)
+    methods = {n: _method_summary(tables, n, n_frames) for n in names}
+    notes = []
+    for c in cells:
+        for n, m in c["methods"].items():
+            if m["status"] not in ("ok", "partial"):
+                notes.append(f"{c['cell']['preset']} seed {c['cell']['seed']} "
+                             f"{c['cell']['split']}: {n} {m['status']}"
+                             + (f" ({m['error']})" if m.get("error") else ""))
+    comparisons = []
+    for a, b, metric in _pairs(names):
+        pc = paired(tables["common"], a, metric, b, metric)
+        if pc is not None:
+            comparisons.append({"a": a, "b": b, "metric": metric, **pc.to_dict()})
+    claims = evaluate_claims(_scores_for_claims(tables, methods), units=tables["common"])
+    return StudyResult(tuple(cells), tables, methods, tuple(comparisons), tuple(claims), final,
+                       wall_time_s, tuple(notes))
+
+
+# ----------------------------------------------------------------------------------------------
+# report
+# ----------------------------------------------------------------------------------------------
+def _fmt_iv(d: Mapping[str, Any] | None, spec: str = ".3g") -> str:
+    if not d or d.get("value") is None:
+        return "–"
+    return f"{d['value']:{spec}} [{d['low']:{spec}}, {d['high']:{spec}}]"
+
+
+def render_markdown(d: Mapping[str, Any], figure: str | None, command: str) -> str:
+    """The study's report.md from its results.json dict."""
+    from .claims import RULES_TEXT
+
+    seeds = ", ".join(str(s) for s in d["seeds"])
+    n_units = len(d["units"]["common"]["units"])
+    kind = ("**final** seeds (no design choice has looked at them)" if d["final"]
+            else "development seeds")
+    lines = [
+        "# Multi-seed study", "",
+        f"Preset `{d['preset']}`, split(s) {', '.join(d['splits'])}, dataset seeds {seeds}: "
+        f"{kind}; {n_units} test recordings in all (recording x seed units); written by "
+        f"`{command}`" + (f" in {d['wall_time_s']:.0f} s." if d.get("wall_time_s") else "."),
+        "",
+        "Every value is the pooled RMSE with its 95 % interval (cluster bootstrap: dataset "
+        "seeds, then recordings, resampled). The headline scores every method on the **common "
+        "frames** (those every method with coverage >= 90 % marks valid); the second table "
+        "scores each method on its own valid frames.", "",
+        "## Common frames", "",
+        "| method | T mm | R deg | D deg | roll deg | coverage |", "|---|---|---|---|---|---|"]
+    for name, m in d["methods"].items():
+        c = m["common"]
+        cov = "–" if m["coverage"] is None else f"{100 * m['coverage']:.1f} %"
+        lines.append(f"| {name} | {_fmt_iv(c['translation_mm'])} | {_fmt_iv(c['rotation_deg'])} "
+                     f"| {_fmt_iv(c['direction_deg'])} | {_fmt_iv(c['roll_deg'])} | {cov} |")
+    lines += ["", "## Own valid frames", "", "| method | T mm | R deg | D deg |",
+              "|---|---|---|---|"]
+    for name, m in d["methods"].items():
+        o = m["own"]
+        lines.append(f"| {name} | {_fmt_iv(o['translation_mm'])} | {_fmt_iv(o['rotation_deg'])} "
+                     f"| {_fmt_iv(o['direction_deg'])} |")
+    lengths = d["units"]["common"]["lengths_m"]
+    lines += ["", "## Error against path length (common frames; mean sub-trajectory RMSE)", "",
+              "| method | " + " | ".join(f"T@{100 * L:g}cm mm" for L in lengths) + " |",
+              "|---|" + "---|" * len(lengths)]
+    for name, m in d["methods"].items():
+        row = m["common"]["at_length"]["translation_mm"]
+        lines.append(f"| {name} | " + " | ".join(_fmt_iv(x) for x in row) + " |")
+    lines += ["", "## Paired comparisons (common frames)", "",
+              "Per unit (recording x seed): RMSE of A / RMSE of B. *ratio*: geometric mean with "
+              "its 95 % paired-bootstrap interval; *wins*: units where A is lower; *p*: two-sided "
+              "Wilcoxon signed-rank test; *r*: rank-biserial effect size (+1: A lower on every "
+              "unit).", "",
+              "| A | B | metric | ratio A/B | wins A | p | r | verdict |",
+              "|---|---|---|---|---|---|---|---|"]
+    for c in d["comparisons"]:
+        verdict = {"A": f"{c['a']} better", "B": f"{c['b']} better", "tie": "no difference"}
+        lines.append(f"| {c['a']} | {c['b']} | {c['metric']} | {_fmt_iv(c['ratio'], '.2f')} | "
+                     f"{c['wins_a']}/{c['n_units']} | {c['p_value']:.2g} | {c['effect']:+.2f} | "
+                     f"{verdict[c['verdict']]} |")
+    lines += ["", "## Claims", "", RULES_TEXT, "", "| claim | verdict | checks |", "|---|---|---|"]
+    marks = {True: "✓", False: "✗", None: "?"}
+    for c in d["claims"]:
+        checks = "<br>".join(f"{marks[k['passed']]} {k['what']}: {k['numbers']}"
+                             for k in c["checks"])
+        lines.append(f"| {c['id']} {c['claim']} | **{c['verdict']}** | {checks} |")
+    if figure:
+        lines += ["", f"![pooled RMSE with 95 % intervals]({figure})", ""]
+    if d["notes"]:
+        lines += ["", "## Notes", "", *[f"- {n}" for n in d["notes"]]]
+    lines += ["", "## Cells", "", "| preset | seed | split | fingerprint | wall s |",
+              "|---|---|---|---|---|"]
+    for c in d["cells"]:
+        cell = c["cell"]
+        lines.append(f"| {cell['preset']} | {cell['seed']} | {cell['split']} | "
+                     f"`{c['fingerprint']}` | {c['wall_time_s']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_study(d: Mapping[str, Any], path: Path) -> None:
+    """Pooled T and R RMSE per method with 95 % error bars (common frames)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(d["methods"])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 0.45 * len(names) + 1.6))
+    for ax, metric, unit in ((axes[0], "translation_mm", "mm"), (axes[1], "rotation_deg", "deg")):
+        ys, vals, lo, hi = [], [], [], []
+        for i, n in enumerate(names):
+            iv = d["methods"][n]["common"][metric]
+            if iv and iv.get("value") is not None:
+                ys.append(i)
+                vals.append(iv["value"])
+                lo.append(iv["value"] - iv["low"])
+                hi.append(iv["high"] - iv["value"])
+        ax.errorbar(vals, ys, xerr=[lo, hi], fmt="o", capsize=3)
+        ax.set_yticks(range(len(names)), names)
+        ax.invert_yaxis()
+        ax.set_xscale("log")
+        ax.set_xlabel(f"{'translation' if unit == 'mm' else 'rotation'} RMSE ({unit}), 95 % CI")
+        ax.grid(True, which="both", axis="x", alpha=0.3)
+    fig.suptitle(f"{d['preset']}, seeds {', '.join(str(s) for s in d['seeds'])}: common frames")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def check_study_target(out: str | os.PathLike[str], *, force: bool) -> None:
+    """Raise the ConfigError :func:`write_study_report` would raise, before a long run."""
+    from fusionlab.io.atomic import check_publish_target
+
+    check_publish_target(out, kind="study", force=force)
+
+
+def write_study_report(result: StudyResult, out_dir: str | os.PathLike[str], *,
+                       force: bool = False, figure: bool = True,
+                       command: str = "fusionlab study") -> Path:
+    """``results.json``, ``report.md`` and ``study.png``, published atomically
+    (:func:`fusionlab.io.atomic.publish_directory`: an existing folder must be a previous study
+    report, replaced only with ``force``)."""
+    from fusionlab.io.atomic import publish_directory
+
+    out = Path(out_dir)
+    d = result.to_dict()
+    with publish_directory(out, kind="study", force=force) as tmp:
+        (tmp / "results.json").write_text(json.dumps(d, indent=1, allow_nan=False) + "\n")
+        if figure:
+            plot_study(d, tmp / "study.png")
+        (tmp / "report.md").write_text(render_markdown(d, "study.png" if figure else None,
+                                                       command))
+    return out / "report.md"
+
+
+def run_study(cells: Sequence[StudyCell], *, backend: str = "ray", address: str | None = None,
+              workers: int | None = None, progress: ProgressFn = noop_progress,
+              on_cell: Callable[[Mapping[str, Any]], None] | None = None) -> StudyResult:
+    """:func:`run_grid` then :func:`summarise`; ``final`` when every seed is a final seed."""
+    t0 = time.perf_counter()
+    results = run_grid(cells, backend=backend, address=address, workers=workers,
+                       progress=progress)
+    if on_cell is not None:
+        for r in results:
+            on_cell(r)
+    final = all(c.seed in FINAL_SEEDS for c in cells)
+    return summarise(results, final=final, wall_time_s=time.perf_counter() - t0)

@@ -1,0 +1,202 @@
+"""Paired units, the statistical claim rules and the multi-seed study (serial and Ray)."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evaluation.claims import MethodScores, evaluate_claims
+from evaluation.units import (
+    UnitScores,
+    UnitTable,
+    concat,
+    paired,
+    pooled_interval,
+    pooled_rmse,
+    unit_rmse,
+    unit_table,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _scores(rmse: list[float], n: int = 100, dof: int = 6, group: str = "classical",
+            calibrated: bool | None = True) -> UnitScores:
+    """A method whose unit u has RMSE rmse[u] on every metric, over n frames."""
+    r = np.asarray(rmse, dtype=np.float64)
+    k = r.size
+    sums = {m: r**2 * n for m in ("translation_mm", "direction_deg")}
+    for m in ("rotation_deg", "roll_deg"):
+        sums[m] = r**2 * n if dof == 6 else np.full(k, np.nan)
+    lengths = {m: (r * 3)[:, None] for m in ("translation_mm", "rotation_deg")}  # 3 segs of r
+    return UnitScores(group, calibrated, dof, np.full(k, n, dtype=np.int64), sums, lengths,
+                      np.full((k, 1), 3, dtype=np.int64))
+
+
+def _table(methods: dict[str, UnitScores], seeds: list[int] | None = None) -> UnitTable:
+    k = next(iter(methods.values())).n.size
+    seeds = seeds or [0] * k
+    return UnitTable("common", tuple((s, f"r{i}") for i, s in enumerate(seeds)), (0.1,), methods)
+
+
+def _ms(name: str, group: str, calibrated: bool | None = None, dof: int = 6) -> MethodScores:
+    return MethodScores(name, group, calibrated, dof=dof)
+
+
+def _claims(table: UnitTable) -> dict[str, object]:
+    scores = [_ms(n, s.group, s.calibrated, s.dof) for n, s in table.methods.items()]
+    return {c.id: c for c in evaluate_claims(scores, units=table)}
+
+
+def test_pooled_and_per_unit_rmse_by_hand() -> None:
+    t = _table({"a": _scores([1.0, 2.0, 2.0])})
+    assert np.allclose(unit_rmse(t, "a", "translation_mm"), [1, 2, 2])
+    assert pooled_rmse(t, "a", "translation_mm") == pytest.approx(math.sqrt((1 + 4 + 4) / 3))
+    iv = pooled_interval(t, "a", "translation_mm")
+    assert iv is not None and iv.low <= iv.value <= iv.high
+    assert iv.low >= 1.0 - 1e-12 and iv.high <= 2.0 + 1e-12  # resamples of {1, 2, 2}
+    assert pooled_rmse(_table({"m": _scores([1.0], dof=5)}), "m", "rotation_deg") is None
+
+
+def test_beats_needs_significance_not_just_wins() -> None:
+    # A half of B on every unit: 6 units, exact two-sided Wilcoxon p = 2 / 2^6 = 0.03125 < 0.05
+    six = _table({"deep": _scores([0.5] * 6, group="deep", calibrated=None),
+                  "evo-only": _scores([1.0, 1.1, 1.2, 1.3, 1.4, 1.5], group="single-sensor")})
+    pc = paired(six, "deep", "translation_mm", "evo-only")
+    assert pc is not None and pc.p_value == pytest.approx(0.03125)
+    assert pc.wins_a == 6 and pc.effect == pytest.approx(1.0) and pc.verdict == "A"
+    c1 = _claims(six)["C1"]
+    assert c1.checks[0].passed is True and "better on 6/6" in c1.checks[0].numbers
+    assert c1.checks[0].stats is not None and c1.checks[0].stats["p_value"] == pytest.approx(
+        0.03125)
+    # 5 units, 5 wins: p = 2 / 2^5 = 0.0625, not significant: the check fails
+    five = _table({"deep": _scores([0.5] * 5, group="deep", calibrated=None),
+                   "evo-only": _scores([1.0, 1.1, 1.2, 1.3, 1.4], group="single-sensor")})
+    assert _claims(five)["C1"].checks[0].passed is False
+
+
+def test_matches_is_non_inferiority_on_the_ratio_interval() -> None:
+    base = [1.0, 1.3, 0.8, 1.1, 0.9, 1.2, 1.0, 0.7]
+    cal = _scores(base)
+    same = _table({"deep": _scores(base, group="deep", calibrated=None), "ekf": cal})
+    worse = _table({"deep": _scores([1.1 * x for x in base], group="deep", calibrated=None),
+                    "ekf": cal})
+    # C3 check 3: T(deep) matches T(best calibrated classical)
+    assert _claims(same)["C3"].checks[2].passed is True  # ratio exactly 1 on every unit
+    assert _claims(worse)["C3"].checks[2].passed is False  # ratio 1.1 > 1.05 on every unit
+
+
+def test_sub_millimetre_needs_the_whole_interval_below() -> None:
+    ok = _table({"deep": _scores([0.5, 0.6, 0.7, 0.8], group="deep", calibrated=None)})
+    spread = _table({"deep": _scores([0.2, 0.3, 0.4, 1.6], group="deep", calibrated=None)})
+    assert _claims(ok)["C2"].checks[0].passed is True
+    # pooled RMSE 0.85 mm < 1, but its interval reaches above 1 mm
+    assert pooled_rmse(spread, "deep", "translation_mm") < 1.0
+    assert _claims(spread)["C2"].checks[0].passed is False
+
+
+def test_c5_compares_direction_with_direction() -> None:
+    t = _table({"deep": _scores([0.5] * 6, group="deep", calibrated=None),
+                "magnetic-only": _scores([3.0] * 6, dof=5, group="single-sensor",
+                                         calibrated=None)})
+    c5 = _claims(t)["C5"]
+    assert c5.checks[1].what == "D(deep) beats D(magnetic-only)"
+    assert c5.checks[1].passed is True
+
+
+def test_concat_and_round_trip() -> None:
+    a = _table({"x": _scores([1.0, 2.0]), "y": _scores([3.0, 4.0])}, seeds=[0, 0])
+    b = UnitTable("common", ((1, "r0"),), (0.1,), {"x": _scores([5.0])})
+    j = concat([a, b])
+    assert j.units == ((0, "r0"), (0, "r1"), (1, "r0")) and j.seeds == [0, 1]
+    assert np.allclose(unit_rmse(j, "x", "translation_mm"), [1, 2, 5])
+    assert np.isnan(unit_rmse(j, "y", "translation_mm")[2])  # y absent from seed 1
+    back = UnitTable.from_dict(json.loads(json.dumps(j.to_dict())))
+    assert back.units == j.units
+    for m in ("x", "y"):
+        assert np.array_equal(unit_rmse(back, m, "translation_mm"),
+                              unit_rmse(j, m, "translation_mm"), equal_nan=True)
+    with pytest.raises(ValueError, match="appears in two tables"):
+        concat([a, a])
+
+
+@pytest.fixture(scope="module")
+def smoke_result():  # noqa: ANN201
+    from evaluation.datasets import cached_preset
+    from evaluation.harness import compare
+
+    ds = cached_preset("smoke", 0)
+    return compare(ds.path, ["evo-only", "magnetic-only", "ekf"], workers=1)
+
+
+def test_common_frames_are_shared_and_own_frames_match_the_pooled_scores(smoke_result) -> None:
+    common, own = unit_table(smoke_result, "common"), unit_table(smoke_result, "own")
+    n = [common.methods[m].n for m in common.methods]
+    assert all(np.array_equal(n[0], x) for x in n)  # the same frames for every method
+    for m in smoke_result.methods:
+        # the own-frame table, from the per-frame errors, equals the harness's pooled RMSE
+        assert pooled_rmse(own, m.name, "translation_mm") == pytest.approx(
+            m.pooled.translation_mm.rmse, rel=1e-12)
+        assert own.methods[m.name].n.sum() == m.pooled.n_valid
+        assert np.all(common.methods[m.name].n <= own.methods[m.name].n)
+    # evo-only loses frames to tracking; the common set is at most its own
+    assert common.methods["ekf"].n.sum() <= own.methods["evo-only"].n.sum()
+
+
+def test_results_json_carries_units_and_statistical_claims(smoke_result) -> None:
+    d = smoke_result.to_dict()
+    assert set(d["units"]) == {"common", "own"}
+    t = UnitTable.from_dict(d["units"]["common"])
+    assert set(t.methods) == {"evo-only", "magnetic-only", "ekf"}
+
+
+def test_shipped_checkpoints_and_tests_never_touch_the_final_seeds() -> None:
+    import torch
+
+    from evaluation.study import DEVELOPMENT_SEEDS, FINAL_SEEDS
+
+    assert not set(FINAL_SEEDS) & set(DEVELOPMENT_SEEDS)
+    for path in sorted((ROOT / "deep" / "checkpoints").glob("*.pt")):
+        ck = torch.load(path, weights_only=True, map_location="cpu")
+        seed = ck["training_data"]["generator"]["seed"]
+        assert seed not in FINAL_SEEDS, f"{path.name} was trained on final seed {seed}"
+    pattern = re.compile(r"seeds?\s*[=:(]\s*[\[(]?\s*(\d+)")
+    for src in sorted((ROOT / "tests").glob("*.py")):
+        if src.name == Path(__file__).name:
+            continue
+        for m in pattern.finditer(src.read_text()):
+            assert int(m.group(1)) not in FINAL_SEEDS, f"{src.name} uses a final seed"
+
+
+def test_parse_seeds() -> None:
+    from evaluation.study import FINAL_SEEDS, parse_seeds
+    from fusionlab.errors import ConfigError
+
+    assert parse_seeds("final") == FINAL_SEEDS
+    assert parse_seeds("0, 2-4") == (0, 2, 3, 4)
+    for bad in ("", "x", "1,1", "-1", "3-a"):
+        with pytest.raises(ConfigError):
+            parse_seeds(bad)
+
+
+def test_ray_and_serial_give_the_same_cells() -> None:
+    pytest.importorskip("ray")
+    from evaluation.study import StudyCell, run_grid, summarise
+
+    cells = [StudyCell("smoke", s, "paper", ("evo-only", "ekf")) for s in (0, 1)]
+    serial = run_grid(cells, backend="serial")
+    remote = run_grid(cells, backend="ray", workers=2)
+
+    def same(r: dict) -> str:
+        return json.dumps({k: v for k, v in r.items() if k != "wall_time_s"}, sort_keys=True)
+
+    assert [same(r) for r in serial] == [same(r) for r in remote]
+    s = summarise(serial)
+    assert s.tables["common"].seeds == [0, 1]
+    assert {c["a"] for c in s.comparisons} == {"ekf"}
+    assert s.methods["ekf"]["common"]["translation_mm"]["n_units"] == 8
