@@ -124,10 +124,10 @@ class MethodEntry:
     @classmethod
     def from_registry(cls, name: str) -> MethodEntry:
         """A registry method (the name is checked now; the module is imported in the worker)."""
-        from fusionlab.registry import resolve
+        from fusionlab.registry import group_of, resolve
 
         spec, calibrated = resolve(name)
-        return cls(name, functools.partial(_registry_factory, name), spec.group,
+        return cls(name, functools.partial(_registry_factory, name), group_of(name),
                    calibrated if spec.has_uncalibrated else None)
 
     @classmethod

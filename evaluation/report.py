@@ -109,6 +109,8 @@ def _f(x: Any, digits: int = 3) -> str:
 
 
 def _mode(m: Mapping[str, Any]) -> str:
+    if m.get("group") == "classical-unanchored":
+        return "calibrated, no initial pose"
     if m.get("calibrated") is True:
         return "calibrated"
     if m.get("calibrated") is False:

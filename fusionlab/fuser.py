@@ -190,6 +190,9 @@ class Fuser(ABC):
     name: str = "fuser"
     #: Whether :meth:`stream` is available.
     causal: bool = False
+    #: False: :meth:`estimate` drops the initial pose the caller grants (the registry's
+    #: ``-unanchored`` modes), so the method must find its start from the sensors alone.
+    anchored: bool = True
 
     def __init__(self, config: Any = None) -> None:
         self.config = config
@@ -210,6 +213,8 @@ class Fuser(ABC):
             raise MethodError(f"method '{self.name}' is not fitted: call fit() first",
                               recording=recording.name)
         check_test_recording(recording)
+        if not self.anchored:
+            initial_pose = None
         t0 = time.perf_counter()
         est = self._estimate(recording, initial_pose)
         runtime = time.perf_counter() - t0

@@ -3,7 +3,10 @@
 Importing this module imports no estimator (nor torch, gtsam or filterpy): a method's module is
 imported only when the method is made. Classical fused methods come in two modes; the plain name
 is calibrated and the suffix ``-uncalibrated`` gives identity extrinsics, nominal lever arm and
-axis, and raw clocks (docs/architecture.md, section 5).
+axis, and raw clocks (docs/architecture.md, section 5). The suffix ``-unanchored`` (calibrated
+mode) runs a method without the initial pose the protocol grants every method
+(:attr:`fusionlab.fuser.Fuser.anchored`): a sensitivity variant in group
+``classical-unanchored``, which the claims never pick as "the best classical fuser".
 """
 
 from __future__ import annotations
@@ -15,9 +18,12 @@ from typing import Any
 from .errors import ConfigError
 from .fuser import Fuser
 
-__all__ = ["MethodSpec", "METHODS", "method_names", "make_method", "UNCALIBRATED_SUFFIX"]
+__all__ = ["MethodSpec", "METHODS", "method_names", "make_method", "resolve",
+           "UNCALIBRATED_SUFFIX", "UNANCHORED_SUFFIX", "UNANCHORED_GROUP"]
 
 UNCALIBRATED_SUFFIX = "-uncalibrated"
+UNANCHORED_SUFFIX = "-unanchored"
+UNANCHORED_GROUP = "classical-unanchored"
 
 
 @dataclass(frozen=True)
@@ -29,6 +35,8 @@ class MethodSpec:
     description: str
     has_uncalibrated: bool = False
     group: str = "classical"
+    #: whether the registry offers ``<name>-unanchored`` (run without the initial pose)
+    has_unanchored: bool = False
 
 
 METHODS: dict[str, MethodSpec] = {
@@ -40,12 +48,14 @@ METHODS: dict[str, MethodSpec] = {
         MethodSpec("magnetic-only", "baselines.single:MagneticOnly",
                    "5-DoF magnetic localization mapped into W (direction only)",
                    group="single-sensor"),
-        MethodSpec("ekf", "baselines.filters:EKF", "error-state EKF on SE(3) (filterpy)", True),
+        MethodSpec("ekf", "baselines.filters:EKF", "error-state EKF on SE(3) (filterpy)", True,
+                   has_unanchored=True),
         MethodSpec("ukf", "baselines.filters:UKF", "manifold-aware UKF on SE(3) (filterpy)", True),
         MethodSpec("graph-batch", "baselines.graph:GraphBatch",
-                   "GTSAM factor graph, Levenberg-Marquardt batch smoother", True),
+                   "GTSAM factor graph, Levenberg-Marquardt batch smoother", True,
+                   has_unanchored=True),
         MethodSpec("graph-isam2", "baselines.graph:GraphISAM2",
-                   "GTSAM factor graph, causal iSAM2", True),
+                   "GTSAM factor graph, causal iSAM2", True, has_unanchored=True),
         MethodSpec("endo-vmfusenet", "deep.fuser:EndoVMFuseNet",
                    "the paper's multi-rate LSTM network (PyTorch)", group="deep"),
         MethodSpec("endo-vmfusenet-anchored", "deep.fuser:EndoVMFuseNetAnchored",
@@ -55,28 +65,46 @@ METHODS: dict[str, MethodSpec] = {
 }
 
 
-def method_names(*, include_uncalibrated: bool = True) -> list[str]:
-    """Every registry name, calibrated modes first, in a stable order."""
+def method_names(*, include_uncalibrated: bool = True, include_unanchored: bool = True
+                 ) -> list[str]:
+    """Every registry name, calibrated modes first, then uncalibrated, then unanchored."""
     names = list(METHODS)
     if include_uncalibrated:
         names += [n + UNCALIBRATED_SUFFIX for n, s in METHODS.items() if s.has_uncalibrated]
+    if include_unanchored:
+        names += [n + UNANCHORED_SUFFIX for n, s in METHODS.items() if s.has_unanchored]
     return names
 
 
 def resolve(name: str) -> tuple[MethodSpec, bool]:
     """(spec, calibrated) for a registry name, or a ConfigError listing the known names."""
-    base, calibrated = name, True
+    spec, calibrated, _ = resolve_mode(name)
+    return spec, calibrated
+
+
+def resolve_mode(name: str) -> tuple[MethodSpec, bool, bool]:
+    """(spec, calibrated, anchored) for a registry name, or a ConfigError naming the known."""
+    base, calibrated, anchored = name, True, True
     if name.endswith(UNCALIBRATED_SUFFIX):
         base, calibrated = name[: -len(UNCALIBRATED_SUFFIX)], False
+    elif name.endswith(UNANCHORED_SUFFIX):
+        base, anchored = name[: -len(UNANCHORED_SUFFIX)], False
     spec = METHODS.get(base)
-    if spec is None or (not calibrated and not spec.has_uncalibrated):
+    if spec is None or (not calibrated and not spec.has_uncalibrated) or \
+            (not anchored and not spec.has_unanchored):
         raise ConfigError(f"unknown method '{name}'; known: {', '.join(method_names())}")
-    return spec, calibrated
+    return spec, calibrated, anchored
+
+
+def group_of(name: str) -> str:
+    """The report group of a registry name (``classical-unanchored`` for the unanchored modes)."""
+    spec, _, anchored = resolve_mode(name)
+    return spec.group if anchored else UNANCHORED_GROUP
 
 
 def make_method(name: str, config: Any = None, **kwargs: Any) -> Fuser:
     """Instantiate a method by registry name (imports its module now, not before)."""
-    spec, calibrated = resolve(name)
+    spec, calibrated, anchored = resolve_mode(name)
     module_name, cls_name = spec.target.split(":")
     module = importlib.import_module(module_name)
     cls = getattr(module, cls_name)
@@ -84,4 +112,6 @@ def make_method(name: str, config: Any = None, **kwargs: Any) -> Fuser:
         kwargs.setdefault("calibrated", calibrated)
     fuser = cls(config, **kwargs)
     fuser.name = name
+    if not anchored:
+        fuser.anchored = False
     return fuser

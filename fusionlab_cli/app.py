@@ -94,11 +94,13 @@ def info(
 @app.command()
 def methods() -> None:
     """List the registered methods."""
-    from fusionlab.registry import METHODS, UNCALIBRATED_SUFFIX
+    from fusionlab.registry import METHODS, UNANCHORED_SUFFIX, UNCALIBRATED_SUFFIX
 
     width = max(len(name) for name in METHODS)
     for name, spec in METHODS.items():
-        modes = f" (also {name}{UNCALIBRATED_SUFFIX})" if spec.has_uncalibrated else ""
+        also = [name + suffix for suffix, has in ((UNCALIBRATED_SUFFIX, spec.has_uncalibrated),
+                                                  (UNANCHORED_SUFFIX, spec.has_unanchored)) if has]
+        modes = f" (also {', '.join(also)})" if also else ""
         typer.echo(f"{name:<{width}}  {spec.description}{modes}")
 
 

@@ -200,3 +200,23 @@ def test_ray_and_serial_give_the_same_cells() -> None:
     assert s.tables["common"].seeds == [0, 1]
     assert {c["a"] for c in s.comparisons} == {"ekf"}
     assert s.methods["ekf"]["common"]["translation_mm"]["n_units"] == 8
+
+
+def test_the_unanchored_ekf_recovers_roll_on_smoke() -> None:
+    """Roll is observable without an anchor once the magnet axis turns (EVO gives the relative
+    rotation, the axis history fixes the start: a Wahba problem); the anchor only shortens the
+    transient. On each smoke test part the second half's roll error is below the whole range's,
+    and small on average."""
+    from evaluation.datasets import cached_preset
+    from evaluation.harness import compare
+
+    res = compare(cached_preset("smoke", 0).path, ["ekf-unanchored"], workers=1)
+    m = res.method("ekf-unanchored")
+    assert m.group == "classical-unanchored" and m.pooled is not None
+    whole, late = [], []
+    for sc in m.scores.values():
+        r = sc.errors.roll_deg
+        whole.append(float(np.sqrt(np.nanmean(r**2))))
+        late.append(float(np.sqrt(np.nanmean(r[len(r) // 2:] ** 2))))
+    assert all(b < a for a, b in zip(whole, late, strict=True))
+    assert np.mean(late) < 10.0 and np.mean(whole) > 2 * np.mean(late)
