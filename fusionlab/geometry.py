@@ -3,7 +3,10 @@
 A :class:`Pose` is ``T_AB``: it maps coordinates in frame B into frame A, ``x_A = R x_B + t``.
 It holds one pose or a batch of N poses (``translation`` of shape (3,) or (N, 3), ``rotation`` a
 single or stacked ``Rotation``). Poses are immutable; every operation returns a new one. No
-quaternion algebra is written here: composition, inversion and interpolation are scipy's.
+quaternion algebra is written here: composition, inversion and interpolation are scipy's. Kernels
+on raw rotation matrices and vectors (Exp/Log, the angle between vectors, the rotation taking z
+onto an axis, tangent bases and charts on the unit sphere) live in :mod:`fusionlab.lie`; the two
+used with poses are re-exported here.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
+
+from .lie import angle_between, axis_to_rotation
 
 __all__ = [
     "Pose",
@@ -146,36 +151,6 @@ def align_umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[Pose, float]:
     return Pose(mu_d - s * rot.apply(mu_s), rot), s
 
 
-def angle_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Angle (rad) between vectors along the last axis; robust near 0 and pi (atan2 form)."""
-    u = np.asarray(u, dtype=np.float64)
-    v = np.asarray(v, dtype=np.float64)
-    cross = np.linalg.norm(np.cross(u, v), axis=-1)
-    dot = np.sum(u * v, axis=-1)
-    return np.arctan2(cross, dot)
-
-
 def rotation_angle(rot: Rotation) -> np.ndarray:
     """Geodesic angle (rad) of a rotation, in [0, pi]."""
     return rot.magnitude()
-
-
-def axis_to_rotation(axes: np.ndarray) -> Rotation:
-    """The minimal rotation taking z onto each unit axis (roll about the axis set to zero).
-
-    Used to give a 5-DoF (position + axis) estimate a full orientation for export; the roll part is
-    arbitrary and such estimates are scored by direction, not rotation.
-    """
-    axes = np.atleast_2d(np.asarray(axes, dtype=np.float64))
-    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
-    z = np.array([0.0, 0.0, 1.0])
-    cross = np.cross(z, axes)
-    sin = np.linalg.norm(cross, axis=1)
-    cos = axes @ z
-    angle = np.arctan2(sin, cos)
-    rotvec = np.zeros_like(axes)
-    ok = sin > 1e-12
-    rotvec[ok] = cross[ok] / sin[ok, None] * angle[ok, None]
-    flip = (~ok) & (cos < 0)
-    rotvec[flip] = np.array([np.pi, 0.0, 0.0])
-    return Rotation.from_rotvec(rotvec)

@@ -10,8 +10,6 @@ from fusionlab.geometry import (
     Pose,
     align_kabsch,
     align_umeyama,
-    angle_between,
-    axis_to_rotation,
     interpolate_poses,
 )
 
@@ -89,18 +87,3 @@ def test_interpolation_hits_samples_and_midpoints() -> None:
     np.testing.assert_allclose(out.translation[:, 0], [0, 0.5, 2.0, 3.0, 3.0])
     np.testing.assert_allclose(out.rotation.as_rotvec()[:, 2], [0, 0.25, 0.75, 1.0, 1.0],
                                atol=1e-12)
-
-
-def test_angle_between_is_robust_at_extremes() -> None:
-    u = np.array([[1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0]])
-    v = np.array([[1.0, 1e-9, 0], [-1.0, 0, 0], [0, 2.0, 0]])
-    np.testing.assert_allclose(angle_between(u, v), [1e-9, np.pi, np.pi / 2], rtol=1e-6)
-
-
-def test_axis_to_rotation_maps_z_to_axis() -> None:
-    rng = np.random.default_rng(5)
-    axes = rng.normal(size=(50, 3))
-    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-    axes[0] = [0, 0, -1.0]
-    axes[1] = [0, 0, 1.0]
-    np.testing.assert_allclose(axis_to_rotation(axes).apply([0, 0, 1.0]), axes, atol=1e-12)

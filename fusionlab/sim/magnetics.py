@@ -30,6 +30,9 @@ import numpy as np
 from scipy.constants import mu_0
 from scipy.spatial.transform import Rotation
 
+from fusionlab.lie import axis_to_rotation as axes_to_rotation
+from fusionlab.lie import tangent_bases as tangent_basis
+
 __all__ = [
     "MU0",
     "HallArrayParams",
@@ -435,21 +438,6 @@ def ring_moment(params: RingMagnetParams | MagneticParams) -> float:
     return float(p.polarization_T * volume / MU0)
 
 
-def axes_to_rotation(axes: np.ndarray) -> Rotation:
-    """Rotations taking z to each unit axis (N, 3) (shortest arc; roll is irrelevant here)."""
-    a = np.atleast_2d(np.asarray(axes, dtype=float))
-    a = a / np.linalg.norm(a, axis=1, keepdims=True)
-    k = np.column_stack([-a[:, 1], a[:, 0], np.zeros(len(a))])  # z x a
-    s = np.linalg.norm(k, axis=1)
-    angle = np.arctan2(s, a[:, 2])
-    rotvec = np.zeros_like(a)
-    ok = s > 1e-12
-    rotvec[ok] = k[ok] / s[ok, None] * angle[ok, None]
-    flip = ~ok & (a[:, 2] < 0)
-    rotvec[flip] = [np.pi, 0.0, 0.0]
-    return Rotation.from_rotvec(rotvec)
-
-
 def ring_field(
     positions_S: np.ndarray,
     axes_S: np.ndarray,
@@ -562,17 +550,6 @@ def dipole_field(p_m: np.ndarray, m: np.ndarray, sensors: np.ndarray) -> np.ndar
     return _C_DIPOLE * (3.0 * r * (rm * inv_r3 / r2)[..., None] - m[:, None, :] * inv_r3[..., None])
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (N, 3) arrays (np.cross is slow on small batches)."""
-    return np.column_stack(
-        [
-            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
-        ]
-    )
-
-
 def _bz_core(
     p: np.ndarray,
     u: np.ndarray,
@@ -666,23 +643,6 @@ def dipole_bz(
     """(N, K) B_z of dipoles of moment magnitude M along unit axes u at positions p."""
     p, u = _as_batch(positions_S, axes_S)
     return _bz_core(p, u, moment_Am2, np.asarray(sensors_S, dtype=float))[0]
-
-
-def tangent_basis(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Orthonormal tangent vectors (e1, e2), each (N, 3), at unit axes u (N, 3).
-
-    e1 = normalize(h x u) with the helper h = x unless u is near x (then y); e2 = u x e1.
-    The basis jumps where the helper switches, which is harmless: the solver re-derives it at
-    every iterate and only needs a valid local chart there.
-    """
-    u = np.atleast_2d(np.asarray(axes, dtype=float))
-    helper = np.zeros_like(u)
-    use_y = np.abs(u[:, 0]) > 0.8
-    helper[~use_y, 0] = 1.0
-    helper[use_y, 1] = 1.0
-    e1 = _cross(helper, u)
-    e1 /= np.sqrt(np.sum(e1 * e1, axis=1, keepdims=True))
-    return e1, _cross(u, e1)
 
 
 def retract_axes(axes: np.ndarray, delta: np.ndarray) -> np.ndarray:
