@@ -25,7 +25,10 @@ from baselines import filters as F
 from baselines.calibration import clock_for
 from baselines.calibration_types import Calibration, ClockModel, NoiseModel
 from baselines.common import prepare
+from baselines.filters import cores
+from baselines.filters.cores import _EkfCore
 from evaluation.bench_filters import bench_filters
+from fusionlab import lie
 from fusionlab.errors import ConfigError, MethodError
 from fusionlab.fuser import Measurement
 from fusionlab.geometry import Pose, interpolate_poses
@@ -205,24 +208,12 @@ def test_tangent_ukf_linear_equals_kf() -> None:
     assert step.nis == pytest.approx(ref.nis, rel=1e-9)
 
 
-# --- geometry kernels -------------------------------------------------------------------------
-def test_so3_exp_log_match_scipy() -> None:
-    rng = np.random.default_rng(3)
-    vs = np.vstack([rng.normal(size=(20, 3)), 1e-9 * rng.normal(size=(3, 3)),
-                    (math.pi - 1e-4) * np.array([[0.6, 0.8, 0.0], [0.0, 0.0, 1.0]])])
-    for v in vs:
-        R = F.so3_exp(v)
-        np.testing.assert_allclose(R, Rotation.from_rotvec(v).as_matrix(), atol=1e-12)
-        np.testing.assert_allclose(F.so3_log(R), Rotation.from_matrix(R).as_rotvec(), atol=1e-9)
-    np.testing.assert_allclose(F._exp_batch(vs), Rotation.from_rotvec(vs).as_matrix(), atol=1e-12)
-    np.testing.assert_allclose(F._log_batch(F._exp_batch(vs)),
-                               Rotation.from_rotvec(vs).as_rotvec(), atol=1e-9)
-
-
-def test_ekf_measurement_jacobian_matches_numerical() -> None:
-    """Analytic H of the 5-DoF magnetic model against central differences of h(x)."""
+# --- the magnetic measurement model -----------------------------------------------------------
+def test_ekf_measurement_jacobian_matches_numerical(monkeypatch) -> None:
+    """Analytic H of the 5-DoF magnetic model against central differences of h(x), and the EKF
+    core updating with exactly that H."""
     rng = np.random.default_rng(4)
-    core = F._EkfCore(F.FilterConfig())
+    core = _EkfCore(F.FilterConfig())
     for _ in range(10):
         R = F.so3_exp(rng.normal(size=3))
         p = rng.normal(size=3) * 0.01
@@ -231,39 +222,40 @@ def test_ekf_measurement_jacobian_matches_numerical() -> None:
         axis /= np.linalg.norm(axis)
         z_m = R @ F.so3_exp(rng.normal(size=3) * 0.3) @ axis
         s = F.MagSample(p + 1e-3, z_m, lever, axis)
-        Bt = F._basis(z_m)
+        B = lie.tangent_basis(z_m)
 
         def h(dx: np.ndarray, R: np.ndarray = R, p: np.ndarray = p, s: F.MagSample = s,
-              Bt: np.ndarray = Bt) -> np.ndarray:
+              B: np.ndarray = B) -> np.ndarray:
             Rt = R @ F.so3_exp(dx[:3])
+            a = (Rt @ s.axis)[None, None]
             return np.concatenate([p + dx[3:] + Rt @ s.lever,
-                                   F._chart(Bt, s.z_m, (Rt @ s.axis)[None])[0]])
+                                   lie.sphere_chart(a, B[None], s.z_m[None])[0, 0]])
 
         eps = 1e-6
         H_num = np.column_stack([(h(e * eps) - h(-e * eps)) / (2 * eps) for e in np.eye(6)])
-        # the analytic H is recovered from one update: dx = K y, so use propose's linearization
         y0 = np.concatenate([s.z_p, [0.0, 0.0]]) - h(np.zeros(6))
+        y, H = core.model.linearize(R, p, (s,))
+        np.testing.assert_allclose(y, y0, atol=1e-12)
+        np.testing.assert_allclose(H, H_num, atol=1e-8)
         P = np.eye(6) * 1e-2
         step = core.propose(F.FilterState(R, p, P), (s,), np.ones(5) * 1e-4)
         np.testing.assert_allclose(step.y, y0, atol=1e-12)
-        H = _ekf_jacobian(core, R, p, s)
-        np.testing.assert_allclose(H, H_num, atol=1e-8)
+        np.testing.assert_array_equal(_ekf_jacobian(monkeypatch, core, R, p, s), H)
 
 
-def _ekf_jacobian(core: F._EkfCore, R: np.ndarray, p: np.ndarray, s: F.MagSample) -> np.ndarray:
-    """H as the EKF builds it, read back through kf_update with P = I, R -> 0: dx = H^T S^-1 y."""
+def _ekf_jacobian(monkeypatch: pytest.MonkeyPatch, core: _EkfCore, R: np.ndarray, p: np.ndarray,
+                  s: F.MagSample) -> np.ndarray:
+    """H as the EKF core hands it to kf_update."""
     captured: dict[str, np.ndarray] = {}
-    orig = F.kf_update
+    orig = cores.kf_update
 
     def spy(P: np.ndarray, y: np.ndarray, H: np.ndarray, r: np.ndarray) -> fa.GaussianStep:
         captured["H"] = H.copy()
         return orig(P, y, H, r)
 
-    F.kf_update = spy
-    try:
+    with monkeypatch.context() as m:
+        m.setattr(cores, "kf_update", spy)
         core.propose(F.FilterState(R, p, np.eye(6)), (s,), np.ones(5))
-    finally:
-        F.kf_update = orig
     return captured["H"]
 
 
