@@ -12,7 +12,7 @@ __all__ = ["Calibration", "calibrate", "EvoOnly", "MagneticOnly", "EKF", "UKF", 
            "GraphISAM2"]
 
 _WHERE = {
-    "Calibration": "baselines.calibration_types",
+    "Calibration": "baselines.calibration.types",
     "calibrate": "baselines.calibration",
     "EvoOnly": "baselines.single",
     "MagneticOnly": "baselines.single",

@@ -38,7 +38,7 @@ from fusionlab.fuser import (
 from fusionlab.types import Recording, Stream
 
 from .calibration import clock_for
-from .calibration_types import Calibration, ClockModel
+from .calibration.types import Calibration, ClockModel
 from .evo_body import BodyIncrements, evo_body_increments, evo_body_poses_V
 
 __all__ = ["BodyIncrements", "MagMeasurements", "evo_body_poses_V", "evo_body_increments",

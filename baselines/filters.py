@@ -95,7 +95,7 @@ from fusionlab.types import Recording, Trajectory
 
 from ._filterpy_adapter import GaussianStep, TangentUKF, ensure_pd, kf_predict, kf_update
 from .calibration import clock_for
-from .calibration_types import Calibration, ClockModel, NoiseModel
+from .calibration.types import Calibration, ClockModel, NoiseModel
 from .common import (
     CalibratedFuser,
     GuardConfig,

@@ -74,7 +74,7 @@ from fusionlab.options import config_from
 from fusionlab.types import Recording, Trajectory
 
 from .calibration import clock_for
-from .calibration_types import Calibration, ClockModel, NoiseModel
+from .calibration.types import Calibration, ClockModel, NoiseModel
 from .common import (
     MAX_RATE_RAD_S,
     MAX_SPEED_M_S,

@@ -41,7 +41,7 @@ from fusionlab.geometry import Pose, axis_to_rotation
 from fusionlab.types import Recording, Trajectory
 
 from .calibration import CalibrationConfig, calibrate, clock_for
-from .calibration_types import Calibration
+from .calibration.types import Calibration
 from .common import evo_body_poses_V
 
 __all__ = ["EvoOnly", "EvoOnlyConfig", "MagneticOnly", "MagneticOnlyConfig", "LeverArm"]

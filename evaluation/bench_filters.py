@@ -83,7 +83,7 @@ def bench_filters(recording: Recording, *, repeats: int = 3, calibration: Any = 
     ``reference_us`` (a plain filterpy step, now, here), ``steps_per_frame`` and
     ``reference_us_design`` (the design figure, for information).
     """
-    from baselines.calibration_types import Calibration
+    from baselines.calibration.types import Calibration
     from baselines.filters import EKF, UKF
 
     calib = calibration

@@ -1,6 +1,6 @@
 """The calibration a classical method estimated, against the simulator's truth.
 
-A fitted method that exposes a :class:`~baselines.calibration_types.Calibration` as its
+A fitted method that exposes a :class:`~baselines.calibration.types.Calibration` as its
 ``calibration`` attribute (the classical fusers do) is checked here: hand-eye ``T_BC`` and EVO
 scale per camera, array pose ``T_WS``, magnet lever arm ``p_BM`` and axis ``m_B``, and the clock
 of every test recording (``baselines.calibration.clock_for``: fitted on the training part of
@@ -13,23 +13,40 @@ Errors (all against :class:`~fusionlab.types.Truth`):
   axis: angle between ``m_est`` and ``m_true`` (deg);
 - clock: offset ``t0_est - t0_true`` (ms), drift ``d_est - d_true`` (ppm), and the largest error
   of the mapped magnetic time ``t0 + (1 + d) t`` over the recording's frames (ms).
+
+The same errors of a calibration's own fit: :func:`calibration_report` gives its estimated values
+and, with the recordings it was fitted on, their errors (its clocks are theirs). How well a clock
+can be known is set by the data: the simulator's magnetic errors vary in time (0.05-1 Hz), which
+a time shift partly mimics; :func:`clock_oracle_error` measures that limit (the clock fit with
+the true spatial calibration), and :func:`benchmark_calibration` sets both side by side on a
+preset's training split. ``python -m evaluation.calibration_check [split]`` prints it for the
+benchmark preset.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from baselines.calibration_types import Calibration, ClockModel
+from baselines.calibration import (
+    Calibration,
+    CalibrationConfig,
+    CalibrationError,
+    ClockModel,
+    calibrate,
+    fit_clock_to_ground_truth,
+)
 from fusionlab.geometry import Pose, angle_between
 from fusionlab.types import Recording, Truth
 
 __all__ = ["CalibrationCheck", "check_calibration", "check_learnt_extrinsics", "hand_eye_errors",
-           "hand_eye_worst", "pose_errors"]
+           "hand_eye_worst", "pose_errors", "CalibrationReport", "calibration_report",
+           "clock_oracle_error", "benchmark_calibration"]
 
 
 def pose_errors(est: Pose, true: Pose) -> dict[str, float]:
@@ -85,16 +102,19 @@ class CalibrationCheck:
                 "clocks": {k: dict(v) for k, v in self.clocks.items()}, "worst": self.worst}
 
 
+def _map_errors(clock: ClockModel, truth: Truth, t: np.ndarray) -> np.ndarray:
+    """|error| of the mapped magnetic time ``t0 + (1 + d) t`` at camera times ``t`` (s)."""
+    return np.abs(clock.cam_to_mag(t) - (truth.clock_offset_s + (1.0 + truth.clock_drift) * t))
+
+
 def _clock_errors(clock: ClockModel, rec: Recording) -> dict[str, float]:
     assert rec.truth is not None
     tr = rec.truth
     t = rec.frame_times
-    true_map = tr.clock_offset_s + (1.0 + tr.clock_drift) * t
     return {
         "offset_ms": 1e3 * (clock.offset_s - tr.clock_offset_s),
         "drift_ppm": 1e6 * (clock.drift - tr.clock_drift),
-        "max_map_ms": float(1e3 * np.max(np.abs(clock.cam_to_mag(t) - true_map))) if len(t)
-        else 0.0,
+        "max_map_ms": float(1e3 * np.max(_map_errors(clock, tr, t))) if len(t) else 0.0,
     }
 
 
@@ -152,3 +172,165 @@ def check_learnt_extrinsics(extrinsics: Mapping[str, Mapping[str, Any]],
         return None
     return {"hand_eye": cams, "worst": hand_eye_worst(cams),
             "identity_worst": hand_eye_worst(start)}
+
+
+# --- a calibration's own fit: its estimates, and its errors on the recordings it was fitted on --
+def _estimates(calib: Calibration) -> dict[str, Any]:
+    """The estimated values in display units (mm, deg, ms, ppm)."""
+    return {
+        "hand_eye": {c: {"t_mm": (1e3 * T.translation).tolist(),
+                         "rotvec_deg": np.degrees(T.rotation.as_rotvec()).tolist(),
+                         "scale": calib.scale(c)} for c, T in calib.T_BC.items()},
+        "T_WS": {"t_mm": (1e3 * calib.T_WS.translation).tolist(),
+                 "rotvec_deg": np.degrees(calib.T_WS.rotation.as_rotvec()).tolist()},
+        "p_BM_mm": (1e3 * calib.p_BM_m).tolist(), "m_B": calib.m_B.tolist(),
+        "clocks": {k: {"offset_ms": 1e3 * c.offset_s, "drift_ppm": 1e6 * c.drift}
+                   for k, c in calib.clocks.items()},
+        "noise": calib.noise.to_dict(),
+    }
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    """Estimated values, and their errors against the simulator's truth where it is known."""
+
+    estimates: dict[str, Any]
+    check: CalibrationCheck | None = None  #: None without truth
+
+    @property
+    def errors(self) -> dict[str, Any]:
+        """:meth:`CalibrationCheck.to_dict` without ``worst``; empty without truth."""
+        if self.check is None:
+            return {}
+        return {k: v for k, v in self.check.to_dict().items() if k != "worst"}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"estimates": self.estimates, "errors": self.errors}
+
+    def worst(self) -> dict[str, float]:
+        """The largest error of each kind (:attr:`CalibrationCheck.worst`); empty without truth."""
+        return {} if self.check is None else self.check.worst
+
+    def to_text(self) -> str:
+        lines = ["calibration"]
+        est, errors = self.estimates, self.errors
+        for cam, v in est.get("hand_eye", {}).items():
+            err = errors.get("hand_eye", {}).get(cam)
+            s = (f"  T_BC[{cam}]: t = {np.round(np.array(v['t_mm']), 3).tolist()} mm, "
+                 f"scale = {v['scale']:.4f}")
+            if err:
+                s += (f"   error: {err['rot_deg']:.3f} deg, {err['trans_mm']:.3f} mm, "
+                      f"scale {err['scale_pct']:+.3f} %")
+            lines.append(s)
+        if "T_WS" in est:
+            s = f"  T_WS: t = {np.round(np.array(est['T_WS']['t_mm']), 3).tolist()} mm"
+            if "T_WS" in errors:
+                s += (f"   error: {errors['T_WS']['rot_deg']:.3f} deg, "
+                      f"{errors['T_WS']['trans_mm']:.3f} mm")
+            lines.append(s)
+            s = (f"  p_BM = {np.round(np.array(est['p_BM_mm']), 3).tolist()} mm, "
+                 f"m_B = {np.round(np.array(est['m_B']), 4).tolist()}")
+            if "p_BM_mm" in errors:
+                s += f"   error: {errors['p_BM_mm']:.3f} mm, {errors['m_B_deg']:.3f} deg"
+            lines.append(s)
+        for name, v in est.get("clocks", {}).items():
+            s = f"  clock[{name}]: t0 = {v['offset_ms']:.2f} ms, drift = {v['drift_ppm']:.1f} ppm"
+            err = errors.get("clocks", {}).get(name)
+            if err:
+                s += (f"   error: t0 {err['offset_ms']:+.2f} ms, drift {err['drift_ppm']:+.1f} "
+                      f"ppm, max map {err['max_map_ms']:.2f} ms")
+            lines.append(s)
+        if "noise" in est:
+            n = est["noise"]
+            lines.append(f"  noise: EVO {1e3 * n['evo_trans_m']:.4f} mm, "
+                         f"{math.degrees(n['evo_rot_rad']):.4f} deg per frame; magnetic "
+                         f"{1e3 * n['mag_pos_m']:.3f} mm, {math.degrees(n['mag_axis_rad']):.3f} "
+                         "deg")
+        w = self.worst()
+        if w:
+            lines.append("  worst: " + ", ".join(f"{k} {v:.3f}" for k, v in w.items()))
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.to_text()
+
+
+def calibration_report(calib: Calibration,
+                       truth: Iterable[Recording] | Mapping[str, Recording] | None = None,
+                       ) -> CalibrationReport:
+    """Estimated values of ``calib``; with recordings carrying ``truth``, their errors too.
+
+    The errors are :func:`check_calibration`'s, with ``calib``'s own clocks for the recordings
+    it was fitted on. A given recording without truth raises
+    :class:`~baselines.calibration.config.CalibrationError`.
+    """
+    if truth is None:
+        return CalibrationReport(_estimates(calib))
+    recs: dict[str, Recording] = {}
+    for r in (truth.values() if isinstance(truth, Mapping) else truth):
+        if r.truth is None:
+            raise CalibrationError("recording has no truth to compare with", recording=r.name)
+        recs[r.name] = r
+    return CalibrationReport(_estimates(calib), check_calibration(calib, recs, calib.clocks))
+
+
+def clock_oracle_error(recording: Recording, config: CalibrationConfig | None = None,
+                       ) -> tuple[float, float]:
+    """What the data allow: the clock fit with the *true* ``T_WS``, ``p_BM`` and ``m_B``
+    (:func:`baselines.calibration.fit_clock_to_ground_truth`, from the true clock).
+
+    Returns its errors against the true clock (offset in s, largest mapping error over the
+    recording's frames in s). Magnetic errors that vary with time (the actuation-coil residual of
+    the simulator, 0.05-1 Hz) shift the best-fitting offset as much as a clock error would, so no
+    method fitting motion to magnetic data gets closer than this on that recording.
+    """
+    tr = recording.truth
+    if tr is None or recording.gt is None:
+        raise CalibrationError("clock_oracle_error needs gt and truth", recording=recording.name)
+    clock = fit_clock_to_ground_truth(recording, tr.T_WS, tr.p_BM_m, tr.m_B,
+                                      ClockModel(tr.clock_offset_s, tr.clock_drift), config)
+    err = _map_errors(clock, tr, np.asarray(recording.frame_times))
+    return clock.offset_s - tr.clock_offset_s, float(err.max())
+
+
+def benchmark_calibration(split: str = "paper", seed: int = 0, preset: str = "benchmark",
+                          config: CalibrationConfig | None = None,
+                          ) -> tuple[CalibrationReport, dict[str, dict[str, Any]]]:
+    """Calibrate on a preset's training split and compare with the simulator's truth.
+
+    Returns the report and, per training recording, its trajectory kind, clock error, the
+    oracle's clock error (:func:`clock_oracle_error`) and the position error the clock error
+    causes (rms speed times the mapping error, mm).
+    """
+    from fusionlab.sim.presets import simulate_preset
+
+    ds = simulate_preset(preset, seed=seed)
+    train = ds.parts(split, "train")
+    rep = calibration_report(calibrate(train, config), train)
+    clocks: dict[str, dict[str, Any]] = {}
+    for r in train:
+        e = rep.errors["clocks"][r.name]
+        o_err, _ = clock_oracle_error(r, config)
+        v = np.linalg.norm(np.diff(r.gt.positions_m, axis=0), axis=1) / np.diff(r.gt.t)
+        clocks[r.name] = {"kind": r.meta.trajectory_kind, "offset_ms": e["offset_ms"],
+                          "oracle_offset_ms": 1e3 * o_err,
+                          "position_mm": float(np.sqrt(np.mean(v**2)) * e["max_map_ms"])}
+    return rep, clocks
+
+
+if __name__ == "__main__":  # pragma: no cover - a thin script
+    import sys
+    import time
+
+    t_start = time.perf_counter()
+    rep, clocks = benchmark_calibration(*(sys.argv[1:2] or ["paper"]))
+    print(rep.to_text())
+    print("clock errors (ms) against the truth and what the data allow (oracle), by kind:")
+    for name, c in clocks.items():
+        print(f"  {name}: {c['kind']:5s} offset {c['offset_ms']:+7.2f} ms, oracle "
+              f"{c['oracle_offset_ms']:+7.2f} ms, as position {c['position_mm']:.3f} mm")
+    off = np.array([abs(c["offset_ms"]) for c in clocks.values()])
+    ora = np.array([abs(c["oracle_offset_ms"]) for c in clocks.values()])
+    print(f"  |offset| median {np.median(off):.1f} ms (oracle {np.median(ora):.1f} ms), "
+          f"within 5 ms: {int((off <= 5).sum())}/{len(off)} (oracle {int((ora <= 5).sum())})")
+    print(f"({time.perf_counter() - t_start:.1f} s)")

@@ -588,7 +588,7 @@ def run_stream_fault(fuser: Any, fault: Fault, recordings: Sequence[Recording],
     the largest pose difference after the bad sample (mm), exceptions, non-finite outputs and
     the stream's skipped count."""
     from baselines.calibration import clock_for
-    from baselines.calibration_types import Calibration
+    from baselines.calibration.types import Calibration
     from baselines.common import recording_measurements
 
     assert fault.stream_kind is not None

@@ -380,7 +380,7 @@ def _fit_and_estimate(dataset: Dataset, task: _Task, emit: Callable[..., None],
         out.status = MethodStatus.PARTIAL
         out.error = f"failed on {len(out.recording_errors)} of {len(test)} test recordings"
     from baselines.calibration import clock_for
-    from baselines.calibration_types import Calibration
+    from baselines.calibration.types import Calibration
 
     learnt = getattr(fuser, "learnt_extrinsics", None)
     if callable(learnt) and out.estimates:

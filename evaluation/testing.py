@@ -10,7 +10,7 @@ worker processes started with ``spawn`` can import them by name.
   tracking resumes, then the chain continues from there (the relocalization jump is skipped).
 - :class:`MagneticNominal`: 5-DoF magnetic samples mapped into W with an array pose whose
   translation is fitted on the training recordings (rotation nominal: identity), raw clocks,
-  interpolated at the camera frames. Exposes its :class:`~baselines.calibration_types.Calibration`
+  interpolated at the camera frames. Exposes its :class:`~baselines.calibration.types.Calibration`
   as ``calibration``, like the classical methods do.
 - :class:`Failing`: raises in ``fit`` or in ``estimate`` (on every recording, or one).
 """
@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from baselines.calibration_types import Calibration
+from baselines.calibration.types import Calibration
 from fusionlab.fuser import Estimate, Fuser
 from fusionlab.geometry import Pose, axis_to_rotation
 from fusionlab.types import Recording, Trajectory

@@ -19,19 +19,17 @@ from baselines.calibration import (
     CalibrationError,
     ClockSearchConfig,
     ProfileKind,
-    _clock_residual,
-    _GtInterp,
-    _mag_valid,
-    _MagRec,
-    _masked_ncc,
     calibrate,
     calibrate_hand_eye,
-    calibration_report,
     clock_for,
     estimate_clock_online,
     estimate_clock_online_detailed,
 )
-from baselines.calibration_types import Calibration, ClockModel
+from baselines.calibration.clock import _masked_ncc
+from baselines.calibration.magnetic import _clock_residual, _MagRec
+from baselines.calibration.streams import _GtInterp, _mag_valid
+from baselines.calibration.types import Calibration, ClockModel
+from evaluation.calibration_check import calibration_report
 from fusionlab.errors import FusionlabError
 from fusionlab.geometry import Pose
 from fusionlab.sim.presets import simulate_preset
@@ -250,8 +248,8 @@ def test_calibration_recovers_smoke_truth(smoke_train, smoke_calib) -> None:
     rep = calibration_report(smoke_calib, smoke_train)
     w = rep.worst()
     # measured on seed 0: 0.28 deg, 0.16 mm, 0.67 %; 0.24 deg, 0.16 mm; 0.31 mm, 0.38 deg
-    assert w["hand_eye_rot_deg"] < 0.6
-    assert w["hand_eye_trans_mm"] < 0.5
+    assert w["T_BC_rot_deg"] < 0.6
+    assert w["T_BC_trans_mm"] < 0.5
     assert w["evo_scale_pct"] < 1.5
     assert w["T_WS_rot_deg"] < 0.5
     assert w["T_WS_trans_mm"] < 0.6

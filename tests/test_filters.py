@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from baselines import _filterpy_adapter as fa
 from baselines import filters as F
 from baselines.calibration import clock_for
-from baselines.calibration_types import Calibration, ClockModel, NoiseModel
+from baselines.calibration.types import Calibration, ClockModel, NoiseModel
 from baselines.common import prepare
 from evaluation.bench_filters import bench_filters
 from fusionlab.errors import ConfigError, MethodError

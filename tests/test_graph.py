@@ -19,7 +19,7 @@ from gtsam.symbol_shorthand import X
 from scipy.spatial.transform import Rotation
 
 from baselines.calibration import clock_for
-from baselines.calibration_types import Calibration
+from baselines.calibration.types import Calibration
 from baselines.common import prepare
 from baselines.graph import (
     GraphBatch,

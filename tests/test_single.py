@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from baselines.calibration import calibrate, clock_for
-from baselines.calibration_types import Calibration
+from baselines.calibration.types import Calibration
 from baselines.single import (
     EvoOnly,
     EvoOnlyConfig,
