@@ -9,11 +9,15 @@ simulator's smoke preset, where it must recover the truth within tolerances meas
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+import baselines.calibration as calibration_package
 from baselines.calibration import (
     CalibrationConfig,
     CalibrationError,
@@ -29,7 +33,11 @@ from baselines.calibration.clock import _masked_ncc
 from baselines.calibration.magnetic import _clock_residual, _MagRec
 from baselines.calibration.streams import _GtInterp, _mag_valid
 from baselines.calibration.types import Calibration, ClockModel
-from evaluation.calibration_check import calibration_report
+from evaluation.calibration_check import (
+    benchmark_calibration,
+    calibration_report,
+    clock_oracle_error,
+)
 from fusionlab.errors import FusionlabError
 from fusionlab.geometry import Pose
 from fusionlab.sim.presets import simulate_preset
@@ -288,6 +296,42 @@ def test_report_without_and_with_truth(smoke_train, smoke_calib) -> None:
     assert "error" in text and "worst" in text
     d = full.to_dict()
     assert set(d["errors"]["clocks"]) == {r.name for r in smoke_train}
+    with pytest.raises(CalibrationError, match="no truth"):
+        calibration_report(smoke_calib, [smoke_train[0].stripped()])
+
+
+def test_clock_oracle_is_exact_on_noise_free_handmade_data() -> None:
+    """With the true spatial calibration and exact magnetic data, only what the clock model
+    leaves out remains: nothing when the drift is fitted; with the drift held at 0 (the default)
+    the offset absorbs about 30 ppm times the mean time (0.45 ms)."""
+    r = handmade()  # 30 s, offset 47 ms, drift 30 ppm
+    o_err, map_err = clock_oracle_error(r, CalibrationConfig(fit_clock_drift=True))
+    assert abs(o_err) < 2e-5 and map_err < 2e-5  # measured 5.3 us
+    o_err, map_err = clock_oracle_error(r)
+    assert 1e-4 < o_err < 1e-3 and map_err < 1e-3  # measured 0.37 ms, 0.53 ms
+    with pytest.raises(CalibrationError, match="needs gt and truth"):
+        clock_oracle_error(r.stripped())
+
+
+def test_benchmark_calibration_sets_the_errors_beside_the_oracle(smoke_train, smoke_calib) -> None:
+    rep, clocks = benchmark_calibration(preset="smoke")  # the same fit as smoke_calib (cached)
+    assert rep.to_dict() == calibration_report(smoke_calib, smoke_train).to_dict()
+    assert set(clocks) == {r.name for r in smoke_train}
+    for name, c in clocks.items():
+        assert c["offset_ms"] == rep.errors["clocks"][name]["offset_ms"]
+        if c["kind"] == "fast":  # measured 1.4 ms; the oracle 1.1 ms
+            assert abs(c["oracle_offset_ms"]) < 5.0
+        assert 0.0 <= c["position_mm"] < 0.6  # measured at most 0.24 mm
+
+
+def test_the_package_names_resolve_and_the_types_import_alone() -> None:
+    """Every name ``baselines.calibration`` lists imports; its data types alone load no fit."""
+    for name in calibration_package.__all__:
+        assert getattr(calibration_package, name) is not None, name
+    code = ("import sys, baselines.calibration.types; "
+            "assert 'cv2' not in sys.modules and 'baselines.calibration.fit' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120,
+                   cwd=Path(__file__).resolve().parent.parent)
 
 
 def test_json_round_trip(tmp_path, smoke_calib) -> None:
