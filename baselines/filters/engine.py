@@ -24,7 +24,7 @@ from fusionlab.geometry import Pose
 from fusionlab.lie import so3_exp, so3_log, tangent_basis
 
 from .._filterpy_adapter import GaussianStep, ensure_pd
-from ..calibration_types import Calibration, NoiseModel
+from ..calibration.types import Calibration, NoiseModel
 from ..common import GuardConfig, MagGuard
 from ..measurement import MagSample, RawMag, compensate
 from .config import FilterConfig

@@ -23,7 +23,7 @@ from fusionlab.geometry import Pose
 from fusionlab.types import Recording, Trajectory
 
 from ..calibration import clock_for
-from ..calibration_types import Calibration, ClockModel
+from ..calibration.types import Calibration, ClockModel
 from ..common import CalibratedFuser, RepeatFilter, clean_sample, prepare, screened_mag
 from ..measurement import MagQueue, frame_batches
 from .config import FilterConfig
