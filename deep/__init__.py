@@ -5,7 +5,13 @@ Public API (imported lazily: ``import deep`` imports no torch):
 - :class:`~deep.fuser.EndoVMFuseNet` — the ``endo-vmfusenet`` method (``fit``, ``fit_split``,
   ``estimate``, ``estimate_many``, ``stream``, ``learnt_extrinsics``, ``from_checkpoint``,
   ``save``); :class:`~deep.fuser.EndoVMFuseNetAnchored` — ``endo-vmfusenet-anchored``
-  (:data:`~deep.config.ANCHORED_CONFIG`); :func:`~deep.fuser.find_shipped_checkpoint`.
+  (:data:`~deep.config.ANCHORED_CONFIG`).
+- :data:`~deep.variants.VARIANTS`, :class:`~deep.variants.DeepVariant`,
+  :func:`~deep.variants.variant` — the registered networks (registry name, ``--variant`` key,
+  config, shipped checkpoint).
+- :func:`~deep.provider.obtain` — the one provider of a deep method's weights (a checkpoint that
+  fits, else training now, else :class:`~fusionlab.errors.UnavailableError`);
+  :func:`~deep.provider.find_checkpoint`, :func:`~deep.provider.find_shipped_checkpoint`.
 - :class:`~deep.config.DeepConfig`, :class:`~deep.config.RotationRep`,
   :class:`~deep.config.AnchorMode` — options.
 - :func:`~deep.train.train_model` -> :class:`~deep.train.TrainResult` — training;
@@ -14,9 +20,10 @@ Public API (imported lazily: ``import deep`` imports no torch):
 - :func:`~deep.infer.predict_recordings`, :class:`~deep.infer.DeepStream` — inference.
 - :func:`~deep.bench.bench_deep` — speed (and accuracy) figures.
 
-Modules: ``config`` (options), ``features`` (what the network sees), ``model`` (the network),
-``data`` (windows, batches, normalisation), ``train``, ``checkpoint``, ``infer``, ``fuser``,
-``bench``, ``testing`` (tiny hand-made recordings for tests).
+Modules: ``config`` (options), ``variants`` (the registered networks), ``features`` (what the
+network sees), ``model`` (the network), ``data`` (windows, batches, normalisation), ``train``,
+``checkpoint``, ``provider`` (checkpoint matching, :func:`~deep.provider.obtain`), ``infer``,
+``fuser``, ``bench``, ``testing`` (tiny hand-made recordings for tests).
 """
 
 from __future__ import annotations
@@ -26,7 +33,12 @@ from typing import TYPE_CHECKING, Any
 
 __all__ = [
     "EndoVMFuseNet",
+    "obtain",
+    "find_checkpoint",
     "find_shipped_checkpoint",
+    "DeepVariant",
+    "VARIANTS",
+    "variant",
     "DeepConfig",
     "RotationRep",
     "AnchorMode",
@@ -40,7 +52,9 @@ __all__ = [
 ]
 
 _WHERE = {
-    "EndoVMFuseNet": "fuser", "find_shipped_checkpoint": "fuser",
+    "EndoVMFuseNet": "fuser",
+    "obtain": "provider", "find_checkpoint": "provider", "find_shipped_checkpoint": "provider",
+    "DeepVariant": "variants", "VARIANTS": "variants", "variant": "variants",
     "DeepConfig": "config", "RotationRep": "config", "AnchorMode": "config",
     "train_model": "train", "TrainResult": "train",
     "save_checkpoint": "checkpoint", "load_checkpoint": "checkpoint",
@@ -52,9 +66,11 @@ if TYPE_CHECKING:
     from .bench import bench_deep
     from .checkpoint import load_checkpoint, save_checkpoint
     from .config import AnchorMode, DeepConfig, RotationRep
-    from .fuser import EndoVMFuseNet, find_shipped_checkpoint
+    from .fuser import EndoVMFuseNet
     from .infer import DeepStream, predict_recordings
+    from .provider import find_checkpoint, find_shipped_checkpoint, obtain
     from .train import TrainResult, train_model
+    from .variants import VARIANTS, DeepVariant, variant
 
 
 def __getattr__(name: str) -> Any:

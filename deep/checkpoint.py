@@ -5,7 +5,7 @@ pickled classes): the model's state dict (weights *and* normalisation buffers), 
 dict, beta, the training history, and what it was trained on: the dataset's fingerprint
 (:meth:`fusionlab.types.Dataset.fingerprint`) where known, and content hashes of the training and
 validation recordings (:func:`deep.data.recordings_fingerprint`), so that
-:meth:`deep.fuser.EndoVMFuseNet.fit` can recognise the training set it is given. While a training
+:func:`deep.provider.obtain` can recognise the training set it is given. While a training
 runs, a ``resume`` section holds what ``--resume`` needs (current weights, optimiser, RNG states,
 counters); a finished checkpoint has none.
 
@@ -13,7 +13,7 @@ Since version 2 a checkpoint also records its training data by what generated th
 bytes (``training_data``: the generator identity of :func:`fusionlab.provenance.generator_identity`
 and tolerant content signatures of the training and validation parts,
 :func:`fusionlab.provenance.content_signature`), so that a change of rounding in a dependency
-does not make it unusable (:func:`deep.fuser.match_checkpoint`), and a ``checksum``: the SHA-256
+does not make it unusable (:func:`deep.provider.match_checkpoint`), and a ``checksum``: the SHA-256
 of every other field, tensors by their bytes, verified on every load (and so on ``--resume``).
 Version 1 files (no checksum, no training data) still load.
 

@@ -21,7 +21,7 @@ from enum import Enum
 from typing import Any
 
 from fusionlab.errors import ConfigError
-from fusionlab.options import parse_enum
+from fusionlab.options import option, parse_enum
 
 __all__ = ["RotationRep", "AnchorMode", "DeepConfig", "ANCHORED_CONFIG", "ADAM_BETAS", "ADAM_EPS",
            "resolve_device"]
@@ -84,24 +84,35 @@ class AnchorMode(Enum):
 
 @dataclass(frozen=True)
 class DeepConfig:
-    """Everything that defines an Endo-VMFuseNet model and how it is trained."""
+    """Everything that defines an Endo-VMFuseNet model and how it is trained.
+
+    Every field is declared with :func:`fusionlab.options.option`: its one-line help (and option
+    name) make it an option of ``fusionlab train`` (``fusionlab_cli/train.py`` builds them from
+    the fields), so a new field needs a default, a plain type and that line, nothing else.
+    """
 
     # --- network (paper) ------------------------------------------------------------------------
-    hidden_size: int = 200  #: hidden units of each of the three LSTMs (paper: 200)
-    rotation: RotationRep = RotationRep.EULER_VECTOR  #: paper: Euler vector
-    anchor: AnchorMode = AnchorMode.NONE  #: paper: no anchor (raw streams only)
-    dropout: float = 0.1  #: on the core LSTM's input and output (paper: "dropout", rate unstated)
+    #: hidden units of each of the three LSTMs (paper: 200)
+    hidden_size: int = option(200, "hidden units of each LSTM (paper: 200)", flag="hidden")
+    #: paper: Euler vector
+    rotation: RotationRep = option(RotationRep.EULER_VECTOR,
+                                   "euler-vector (paper), quaternion or 6d")
+    #: paper: no anchor (raw streams only)
+    anchor: AnchorMode = option(AnchorMode.NONE, "none (paper), input, residual or "
+                                "residual-rotation (use initial_pose)")
+    #: on the core LSTM's input and output (paper: "dropout", rate unstated)
+    dropout: float = option(0.1, "dropout rate on the core LSTM's input and output (default: 0.1)")
     #: ours, not in the paper: the head also reads the frame's (normalised) magnetic sample and,
     #: in anchor mode, the anchor features, through a linear skip (position is nearly linear in
     #: them: p_WB ~ R_WS p_S + t_WS - |p_BM| R_WS m_S); its weights start at the least-squares
     #: fit of the targets on the skip inputs over the training frames. Measured on the benchmark:
     #: no gain (test 4.03 mm with and without; it early-stopped at epoch 4 with it)
-    head_skip: bool = False
+    head_skip: bool = option(False, "linear skip of the inputs into the head")
     #: ours, not in the paper: the core LSTM also reads the frame's normalised magnetic sample
     #: (the row the magnetic LSTM last consumed) beside the two LSTM outputs, so it can form
     #: linear combinations of the measured position with the anchor features directly instead of
     #: through the magnetic LSTM's squashed state
-    mag_to_core: bool = False
+    mag_to_core: bool = option(False, "the core LSTM also reads the magnetic sample")
     #: ours, anchor mode ``residual-rotation`` with the 6-D representation only: the rotation is
     #: the anchored EVO rotation times a body-frame correction, ``R = R_base Exp(delta)`` (the
     #: head regresses ``delta``, 3 numbers), and the core LSTM (and the head skip) read the
@@ -109,7 +120,9 @@ class DeepConfig:
     #: ``A, c`` a least-squares map of the normalised magnetic axis onto the body axis fitted on
     #: the training frames (buffers): a misaligned axis is then linear in an input, and the
     #: correction that aligns it linear in ``delta``
-    body_rotation: bool = False
+    body_rotation: bool = option(False, "rotation: anchored EVO times a body-frame correction "
+                                 "that reads the measured axis (anchor residual-rotation, "
+                                 "rotation 6d)")
     #: ours, residual anchor modes with the 6-D representation only: a hand-eye transform
     #: ``T_BC`` (rotation vector, lever arm) and an EVO scale per camera (``meta.camera`` of the
     #: training recordings) are parameters of the network, learnt by back-propagation from
@@ -117,43 +130,63 @@ class DeepConfig:
     #: mapped through them, ``T_W B0 T_BC T_C0Ct(t / s) T_CB``. No calibration input: what the
     #: classical methods estimate per camera the network learns, and a camera it was not trained
     #: on gets the mean of the learnt ones
-    camera_extrinsics: bool = False
+    camera_extrinsics: bool = option(False, "learn a hand-eye transform and EVO scale per camera "
+                                            "(residual anchor modes)")
     #: ours, anchor mode ``residual-rotation``: the base position (anchored EVO, through the
     #: learnt extrinsics if any; normalised as the target) also enters the core LSTM and the
     #: head skip, so the translation, regressed in W, can read calibrated EVO directly (and the
     #: extrinsics' lever arm and scale learn through it)
-    base_input: bool = False
+    base_input: bool = option(False, "the base position (anchored EVO) enters the core LSTM and "
+                                     "head skip (anchor residual-rotation)")
     #: ours, with ``camera_extrinsics``: weight of an auxiliary loss, the paper's pose loss of the
     #: calibrated base pose itself (anchored EVO through the learnt extrinsics) against the
     #: target. Only the extrinsics shape the base, so this trains them on what they are for, not
     #: only through the head's correction (0: off)
-    base_loss: float = 0.0
+    base_loss: float = option(0.0, "weight of the auxiliary loss on the calibrated base pose "
+                                   "(camera extrinsics)")
     # --- windows and back-propagation through time (ours) ---------------------------------------
-    window_frames: int = 100  #: camera frames per back-propagation window
+    #: camera frames per back-propagation window
+    window_frames: int = option(100, "camera frames per back-propagation window (default: 100)")
     #: consecutive windows per training sequence with the hidden state carried across them
     #: (stateful truncated BPTT); 1 gives independent random windows from a zero state
-    chunks_per_sequence: int = 5
-    batch_size: int = 32  #: sequences per batch
+    chunks_per_sequence: int = option(5, "100-frame windows per training sequence (state carried "
+                                         "across them)", flag="sequence-windows")
+    #: sequences per batch
+    batch_size: int = option(32, "sequences per batch (default: 32)")
     # --- optimisation (paper where stated) ------------------------------------------------------
-    max_epochs: int = 200  #: paper: up to 200 epochs
-    lr: float = 1e-3  #: paper: initial learning rate 0.001
-    lr_patience: int = 6  #: epochs without validation improvement before the rate is halved
-    lr_factor: float = 0.5
-    lr_min: float = 2e-5
-    patience: int = 20  #: early stopping: epochs without validation improvement (paper: used)
+    #: paper: up to 200 epochs
+    max_epochs: int = option(200, "maximum epochs (default: 200)", flag="epochs")
+    #: paper: initial learning rate 0.001
+    lr: float = option(1e-3, "initial learning rate (paper: 0.001)")
+    #: epochs without validation improvement before the rate is halved (by lr_factor)
+    lr_patience: int = option(6, "epochs without validation improvement before the learning rate "
+                                 "is reduced (default: 6)")
+    lr_factor: float = option(0.5, "factor of each learning-rate reduction (default: 0.5)")
+    lr_min: float = option(2e-5, "the learning rate is not reduced below this (default: 2e-05)")
+    #: early stopping: epochs without validation improvement (paper: used)
+    patience: int = option(20, "early stopping: epochs without validation improvement "
+                               "(default: 20)")
     #: stop after the epoch that exhausts this many seconds of training (None: no limit)
-    time_budget_s: float | None = None
+    time_budget_s: float | None = option(None, "stop after this many seconds of training",
+                                         flag="time-budget")
     #: keep the weights of the best validation epoch (early stopping); False keeps the last
-    keep_best: bool = True
-    grad_clip: float = 1.0  #: gradient-norm clip (ours; LSTMs)
+    keep_best: bool = option(True, "keep the weights of the best validation epoch, else the last "
+                                   "(default: keep the best)")
+    #: gradient-norm clip (ours; LSTMs)
+    grad_clip: float = option(1.0, "gradient-norm clip (default: 1.0)")
     #: L2 penalty on the weights, added to the gradient as in ``torch.optim.Adam`` (ours; 0: off)
-    weight_decay: float = 0.0
+    weight_decay: float = option(0.0, "L2 penalty on the weights (default: 0, off)")
     #: loss weight of orientation; None applies the paper's rule: the ratio of the expected
     #: (validation, mean per frame) position error to orientation error, re-estimated every
     #: epoch and stored at its end-of-training value
-    beta: float | None = None
-    beta_smoothing: float = 0.5  #: exponential smoothing of the per-epoch beta estimate
-    val_fraction: float = 0.1  #: carved from the end of each training recording if no validation
+    beta: float | None = option(None, "loss weight of orientation (default: the paper's rule, "
+                                      "re-estimated every epoch)")
+    #: exponential smoothing of the per-epoch beta estimate
+    beta_smoothing: float = option(0.5, "exponential smoothing of the per-epoch beta estimate "
+                                        "(default: 0.5)")
+    #: carved from the end of each training recording if no validation
+    val_fraction: float = option(0.1, "fraction of each training recording that validates when "
+                                      "no validation part is given (default: 0.1)")
     #: validation frames are scored after the network has run (from a zero state, anchored at
     #: the context's first frame) through the end of the training part of the same recording
     #: that precedes them, context and validation part together one training sequence long: the
@@ -161,14 +194,16 @@ class DeepConfig:
     #: scores each validation part from its own first frame (on smoke, 40 frames: the anchored
     #: network's best epoch was then always epoch 0, since 1.5 s from the anchor EVO alone is
     #: hard to beat)
-    val_context: bool = True
+    val_context: bool = option(True, "score validation after the training part it continues "
+                                     "(default: on)")
     # --- reproducibility / execution ------------------------------------------------------------
-    seed: int = 0
+    seed: int = option(0, "seed of training (initial weights, batches, dropout)")
     #: torch threads while training; None: min(2, CPUs) when the cores are idle (1-minute load
     #: average below half the CPU count), else 1. Measured on the 2-core machine: idle, 2 threads
     #: train 1.6x faster than 1 (2.7 vs 4.3 s/epoch); with other work on the cores (the
     #: harness's two workers, tests, a second training) 2 threads were 3-7x *slower*.
-    num_threads: int | None = None
+    num_threads: int | None = option(None, "torch CPU threads (default: 2 on idle cores, else 1)",
+                                     flag="threads")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rotation", parse_enum(RotationRep, self.rotation, "rotation"))

@@ -1,15 +1,15 @@
 """``endo-vmfusenet``: the paper's network behind the common :class:`~fusionlab.fuser.Fuser` API.
 
-``fit(train)`` trains (:func:`deep.train.train_model`) unless a shipped checkpoint under
-``deep/checkpoints`` (or one cached by ``fusionlab compare`` under
-:func:`fusionlab.paths.checkpoint_cache_dir`) was trained on these recordings with a compatible
-config; then it loads that one. "These recordings" is decided by :func:`match_checkpoint`: the
-exact content hash (:func:`deep.data.recordings_fingerprint`) or, failing that, the same
-generator (when both sides know it) and content equal within
-:data:`fusionlab.provenance.RTOL` (a dependency that rounds differently changes the bytes, not
-the data).
-``fit`` receives training recordings only: the last ``config.val_fraction`` of each is carved
-off for early stopping (:meth:`EndoVMFuseNet.fit_split` takes an explicit validation part).
+How the harness fits it, :meth:`EndoVMFuseNet.fit_with` (the one way every method is fitted),
+is :func:`deep.provider.obtain`, the one provider of a deep method's weights: a shipped
+checkpoint under ``deep/checkpoints`` (or one cached by ``fusionlab compare`` under
+:func:`fusionlab.paths.checkpoint_cache_dir`) trained on these recordings with a compatible
+config (:func:`deep.provider.match_checkpoint`), else training now and caching, as the
+context's :class:`~fusionlab.fuser.DeepPolicy` allows. The two registered configurations are
+:mod:`deep.variants`. Plain ``fit(train)`` (the Fuser API, without a context) loads a fitting
+checkpoint the same way when ``checkpoint='auto'``, else trains on the training recordings
+only: the last ``config.val_fraction`` of each is carved off for early stopping
+(:meth:`EndoVMFuseNet.fit_split` takes an explicit validation part).
 
 ``estimate(recording, initial_pose=...)`` runs the network once over the recording; in the
 paper's mode (anchor ``none``) ``initial_pose`` is ignored, in anchor mode ``input`` it is
@@ -128,198 +128,54 @@ Further decisions:
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from fusionlab.errors import CheckpointError, ConfigError, MethodError
-from fusionlab.fuser import Estimate, Fuser
+from fusionlab.errors import MethodError
+from fusionlab.fuser import Estimate, FitContext, Fuser
 from fusionlab.geometry import Pose
 from fusionlab.types import Recording, Trajectory
 
-from .checkpoint import (
-    SHIPPED_DIR,
-    Checkpoint,
-    load_checkpoint,
-    read_checkpoint,
-    save_checkpoint,
-)
-from .config import ANCHORED_CONFIG, DeepConfig
-from .data import carve_validation, recordings_fingerprint
+from .checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from .config import DeepConfig
+from .data import carve_validation
 from .infer import DeepStream, predict_recordings
 from .model import EndoVMFuseNetModel
+
+# the checkpoint matching lives in deep.provider; imported from here too (evaluation.sweeps and
+# deep.bench, older code)
+from .provider import (
+    CheckpointMatch,
+    checkpoint_dirs,
+    find_checkpoint,
+    find_shipped_checkpoint,
+    match_checkpoint,
+    obtain,
+)
+from .variants import ANCHORED, PAPER, DeepVariant
 
 __all__ = ["EndoVMFuseNet", "EndoVMFuseNetAnchored", "CheckpointMatch", "checkpoint_dirs",
            "find_checkpoint", "find_shipped_checkpoint", "match_checkpoint"]
 
-# Options that do not change what a trained model computes: a shipped model trained with other
-# values of these is still the model a config asks for.
-_RUN_ONLY = {"max_epochs", "time_budget_s", "num_threads", "patience", "lr_patience", "keep_best",
-             "val_context"}
-
-
-def _compatible(a: DeepConfig, b: DeepConfig) -> bool:
-    da, db = a.to_dict(), b.to_dict()
-    return all(da[k] == db[k] for k in da if k not in _RUN_ONLY)
-
-
-@dataclass(frozen=True)
-class CheckpointMatch:
-    """Whether one checkpoint fits the training data at hand, how, and in words why (not)."""
-
-    path: Path
-    matches: bool
-    how: str  #: "fingerprint" (identical bytes), "tolerance" (same data within RTOL) or ""
-    reason: str
-
-    def describe(self) -> str:
-        return f"{self.path.name}: {self.reason}"
-
-
-def checkpoint_dirs() -> list[Path]:
-    """Where :func:`find_checkpoint` looks: the shipped checkpoints, then compare's cache."""
-    from fusionlab.paths import checkpoint_cache_dir
-
-    return [SHIPPED_DIR, checkpoint_cache_dir()]
-
-
-class _TrainingData:
-    """The training recordings a checkpoint is matched against, with what matching computes
-    from them (their content hash, their signatures as given and as each ``val_fraction``
-    carves them) computed once, however many checkpoints are compared."""
-
-    def __init__(self, recordings: Sequence[Recording]) -> None:
-        self.recordings = list(recordings)
-        self._fingerprint: str | None = None
-        self._signatures: dict[float | None, dict[str, Any] | None] = {}
-
-    @property
-    def fingerprint(self) -> str:
-        if self._fingerprint is None:
-            self._fingerprint = recordings_fingerprint(self.recordings)
-        return self._fingerprint
-
-    def signature(self, val_fraction: float | None = None) -> dict[str, Any] | None:
-        """Signature of the recordings as given (None), or of the training part that carving
-        ``val_fraction`` leaves (None when they are too short to carve)."""
-        from fusionlab.provenance import content_signature
-
-        if val_fraction not in self._signatures:
-            recs: list[Recording] | None = self.recordings
-            if val_fraction is not None:
-                try:
-                    recs = carve_validation(self.recordings, val_fraction)[0]
-                except MethodError:
-                    recs = None
-            self._signatures[val_fraction] = None if recs is None else content_signature(recs)
-        return self._signatures[val_fraction]
-
-
-def match_checkpoint(path: Path | str,
-                     train: Sequence[Recording] | _TrainingData | None = None, *,
-                     generator: Mapping[str, Any] | None = None,
-                     config: DeepConfig | None = None,
-                     dataset_fingerprint: str | None = None) -> CheckpointMatch:
-    """Does the checkpoint at ``path`` fit ``train`` (and ``config``)? See the module docstring.
-
-    ``train`` is the training part as given to ``fit_split`` or, as ``fit`` gets it, the training
-    and validation parts together (then the checkpoint's ``val_fraction`` is carved off first,
-    as training would). ``generator`` is the dataset's
-    :func:`fusionlab.provenance.generator_identity` (None: decide on the content alone).
-    """
-    from fusionlab.provenance import compare_signatures, describe_generator, generator_mismatch
-
-    path = Path(path)
-    try:
-        p = read_checkpoint(path)
-        ck_config = DeepConfig.from_dict(p["config"])
-    except (CheckpointError, ConfigError, KeyError, TypeError) as e:
-        return CheckpointMatch(path, False, "", f"unreadable ({e})")
-    if config is not None and not _compatible(ck_config, config):
-        return CheckpointMatch(path, False, "", "trained with another configuration")
-    if dataset_fingerprint is not None and p.get("dataset_fingerprint") == dataset_fingerprint:
-        return CheckpointMatch(path, True, "fingerprint", "trained on this dataset (identical)")
-    if train is None:
-        return CheckpointMatch(path, False, "", "trained on another dataset")
-    data = train if isinstance(train, _TrainingData) else _TrainingData(train)
-    if data.fingerprint in (p.get("train_fingerprint"), p.get("train_val_fingerprint")):
-        return CheckpointMatch(path, True, "fingerprint",
-                               "trained on these recordings (identical bytes)")
-    td = p.get("training_data")
-    if not isinstance(td, Mapping) or not isinstance(td.get("train"), Mapping):
-        return CheckpointMatch(path, False, "", "trained on other recordings (an older "
-                                                "checkpoint without a record of its data)")
-    stored_gen = td.get("generator")
-    differs = generator_mismatch(stored_gen, generator)
-    if differs is not None:
-        return CheckpointMatch(path, False, "", f"trained on data of another generator "
-                                                f"({differs})")
-    candidates = [data.signature(), data.signature(ck_config.val_fraction)]
-    diffs = [compare_signatures(td["train"], c) for c in candidates if c is not None]
-    best = min(diffs, key=lambda d: (d.structural is not None, d.max_rel))
-    origin = (f"same generator, {describe_generator(stored_gen)}" if stored_gen and generator
-              else "generator unknown on one side")
-    if best.within_tolerance:
-        return CheckpointMatch(path, True, "tolerance", f"{origin}; content {best.describe()}")
-    return CheckpointMatch(path, False, "", f"{origin}, but the content {best.describe()}")
-
-
-def find_checkpoint(train: Sequence[Recording] | None = None, *,
-                    generator: Mapping[str, Any] | None = None,
-                    config: DeepConfig | None = None,
-                    dataset_fingerprint: str | None = None,
-                    directories: Sequence[Path] | None = None,
-                    ) -> tuple[Path | None, list[CheckpointMatch]]:
-    """The first checkpoint (by directory, then file name) that fits, and every verdict.
-
-    ``directories`` defaults to :func:`checkpoint_dirs`; with ``config``, only a checkpoint of a
-    compatible config fits (without, any config: pass ``DeepConfig()`` for the default model).
-    A checkpoint that fits by identical bytes wins over one that fits within tolerance.
-    """
-    verdicts: list[CheckpointMatch] = []
-    data = None if train is None else _TrainingData(train)  # hashed once for every file
-    for d in checkpoint_dirs() if directories is None else directories:
-        d = Path(d)
-        if not d.is_dir():
-            continue
-        for path in sorted(d.glob("*.pt")):
-            verdicts.append(match_checkpoint(path, data, generator=generator, config=config,
-                                             dataset_fingerprint=dataset_fingerprint))
-    fits = [v for v in verdicts if v.matches]
-    exact = [v for v in fits if v.how == "fingerprint"]
-    chosen = (exact or fits or [None])[0]
-    return (None if chosen is None else chosen.path), verdicts
-
-
-def find_shipped_checkpoint(train: Sequence[Recording] | None = None, *,
-                            dataset_fingerprint: str | None = None,
-                            config: DeepConfig | None = None,
-                            generator: Mapping[str, Any] | None = None) -> Path | None:
-    """A committed checkpoint trained on these recordings (or this dataset), if any.
-
-    :func:`find_checkpoint` over ``deep/checkpoints`` only: the training recordings given are
-    the checkpoint's training part, or its training and validation parts together, by identical
-    bytes or within tolerance (:func:`match_checkpoint`); or ``dataset_fingerprint`` equals the
-    checkpoint's.
-    """
-    path, _ = find_checkpoint(train, generator=generator, config=config,
-                              dataset_fingerprint=dataset_fingerprint,
-                              directories=[SHIPPED_DIR])
-    return path
-
-
 class EndoVMFuseNet(Fuser):
     """Endo-VMFuseNet (Turan et al.): two multi-rate LSTMs and a core LSTM, trained end to end."""
 
-    name = "endo-vmfusenet"
+    #: the registered variant (:mod:`deep.variants`) whose config a dict config overrides
+    variant: DeepVariant = PAPER
+    name = PAPER.name
     causal = True
 
     def __init__(self, config: DeepConfig | Mapping[str, Any] | None = None, *,
                  checkpoint: Path | str | None = "auto", device: str = "cpu") -> None:
-        """``checkpoint``: 'auto' (use a shipped checkpoint when it matches the training data),
-        a path (load it in ``fit`` instead of training), or None (always train)."""
+        """``config``: a :class:`DeepConfig` (replaces the variant's), a dict (overrides
+        single options of it) or None (the variant's). ``checkpoint``: 'auto' (``fit`` uses a
+        shipped checkpoint when it matches the training data), a path (``fit`` loads it
+        instead of training), or None (``fit`` always trains); :meth:`fit_with` follows its
+        context's policy instead."""
+        if config is None or isinstance(config, Mapping):
+            config = DeepConfig.from_dict({**self.variant.config.to_dict(), **dict(config or {})})
         self.deep_config = DeepConfig.coerce(config)
         super().__init__(self.deep_config)
         self._checkpoint_opt = checkpoint
@@ -370,6 +226,16 @@ class EndoVMFuseNet(Fuser):
             return
         tr, va = carve_validation(train, self.deep_config.val_fraction)
         self.fit_split(tr, va)
+
+    def fit_with(self, train: Sequence[Recording], validation: Sequence[Recording], *,
+                 context: FitContext | None = None) -> EndoVMFuseNet:
+        """Fit as the harness does: a checkpoint that fits, else training now on ``train``
+        with early stopping on ``validation``, as the context's policy allows
+        (:func:`deep.provider.obtain`)."""
+        c = context or FitContext()
+        return obtain(self, train, validation, c.deep, dataset_fingerprint=c.dataset_fingerprint,
+                      generator=c.generator, threads=c.threads, name=c.name or self.name,
+                      progress=c.progress, note=c.note)
 
     def fit_split(self, train: Sequence[Recording], validation: Sequence[Recording], *,
                   dataset_fingerprint: str | None = None,
@@ -443,13 +309,9 @@ class EndoVMFuseNet(Fuser):
 
 
 class EndoVMFuseNetAnchored(EndoVMFuseNet):
-    """Endo-VMFuseNet beyond the paper: :data:`deep.config.ANCHORED_CONFIG` (a dict config
-    overrides single options of it; a :class:`DeepConfig` replaces it)."""
+    """Endo-VMFuseNet beyond the paper: :data:`deep.variants.ANCHORED`, whose config is
+    :data:`deep.config.ANCHORED_CONFIG` (a dict config overrides single options of it; a
+    :class:`DeepConfig` replaces it)."""
 
-    name = "endo-vmfusenet-anchored"
-
-    def __init__(self, config: DeepConfig | Mapping[str, Any] | None = None, *,
-                 checkpoint: Path | str | None = "auto", device: str = "cpu") -> None:
-        if config is None or isinstance(config, Mapping):
-            config = DeepConfig.from_dict({**ANCHORED_CONFIG.to_dict(), **dict(config or {})})
-        super().__init__(config, checkpoint=checkpoint, device=device)
+    variant = ANCHORED
+    name = ANCHORED.name

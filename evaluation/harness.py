@@ -7,15 +7,18 @@ writes the report folder (``results.json``, TUM estimates, figures, ``report.md`
 
 The protocol, for every method alike:
 
-1. **Fit** on the split's ``train`` part (recordings with ground truth). A method whose ``fit``
-   accepts a keyword ``validation`` also receives the split's ``validation`` part; others never
-   see it. The deep methods (registry group ``deep``) follow :class:`DeepPolicy`: under
-   ``AUTO`` (the default) a shipped or cached checkpoint that fits this training part
-   (``deep.fuser.find_checkpoint``: identical bytes, or the same generator and content within
-   tolerance) is loaded (``fuser.load(path)``), and when none fits the method is trained now
-   with ``fit_split(train, validation)`` (early stopping on the split's validation part,
-   progress per epoch) and cached for the next run; ``CHECKPOINT`` never trains (no fitting
-   checkpoint: ``unavailable``); ``RETRAIN`` always trains.
+1. **Fit** on the split's ``train`` part (recordings with ground truth), the same call for every
+   method: ``fuser.fit_with(train, validation, context=...)``
+   (:meth:`fusionlab.fuser.Fuser.fit_with`). The base calls ``fit(train)``: a classical method
+   calibrates there and never sees the validation part; a method that overrides ``fit_with``
+   gets the split's ``validation`` part and a :class:`~fusionlab.fuser.FitContext` (the
+   dataset's fingerprint and generator, the :class:`DeepPolicy`, the worker's thread count, a
+   progress and a note sink). The deep methods override it with
+   :func:`deep.provider.obtain`: under ``AUTO`` (the default) a shipped or cached checkpoint
+   that fits this training part (identical bytes, or the same generator and content within
+   tolerance) is loaded, and when none fits the method is trained now (early stopping on the
+   split's validation part, progress per epoch) and cached for the next run; ``CHECKPOINT``
+   never trains (no fitting checkpoint: ``unavailable``); ``RETRAIN`` always trains.
 2. **Estimate** every test recording with ``gt`` and ``truth`` stripped
    (:meth:`~fusionlab.types.Recording.stripped`) and ``initial_pose`` = the ground-truth body pose
    at the first test frame (the one piece of ground truth the protocol grants every method).
@@ -24,9 +27,10 @@ The protocol, for every method alike:
    true magnet axis ``m_B`` from ``truth`` when present (scoring may use truth, estimation may
    not), else the nominal axis z_B.
 
-A method that cannot be built (its module is missing) or, for a deep one under
-:attr:`DeepPolicy.CHECKPOINT` (asked for by the user), has no checkpoint that fits this
-split's training data is ``unavailable``; an exception in ``fit`` makes it ``failed``, one in
+A method that cannot be built (its module is missing) or cannot be fitted here (its
+``fit_with`` raises :class:`~fusionlab.errors.UnavailableError`: a deep one under
+:attr:`DeepPolicy.CHECKPOINT`, asked for by the user, with no checkpoint that fits this split's
+training data) is ``unavailable``; an exception in ``fit`` makes it ``failed``, one in
 ``estimate`` fails that recording only (``partial``). Either way the message is recorded and
 the other methods run.
 
@@ -43,7 +47,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import functools
-import inspect
 import math
 import multiprocessing
 import os
@@ -59,8 +62,8 @@ from typing import Any
 
 import numpy as np
 
-from fusionlab.errors import ConfigError
-from fusionlab.fuser import Estimate, Fuser
+from fusionlab.errors import ConfigError, UnavailableError
+from fusionlab.fuser import Estimate, FitContext, Fuser
 from fusionlab.geometry import Pose
 from fusionlab.progress import ProgressFn, noop_progress
 from fusionlab.types import Dataset, Recording
@@ -194,7 +197,7 @@ def _worker_init(dataset_path: str, fingerprint: str, events: Any) -> None:
     if ds.fingerprint() != fingerprint:
         raise ConfigError(f"dataset file changed while comparing (fingerprint "
                           f"{ds.fingerprint()} != {fingerprint})", file=dataset_path)
-    _WORKER.update(dataset=ds, events=events)
+    _WORKER.update(dataset=ds, fingerprint=fingerprint, events=events)
 
 
 def _worker_run(task: _Task) -> _Outcome:
@@ -204,7 +207,7 @@ def _worker_run(task: _Task) -> _Outcome:
         if events is not None:
             events.put((task.index, what, advance))
 
-    return _run_method(_WORKER["dataset"], task, emit)
+    return _run_method(_WORKER["dataset"], _WORKER["fingerprint"], task, emit)
 
 
 def _one_line(e: BaseException) -> str:
@@ -213,128 +216,37 @@ def _one_line(e: BaseException) -> str:
     return f"{type(e).__name__}: {text}" if text else type(e).__name__
 
 
-def _fit_deep(fuser: Fuser, dataset: Dataset, train: list[Recording],
-              validation: list[Recording], policy: DeepPolicy, out: _Outcome,
-              emit: Callable[..., None], name: str) -> bool:
-    """Fit the deep method by ``policy``; False (and ``out`` unavailable) when it may not train
-    and no checkpoint fits.
-
-    A checkpoint fits when :func:`deep.fuser.find_checkpoint` says so (shipped ones, then those
-    cached by earlier runs; by identical bytes, or by generator and content within tolerance);
-    then ``fit(train)`` loads it. Otherwise (AUTO) or always (RETRAIN) ``fit_split(train,
-    validation)`` trains now, with early stopping on the split's validation part, reporting
-    each epoch through ``emit``; AUTO then caches the checkpoint for the next run.
-    """
-    from fusionlab.provenance import generator_identity
-
-    generator = generator_identity(dataset.attrs)
-    config = getattr(fuser, "deep_config", None)
-    if policy is not DeepPolicy.RETRAIN:
-        try:
-            from deep.fuser import find_checkpoint
-        except ImportError as e:
-            out.status, out.error = MethodStatus.UNAVAILABLE, f"deep package: {_one_line(e)}"
-            return False
-        path, verdicts = find_checkpoint(train, generator=generator, config=config)
-        if path is not None:
-            how = next(v for v in verdicts if v.path == path)
-            out.notes.append(f"uses the checkpoint {_shown_path(path)} ({how.reason})")
-            load = getattr(fuser, "load", None)
-            if callable(load):
-                load(path)
-            else:
-                fuser.fit(train)
-            return True
-        why = "; ".join(v.describe() for v in verdicts
-                        if v.reason != "trained with another configuration")
-        why = why or "no checkpoint of this configuration"
-        if policy is DeepPolicy.CHECKPOINT:
-            out.status, out.error = MethodStatus.UNAVAILABLE, (
-                f"no checkpoint fits this split's training part (dataset "
-                f"{dataset.fingerprint()}: {why}); compare without --deep checkpoint trains "
-                "it now, or run `fusionlab train`")
-            return False
-        out.notes.append(f"no checkpoint fits ({why})")
-    t0 = time.perf_counter()
-    out.notes.append("trained now on the split's training part")
-    fit_split = getattr(fuser, "fit_split", None)
-    if fit_split is None:
-        fuser.fit(train)
-        return True
-    max_epochs = getattr(config, "max_epochs", None)
-
-    def on_epoch(log: Any) -> None:
-        per = (time.perf_counter() - t0) / max(log.epoch, 1)
-        left = "" if max_epochs is None else \
-            f", at most {_minutes(per * (max_epochs - log.epoch))} left, less if it stops early"
-        emit(f"{name}: training epoch {log.epoch}/{max_epochs or '?'} "
-             f"(val {log.val_trans_rmse_mm:.2f} mm, {per:.1f} s/epoch{left})", advance=False)
-
-    emit(f"{name}: training", advance=False)
-    # a worker process is single-threaded (_THREAD_ENV): training there uses one torch thread,
-    # as the shipped checkpoints were trained (deterministic for a given thread count)
-    threads = int(os.environ.get("OMP_NUM_THREADS") or 0) or None
-    fit_split(train, validation, **_fit_kwargs_of(fit_split, {
-        "dataset_fingerprint": dataset.fingerprint(), "generator": generator,
-        "callback": on_epoch, "threads": threads}))
-    info = getattr(getattr(fuser, "checkpoint", None), "info", None) or {}
-    out.notes.append(f"trained in {time.perf_counter() - t0:.0f} s "
-                     f"({info.get('epochs_run', '?')} epochs, best {info.get('best_epoch', '?')})")
-    save = getattr(fuser, "save", None)
-    if policy is DeepPolicy.AUTO and callable(save):
-        from fusionlab.paths import checkpoint_cache_dir
-        from fusionlab.provenance import config_hash
-
-        cfg = config.to_dict() if hasattr(config, "to_dict") else {}
-        # the training run hashed its training part already: the checkpoint records it
-        train_fp = getattr(getattr(fuser, "checkpoint", None), "train_fingerprint", None)
-        target = checkpoint_cache_dir() / (f"{name}-{config_hash(cfg)[:8]}-"
-                                           f"{train_fp or 'unknown'}.pt")
-        try:
-            save(target)
-            out.notes.append(f"cached as {_shown_path(target)} for the next run")
-        except OSError as e:  # an unwritable cache costs the next run the training, no more
-            out.notes.append(f"could not cache the checkpoint ({e.strerror or e})")
-    return True
-
-
-def _minutes(seconds: float) -> str:
-    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min"
-
-
-def _shown_path(path: Path) -> str:
-    """A path as a report shows it: relative to the working directory when inside it."""
-    try:
-        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(path)
-
-
-def _fit_kwargs_of(fn: Callable[..., Any], names: Mapping[str, Any]) -> dict[str, Any]:
-    """The entries of ``names`` that ``fn`` accepts as keywords."""
-    try:
-        params = inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return {}
-    return {k: v for k, v in names.items() if k in params}
-
-
-def _fit_kwargs(fuser: Fuser, names: Mapping[str, Any]) -> dict[str, Any]:
-    return _fit_kwargs_of(fuser.fit, names)
-
-
-def _run_method(dataset: Dataset, task: _Task, emit: Callable[..., None]) -> _Outcome:
-    """Fit one method and estimate every test recording; never raises for the method's faults."""
+def _run_method(dataset: Dataset, fingerprint: str, task: _Task,
+                emit: Callable[..., None]) -> _Outcome:
+    """Fit one method and estimate every test recording; never raises for the method's faults.
+    ``fingerprint`` is the dataset's (computed once per run)."""
     out = _Outcome(task.index, MethodStatus.OK)
     cpu0 = time.process_time()
     try:
-        return _fit_and_estimate(dataset, task, emit, out)
+        return _fit_and_estimate(dataset, fingerprint, task, emit, out)
     finally:
         out.cpu_time_s = time.process_time() - cpu0
 
 
-def _fit_and_estimate(dataset: Dataset, task: _Task, emit: Callable[..., None],
-                      out: _Outcome) -> _Outcome:
+def _fit_context(dataset: Dataset, fingerprint: str, task: _Task, emit: Callable[..., None],
+                 out: _Outcome) -> FitContext:
+    """What a method's ``fit_with`` is told: its progress lines do not advance the bar, its
+    notes go to the report."""
+    from fusionlab.provenance import generator_identity
+
+    def progress(what: str) -> None:
+        emit(what, advance=False)
+
+    # a worker process is single-threaded (_THREAD_ENV): training there uses one torch thread,
+    # as the shipped checkpoints were trained (deterministic for a given thread count)
+    threads = int(os.environ.get("OMP_NUM_THREADS") or 0) or None
+    return FitContext(name=task.entry.name, dataset_fingerprint=fingerprint,
+                      generator=generator_identity(dataset.attrs), deep=task.deep,
+                      threads=threads, progress=progress, note=out.notes.append)
+
+
+def _fit_and_estimate(dataset: Dataset, fingerprint: str, task: _Task,
+                      emit: Callable[..., None], out: _Outcome) -> _Outcome:
     entry = task.entry
     train = dataset.parts(task.split, "train")
     validation = dataset.parts(task.split, "validation")
@@ -351,13 +263,12 @@ def _fit_and_estimate(dataset: Dataset, task: _Task, emit: Callable[..., None],
         return out
     try:
         t0 = time.perf_counter()
-        if entry.group == "deep":
-            if not _fit_deep(fuser, dataset, train, validation, task.deep, out, emit,
-                             entry.name):
-                return out
-        else:
-            fuser.fit(train, **_fit_kwargs(fuser, {"validation": validation}))
+        fuser = fuser.fit_with(train, validation,
+                               context=_fit_context(dataset, fingerprint, task, emit, out))
         out.fit_time_s = time.perf_counter() - t0
+    except UnavailableError as e:
+        out.status, out.error = MethodStatus.UNAVAILABLE, str(e)
+        return out
     except Exception as e:
         out.status, out.error = MethodStatus.FAILED, f"fit: {_one_line(e)}"
         out.traceback = traceback.format_exc()
@@ -621,9 +532,11 @@ def compare(
 
     run_notes: list[str] = []
     progress(0, total, "starting")
+    fingerprint = dataset.fingerprint()
     if workers == 1 or len(tasks) == 1:
         for task in tasks:
-            on_done(_run_method(dataset, task, functools.partial(on_event, task.index)))
+            on_done(_run_method(dataset, fingerprint, task,
+                                functools.partial(on_event, task.index)))
     else:
         with contextlib.ExitStack() as stack:
             data_path = path
@@ -632,7 +545,7 @@ def compare(
                 data_path = tmp / "dataset.h5"
                 save_dataset(dataset, data_path)
             try:
-                _run_parallel(data_path, dataset.fingerprint(), tasks, min(workers, len(tasks)),
+                _run_parallel(data_path, fingerprint, tasks, min(workers, len(tasks)),
                               on_event, on_done)
             except _PoolStartFailure as e:
                 run_notes.append(f"worker processes could not start ({e}; a script that calls "
@@ -640,7 +553,7 @@ def compare(
                                  "; ran in this process instead")
                 for task in tasks:
                     if task.index not in results:
-                        on_done(_run_method(dataset, task,
+                        on_done(_run_method(dataset, fingerprint, task,
                                             functools.partial(on_event, task.index)))
 
     result = ComparisonResult(

@@ -3,6 +3,8 @@
 The data types of :func:`evaluation.harness.compare`, in a module of their own so that the
 report, the plots and the claims read a result without importing the runner that made it
 (``harness -> results <- report, plots``; no cycle). :mod:`evaluation.harness` re-exports them.
+:class:`~fusionlab.fuser.DeepPolicy`, the option that says how the deep methods get their
+weights, lives beside the fitting protocol in the core and is re-exported here.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from enum import Enum
 from typing import TYPE_CHECKING, Any
 
 from fusionlab.errors import ConfigError
-from fusionlab.fuser import Estimate
+from fusionlab.fuser import DeepPolicy, Estimate
 from fusionlab.types import Recording
 
 from .scoring import PooledScore, RecordingScore, ScoringOptions, json_clean, json_float
@@ -44,21 +46,6 @@ class MethodStatus(Enum):
     PARTIAL = "partial"  #: fitted, but failed on some test recordings
     FAILED = "failed"  #: exception in fit, or on every test recording
     UNAVAILABLE = "unavailable"  #: cannot be built here (module missing, no trained checkpoint)
-
-
-class DeepPolicy(Enum):
-    """What the harness does with the deep methods (registry group ``deep``)."""
-
-    #: a shipped or cached checkpoint that fits this split's training data
-    #: (:func:`deep.fuser.find_checkpoint`); when none fits, train now and cache the result
-    #: (:func:`fusionlab.paths.checkpoint_cache_dir`) for the next run. The default.
-    AUTO = "auto"
-    #: a shipped or cached checkpoint only; when none fits the method is ``unavailable`` (the
-    #: user opted out of training)
-    CHECKPOINT = "checkpoint"
-    #: always train now on the split's training part (early stopping on the validation part)
-    RETRAIN = "retrain"
-
 
 
 @dataclass(frozen=True)

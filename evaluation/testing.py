@@ -24,7 +24,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from baselines.calibration_types import Calibration
-from fusionlab.fuser import Estimate, Fuser
+from fusionlab.fuser import Estimate, FitContext, Fuser
 from fusionlab.geometry import Pose, axis_to_rotation
 from fusionlab.types import Recording, Trajectory
 
@@ -52,6 +52,11 @@ class DeadReckoning(Fuser):
         """Nothing to learn; remembers how many validation recordings it was given."""
         self.n_validation = None if validation is None else len(validation)
         return super().fit(train)
+
+    def fit_with(self, train: Sequence[Recording], validation: Sequence[Recording], *,
+                 context: FitContext | None = None) -> DeadReckoning:
+        """As the harness fits it: with the split's validation part (which it only counts)."""
+        return self.fit(train, validation=validation)
 
     def _fit(self, train: list[Recording]) -> None:
         pass

@@ -14,6 +14,7 @@ __all__ = [
     "ConfigError",
     "MethodError",
     "CheckpointError",
+    "UnavailableError",
 ]
 
 
@@ -92,3 +93,9 @@ class MethodError(FusionlabError):
 
 class CheckpointError(FusionlabError):
     """A model checkpoint that does not load or does not match the dataset or the code."""
+
+
+class UnavailableError(FusionlabError):
+    """A method that cannot be fitted here under the options given: a learnt method with no
+    checkpoint that fits its training data when training is not allowed
+    (:class:`fusionlab.fuser.DeepPolicy`). The harness reports the method ``unavailable``."""

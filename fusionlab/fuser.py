@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import Any, Self
 
 import numpy as np
@@ -25,8 +26,8 @@ from .errors import MethodError, ValidationError
 from .geometry import Pose
 from .types import Recording, Trajectory
 
-__all__ = ["Estimate", "Fuser", "StreamingFuser", "Measurement", "SampleScreen",
-           "sample_time", "screen_measurement", "check_test_recording"]
+__all__ = ["Estimate", "Fuser", "FitContext", "DeepPolicy", "StreamingFuser", "Measurement",
+           "SampleScreen", "sample_time", "screen_measurement", "check_test_recording"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,6 +184,46 @@ class StreamingFuser(ABC):
         """Consume one sample; return the body pose in W after a camera frame, else None."""
 
 
+class DeepPolicy(Enum):
+    """How a method that learns its weights (registry group ``deep``) gets them when it is
+    fitted through :meth:`Fuser.fit_with` (docs/conventions.md, "Deep checkpoints")."""
+
+    #: a shipped or cached checkpoint that fits the training data
+    #: (:func:`deep.provider.find_checkpoint`); when none fits, train now and cache the result
+    #: (:func:`fusionlab.paths.checkpoint_cache_dir`) for the next run. The default.
+    AUTO = "auto"
+    #: a shipped or cached checkpoint only; when none fits the method is unavailable
+    #: (:class:`~fusionlab.errors.UnavailableError`: the user opted out of training)
+    CHECKPOINT = "checkpoint"
+    #: always train now on the training part (early stopping on the validation part)
+    RETRAIN = "retrain"
+
+
+def _ignore(text: str) -> None:
+    """The default progress and note sink of a :class:`FitContext`: drop the text."""
+
+
+@dataclass(frozen=True)
+class FitContext:
+    """What the caller of :meth:`Fuser.fit_with` knows beyond the recordings.
+
+    A classical method needs none of it. A method that learns its weights uses it to recognise
+    a checkpoint trained on these data (``dataset_fingerprint``, ``generator``), to decide
+    whether it may train (``deep``), and to say what it does: ``progress`` gets what it is
+    doing now (a :class:`fusionlab.progress.Activity` where it knows its time left), ``note``
+    a line for the report's notes.
+    """
+
+    name: str = ""  #: the method's name in this run ("": the fuser's own)
+    dataset_fingerprint: str | None = None  #: :meth:`fusionlab.types.Dataset.fingerprint`
+    #: :func:`fusionlab.provenance.generator_identity` of the dataset (None: unknown)
+    generator: Mapping[str, Any] | None = None
+    deep: DeepPolicy = DeepPolicy.AUTO
+    threads: int | None = None  #: torch threads for training (None: the method's config)
+    progress: Callable[[str], None] = _ignore
+    note: Callable[[str], None] = _ignore
+
+
 class Fuser(ABC):
     """Base class of every method: classical or deep."""
 
@@ -203,6 +244,18 @@ class Fuser(ABC):
         self._fit(list(train))
         self._fitted = True
         return self
+
+    def fit_with(self, train: Sequence[Recording], validation: Sequence[Recording], *,
+                 context: FitContext | None = None) -> Fuser:
+        """Fit as the harness fits every method; returns the fitted method.
+
+        ``train`` and ``validation`` are the split's parts (ground truth, never test data);
+        ``context`` what else is known (:class:`FitContext`). This base calls
+        :meth:`fit` on ``train``: a classical method calibrates there and needs neither the
+        validation part nor the context. A method that uses the validation part (early
+        stopping) or brings trained weights (:class:`deep.fuser.EndoVMFuseNet`) overrides it.
+        """
+        return self.fit(train)
 
     def estimate(self, recording: Recording, *, initial_pose: Pose | None = None) -> Estimate:
         """Estimate B in W at every camera frame of ``recording`` (which must carry no gt)."""

@@ -15,7 +15,8 @@ from deep.checkpoint import (
     read_checkpoint,
 )
 from deep.config import AnchorMode, DeepConfig
-from deep.fuser import EndoVMFuseNet, find_shipped_checkpoint
+from deep.fuser import EndoVMFuseNet
+from deep.provider import find_shipped_checkpoint
 from deep.testing import synthetic_set
 from deep.train import train_model
 from fusionlab.errors import CheckpointError

@@ -16,20 +16,20 @@ import pytest
 
 from deep.bench import accuracy
 from deep.checkpoint import shipped_checkpoints
-from deep.config import ANCHORED_CONFIG, DeepConfig
-from deep.fuser import EndoVMFuseNet, find_shipped_checkpoint, match_checkpoint
+from deep.fuser import EndoVMFuseNet
+from deep.provider import find_shipped_checkpoint, match_checkpoint
+from deep.variants import VARIANTS
 from fusionlab.provenance import generator_identity
 from fusionlab.types import Dataset
 
 pytest.importorskip("fusionlab.sim.presets")
 
-#: file -> (config it must be found for, translation mm / rotation deg / direction deg RMSE
-#: thresholds, about 4-7 % above the measured 3.22 / 104 / 27.9 and 2.49 / 4.11 / 3.18; the
-#: paper's configuration has no rotation threshold: without the anchor roll is a guess)
-SHIPPED = {
-    "benchmark.pt": (DeepConfig(), 3.4, None, 30.0),
-    "benchmark-anchored.pt": (ANCHORED_CONFIG, 2.6, 4.4, 3.4),
-}
+#: variant -> translation mm / rotation deg / direction deg RMSE thresholds, about 4-7 % above
+#: the measured 3.22 / 104 / 27.9 and 2.49 / 4.11 / 3.18; the paper's configuration has no
+#: rotation threshold: without the anchor roll is a guess
+THRESHOLDS = {"endo-vmfusenet": (3.4, None, 30.0), "endo-vmfusenet-anchored": (2.6, 4.4, 3.4)}
+#: file -> (config it must be found for, thresholds): each variant's shipped checkpoint
+SHIPPED = {v.shipped: (v.config, *THRESHOLDS[v.name]) for v in VARIANTS.values()}
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +86,7 @@ def test_anchored_model_beats_both_single_sensors(bench_data: Dataset,
                                                   scores: dict[str, dict[str, float]]) -> None:
     """In translation (measured 2.49 mm against 2.98 and 4.35) and, against magnetic-only, in
     the direction of the magnet axis (3.18 against 4.06 deg)."""
-    deep = scores["benchmark-anchored.pt"]
+    deep = scores[VARIANTS["endo-vmfusenet-anchored"].shipped]
     for name in ("magnetic-only", "evo-only"):
         ref = _single_sensor(name, bench_data)
         assert deep["trans_rmse_mm"] < 0.95 * ref["trans_rmse_mm"], (name, deep, ref)

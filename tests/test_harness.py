@@ -222,62 +222,87 @@ def test_interrupted_report_leaves_the_previous_one(run: tuple[ComparisonResult,
     assert not list(target.glob("*.png"))
 
 
-class FakeDeep(DeadReckoning):
-    """Stands in for the deep method: records how the harness fitted it."""
+def _fake_deep() -> object:
+    """An Endo-VMFuseNet whose weights come from :func:`deep.provider.obtain` like the real
+    one's, but that records how it got them (loaded or trained) instead of training, and
+    estimates by dead reckoning."""
+    from deep.config import DeepConfig
+    from deep.fuser import EndoVMFuseNet
 
-    name = "fake-deep"
+    class FakeDeep(EndoVMFuseNet):
+        name = "fake-deep"
 
-    def __init__(self) -> None:
-        super().__init__()
-        self.how = ""
+        def __init__(self) -> None:
+            super().__init__(DeepConfig(hidden_size=4))
+            self.how = ""
+            self.inner = DeadReckoning()
 
-    def fit(self, train, *, validation=None):  # type: ignore[no-untyped-def, override]
-        self.how = "fit"
-        return super().fit(train)
+        def load(self, path):  # type: ignore[no-untyped-def]
+            self.how = "load"
+            self.inner.fit([])
+            self._fitted = True
+            return self
 
-    def fit_split(self, train, validation, *,  # type: ignore[no-untyped-def]
-                  dataset_fingerprint=None):
-        self.how = f"fit_split {len(validation)} {dataset_fingerprint}"
-        return super().fit(train, validation=validation)
+        def fit_split(self, train, validation, *,  # type: ignore[no-untyped-def]
+                      dataset_fingerprint=None, **kwargs):
+            self.how = f"fit_split {len(validation)} {dataset_fingerprint}"
+            self.inner.fit(train)
+            self._fitted = True
+            return self
 
-    def _estimate(self, recording, initial_pose):  # type: ignore[no-untyped-def]
-        est = super()._estimate(recording, initial_pose)
-        est.info["how"] = self.how
-        return est
+        def save(self, path):  # type: ignore[no-untyped-def]
+            return path
+
+        def learnt_extrinsics(self):  # type: ignore[no-untyped-def]
+            return {}
+
+        def _estimate(self, recording, initial_pose):  # type: ignore[no-untyped-def]
+            est = self.inner._estimate(recording, initial_pose)
+            est.info["how"] = self.how
+            return est
+
+    return FakeDeep()
 
 
-def test_deep_policy_auto_checkpoint_or_retrain(smoke: Dataset,
+def test_deep_policy_auto_checkpoint_or_retrain(smoke: Dataset, tmp_path: Path,
                                                 monkeypatch: pytest.MonkeyPatch) -> None:
-    import deep.fuser
-    from deep.fuser import CheckpointMatch
+    import deep.provider
+    from deep.provider import CheckpointMatch
+    from fusionlab.paths import CACHE_ENV
 
-    entry = MethodEntry.from_fuser(FakeDeep(), group="deep")
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "cache"))
+    entry = MethodEntry.from_fuser(_fake_deep(), group="deep")  # type: ignore[arg-type]
     none_fits = (None, [CheckpointMatch(Path("b.pt"), False, "", "trained on other data")])
-    monkeypatch.setattr(deep.fuser, "find_checkpoint", lambda train, **kw: none_fits)
+    monkeypatch.setattr(deep.provider, "find_checkpoint", lambda train, **kw: none_fits)
     n_val = len(smoke.split("paper").validation)
     trained = {f"fit_split {n_val} {smoke.fingerprint()}"}
-    # the default (AUTO): no checkpoint fits, so it trains now and says why
+    # the default (AUTO): no checkpoint fits, so it trains now, says why, and caches it
     m = compare(smoke, [entry], workers=1).method("fake-deep")
     assert m.status is MethodStatus.OK
     assert {e.info["how"] for e in m.estimates.values()} == trained
     assert "b.pt: trained on other data" in m.notes[0]
+    assert m.notes[1] == "trained now on the split's training part"
+    assert m.notes[-1].startswith("cached as ") and m.notes[-1].endswith(" for the next run")
+    assert m.notes[2].startswith("trained in ")
     # CHECKPOINT: the user opted out of training: unavailable, saying how to get it
     m = compare(smoke, [entry], workers=1,
                 options=CompareOptions(deep=DeepPolicy.CHECKPOINT)).method("fake-deep")
     assert m.status is MethodStatus.UNAVAILABLE and "--deep checkpoint" in (m.error or "")
     assert "b.pt: trained on other data" in (m.error or "")
+    assert f"dataset {smoke.fingerprint()}" in (m.error or "") and m.fit_time_s is None
     found = Path("endo-vmfusenet-benchmark.pt")
     fits = (found, [CheckpointMatch(found, True, "tolerance", "same generator")])
-    monkeypatch.setattr(deep.fuser, "find_checkpoint", lambda train, **kw: fits)
+    monkeypatch.setattr(deep.provider, "find_checkpoint", lambda train, **kw: fits)
     for policy in (DeepPolicy.AUTO, DeepPolicy.CHECKPOINT):
         m = compare(smoke, [entry], workers=1,
                     options=CompareOptions(deep=policy)).method("fake-deep")
         assert m.status is MethodStatus.OK
         assert m.notes == ("uses the checkpoint endo-vmfusenet-benchmark.pt (same generator)",)
-        assert {e.info["how"] for e in m.estimates.values()} == {"fit"}
+        assert {e.info["how"] for e in m.estimates.values()} == {"load"}
     m = compare(smoke, [entry], workers=1,
                 options=CompareOptions(deep=DeepPolicy.RETRAIN)).method("fake-deep")
     assert {e.info["how"] for e in m.estimates.values()} == trained
+    assert not any(n.startswith("cached as") for n in m.notes)  # RETRAIN does not cache
 
 
 class NeverValid(DeadReckoning):

@@ -8,9 +8,11 @@ from pathlib import Path
 import pytest
 
 from deep.config import DeepConfig
-from deep.fuser import EndoVMFuseNet, find_checkpoint
+from deep.fuser import EndoVMFuseNet
+from deep.provider import find_checkpoint
 from evaluation.harness import MethodEntry, MethodStatus, compare
 from fusionlab.paths import CACHE_ENV
+from fusionlab.progress import Activity
 from fusionlab.provenance import generator_identity
 from fusionlab.types import Dataset
 
@@ -29,6 +31,9 @@ def test_auto_trains_caches_and_reuses(smoke: Dataset, tmp_path: Path,
     assert any("trained now" in n for n in m.notes)
     assert any(n.startswith("cached as") for n in m.notes), m.notes
     assert any("training epoch 2/2" in e for e in events), events  # progress per epoch
+    # an epoch's line carries its time left as a field, not only in its words
+    epoch = next(e for e in events if "training epoch 1/2" in e)
+    assert isinstance(epoch, Activity) and epoch.left_s is not None and epoch.left_s >= 0
     cached = list((tmp_path / "cache" / "checkpoints").glob("*.pt"))
     assert len(cached) == 1
     # the cached checkpoint knows its data: the next run loads it instead of training

@@ -76,8 +76,15 @@ def graph() -> dict[str, set[str]]:
 
 
 def test_the_import_scan_sees_function_level_imports(graph: dict[str, set[str]]) -> None:
-    # evaluation.harness imports deep.fuser only inside a function: the scan must see it
-    assert "deep.fuser" in graph["evaluation.harness"]
+    # evaluation.harness imports baselines.calibration only inside a function: the scan must
+    # see it
+    assert "baselines.calibration" in graph["evaluation.harness"]
+
+
+def test_the_harness_fits_every_method_through_one_protocol(graph: dict[str, set[str]]) -> None:
+    # Fuser.fit_with: the deep methods get their weights from deep.provider through their own
+    # fit_with, so the harness imports nothing of deep
+    assert not {m for m in graph["evaluation.harness"] if m.split(".")[0] == "deep"}
     assert "fusionlab.types" in graph["baselines.single"]
 
 

@@ -1,5 +1,5 @@
 """Training data known by what generated them, content compared with a float64 tolerance, and
-checkpoints that carry a checksum (fusionlab.provenance, deep.fuser.match_checkpoint)."""
+checkpoints that carry a checksum (fusionlab.provenance, deep.provider.match_checkpoint)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import torch
 from deep.checkpoint import Checkpoint, load_checkpoint, read_checkpoint, save_checkpoint
 from deep.config import DeepConfig
 from deep.data import recordings_fingerprint
-from deep.fuser import find_checkpoint, match_checkpoint
 from deep.model import EndoVMFuseNetModel
+from deep.provider import find_checkpoint, match_checkpoint
 from deep.train import training_data_record
 from fusionlab.errors import CheckpointError
 from fusionlab.provenance import (
