@@ -1,9 +1,12 @@
 """``fusionlab train``: train Endo-VMFuseNet on a preset (or a dataset file) and save a checkpoint.
 
 Thin: it loads or simulates the data, calls :func:`deep.train.train_model` with a progress bar
-(rich) that prints every epoch's training and validation loss, and saves the checkpoint after every
-epoch (``--resume`` continues an interrupted run from it). Importing this module imports neither
-torch nor the simulator; the command does, when it runs.
+(:func:`fusionlab.progress.progress_bar`) above which every epoch's training and validation loss
+is printed, and saves the checkpoint after every epoch (``--resume`` continues an interrupted run
+from it). ``--variant`` is a registered network (:data:`deep.variants.VARIANTS`); every field of
+:class:`deep.config.DeepConfig` is an option that overrides that one setting of it, generated
+from the field's declaration (:func:`fusionlab_cli.options.config_options`). Importing this
+module imports neither torch nor the simulator; the command does, when it runs.
 """
 
 from __future__ import annotations
@@ -14,14 +17,21 @@ from typing import Annotated, Any
 
 import typer
 
+from deep.config import DeepConfig
+from deep.variants import PAPER, VARIANTS
+
+from .options import command_flags, config_options
+
 __all__ = ["train_command", "DEFAULT_SPLIT"]
 
 DEFAULT_SPLIT = "paper"
-#: options that override one setting of the chosen variant when given: CLI name -> config field
-_OVERRIDES = {"rotation": "rotation", "anchor": "anchor", "head_skip": "head_skip",
-              "mag_to_core": "mag_to_core", "camera_extrinsics": "camera_extrinsics",
-              "base_input": "base_input", "base_loss": "base_loss",
-              "sequence_windows": "chunks_per_sequence", "epochs": "max_epochs"}
+#: DeepConfig fields whose option is always set, to the field's default unless given (``--hidden``
+#: has always set the hidden size); the others change the variant's setting only when given
+_ALWAYS = ("hidden_size",)
+#: DeepConfig fields with an option of the command's own: ``--seed`` seeds the simulation too
+_OWN = ("seed",)
+_VARIANT_HELP = (" or ".join(f"{v.key} ({v.summary})" for v in VARIANTS.values())
+                 + "; the options below override single settings")
 
 
 def _load(preset: str, dataset: Path | None, seed: int) -> Any:
@@ -34,32 +44,25 @@ def _load(preset: str, dataset: Path | None, seed: int) -> Any:
     return simulate_preset(preset, seed=seed)
 
 
-def _command_line(**kw: Any) -> str:
+def _command_line(*, preset: str, dataset: Path | None, variant: str, seed: int, split: str,
+                  settings: dict[str, Any], out: Path) -> str:
     """The command that reproduces a run (what the checkpoint records)."""
     args = ["fusionlab", "train"]
-    if kw["dataset"] is not None:
-        args += ["--dataset", str(kw["dataset"])]
-    else:
-        args += ["--preset", kw["preset"]]
-    defaults = {"variant": "paper", "epochs": None, "seed": 0, "split": DEFAULT_SPLIT,
-                **dict.fromkeys(_OVERRIDES), "time_budget": None, "hidden": 200,
-                "threads": None}  # the order of the flags in the recorded command
-    for key, default in defaults.items():
-        value = kw[key]
-        if value == default:
-            continue
-        flag = "--" + key.replace("_", "-")
-        if isinstance(value, bool):
-            args += [flag if value else "--no-" + key.replace("_", "-")]
-        else:
-            args += [flag, str(value)]
-    args += ["--out", str(kw["out"])]
+    args += ["--dataset", str(dataset)] if dataset is not None else ["--preset", preset]
+    if variant != PAPER.key:
+        args += ["--variant", variant]
+    if seed != 0:
+        args += ["--seed", str(seed)]
+    if split != DEFAULT_SPLIT:
+        args += ["--split", split]
+    args += command_flags(settings, train_command.option_specs, always=_ALWAYS)
+    args += ["--out", str(out)]
     return shlex.join(args)
 
 
+@config_options(DeepConfig, exclude=_OWN, always=_ALWAYS)
 def train_command(
     preset: Annotated[str, typer.Option(help="simulated preset: benchmark or smoke")] = "benchmark",
-    epochs: Annotated[int | None, typer.Option(help="maximum epochs (default: 200)")] = None,
     out: Annotated[Path | None, typer.Option(
         help="checkpoint path (default: endo-vmfusenet-<preset>.pt)")] = None,
     resume: Annotated[bool, typer.Option(help="continue the interrupted run saved at --out")
@@ -70,95 +73,53 @@ def train_command(
         help="train on this HDF5 dataset instead of simulating --preset")] = None,
     split: Annotated[str, typer.Option(help="split whose train/validation parts are used")
                      ] = DEFAULT_SPLIT,
-    variant: Annotated[str, typer.Option(
-        help="paper (the paper's configuration) or anchored (endo-vmfusenet-anchored: "
-             "deep.config.ANCHORED_CONFIG); the options below override single settings")
-                       ] = "paper",
-    rotation: Annotated[str | None, typer.Option(
-        help="euler-vector (paper), quaternion or 6d")] = None,
-    anchor: Annotated[str | None, typer.Option(
-        help="none (paper), input, residual or residual-rotation (use initial_pose)")] = None,
-    head_skip: Annotated[bool | None, typer.Option(
-        help="linear skip of the inputs into the head")] = None,
-    mag_to_core: Annotated[bool | None, typer.Option(
-        help="the core LSTM also reads the magnetic sample")] = None,
-    camera_extrinsics: Annotated[bool | None, typer.Option(
-        help="learn a hand-eye transform and EVO scale per camera (residual anchor modes)")
-                                 ] = None,
-    base_input: Annotated[bool | None, typer.Option(
-        help="the base position (anchored EVO) enters the core LSTM and head skip "
-             "(anchor residual-rotation)")] = None,
-    base_loss: Annotated[float | None, typer.Option(
-        help="weight of the auxiliary loss on the calibrated base pose (camera extrinsics)")
-                         ] = None,
-    sequence_windows: Annotated[int | None, typer.Option(
-        help="100-frame windows per training sequence (state carried across them)")] = None,
-    time_budget: Annotated[float | None, typer.Option(
-        help="stop after this many seconds of training")] = None,
-    hidden: Annotated[int, typer.Option(help="hidden units of each LSTM (paper: 200)")] = 200,
-    threads: Annotated[int | None, typer.Option(
-        help="torch CPU threads (default: 2 on idle cores, else 1)")] = None,
     plot: Annotated[bool, typer.Option(
         help="also write the training curve next to the checkpoint (<out>.png)")] = True,
+    variant: Annotated[str, typer.Option(help=_VARIANT_HELP)] = PAPER.key,
+    *,
+    settings: dict[str, Any],
 ) -> None:
     """Train Endo-VMFuseNet and save a checkpoint (state dict, config, beta, statistics,
     dataset fingerprint)."""
     from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
 
-    from deep.config import ANCHORED_CONFIG, DeepConfig, resolve_device
+    from deep.config import resolve_device
     from deep.train import EpochLog, train_model
     from fusionlab.errors import ConfigError
+    from fusionlab.progress import progress_bar
     from fusionlab.provenance import generator_identity
 
     device = resolve_device(device)  # a bad device fails before minutes of simulation
-    variants = {"paper": DeepConfig(), "anchored": ANCHORED_CONFIG}
+    variants = {v.key: v for v in VARIANTS.values()}
     if variant not in variants:
-        raise ConfigError(f"unknown --variant '{variant}' (paper or anchored)")
+        raise ConfigError(f"unknown --variant '{variant}' ({' or '.join(variants)})")
     if seed < 0:
         raise ConfigError(f"--seed must be >= 0, got {seed}")
 
     out = out or Path(f"endo-vmfusenet-{preset if dataset is None else dataset.stem}.pt")
     console = Console(stderr=True)
-    kw = dict(preset=preset, epochs=epochs, out=out, seed=seed, dataset=dataset, split=split,
-              variant=variant, rotation=rotation, anchor=anchor, head_skip=head_skip,
-              mag_to_core=mag_to_core, camera_extrinsics=camera_extrinsics, base_input=base_input,
-              base_loss=base_loss, sequence_windows=sequence_windows, time_budget=time_budget,
-              hidden=hidden, threads=threads)
-    config = variants[variant].with_(
-        hidden_size=hidden, seed=seed, time_budget_s=time_budget, num_threads=threads,
-        **{field: kw[opt] for opt, field in _OVERRIDES.items() if kw[opt] is not None})
+    config = variants[variant].config.with_(seed=seed, **settings)
     console.print(f"loading {'dataset ' + str(dataset) if dataset else 'preset ' + preset} ...")
     ds = _load(preset, dataset, seed)
     train, val = ds.parts(split, "train"), ds.parts(split, "validation")
     fingerprint = ds.fingerprint()
     console.print(f"dataset '{ds.name}' fingerprint {fingerprint}: {len(train)} training parts "
                   f"({sum(len(r) for r in train)} frames), {len(val)} validation parts")
-    info = {"command": _command_line(**kw), "preset": preset if dataset is None else None,
+    command = _command_line(preset=preset, dataset=dataset, variant=variant, seed=seed,
+                            split=split, settings=settings, out=out)
+    info = {"command": command, "preset": preset if dataset is None else None,
             "dataset_file": str(dataset) if dataset else None, "split": split, "seed": seed}
 
-    with Progress(TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.description}"),
-                  console=console,
-                  transient=False) as progress:
-        task = progress.add_task("", total=config.max_epochs)
+    with progress_bar("training") as bar:
+        bar(0, config.max_epochs, "starting")
 
         def on_epoch(log: EpochLog) -> None:
             mark = "*" if log.improved else " "
-            progress.console.print(
-                f"epoch {log.epoch:3d}{mark} train loss {log.train_loss:.5f}  "
-                f"val loss {log.val_loss:.5f}  val {log.val_trans_rmse_mm:6.3f} mm "
-                f"{log.val_rot_rmse_deg:6.2f} deg  beta {log.beta:.4g}  lr {log.lr:.1e}  "
-                f"{log.seconds:.1f} s")
-            progress.update(task, completed=log.epoch,
-                            description=f"val {log.val_trans_rmse_mm:.3f} mm")
+            bar.print(f"epoch {log.epoch:3d}{mark} train loss {log.train_loss:.5f}  "
+                      f"val loss {log.val_loss:.5f}  val {log.val_trans_rmse_mm:6.3f} mm "
+                      f"{log.val_rot_rmse_deg:6.2f} deg  beta {log.beta:.4g}  lr {log.lr:.1e}  "
+                      f"{log.seconds:.1f} s")
+            bar(log.epoch, config.max_epochs, f"val {log.val_trans_rmse_mm:.3f} mm")
 
         result = train_model(train, val, config, device=device, callback=on_epoch,
                              checkpoint_path=out, resume=resume,

@@ -51,16 +51,57 @@ def assert_usage_error(args: list[str], command: str | None, *named: str,
         (["compare", "--frobnicate"], "compare", ["--frobnicate"]),
         (["--frobnicate"], None, ["--frobnicate"]),
         (["no-such-command"], None, ["no-such-command"]),
+        (["train", "--epochs", "x"], "train", ["--epochs"]),
+        (["train", "--dropout", "lots"], "train", ["--dropout"]),
     ],
     ids=["bad-int-option", "bad-int-option-2", "missing-argument", "missing-option",
          "extra-argument", "extra-argument-2", "unknown-option", "unknown-option-2",
-         "unknown-global-option", "unknown-command"],
+         "unknown-global-option", "unknown-command", "bad-generated-option",
+         "bad-generated-option-2"],
 )
 def test_usage_error_is_one_line_naming_the_command_and_the_offender(
     tmp_path: Path, args: list[str], command: str | None, named: list[str]
 ) -> None:
     assert_usage_error(args, command, *named)
     assert not (tmp_path / "F.h5").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (["--dropout", "1.5"], ["dropout must be in [0, 1)"]),
+        (["--rotation", "nope"], ["unknown rotation 'nope'", "euler-vector"]),
+        (["--variant", "anchored", "--no-body-rotation", "--rotation", "quaternion"],
+         ["camera_extrinsics needs"]),
+        (["--seed", "-1"], ["--seed must be >= 0"]),
+    ],
+    ids=["out-of-range", "unknown-enum", "inconsistent-with-the-variant", "negative-seed"],
+)
+def test_a_bad_train_setting_is_one_line_before_any_work(tmp_path: Path, args: list[str],
+                                                         named: list[str]) -> None:
+    """Checked by DeepConfig before the data are simulated: the generated options say what the
+    config says."""
+    assert_usage_error(["train", "--preset", "smoke", "--out", str(tmp_path / "m.pt"), *args],
+                       None, *named)
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_train_help_offers_every_config_field() -> None:
+    import os
+
+    from deep.config import DeepConfig
+    from fusionlab.options import option_specs
+
+    p = subprocess.run([sys.executable, "-m", "fusionlab_cli", "train", "--help"],
+                       capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "COLUMNS": "200"})  # no flag wrapped or cut
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+    flat = " ".join(p.stdout.split())
+    for spec in option_specs(DeepConfig):
+        assert f"--{spec.flag}" in flat, spec  # --seed included: the command's own option
+    for old in ("--epochs", "--hidden", "--sequence-windows", "--time-budget", "--threads",
+                "--no-head-skip", "--no-mag-to-core", "--no-camera-extrinsics", "--base-loss"):
+        assert old in flat, old
 
 
 def test_a_directory_where_a_dataset_is_expected_names_the_path(tmp_path: Path) -> None:
