@@ -254,18 +254,19 @@ def bench_rows(quick: bool = False) -> list[dict[str, Any]]:
     """Rows for :mod:`evaluation.bench` (``fusionlab bench``).
 
     Quick: the smoke preset, one training epoch of the default network. Otherwise the benchmark
-    preset, for the paper's configuration and for the anchored one
-    (:data:`deep.config.ANCHORED_CONFIG`): two training epochs (seconds per epoch) and, for
+    preset, for every registered variant (:data:`deep.variants.VARIANTS`: the paper's
+    configuration and the anchored one): two training epochs (seconds per epoch) and, for
     inference and streaming, the shipped checkpoint of that configuration when its fingerprint
     matches (else the model of the two epochs).
     """
     from fusionlab.sim import simulate_preset
 
-    from .config import ANCHORED_CONFIG
-    from .fuser import find_shipped_checkpoint
+    from .provider import find_shipped_checkpoint
+    from .variants import PAPER, VARIANTS
 
     ds = simulate_preset("smoke" if quick else "benchmark", seed=0)
-    variants = [("deep", DeepConfig())] + ([] if quick else [("deep (anchored)", ANCHORED_CONFIG)])
+    variants = [("deep" if v is PAPER else f"deep ({v.key})", v.config)
+                for v in VARIANTS.values() if v is PAPER or not quick]
     rows = []
     for component, config in variants:
         ck = None if quick else find_shipped_checkpoint(dataset_fingerprint=ds.fingerprint(),
