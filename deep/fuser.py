@@ -144,8 +144,8 @@ from .data import carve_validation
 from .infer import DeepStream, predict_recordings
 from .model import EndoVMFuseNetModel
 
-# the checkpoint matching lives in deep.provider; imported from here too (evaluation.sweeps and
-# deep.bench, older code)
+# the checkpoint matching lives in deep.provider; its names stay importable from here
+# (evaluation.sweeps imports find_shipped_checkpoint from deep.fuser)
 from .provider import (
     CheckpointMatch,
     checkpoint_dirs,
