@@ -14,6 +14,7 @@ __all__ = [
     "ConfigError",
     "MethodError",
     "CheckpointError",
+    "one_line",
 ]
 
 
@@ -92,3 +93,10 @@ class MethodError(FusionlabError):
 
 class CheckpointError(FusionlabError):
     """A model checkpoint that does not load or does not match the dataset or the code."""
+
+
+def one_line(e: BaseException) -> str:
+    """``"TypeName: first line of the message"`` (just the type name when there is no message):
+    an exception as one line of a report."""
+    lines = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {lines[0]}" if lines else type(e).__name__

@@ -60,6 +60,7 @@ __all__ = [
     "LabSetup",
     "draw_lab",
     "simulate_recording",
+    "simulate_recordings",
     "simulate_dataset",
     "recording_name",
     "make_splits",
@@ -288,6 +289,33 @@ def make_splits(
     return splits
 
 
+def simulate_recordings(
+    config: SimConfig,
+    lab: LabSetup,
+    *,
+    seed: int,
+    stomachs: tuple[int, ...],
+    cameras: tuple[int, ...],
+    n_frames: int,
+    progress: ProgressFn = noop_progress,
+) -> list[Recording]:
+    """Every (stomach, camera) recording in ``lab``, stomach-major; indices are 0-based.
+
+    ``seed`` draws the recordings (:func:`simulate_recording`), ``lab`` is given: the recordings
+    of another seed, or of a changed configuration (:mod:`fusionlab.sim.variations`), in the
+    same lab.
+    """
+    recordings: list[Recording] = []
+    total = len(stomachs) * len(cameras)
+    progress(0, total, "recordings")
+    for s in stomachs:
+        for c in cameras:
+            recordings.append(simulate_recording(config, lab, seed=seed, stomach=s, camera=c,
+                                                 n_frames=n_frames))
+            progress(len(recordings), total, recordings[-1].name)
+    return recordings
+
+
 def simulate_dataset(
     name: str,
     config: SimConfig,
@@ -303,15 +331,9 @@ def simulate_dataset(
     attrs: dict | None = None,
 ) -> Dataset:
     """Simulate every (stomach, camera) recording and the splits. Indices are 0-based."""
-    lab = draw_lab(config, seed)
-    recordings = []
-    total = len(stomachs) * len(cameras)
-    progress(0, total, "recordings")
-    for s in stomachs:
-        for c in cameras:
-            recordings.append(simulate_recording(config, lab, seed=seed, stomach=s, camera=c,
-                                                 n_frames=n_frames))
-            progress(len(recordings), total, recordings[-1].name)
+    recordings = simulate_recordings(config, draw_lab(config, seed), seed=seed,
+                                     stomachs=stomachs, cameras=cameras, n_frames=n_frames,
+                                     progress=progress)
     splits = make_splits(recordings, test_fraction=test_fraction,
                          validation_fraction=validation_fraction,
                          unseen_test_stomachs=unseen_test_stomachs)
