@@ -2,7 +2,9 @@
 
 A pure function of the results: :func:`evaluate_claims` takes one :class:`MethodScores` per method
 (built from ``results.json`` by :func:`scores_from_methods`) and, for claim C4, an optional
-:class:`OffsetSweep`; it returns one :class:`ClaimResult` per claim. No I/O, no randomness.
+:class:`OffsetSweep`; it returns one :class:`ClaimResult` per claim. No I/O, no randomness. This
+module is claim C4's one home: a comparison's report (:func:`evaluate_claims` with the sweep) and
+an offset sweep's own verdict (:func:`offset_sweep_c4`) both take it from here.
 
 Every number is the pooled RMSE over all test frames of the split: ``T`` translational (mm),
 ``R`` rotational (deg, 6-DoF methods), ``D`` direction of the magnet axis (deg, every method),
@@ -44,7 +46,7 @@ The claims:
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Any
 
@@ -63,6 +65,7 @@ __all__ = [
     "RULES_TEXT",
     "verdict_of",
     "evaluate_claims",
+    "offset_sweep_c4",
     "scores_from_methods",
 ]
 
@@ -137,6 +140,11 @@ class OffsetSweep:
         return cls(tuple(float(x) for x in d["offsets_s"]),
                    {k: list(v) for k, v in d.get("translation_mm", {}).items()},
                    {k: list(v) for k, v in d.get("rotation_deg", {}).items()})
+
+    def to_dict(self) -> dict[str, Any]:
+        """:meth:`from_dict`'s input (``results.json``'s ``offset_sweep``; NaN not cleaned)."""
+        return {"offsets_s": list(self.offsets_s), "translation_mm": dict(self.translation_mm),
+                "rotation_deg": dict(self.rotation_deg)}
 
 
 @dataclass(frozen=True)
@@ -283,23 +291,45 @@ def _context(methods: Sequence[MethodScores], label: str,
     return f"{label}: " + ", ".join(parts) if parts else None
 
 
-def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
-                    offset_sweep: OffsetSweep | None = None) -> list[ClaimResult]:
-    """The claims table C1-C6 from per-method scores (and, for C4, an offset sweep)."""
+@dataclass
+class _Picks:
+    """Who the claims compare: the deep method, the references, the classical fusers."""
+
+    deep: _Pick  #: the first method of group ``deep`` (the paper's configuration)
+    deep_rest: list[MethodScores]  #: further deep configurations (notes only)
+    evo: _Pick
+    mag: _Pick
+    cal: list[MethodScores]  #: classical fusers in calibrated mode
+    uncal: list[MethodScores]  #: classical fusers in uncalibrated mode
+    best_cal: _Pick
+    best_uncal: _Pick
+
+
+def _picks(scores: Mapping[str, MethodScores] | Sequence[MethodScores]) -> _Picks:
     ms = list(scores.values()) if isinstance(scores, Mapping) else list(scores)
     by_name = {m.name: m for m in ms}
     deep_group = [m for m in ms if m.group == "deep"]
-    deep_all, deep_rest = deep_group[:1], deep_group[1:]
     cal = [m for m in ms if m.group == "classical" and m.calibrated is True]
     uncal = [m for m in ms if m.group == "classical" and m.calibrated is False]
+    return _Picks(
+        deep=_Pick("deep", deep_group[:1], "no deep method in the comparison"),
+        deep_rest=deep_group[1:],
+        evo=_Pick("evo-only", [by_name["evo-only"]] if "evo-only" in by_name else [],
+                  "evo-only not in the comparison"),
+        mag=_Pick("magnetic-only",
+                  [by_name["magnetic-only"]] if "magnetic-only" in by_name else [],
+                  "magnetic-only not in the comparison"),
+        cal=cal, uncal=uncal,
+        best_cal=_Pick("best calibrated classical", cal, "no calibrated classical fuser"),
+        best_uncal=_Pick("best uncalibrated classical", uncal, "no uncalibrated classical fuser"))
 
-    deep = _Pick("deep", deep_all, "no deep method in the comparison")
-    evo = _Pick("evo-only", [by_name["evo-only"]] if "evo-only" in by_name else [],
-                "evo-only not in the comparison")
-    mag = _Pick("magnetic-only", [by_name["magnetic-only"]] if "magnetic-only" in by_name else [],
-                "magnetic-only not in the comparison")
-    best_cal = _Pick("best calibrated classical", cal, "no calibrated classical fuser")
-    best_uncal = _Pick("best uncalibrated classical", uncal, "no uncalibrated classical fuser")
+
+def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
+                    offset_sweep: OffsetSweep | None = None) -> list[ClaimResult]:
+    """The claims table C1-C6 from per-method scores (and, for C4, an offset sweep)."""
+    p = _picks(scores)
+    deep, deep_rest, evo, mag = p.deep, p.deep_rest, p.evo, p.mag
+    cal, uncal, best_cal, best_uncal = p.cal, p.uncal, p.best_cal, p.best_uncal
 
     def c1(f: _Pick) -> list[Check]:
         return [_compare(f, "translation_mm", evo, "translation_mm", "beats"),
@@ -367,6 +397,31 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
     add("C6", "Open question: does the deep fuser beat the best calibrated classical fuser?",
         c6(deep), notes=[other_deep(c6)])
     return rows
+
+
+def offset_sweep_c4(scores: Sequence[Mapping[str, MethodScores]],
+                    sweep: OffsetSweep) -> ClaimResult:
+    """Claim C4 as an offset sweep judges it; ``scores[i]``: every method's numbers at the
+    sweep's offset ``sweep.offsets_s[i]``.
+
+    The claims table's C4 row at the smallest offset (source ``clock-offset sweep``), with one
+    more note: the level there (T) of deep, the best calibrated classical fuser, evo-only and
+    magnetic-only, since a network that is poor everywhere is also insensitive to the offset.
+    """
+    if len(scores) != len(sweep.offsets_s) or not scores:
+        raise ValueError(f"{len(scores)} sets of scores for {len(sweep.offsets_s)} offsets")
+    lo = min(range(len(sweep.offsets_s)), key=lambda i: abs(sweep.offsets_s[i]))
+    c4 = next(c for c in evaluate_claims(scores[lo], sweep) if c.id == "C4")
+    p = _picks(scores[lo])
+    parts = []
+    for pick in (p.deep, p.best_cal, p.evo, p.mag):
+        v, name = pick.value("translation_mm")
+        if v is not None:
+            parts.append(f"{pick.label} {v:.3g} mm" + (f" [{name}]" if name != pick.label else ""))
+    if not parts:
+        return c4
+    ms = float(sweep.offsets_s[lo]) * 1e3
+    return replace(c4, notes=(*c4.notes, f"level at {ms:g} ms, T: " + ", ".join(parts)))
 
 
 def _rmse(d: Mapping[str, Any] | None) -> float | None:

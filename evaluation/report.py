@@ -319,9 +319,7 @@ def write_report(result: ComparisonResult, out_dir: str | os.PathLike[str], *,
         claims = evaluate_claims(scores_from_methods(d["methods"]), offset_sweep)
         d["claims"] = [c.to_dict() for c in claims]
         if offset_sweep is not None:
-            d["offset_sweep"] = json_clean({"offsets_s": list(offset_sweep.offsets_s),
-                                            "translation_mm": dict(offset_sweep.translation_mm),
-                                            "rotation_deg": dict(offset_sweep.rotation_deg)})
+            d["offset_sweep"] = json_clean(offset_sweep.to_dict())
         text = json.dumps(d, indent=1, allow_nan=False)
         (tmp / "results.json").write_text(text + "\n")
         written: list[str] = []

@@ -10,6 +10,7 @@ from evaluation.claims import (
     OffsetSweep,
     Verdict,
     evaluate_claims,
+    offset_sweep_c4,
     scores_from_methods,
     verdict_of,
 )
@@ -145,6 +146,29 @@ def test_c4_from_an_offset_sweep() -> None:
                                   "translation_mm": {"endo-vmfusenet": [1.0, 1.1]},
                                   "rotation_deg": {"endo-vmfusenet": [1.0, 1.0]}})
     assert by_id(standard(), same)["C4"].verdict is Verdict.HOLDS
+
+
+def test_c4_by_an_offset_sweep_is_the_tables_row_at_the_smallest_offset_with_levels() -> None:
+    sweep = OffsetSweep((0.1, 0.0, 0.2), {"endo-vmfusenet": [1.05, 1.0, 1.15]},
+                        {"endo-vmfusenet": [1.1, 1.0, 1.3]})
+    # the numbers at 0 ms are the second set; the others must not be read
+    at = [standard(translation_mm=50.0), standard(), standard(translation_mm=60.0)]
+    c4 = offset_sweep_c4([{m.name: m for m in s} for s in at], sweep)
+    table = by_id(standard(), sweep)["C4"]
+    assert (c4.verdict, c4.checks, c4.source) == (table.verdict, table.checks, table.source)
+    assert c4.notes[:-1] == table.notes
+    assert c4.notes[-1] == ("level at 0 ms, T: deep 0.8 mm [endo-vmfusenet], best calibrated "
+                            "classical 0.7 mm [ekf], evo-only 2 mm, magnetic-only 2.1 mm")
+    # a method below the coverage rule gives no level
+    low = [{m.name: m for m in standard(coverage=0.5)}] * 3
+    assert offset_sweep_c4(low, sweep).notes[-1].startswith("level at 0 ms, T: best calibrated")
+    with pytest.raises(ValueError, match="2 sets of scores for 3 offsets"):
+        offset_sweep_c4(at[:2], sweep)
+
+
+def test_offset_sweep_round_trips_through_its_dict() -> None:
+    sweep = OffsetSweep((0.0, 0.2), {"a": [1.0, None]}, {"a": [2.0, 3.0]})
+    assert OffsetSweep.from_dict(sweep.to_dict()) == sweep
 
 
 def test_scores_from_results_json_entries() -> None:
