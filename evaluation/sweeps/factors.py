@@ -1,0 +1,187 @@
+"""The factors a sweep varies: what a level means, its units, default values and range.
+
+**The factors** (:class:`SweepKind`; everything else stays at the preset's defaults). How a level
+changes the simulator is the simulator's own API (:mod:`fusionlab.sim.variations`); this module
+names the factors, checks their values and maps each onto that API:
+
+- ``offset``: the magnetic clock offset ``t0`` of every recording, in seconds (default values
+  0, 50, 100, 150, 200 ms): ``ClockParams.offset_min_abs_s = offset_max_abs_s = |v|`` with the sign
+  fixed by the sign of ``v`` (``OffsetSign.POSITIVE`` for ``v >= 0``: the magnetic system started
+  first). Drift (+-50 ppm), jitter and drops stay as drawn by default, so ``truth.clock_offset_s``
+  equals ``v`` exactly (:func:`fusionlab.sim.variations.with_clock_offset`).
+- ``calibration``: the misalignment level ``L`` of hand-eye and array (default 0, 2.5, 5, 7.5, 10):
+  fixed magnitudes, fixed random directions. Every camera's ``T_BC`` is rotated by exactly ``L``
+  deg about a random axis and displaced by exactly ``L`` mm in a random direction; the array pose
+  ``T_WS`` likewise (``L`` deg, ``L`` mm). The axes and directions come from one stream of
+  ``seed`` and are the same at every level, so the curves differ only in magnitude (common random
+  numbers); at ``L = 0`` both are the identity, the uncalibrated methods' assumption
+  (:func:`fusionlab.sim.variations.with_misalignment`). The capsule's magnet (``p_BM``, ``m_B``)
+  keeps the misalignment drawn with the default :class:`~fusionlab.sim.simulate.MountParams`,
+  identical at every level: the sweep varies the two calibrations the paper says its network
+  does without, nothing else.
+- ``noise``: a factor on the *random* errors of both sensors (default x0.5, x1, x2, x3, x4;
+  :class:`NoiseTarget` picks Hall only or EVO only): the Hall readings' white noise
+  ``HallArrayParams.noise_T``, and EVO's per-frame white noise (``trans_noise_frac``,
+  ``trans_noise_floor_m``, ``rot_noise_rad``, ``rot_noise_frac``) and its wandering bias, i.e. its
+  drift (``trans_bias_init``, ``trans_bias_walk_per_sqrt_m``, ``rot_bias_init_rad_per_m``,
+  ``rot_bias_walk_rad_per_m_sqrt_m``). Systematic errors are kept: Hall gains, offsets,
+  placement and tilt, the coil residual and background; EVO's scale error, tracking losses,
+  relocalization jumps and outliers (:func:`fusionlab.sim.variations.with_noise_scale`).
+
+A new factor is a :class:`SweepKind` member, its :class:`FactorSpec` in :data:`FACTORS` and its
+branch in :func:`sweep_config` (or, for the lab set-up, in
+:func:`evaluation.sweeps.data.simulate_sweep_dataset`), over a function of
+:mod:`fusionlab.sim.variations`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from fusionlab.errors import ConfigError
+from fusionlab.options import parse_enum
+from fusionlab.sim.simulate import LabSetup, SimConfig
+from fusionlab.sim.variations import with_clock_offset, with_misalignment, with_noise_scale
+
+__all__ = [
+    "SweepKind",
+    "NoiseTarget",
+    "FactorSpec",
+    "FACTORS",
+    "check_values",
+    "check_seed",
+    "sweep_config",
+    "misaligned_lab",
+]
+
+_MAX_VALUES = 25
+
+
+class SweepKind(Enum):
+    """Which factor a sweep varies."""
+
+    OFFSET = "offset"  #: magnetic clock offset t0 (s)
+    CALIBRATION = "calibration"  #: hand-eye and array misalignment level (deg and mm)
+    NOISE = "noise"  #: factor on the sensors' random errors
+
+
+class NoiseTarget(Enum):
+    """Which sensor's random errors the noise sweep scales."""
+
+    BOTH = "both"
+    HALL = "hall"
+    EVO = "evo"
+
+
+
+@dataclass(frozen=True)
+class FactorSpec:
+    """A sweep's factor: its name, units, default values and allowed range."""
+
+    kind: SweepKind
+    label: str
+    unit: str  #: unit of the library's values
+    display_unit: str  #: unit of the CLI's ``--values``, of plots and tables
+    display_scale: float  #: display value = library value * display_scale
+    defaults: tuple[float, ...]
+    lo: float
+    hi: float
+    lo_inclusive: bool
+    description: str
+
+    def display(self, v: float) -> float:
+        return float(v) * self.display_scale
+
+    def axis_label(self) -> str:
+        return f"{self.label} ({self.display_unit})"
+
+
+FACTORS: dict[SweepKind, FactorSpec] = {
+    SweepKind.OFFSET: FactorSpec(
+        SweepKind.OFFSET, "magnetic clock offset t0", "s", "ms", 1e3,
+        (0.0, 0.05, 0.10, 0.15, 0.20), -1.0, 1.0, True,
+        "every recording's magnetic clock offset t0 = v exactly (sign of v: which system "
+        "started first); drift, jitter and drops as by default"),
+    SweepKind.CALIBRATION: FactorSpec(
+        SweepKind.CALIBRATION, "hand-eye and array misalignment", "deg and mm", "deg / mm", 1.0,
+        (0.0, 2.5, 5.0, 7.5, 10.0), 0.0, 30.0, True,
+        "T_BC of every camera and T_WS rotated by exactly L deg about fixed random axes and "
+        "displaced by exactly L mm in fixed random directions; magnet p_BM, m_B as by default"),
+    SweepKind.NOISE: FactorSpec(
+        SweepKind.NOISE, "sensor noise factor", "x nominal", "x nominal", 1.0,
+        (0.5, 1.0, 2.0, 3.0, 4.0), 0.0, 20.0, False,
+        "random errors scaled: Hall white noise; EVO white noise and drift (bias); systematic "
+        "errors kept"),
+}
+
+
+def check_values(kind: SweepKind | str, values: Sequence[float] | None = None
+                 ) -> tuple[float, ...]:
+    """The values of a sweep in library units, sorted ascending; ConfigError if any is bad."""
+    kind = parse_enum(SweepKind, kind, "sweep kind")
+    spec = FACTORS[kind]
+    if values is None:
+        return spec.defaults
+    if isinstance(values, np.ndarray):
+        values = values.ravel().tolist()
+    if isinstance(values, (str, bytes)) or not isinstance(values, Sequence):
+        raise ConfigError(f"sweep values must be a sequence of numbers, got {values!r}")
+    try:
+        out = [float(v) for v in values]
+    except (TypeError, ValueError):
+        raise ConfigError(f"sweep values must be numbers, got {list(values)!r}") from None
+    if not out:
+        raise ConfigError("a sweep needs at least one value")
+    if len(out) > _MAX_VALUES:
+        raise ConfigError(f"a sweep takes at most {_MAX_VALUES} values, got {len(out)}")
+    for v in out:
+        low_ok = v >= spec.lo if spec.lo_inclusive else v > spec.lo
+        if not (math.isfinite(v) and low_ok and v <= spec.hi):
+            lo = f"{spec.display(spec.lo):g} {'<=' if spec.lo_inclusive else '<'}"
+            raise ConfigError(f"{kind.value} sweep value {spec.display(v):g} "
+                              f"{spec.display_unit} is outside {lo} v <= "
+                              f"{spec.display(spec.hi):g} {spec.display_unit}")
+    if len(set(out)) != len(out):
+        raise ConfigError(f"sweep values repeat: {[spec.display(v) for v in out]}")
+    return tuple(sorted(out))
+
+
+
+def check_seed(seed: int) -> int:
+    """``seed`` as an int; ConfigError unless it is an integer >= 0."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"seed must be an integer >= 0, got {seed!r}")
+    return int(seed)
+
+
+def sweep_config(kind: SweepKind | str, value: float, base: SimConfig | None = None, *,
+                 noise_target: NoiseTarget | str = NoiseTarget.BOTH) -> SimConfig:
+    """``base`` (default: SimConfig()) with the factor set to ``value`` (calibration: unchanged,
+    its factor acts on the lab set-up, :func:`misaligned_lab`)."""
+    kind = parse_enum(SweepKind, kind, "sweep kind")
+    noise_target = parse_enum(NoiseTarget, noise_target, "noise target")
+    (value,) = check_values(kind, [value])
+    base = base or SimConfig()
+    if kind is SweepKind.OFFSET:
+        return with_clock_offset(base, value)
+    if kind is SweepKind.NOISE:
+        return with_noise_scale(base, value,
+                                hall=noise_target in (NoiseTarget.BOTH, NoiseTarget.HALL),
+                                evo=noise_target in (NoiseTarget.BOTH, NoiseTarget.EVO))
+    return base
+
+
+def misaligned_lab(lab: LabSetup, level: float, seed: int) -> LabSetup:
+    """``lab`` with ``T_BC`` (every camera) and ``T_WS`` off by exactly ``level`` deg and mm.
+
+    Rotation axes and displacement directions are drawn from their own stream of ``seed``, the
+    same at every level; ``level = 0`` gives identities. Array instance, magnet and moment stay
+    (:func:`fusionlab.sim.variations.with_misalignment`).
+    """
+    (level,) = check_values(SweepKind.CALIBRATION, [level])
+    return with_misalignment(lab, level, level, seed=check_seed(seed))
