@@ -25,7 +25,7 @@ from baselines import filters as F
 from baselines.calibration import clock_for
 from baselines.calibration_types import Calibration, ClockModel, NoiseModel
 from baselines.common import prepare
-from evaluation.bench_filters import bench_filters
+from evaluation.bench import bench_filters
 from fusionlab.errors import ConfigError, MethodError
 from fusionlab.fuser import Measurement
 from fusionlab.geometry import Pose, interpolate_poses

@@ -4,7 +4,7 @@ Both solve the same readings: a realistic, warm-started trajectory (the default 
 exact ring field, sensor errors, coil residual, noise) at 50 Hz. The batched solver runs the
 whole trajectory; the reference ``scipy.optimize.least_squares`` loop (same model, analytic
 Jacobian, warm-started from the previous sample) runs a contiguous subset, and its rate is
-per sample. Run ``python -m evaluation.bench_solver``.
+per sample. Run ``python -m evaluation.bench.solver``.
 """
 
 from __future__ import annotations
@@ -23,7 +23,9 @@ from fusionlab.sim.magnetics import (
     simulate_hall,
 )
 
-__all__ = ["bench_solver"]
+from .table import BenchRow
+
+__all__ = ["bench_solver", "bench_rows"]
 
 
 def bench_solver(n_samples: int = 4000, seed: int = 0, n_loop: int = 300, repeats: int = 3) -> dict:
@@ -79,20 +81,20 @@ def bench_solver(n_samples: int = 4000, seed: int = 0, n_loop: int = 300, repeat
     }
 
 
-def bench_rows(quick: bool = False) -> list[dict]:
+def bench_rows(quick: bool = False) -> list[BenchRow]:
     """Rows for ``fusionlab bench``: batched solver vs the per-sample scipy loop, same inputs."""
     r = bench_solver(n_samples=1000 if quick else 4000, n_loop=100 if quick else 300,
                      repeats=1 if quick else 3)
     return [
-        {"component": "magnetic solver", "figure": f"batched LM, {r['n_samples']} samples",
-         "value": r["batched_solves_per_s"], "unit": "solves/s",
-         "reference": "scipy least_squares loop", "reference_value": r["loop_solves_per_s"],
-         "ratio": r["speedup"], "aim": ">= 20 000 solves/s and >= 20x"},
-        {"component": "magnetic solver", "figure": "batched LM per CPU-second",
-         "value": r["batched_cpu_solves_per_s"], "unit": "solves/CPU-s",
-         "reference": "scipy loop per CPU-second", "reference_value": r["loop_cpu_solves_per_s"],
-         "ratio": r["cpu_speedup"], "aim": "",
-         "note": f"load average {r['load_average_1min']:.1f}"},
+        BenchRow(component="magnetic solver", figure=f"batched LM, {r['n_samples']} samples",
+                 value=r["batched_solves_per_s"], unit="solves/s",
+                 reference="scipy least_squares loop", reference_value=r["loop_solves_per_s"],
+                 ratio=r["speedup"], aim=">= 20 000 solves/s and >= 20x"),
+        BenchRow(component="magnetic solver", figure="batched LM per CPU-second",
+                 value=r["batched_cpu_solves_per_s"], unit="solves/CPU-s",
+                 reference="scipy loop per CPU-second",
+                 reference_value=r["loop_cpu_solves_per_s"], ratio=r["cpu_speedup"], aim="",
+                 note=f"load average {r['load_average_1min']:.1f}"),
     ]
 
 

@@ -10,7 +10,7 @@ recorded, so only the in-process reference is compared).
 ``steps_per_frame = us_per_frame / reference_us``: what one fused frame (motion, about two
 magnetic samples, gating) costs in plain filterpy steps.
 
-``python -m evaluation.bench_filters [preset]`` prints the figures for the first recording of a
+``python -m evaluation.bench.filters [preset]`` prints the figures for the first recording of a
 preset (default ``benchmark``, 3000 frames; calibration from the simulator's truth, so no
 fitting time).
 """
@@ -25,7 +25,10 @@ import numpy as np
 
 from fusionlab.types import Recording
 
-__all__ = ["bench_filters", "reference_step_us", "DESIGN_REFERENCE_US"]
+from .simulation import bench_recording
+from .table import BenchRow
+
+__all__ = ["bench_filters", "bench_rows", "reference_step_us", "DESIGN_REFERENCE_US"]
 
 #: docs/conventions.md, "Design figures": filterpy EKF (12 states, 6 measurements) and UKF
 #: (25 sigma points), microseconds per predict + update, on the project's reference machine.
@@ -111,6 +114,22 @@ def bench_filters(recording: Recording, *, repeats: int = 3, calibration: Any = 
             "reference_us_design": DESIGN_REFERENCE_US[name],
         }
     return out
+
+
+def bench_rows(quick: bool = False) -> list[BenchRow]:
+    """EKF/UKF frames/s on one recording, against a plain filterpy step measured now."""
+    rec = bench_recording(quick)
+    res = bench_filters(rec, repeats=1 if quick else 3)
+    aims = {"ekf": ">= 5 000 frames/s", "ukf": ">= 1 000 frames/s"}
+    rows = []
+    for name in ("ekf", "ukf"):
+        r = res[name]
+        rows.append(BenchRow(
+            "filters", f"{name} on {r['frames']} frames", r["frames_per_s"], "frames/s",
+            f"plain filterpy {name.upper()} step", 1e6 / r["reference_us"],
+            (1e6 / r["reference_us"]) / r["frames_per_s"], aims[name],
+            f"{r['frames_per_cpu_s']:.0f} frames per CPU-s; ratio = filterpy steps per frame"))
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
