@@ -16,11 +16,8 @@ One module per component, each with ``bench_rows(quick) -> list[BenchRow]``:
 
 from __future__ import annotations
 
-from .filters import DESIGN_REFERENCE_US, bench_filters, reference_step_us
-from .run import COMPONENTS, run_bench
-from .simulation import bench_recording, bench_simulation
-from .solver import bench_solver
-from .table import BenchRow, format_table
+import importlib
+from typing import TYPE_CHECKING, Any
 
 __all__ = [
     "BenchRow",
@@ -34,3 +31,26 @@ __all__ = [
     "DESIGN_REFERENCE_US",
     "bench_solver",
 ]
+
+# loaded on first use, so that ``python -m evaluation.bench.solver`` (or ``.filters``) runs a
+# module the package has not imported yet
+_WHERE = {
+    "BenchRow": "table", "format_table": "table",
+    "run_bench": "run", "COMPONENTS": "run",
+    "bench_simulation": "simulation", "bench_recording": "simulation",
+    "bench_filters": "filters", "reference_step_us": "filters", "DESIGN_REFERENCE_US": "filters",
+    "bench_solver": "solver",
+}
+
+if TYPE_CHECKING:
+    from .filters import DESIGN_REFERENCE_US, bench_filters, reference_step_us
+    from .run import COMPONENTS, run_bench
+    from .simulation import bench_recording, bench_simulation
+    from .solver import bench_solver
+    from .table import BenchRow, format_table
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WHERE:
+        return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
