@@ -15,6 +15,7 @@ __all__ = [
     "MethodError",
     "CheckpointError",
     "UnavailableError",
+    "one_line",
 ]
 
 
@@ -99,3 +100,10 @@ class UnavailableError(FusionlabError):
     """A method that cannot be fitted here under the options given: a learnt method with no
     checkpoint that fits its training data when training is not allowed
     (:class:`fusionlab.fuser.DeepPolicy`). The harness reports the method ``unavailable``."""
+
+
+def one_line(e: BaseException) -> str:
+    """``"TypeName: first line of the message"`` (just the type name when there is no message):
+    an exception as one line of a report."""
+    lines = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {lines[0]}" if lines else type(e).__name__

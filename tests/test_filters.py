@@ -27,7 +27,7 @@ from baselines.calibration.types import Calibration, ClockModel, NoiseModel
 from baselines.common import prepare
 from baselines.filters import cores
 from baselines.filters.cores import _EkfCore
-from evaluation.bench_filters import bench_filters
+from evaluation.bench import bench_filters
 from fusionlab import lie
 from fusionlab.errors import ConfigError, MethodError
 from fusionlab.fuser import Measurement
