@@ -9,7 +9,7 @@ Endo-VMFuseNet is
 
 - ``BENCHMARK`` (default of the offset and noise sweeps): the benchmark's network, evaluated
   unchanged on every value's test part. That is the shipped checkpoint trained on the
-  ``benchmark`` preset's training part for this seed (``deep.fuser.find_shipped_checkpoint``,
+  ``benchmark`` preset's training part for this seed (:func:`deep.provider.obtain` over the shipped folder only,
   the one ``fusionlab compare`` uses), or, without one, a network trained now on that training part
   (the benchmark dataset cached by :func:`evaluation.datasets.cached_preset`; time-capped). The
   sweep data are simulated in the benchmark's lab (checked: same seed, same set-up) with other
@@ -163,16 +163,24 @@ def _prepare_model(plan: _DeepPlan, preset: Preset, kind: SweepKind, seed: int,
         plan.status, plan.error = "failed", f"cannot build: {one_line(e)}"
         return
     try:
-        if plan.mode is DeepTraining.BENCHMARK:
-            from deep.fuser import find_shipped_checkpoint
+        from deep.checkpoint import SHIPPED_DIR
+        from deep.provider import obtain
+        from fusionlab.fuser import DeepPolicy
 
+        if plan.mode is DeepTraining.BENCHMARK:
             from ..datasets import cached_preset
 
             progress(0, 1, "deep: the benchmark's training data")
             data = cached_preset("benchmark", seed).dataset
             train, val = data.parts(SPLIT, "train"), data.parts(SPLIT, "validation")
-            shipped = find_shipped_checkpoint(train, config=getattr(fuser, "deep_config", None))
             plan.info = {"train_dataset": data.name, "train_fingerprint": data.fingerprint()}
+            # a shipped checkpoint if one fits (content matching only), else trained now; the
+            # user's cache is neither read nor written
+            progress(0, 1, f"deep: a shipped checkpoint, else training (<= {plan.budget_s:g} s)")
+            fuser = obtain(fuser, train, val, DeepPolicy.AUTO,
+                           dataset_fingerprint=data.fingerprint(), directories=[SHIPPED_DIR],
+                           cache=False)
+            shipped = fuser.loaded_from
             if shipped is not None:
                 plan.checkpoint = Path(shipped)
                 plan.note = (f"the benchmark's network (shipped checkpoint {Path(shipped).name}, "
@@ -188,8 +196,9 @@ def _prepare_model(plan: _DeepPlan, preset: Preset, kind: SweepKind, seed: int,
             train, val = data.parts(SPLIT, "train"), data.parts(SPLIT, "validation")
             plan.info = {"train_dataset": data.name, "train_fingerprint": data.fingerprint(),
                          "source": "trained now"}
-        progress(0, 1, f"deep: training (<= {plan.budget_s:g} s)")
-        fuser.fit_split(train, val, dataset_fingerprint=data.fingerprint())
+            progress(0, 1, f"deep: training (<= {plan.budget_s:g} s)")
+            fuser = obtain(fuser, train, val, DeepPolicy.RETRAIN,
+                           dataset_fingerprint=data.fingerprint())
         path = directory / f"{name}.pt"
         fuser.save(path)
     except Exception as e:
