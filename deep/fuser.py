@@ -11,8 +11,9 @@ checkpoint the same way when ``checkpoint='auto'``, else trains on the training 
 only: the last ``config.val_fraction`` of each is carved off for early stopping
 (:meth:`EndoVMFuseNet.fit_split` takes an explicit validation part).
 
-``estimate(recording, initial_pose=...)`` runs the network once over the recording; in the
-paper's mode (anchor ``none``) ``initial_pose`` is ignored, in anchor mode ``input`` it is
+``estimate(recording, initial_pose=...)`` runs the network once over the recording; with anchor
+``none`` (``endo-vmfusenet-unanchored``) ``initial_pose`` is ignored, in the anchor modes
+(``endo-vmfusenet``: ``input``; ``endo-vmfusenet-anchored``: ``residual-rotation``) it is
 required. ``stream(initial_pose=...)`` gives the causal, sample-by-sample form
 (:class:`deep.infer.DeepStream`).
 
@@ -40,7 +41,11 @@ Two configurations are registered and shipped:
   calibrated classical fusion (graph-batch 1.17 mm).
 
 Ablation (each line one change from the line it is indented under; 20-25 epochs, one seed, so
-differences under about 0.1 mm are noise):
+differences under about 0.1 mm are noise). **These figures are on the test part of development
+seed 0**, measured before the protocol of docs/conventions.md ("Seeds and final data") existed:
+they guided the design of :data:`deep.config.ANCHORED_CONFIG`, so seed 0's test part is not an
+unbiased estimate for that variant. Its unbiased figures are the final seeds' (``fusionlab
+study --seeds final``, ``reports/study-final/``); a new ablation is run on validation parts:
 
 =====================================================================  =====================
 configuration                                                          T / R / D
@@ -154,9 +159,10 @@ from .provider import (
     match_checkpoint,
     obtain,
 )
-from .variants import ANCHORED, PAPER, DeepVariant
+from .variants import ANCHORED, PAPER, UNANCHORED, DeepVariant
 
-__all__ = ["EndoVMFuseNet", "EndoVMFuseNetAnchored", "CheckpointMatch", "checkpoint_dirs",
+__all__ = ["EndoVMFuseNet", "EndoVMFuseNetAnchored", "EndoVMFuseNetUnanchored",
+           "CheckpointMatch", "checkpoint_dirs",
            "find_checkpoint", "find_shipped_checkpoint", "match_checkpoint"]
 
 class EndoVMFuseNet(Fuser):
@@ -315,3 +321,12 @@ class EndoVMFuseNetAnchored(EndoVMFuseNet):
 
     variant = ANCHORED
     name = ANCHORED.name
+
+
+class EndoVMFuseNetUnanchored(EndoVMFuseNet):
+    """The paper's network without the initial pose (:data:`deep.variants.UNANCHORED`): the
+    pose regressed from the raw streams alone, a sensitivity variant beside the paper's
+    configuration, which is given the initial pose every method gets."""
+
+    variant = UNANCHORED
+    name = UNANCHORED.name

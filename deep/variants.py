@@ -14,9 +14,9 @@ from typing import Any
 
 from fusionlab.errors import ConfigError
 
-from .config import ANCHORED_CONFIG, DeepConfig
+from .config import ANCHORED_CONFIG, PAPER_CONFIG, UNANCHORED_CONFIG, DeepConfig
 
-__all__ = ["DeepVariant", "PAPER", "ANCHORED", "VARIANTS", "variant"]
+__all__ = ["DeepVariant", "PAPER", "ANCHORED", "UNANCHORED", "VARIANTS", "variant"]
 
 
 @dataclass(frozen=True)
@@ -41,16 +41,21 @@ class DeepVariant:
         return replace(self, config=self.config.with_(**changes))
 
 
-#: The paper's configuration.
-PAPER = DeepVariant("endo-vmfusenet", "paper", DeepConfig(), "benchmark.pt",
-                    "the paper's configuration")
+#: The paper's configuration, given the initial pose every method gets: it decides the claims.
+PAPER = DeepVariant("endo-vmfusenet", "paper", PAPER_CONFIG, "benchmark-paper.pt",
+                    "the paper's configuration, with the initial pose every method gets (EVO "
+                    "in the anchored frame as a core input)")
 #: Beyond the paper: :data:`deep.config.ANCHORED_CONFIG`.
 ANCHORED = DeepVariant("endo-vmfusenet-anchored", "anchored", ANCHORED_CONFIG,
                        "benchmark-anchored.pt",
                        "endo-vmfusenet-anchored: deep.config.ANCHORED_CONFIG")
+#: The paper's network without the initial pose: absolute pose from the raw streams alone.
+UNANCHORED = DeepVariant("endo-vmfusenet-unanchored", "unanchored", UNANCHORED_CONFIG,
+                         "benchmark.pt",
+                         "the paper's network without the initial pose (sensitivity variant)")
 
 #: Every variant by registry name, in the registry's order.
-VARIANTS: dict[str, DeepVariant] = {v.name: v for v in (PAPER, ANCHORED)}
+VARIANTS: dict[str, DeepVariant] = {v.name: v for v in (PAPER, ANCHORED, UNANCHORED)}
 
 
 def variant(name: str) -> DeepVariant:

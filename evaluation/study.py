@@ -90,10 +90,14 @@ class StudyCell:
     split: str
     methods: tuple[str, ...]
     deep: str = "auto"  #: :class:`evaluation.results.DeepPolicy` value
+    #: the deep methods' training seed (:attr:`deep.config.DeepConfig.seed`); a cell with a
+    #: seed other than 0 runs the deep methods only and enters the training-seed table
+    train_seed: int = 0
 
     @property
     def label(self) -> str:
-        return f"{self.preset} seed {self.seed} {self.split}"
+        extra = f" (training seed {self.train_seed})" if self.train_seed else ""
+        return f"{self.preset} seed {self.seed} {self.split}{extra}"
 
 
 def run_cell(cell: StudyCell) -> dict[str, Any]:
@@ -104,7 +108,7 @@ def run_cell(cell: StudyCell) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     cached = cached_preset(cell.preset, cell.seed)
-    result = compare(cached.path, list(cell.methods), cell.split, workers=1,
+    result = compare(cached.path, _entries(cell), cell.split, workers=1,
                      options=CompareOptions(deep=DeepPolicy(cell.deep)))
     tables = result.unit_tables()
     n_frames = {rec: len(r.frame_times) for rec, r in result.recordings.items()}
@@ -117,6 +121,24 @@ def run_cell(cell: StudyCell) -> dict[str, Any]:
         "units": {k: tables[k].to_dict() for k in FRAME_SETS},
         "wall_time_s": time.perf_counter() - t0,
     }
+
+
+def _entries(cell: StudyCell) -> list[Any]:
+    """The cell's methods: registry names, the deep ones built with the cell's training seed."""
+    from fusionlab.registry import group_of, make_method
+
+    from .harness import MethodEntry
+
+    if not cell.train_seed:
+        return list(cell.methods)
+    out = []
+    for name in cell.methods:
+        if group_of(name) == "deep":
+            fuser = make_method(name, {"seed": cell.train_seed})
+            out.append(MethodEntry.from_fuser(fuser, name, group="deep"))
+    if not out:
+        raise ConfigError("a training-seed cell needs a deep method")
+    return out
 
 
 def _run_serial(cells: Sequence[StudyCell], progress: ProgressFn) -> list[dict[str, Any]]:
@@ -197,6 +219,8 @@ class StudyResult:
     final: bool
     wall_time_s: float = math.nan
     notes: tuple[str, ...] = field(default_factory=tuple)
+    #: deep methods retrained with other training seeds on one dataset seed (own frames)
+    training_seeds: Mapping[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         from .scoring import json_clean
@@ -211,6 +235,7 @@ class StudyResult:
             "methods": dict(self.methods),
             "comparisons": list(self.comparisons),
             "claims": [c.to_dict() for c in self.claims],
+            "training_seeds": dict(self.training_seeds),
             "cells": [{k: v for k, v in c.items() if k != "units"} for c in self.cells],
             "units": {k: t.to_dict() for k, t in self.tables.items()},
         })
@@ -263,6 +288,10 @@ def summarise(cells: Sequence[Mapping[str, Any]], *, final: bool = False,
     """Join the cells' tables and decide (see the module docstring)."""
     if not cells:
         raise ConfigError("no cells to summarise")
+    all_cells = list(cells)
+    cells = [c for c in all_cells if not c["cell"].get("train_seed")]
+    if not cells:
+        raise ConfigError("no cell with the default training seed to summarise")
     tables = {k: concat([UnitTable.from_dict(c["units"][k]) for c in cells])
               for k in FRAME_SETS}
     n_frames = float(sum(sum(c["n_frames"].values()) for c in cells))
@@ -281,8 +310,38 @@ def summarise(cells: Sequence[Mapping[str, Any]], *, final: bool = False,
         if pc is not None:
             comparisons.append({"a": a, "b": b, "metric": metric, **pc.to_dict()})
     claims = evaluate_claims(_scores_for_claims(tables, methods), units=tables["common"])
-    return StudyResult(tuple(cells), tables, methods, tuple(comparisons), tuple(claims), final,
-                       wall_time_s, tuple(notes))
+    return StudyResult(tuple(all_cells), tables, methods, tuple(comparisons), tuple(claims),
+                       final, wall_time_s, tuple(notes), _training_seeds(all_cells))
+
+
+def _training_seeds(cells: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Per deep method, per dataset seed that has training-seed cells: the pooled RMSE (own
+    frames, 95 % interval over its recordings) of each training seed, and their spread."""
+    by_seed: dict[int, list[Mapping[str, Any]]] = {}
+    for c in cells:
+        by_seed.setdefault(int(c["cell"]["seed"]), []).append(c)
+    out: dict[str, Any] = {}
+    for seed, group in by_seed.items():
+        if not any(c["cell"].get("train_seed") for c in group):
+            continue
+        for c in sorted(group, key=lambda c: int(c["cell"].get("train_seed") or 0)):
+            table = UnitTable.from_dict(c["units"]["own"])
+            ts = int(c["cell"].get("train_seed") or 0)
+            for name, m in c["methods"].items():
+                if m["group"] != "deep" or name not in table.methods:
+                    continue
+                row = out.setdefault(name, {}).setdefault(str(seed), {"train_seeds": {}})
+                row["train_seeds"][str(ts)] = {
+                    k: _interval(pooled_interval(table, name, k))
+                    for k in ("translation_mm", "rotation_deg")}
+    for rows in out.values():
+        for row in rows.values():
+            for k in ("translation_mm", "rotation_deg"):
+                vals = [v[k]["value"] for v in row["train_seeds"].values() if v.get(k)]
+                if vals:
+                    row[k] = {"min": min(vals), "max": max(vals),
+                              "mean": sum(vals) / len(vals), "n": len(vals)}
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -350,16 +409,31 @@ def render_markdown(d: Mapping[str, Any], figure: str | None, command: str) -> s
         checks = "<br>".join(f"{marks[k['passed']]} {k['what']}: {k['numbers']}"
                              for k in c["checks"])
         lines.append(f"| {c['id']} {c['claim']} | **{c['verdict']}** | {checks} |")
+    if d.get("training_seeds"):
+        lines += ["", "## Training seeds (deep methods retrained on one dataset seed)", "",
+                  "Own valid frames; each value with its 95 % interval over the recordings.", "",
+                  "| method | dataset seed | training seed: T mm / R deg | spread of T mm |",
+                  "|---|---|---|---|"]
+        for name, rows in d["training_seeds"].items():
+            for seed, row in rows.items():
+                per = "; ".join(f"{ts}: {_fmt_iv(v.get('translation_mm'))} / "
+                                f"{_fmt_iv(v.get('rotation_deg'))}"
+                                for ts, v in row["train_seeds"].items())
+                t = row.get("translation_mm")
+                spread = "–" if not t else f"{t['min']:.3g}-{t['max']:.3g} (n = {t['n']})"
+                lines.append(f"| {name} | {seed} | {per} | {spread} |")
     if figure:
         lines += ["", f"![pooled RMSE with 95 % intervals]({figure})", ""]
     if d["notes"]:
         lines += ["", "## Notes", "", *[f"- {n}" for n in d["notes"]]]
-    lines += ["", "## Cells", "", "| preset | seed | split | fingerprint | wall s |",
-              "|---|---|---|---|---|"]
+    lines += ["", "## Cells", "",
+              "| preset | seed | split | training seed | fingerprint | wall s |",
+              "|---|---|---|---|---|---|"]
     for c in d["cells"]:
         cell = c["cell"]
         lines.append(f"| {cell['preset']} | {cell['seed']} | {cell['split']} | "
-                     f"`{c['fingerprint']}` | {c['wall_time_s']:.0f} |")
+                     f"{cell.get('train_seed') or 0} | `{c['fingerprint']}` | "
+                     f"{c['wall_time_s']:.0f} |")
     return "\n".join(lines) + "\n"
 
 

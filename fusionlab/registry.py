@@ -57,10 +57,14 @@ METHODS: dict[str, MethodSpec] = {
         MethodSpec("graph-isam2", "baselines.graph:GraphISAM2",
                    "GTSAM factor graph, causal iSAM2", True, has_unanchored=True),
         MethodSpec("endo-vmfusenet", "deep.fuser:EndoVMFuseNet",
-                   "the paper's multi-rate LSTM network (PyTorch)", group="deep"),
+                   "the paper's multi-rate LSTM network (PyTorch), given the initial pose every "
+                   "method gets", group="deep"),
         MethodSpec("endo-vmfusenet-anchored", "deep.fuser:EndoVMFuseNetAnchored",
                    "the network beyond the paper: anchored at the initial pose, magnetic skip, "
                    "per-camera extrinsics learnt in the network", group="deep"),
+        MethodSpec("endo-vmfusenet-unanchored", "deep.fuser:EndoVMFuseNetUnanchored",
+                   "the paper's network without the initial pose (sensitivity variant)",
+                   group="deep"),
     )
 }
 

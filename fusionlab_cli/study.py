@@ -41,6 +41,11 @@ def study_command(
         str, typer.Option(help="The deep methods in each cell: auto, checkpoint or retrain "
                                "(as in compare).")
     ] = "auto",
+    train_seeds: Annotated[
+        str, typer.Option(help="Training seeds of the deep methods on the FIRST dataset seed "
+                               "(comma-separated; seed 0 is the main grid's, the others add "
+                               "deep-only cells to the training-seed table).")
+    ] = "0",
     backend: Annotated[
         str, typer.Option(help="ray (one task per cell; a local Ray unless --address) or "
                                "serial (in this process).")
@@ -90,8 +95,18 @@ def study_command(
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     S.check_study_target(out, force=force)
+    extra = [t for t in S.parse_seeds(train_seeds) if t != 0]
     cells = [S.StudyCell(preset, sd, sp, tuple(names), policy.value)
              for sd in seed_list for sp in split_list]
+    if extra:
+        from fusionlab.registry import group_of
+
+        deep_names = tuple(n for n in names if group_of(n) == "deep")
+        if not deep_names:
+            raise ConfigError("--train-seeds needs a deep method in --methods")
+        # the long cells first: they train, and Ray starts them before the quick ones
+        cells = [S.StudyCell(preset, seed_list[0], sp, deep_names, policy.value, t)
+                 for sp in split_list for t in extra] + cells
     with progress_bar("study", disable=quiet) as bar:
         result = S.run_study(cells, backend=backend, address=address, workers=workers,
                              progress=bar)

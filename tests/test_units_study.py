@@ -220,3 +220,33 @@ def test_the_unanchored_ekf_recovers_roll_on_smoke() -> None:
         late.append(float(np.sqrt(np.nanmean(r[len(r) // 2:] ** 2))))
     assert all(b < a for a, b in zip(whole, late, strict=True))
     assert np.mean(late) < 10.0 and np.mean(whole) > 2 * np.mean(late)
+
+
+def _cell(seed: int, train_seed: int, methods: dict[str, UnitScores]) -> dict:
+    t = UnitTable("common", tuple((seed, f"r{i}") for i in range(next(iter(methods.values()))
+                                                                   .n.size)), (0.1,), methods)
+    own = UnitTable("own", t.units, t.lengths_m, methods)
+    return {"cell": {"preset": "p", "seed": seed, "split": "paper", "methods": list(methods),
+                     "deep": "auto", "train_seed": train_seed},
+            "fingerprint": "f", "wall_time_s": 1.0,
+            "n_frames": {r: 100 for _, r in t.units},
+            "methods": {n: {"status": "ok", "error": None, "group": m.group,
+                            "calibrated": m.calibrated} for n, m in methods.items()},
+            "units": {"common": t.to_dict(), "own": own.to_dict()}}
+
+
+def test_training_seed_cells_form_their_own_table() -> None:
+    from evaluation.study import summarise
+
+    deep = {"endo-vmfusenet": _scores([1.0, 2.0, 2.0], group="deep", calibrated=None)}
+    main = _cell(0, 0, {**deep, "evo-only": _scores([2.0, 3.0, 3.0], group="single-sensor",
+                                                        calibrated=None)})
+    other = _cell(0, 1, {"endo-vmfusenet": _scores([2.0, 2.0, 2.0], group="deep",
+                                                   calibrated=None)})
+    s = summarise([other, main])
+    assert s.tables["common"].units == ((0, "r0"), (0, "r1"), (0, "r2"))  # main grid only
+    row = s.training_seeds["endo-vmfusenet"]["0"]
+    assert set(row["train_seeds"]) == {"0", "1"}
+    assert row["translation_mm"]["min"] == pytest.approx(math.sqrt(3.0))
+    assert row["translation_mm"]["max"] == pytest.approx(2.0)
+    assert len(s.cells) == 2

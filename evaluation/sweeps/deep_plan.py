@@ -9,8 +9,9 @@ Endo-VMFuseNet is
 
 - ``BENCHMARK`` (default of the offset and noise sweeps): the benchmark's network, evaluated
   unchanged on every value's test part. That is the shipped checkpoint trained on the
-  ``benchmark`` preset's training part for this seed (:func:`deep.provider.obtain` over the shipped folder only,
-  the one ``fusionlab compare`` uses), or, without one, a network trained now on that training part
+  ``benchmark`` preset's training part for this seed (:func:`deep.provider.obtain` over the
+  shipped folder only, the one ``fusionlab compare`` uses), or, without one, a network trained
+  now on that training part
   (the benchmark dataset cached by :func:`evaluation.datasets.cached_preset`; time-capped). The
   sweep data are simulated in the benchmark's lab (checked: same seed, same set-up) with other
   motions, so the network meets the set-up it was trained in, in recordings it has never seen,
