@@ -290,12 +290,13 @@ class DeepConfig:
 #: axis in that frame), maps EVO through a hand-eye transform and scale it learns per camera and
 #: reads that calibrated base position as an input, and trains on 1000-frame sequences (the
 #: length of a benchmark test range). See ``deep/fuser.py`` for the measured ablations.
-#: The paper's network given what every method gets: the initial pose. The paper (after VINet)
-#: regresses the 6-DoF pose with a Euclidean loss on an Euler vector from the two sensor LSTMs and
-#: a core LSTM, nothing else changed; the anchor enters as the core LSTM's extra input at every
-#: frame: the anchor pose and EVO's motion composed onto it (``AnchorMode.INPUT``: EVO in an
-#: anchored frame, no calibration), argued in docs/conventions.md, "Deep methods".
-PAPER_CONFIG = DeepConfig(anchor=AnchorMode.INPUT)
+#: The paper's network given what every method gets: the initial pose. Nothing of the paper's
+#: network changes (two multi-rate LSTMs and a core LSTM of 200, Euler vector, Euclidean loss,
+#: 500-frame sequences); after VINet, the motion is composed from the start pose: EVO's motion
+#: composed onto the anchor is the core LSTM's extra input and the output is a correction to it
+#: (``AnchorMode.RESIDUAL``). Chosen over ``AnchorMode.INPUT`` on the validation part of
+#: development seed 0 (docs/conventions.md, "Deep methods").
+PAPER_CONFIG = DeepConfig(anchor=AnchorMode.RESIDUAL)
 #: The paper's network as it reads literally, without the initial pose (a sensitivity variant).
 UNANCHORED_CONFIG = DeepConfig()
 ANCHORED_CONFIG = DeepConfig(anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,

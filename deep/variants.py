@@ -44,7 +44,7 @@ class DeepVariant:
 #: The paper's configuration, given the initial pose every method gets: it decides the claims.
 PAPER = DeepVariant("endo-vmfusenet", "paper", PAPER_CONFIG, "benchmark-paper.pt",
                     "the paper's configuration, with the initial pose every method gets (EVO "
-                    "in the anchored frame as a core input)")
+                    "composed onto it, the network's output a correction)")
 #: Beyond the paper: :data:`deep.config.ANCHORED_CONFIG`.
 ANCHORED = DeepVariant("endo-vmfusenet-anchored", "anchored", ANCHORED_CONFIG,
                        "benchmark-anchored.pt",

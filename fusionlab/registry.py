@@ -89,6 +89,8 @@ def resolve(name: str) -> tuple[MethodSpec, bool]:
 def resolve_mode(name: str) -> tuple[MethodSpec, bool, bool]:
     """(spec, calibrated, anchored) for a registry name, or a ConfigError naming the known."""
     base, calibrated, anchored = name, True, True
+    if name in METHODS:  # a registered name that happens to end in a suffix is itself
+        return METHODS[name], True, True
     if name.endswith(UNCALIBRATED_SUFFIX):
         base, calibrated = name[: -len(UNCALIBRATED_SUFFIX)], False
     elif name.endswith(UNANCHORED_SUFFIX):

@@ -27,7 +27,8 @@ pytest.importorskip("fusionlab.sim.presets")
 #: variant -> translation mm / rotation deg / direction deg RMSE thresholds, about 4-7 % above
 #: the measured 3.22 / 104 / 27.9 and 2.49 / 4.11 / 3.18; the paper's configuration has no
 #: rotation threshold: without the anchor roll is a guess
-THRESHOLDS = {"endo-vmfusenet": (3.4, None, 30.0), "endo-vmfusenet-anchored": (2.6, 4.4, 3.4)}
+THRESHOLDS = {"endo-vmfusenet": (5.6, 8.0, 6.6), "endo-vmfusenet-anchored": (2.6, 4.4, 3.4),
+              "endo-vmfusenet-unanchored": (3.4, None, 30.0)}
 #: file -> (config it must be found for, thresholds): each variant's shipped checkpoint
 SHIPPED = {v.shipped: (v.config, *THRESHOLDS[v.name]) for v in VARIANTS.values()}
 

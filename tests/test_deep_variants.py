@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 
 from deep.checkpoint import SHIPPED_DIR
-from deep.config import ANCHORED_CONFIG, DeepConfig
+from deep.config import ANCHORED_CONFIG, AnchorMode, DeepConfig
 from deep.fuser import EndoVMFuseNet
 from deep.provider import obtain
-from deep.variants import ANCHORED, PAPER, VARIANTS, variant
+from deep.variants import ANCHORED, PAPER, UNANCHORED, VARIANTS, variant
 from fusionlab.errors import ConfigError, UnavailableError
 from fusionlab.fuser import DeepPolicy, FitContext
 from fusionlab.options import option_specs
@@ -33,7 +33,9 @@ def test_one_variant_per_deep_registry_entry() -> None:
         assert isinstance(fuser, EndoVMFuseNet)
         assert fuser.variant is v and fuser.name == name and fuser.deep_config == v.config
         assert (SHIPPED_DIR / v.shipped).is_file()
-    assert PAPER.config == DeepConfig() and not PAPER.anchored
+    # the paper's network, nothing changed but the anchor (composed EVO, output a correction)
+    assert PAPER.config == DeepConfig(anchor=AnchorMode.RESIDUAL) and PAPER.anchored
+    assert UNANCHORED.config == DeepConfig() and not UNANCHORED.anchored
     assert ANCHORED.config == ANCHORED_CONFIG and ANCHORED.anchored
     # a dict config overrides single options of the variant's, a DeepConfig replaces it
     assert make_method(ANCHORED.name, {"hidden_size": 8}).deep_config == \
@@ -47,7 +49,8 @@ def test_variants_are_found_by_registry_name_or_train_key() -> None:
     with pytest.raises(ConfigError, match=r"unknown Endo-VMFuseNet variant 'nope'; known: "
                                           r"paper \(endo-vmfusenet\), anchored"):
         variant("nope")
-    assert PAPER.with_(num_threads=1).config == DeepConfig(num_threads=1)
+    assert variant("unanchored") is UNANCHORED
+    assert PAPER.with_(num_threads=1).config == PAPER.config.with_(num_threads=1)
 
 
 def test_every_config_field_is_an_option() -> None:
