@@ -69,7 +69,7 @@ def test_checkpoint_policy_without_a_fitting_checkpoint_is_unavailable(
     train, val = smoke.parts("paper", "train"), smoke.parts("paper", "validation")
     notes: list[str] = []
     with pytest.raises(UnavailableError, match=r"no checkpoint fits this split's training part "
-                                               r"\(dataset abc: benchmark.pt: "):
+                                               r"\(dataset abc: benchmark-paper.pt: "):
         obtain("paper", train, val, DeepPolicy.CHECKPOINT, dataset_fingerprint="abc",
                generator=generator_identity(smoke.attrs), note=notes.append)
     assert notes == []
