@@ -45,7 +45,7 @@ __all__ = ["BodyIncrements", "MagMeasurements", "evo_body_poses_V", "evo_body_in
            "mag_measurements_W", "prepare", "Prepared", "recording_measurements",
            "CalibratedFuser", "SampleLimits", "clean_sample", "usable_mask", "RepeatFilter",
            "MagGuard", "GuardConfig", "increment_plausible", "EvoTrack", "rotation_angle",
-           "screened_mag"]
+           "screened_mag", "gap_continuous"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -266,6 +266,52 @@ def rotation_angle(R: np.ndarray) -> float:
     return math.acos(max(-1.0, min(1.0, (float(R[0, 0] + R[1, 1] + R[2, 2]) - 1.0) / 2.0)))
 
 
+def _log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of a rotation matrix (scipy)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+# --- continuity across a short gap --------------------------------------------------------
+#: A gap of at most this many untracked frames may be a mere dropout (no relocalization): see
+#: :func:`gap_continuous`.
+CONTINUITY_MAX_GAP_FRAMES = 2
+#: Continuity tolerances per frame interval the span covers: EVO's increment across a gap may
+#: deviate from the constant body twist of the last increment before it by at most 0.35 deg
+#: and 0.2 mm per interval. Chosen on the benchmark's *training* parts (EVO with frames
+#: dropped at random, spans across 1-2 frames): 91 % (1 frame) and 86 % (2 frames) of the
+#: dropouts pass, while 0.1 % and 1 % pass once a relocalization error of the simulator's
+#: cameras (0.8-2 deg, 0.6-1.2 mm per axis) is added.
+CONTINUITY_ROT_RAD = math.radians(0.35)
+CONTINUITY_TRANS_M = 0.2e-3
+
+
+def gap_continuous(rate_rad_s: np.ndarray | None, rate_m_s: np.ndarray | None,
+                   dR: np.ndarray, dp: np.ndarray, span_s: float, gap_frames: int, *,
+                   max_gap_frames: int = CONTINUITY_MAX_GAP_FRAMES,
+                   rot_rad: float = CONTINUITY_ROT_RAD, trans_m: float = CONTINUITY_TRANS_M
+                   ) -> bool:
+    """Whether EVO's increment ``(dR, dp)`` across ``gap_frames`` untracked frames (over
+    ``span_s`` s) continues the body twist of the last increment before the gap (``rate_rad_s``,
+    ``rate_m_s``; body frame): then the gap is a dropout of frames, not a loss after which EVO
+    relocalized with an error, and the increment is as good as EVO's increments (its noise over
+    the frames spanned, no relocalization error).
+
+    The test: ``|Log dR - omega T| <= rot_rad (g + 1)`` and ``|dp - v T| <= trans_m (g + 1)``
+    (``g + 1`` frame intervals), for ``1 <= g <= max_gap_frames``; without a rate (no tracked
+    increment right before the gap) it fails. A relocalization error smaller than the
+    tolerances may pass: it is then a small error with EVO's confidence, at most the tolerance.
+    """
+    if rate_rad_s is None or rate_m_s is None or not 1 <= gap_frames <= max_gap_frames:
+        return False
+    n = gap_frames + 1
+    er = _log_so3(np.asarray(dR, dtype=np.float64)) - np.asarray(rate_rad_s) * span_s
+    et = np.asarray(dp, dtype=np.float64) - np.asarray(rate_m_s) * span_s
+    return bool(math.sqrt(float(er @ er)) <= rot_rad * n
+                and math.sqrt(float(et @ et)) <= trans_m * n)
+
+
 class EvoTrack:
     """Sorts EVO frames, one at a time, into a trusted chain: unflagged jumps and wrong matches
     are kept out of it.
@@ -281,18 +327,24 @@ class EvoTrack:
     :meth:`step` returns ``(increment_ok, span)``: whether the plain increment from the
     previous frame may be used, and, when the frame links back to an anchor older than the
     previous frame (across a loss or a wrong match), ``(a, dR, dp, lost)``: the anchor's frame
-    index, EVO's increment from it and whether a loss lies in between. ``segment`` numbers
-    the chains; ``trusted`` says whether the last frame joined the chain.
+    index, EVO's increment from it and whether EVO may have relocalized in between (``lost``:
+    its increment then carries a relocalization error). A gap of a few untracked frames whose
+    increment continues the body twist before it (:func:`gap_continuous`) is a dropout, not a
+    relocalization: ``lost`` is False. ``segment`` numbers the chains; ``trusted`` says whether
+    the last frame joined the chain; ``n_dropouts`` counts the gaps found continuous.
     """
 
     def __init__(self, *, max_speed_m_s: float = MAX_SPEED_M_S,
                  max_rate_rad_s: float = MAX_RATE_RAD_S, reloc_trans_m: float = 1.5e-3,
                  reloc_rot_rad: float = math.radians(2.0), max_span_s: float = 10.0,
-                 max_suspects: int = 3) -> None:
+                 max_suspects: int = 3, continuity: bool = True) -> None:
         self.max_speed, self.max_rate = max_speed_m_s, max_rate_rad_s
         self.margin_m = 5.0 * math.sqrt(3.0) * reloc_trans_m
         self.margin_rad = 5.0 * math.sqrt(3.0) * reloc_rot_rad
         self.max_span_s, self.max_suspects = max_span_s, max_suspects
+        self.continuity = continuity
+        #: the last trusted increment into the anchor, (dR, dp, dt), or None after a loss
+        self._last_inc: tuple[np.ndarray, np.ndarray, float] | None = None
         self._anchor: tuple[int, float, np.ndarray, np.ndarray] | None = None
         self._prev: tuple[int, float, np.ndarray, np.ndarray] | None = None
         self._lost = False
@@ -301,6 +353,7 @@ class EvoTrack:
         self.segment = 0
         self.trusted = False
         self.n_jumps = 0  #: frames kept out of the chain (wrong matches, jumps)
+        self.n_dropouts = 0  #: gaps whose increment continues the motion (no relocalization)
 
     def _plausible(self, a: tuple[int, float, np.ndarray, np.ndarray], t: float,
                    R: np.ndarray, p: np.ndarray, lost: bool
@@ -329,18 +382,26 @@ class EvoTrack:
         a = self._anchor
         if a is None:
             self._anchor, self._lost, self._suspects = cur, False, 0
+            self._last_inc = None
             self.segment += 1
             self.trusted = True
             return False, None
         ok, dR, dp = self._plausible(a, t, cur[2], cur[3], self._lost)
         if ok:
-            span = None if a[0] == i - 1 else (a[0], dR, dp, self._lost)
+            lost = self._lost
+            if lost and self.continuity and self._dropout(a, cur, dR, dp):
+                lost = False
+                self.n_dropouts += 1
+            span = None if a[0] == i - 1 else (a[0], dR, dp, lost)
+            # the increment into the new anchor, for the next gap's continuity test
+            self._last_inc = None if lost else (dR, dp, float(t) - a[1])
             self._anchor, self._lost, self._suspects = cur, False, 0
             self.trusted = True
             return a[0] == i - 1, span
         self.n_jumps += 1
         if self._lost:  # relocalized elsewhere: a new chain starts here
             self._anchor, self._lost, self._suspects = cur, False, 0
+            self._last_inc = None
             self.segment += 1
             self.trusted = True
             return False, None
@@ -350,11 +411,25 @@ class EvoTrack:
             inc_ok = self._plausible(prev, t, cur[2], cur[3], False)[0]
         if self._suspects >= self.max_suspects:  # EVO keeps the jump: restart the chain here
             self._anchor, self._suspects = cur, 0
+            self._last_inc = None
             self.segment += 1
             self.trusted = True
         else:
             self.trusted = False
         return inc_ok, None
+
+    def _dropout(self, a: tuple[int, float, np.ndarray, np.ndarray],
+                 cur: tuple[int, float, np.ndarray, np.ndarray], dR: np.ndarray,
+                 dp: np.ndarray) -> bool:
+        """Does the increment from the anchor across the gap continue the last increment's
+        body twist (:func:`gap_continuous`)?"""
+        if self._last_inc is None:
+            return False
+        R0, p0, dt0 = self._last_inc
+        if not dt0 > 0:
+            return False
+        return gap_continuous(_log_so3(R0) / dt0, p0 / dt0, dR, dp, cur[1] - a[1],
+                              cur[0] - a[0] - 1)
 
 
 # --- the magnetic guard: stuck outputs, clock jumps -------------------------------------------
