@@ -444,9 +444,13 @@ class GuardConfig:
     difference of two 10-sample means at the benchmark's 1 mm noise); below ``stuck_ratio``
     of EVO's displacement the sensor is stuck (its samples are dropped until it moves again:
     above ``moving_ratio``). The run is taken to have started at the earliest sample that stays
-    within ``stuck_radius_m`` of the stuck value. Chosen on the benchmark's *training* parts:
-    0.04 % of the clean samples dropped, a stuck output with 0.5 mm noise found within
-    1-2 s (40-100 samples).
+    within ``stuck_radius_m`` of the stuck value, going back until ``stuck_onset_run`` (3)
+    consecutive samples lie outside it: a stuck output with 0.5 mm noise puts about one sample
+    in a hundred beyond 2 mm of its mean (the mean itself is noisy), so a single one must not
+    end the run (on the benchmark's training parts with mag-stuck-noisy injected, 2 of 20
+    onsets came out more than 0.2 s late with the first outside sample ending the run, 0 with
+    three). Chosen on the benchmark's *training* parts: 0.1 % of the clean samples dropped, a
+    stuck output with 0.5 mm noise found within 1-2 s (40-100 samples).
 
     Clock jump: a step between consecutive magnetic timestamps above ``clock_gap_s`` is either
     a dropout (samples lost) or the clock jumping by the step less one period (nothing lost).
@@ -462,6 +466,7 @@ class GuardConfig:
     stuck_min_motion_m: float = 3.0e-3
     stuck_ratio: float = 0.25
     stuck_radius_m: float = 2.0e-3
+    stuck_onset_run: int = 3
     moving_ratio: float = 0.6
     average_s: float = 0.2
     stuck_every: int = 5
@@ -625,14 +630,22 @@ class MagGuard:
 
     def _onset(self, t: float, m_now: np.ndarray) -> None:
         """When the output got stuck: the earliest received sample of the run that stays
-        within ``stuck_radius_m`` of the stuck value (the samples since then were used before
-        the detection; :attr:`stuck_runs` and :attr:`new_stuck` tell the fuser)."""
+        within ``stuck_radius_m`` of the stuck value, the run ending (going back in time) at
+        ``stuck_onset_run`` consecutive samples outside it (a single noisy sample of a stuck
+        output does not end it). The samples since then were used before the detection;
+        :attr:`stuck_runs` and :attr:`new_stuck` tell the fuser."""
         r2 = self.cfg.stuck_radius_m ** 2
+        need = max(1, int(self.cfg.stuck_onset_run))
         t_on = t
+        outside = 0
         for _, ts, q, _ in reversed(self._mag):
             d = q - m_now
             if float(d @ d) > r2:
-                break
+                outside += 1
+                if outside >= need:
+                    break
+                continue
+            outside = 0
             t_on = ts
         self.stuck_runs.append((t_on, t))
         self.new_stuck = t_on

@@ -35,7 +35,10 @@ robust **span** factor of EVO's increment from the last trusted frame ties the f
 tracking loss or a wrong match (EVO's noise plus the relocalization error), with no bridge into
 it. Magnetic samples pass :class:`baselines.common.MagGuard` (a stuck output against EVO's
 motion is dropped; a magnetic clock jump is detected and re-locked online, the samples then
-attached to the frames of their corrected times). Magnetic and EVO factors are Huber-robust.
+attached to the frames of their corrected times). The stuck samples used before the guard found
+the run are taken back: the batch smoother leaves them out with hindsight, iSAM2 removes their
+factors at the frame of the detection (``removeFactorIndices``; the poses already output stay).
+Magnetic and EVO factors are Huber-robust.
 Levenberg-Marquardt starts from a causal complementary estimate (EVO pulled toward the magnetic
 samples) instead of EVO dead reckoning, and a consistency check flags frames whose pose the
 magnetic samples contradict (invalid, not a confident wrong pose). iSAM2 retries an update that
@@ -57,6 +60,7 @@ import bisect
 import dataclasses
 import math
 import time
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from enum import Enum
@@ -197,8 +201,10 @@ class GraphConfig:
         Across a tracking loss of at most ``max_span_s``, a robust between factor of EVO's
         increment from the last tracked frame before the loss to the first one after it, with
         EVO's noise plus its relocalization error (2 deg, 1.5 mm per axis, as the filters'),
-        unless that increment is itself a jump. The span alone ties the loss's last frame (no
-        bridge factor into it: the bridges' free roll would leak into it).
+        unless that increment is itself a jump; across a dropout of one or two frames whose
+        increment continues the motion (:func:`baselines.common.gap_continuous`) EVO's noise
+        alone. The span alone ties the loss's last frame (no bridge factor into it: the
+        bridges' free roll would leak into it).
     mag_guard:
         Screen the magnetic samples with :class:`baselines.common.MagGuard` (a stuck output
         against EVO's motion; magnetic clock jumps re-locked online, the samples then attached
@@ -329,6 +335,11 @@ class GraphInputs:
     n_jumps: int = 0  #: EVO increments refused as jumps
     guard: dict[str, int] | None = None  #: the magnetic guard's counters
     n_skipped: int = 0  #: samples flagged valid that could not be used (bad values, repeats)
+    #: (K,) camera time of each factor's sample (clock-jump corrected); empty: unknown
+    mag_t: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    #: (frame, onset) of each stuck run the guard found: at that frame's update the magnetic
+    #: factors of samples since the onset are taken back (removed from the iSAM2 problem)
+    takebacks: tuple[tuple[int, float], ...] = ()
 
     def __len__(self) -> int:
         return len(self.t)
@@ -449,6 +460,7 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
     t_used = t_base.copy()
     min_release = np.searchsorted(evo.t, t_base, side="left")
     guard_counts = None
+    takebacks: list[tuple[int, float]] = []
     if config.mag_guard and len(valid):
         guard = MagGuard(calib.p_BM_m, calib.noise.mag_pos_m)
         keep = np.zeros(len(valid), bool)
@@ -461,6 +473,9 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
                                       for q in range(bounds[i], bounds[i + 1])])
             for tq, _, q in released:
                 keep[q], t_used[q], min_release[q] = True, tq, i
+            if guard.new_stuck is not None:  # found stuck at frame i: take back since onset
+                takebacks.append((i, float(guard.new_stuck)))
+                guard.new_stuck = None
         keep[bounds[n]:] = True  # after the last frame: dropped by the association anyway
         if hindsight:  # a smoother: the stuck samples used before each detection go too
             for t_on, t_det in guard.stuck_runs:
@@ -479,6 +494,7 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
         mag_m_W=mag.m_W[s][order], lever_B=a["lever_B"][order], axis_B=a["axis_B"][order],
         weight=a["weight"][order], n_dropped=int(mag.valid.sum()) - n_used,
         spans=tuple(spans), n_jumps=track.n_jumps, guard=guard_counts,
+        mag_t=t_used[a["sample"]][order], takebacks=() if hindsight else tuple(takebacks),
     )
 
 
@@ -493,6 +509,7 @@ class _MagFactor:
     lever_B: np.ndarray
     axis_B: np.ndarray
     weight: float
+    t: float = math.nan  #: camera time of the sample (for a take-back)
 
 
 @dataclass(frozen=True, eq=False)
@@ -506,11 +523,15 @@ class _Frame:
     inc_valid: bool
     mag: tuple[_MagFactor, ...]  #: the magnetic factors released at this frame
     span: tuple[int, np.ndarray, np.ndarray, bool] | None = None  #: see GraphInputs.spans
+    #: onset of a stuck run found at this frame: the factors of its samples are taken back
+    takeback: float | None = None
 
 
 def _mag_factors(inp: GraphInputs, idx: Sequence[int] | np.ndarray) -> tuple[_MagFactor, ...]:
+    has_t = len(inp.mag_t) == len(inp.mag_frame)
     return tuple(_MagFactor(int(inp.mag_frame[j]), inp.mag_p_W[j], inp.mag_m_W[j],
-                            inp.lever_B[j], inp.axis_B[j], float(inp.weight[j])) for j in idx)
+                            inp.lever_B[j], inp.axis_B[j], float(inp.weight[j]),
+                            float(inp.mag_t[j]) if has_t else math.nan) for j in idx)
 
 
 def _frames(inp: GraphInputs) -> list[_Frame]:
@@ -519,9 +540,12 @@ def _frames(inp: GraphInputs) -> list[_Frame]:
     bounds = np.searchsorted(inp.mag_release[order], np.arange(len(inp) + 1))
     dt = np.concatenate([[0.0], np.diff(inp.t)])
     spans = inp.spans or (None,) * len(inp)
+    takeback: dict[int, float] = {}
+    for i, t_on in inp.takebacks:
+        takeback[i] = min(t_on, takeback.get(i, t_on))
     return [_Frame(i, float(dt[i]), inp.inc_rotvec[i], inp.inc_trans_m[i],
                    bool(inp.inc_valid[i]) if i > 0 else False,
-                   _mag_factors(inp, order[bounds[i]:bounds[i + 1]]), spans[i])
+                   _mag_factors(inp, order[bounds[i]:bounds[i + 1]]), spans[i], takeback.get(i))
             for i in range(len(inp))]
 
 
@@ -692,7 +716,13 @@ class _Isam2Engine:
         self._last_pose: gtsam.Pose3 | None = None
         self._last_inc: _Frame | None = None
         self._poses: dict[int, gtsam.Pose3] = {}  #: recent outputs (the guess after a loss)
+        #: (sample time, iSAM2 factor indices) of the magnetic factors added, in order, for a
+        #: take-back (kept for the guard's history: a stuck run starts within it)
+        self._mag_index: deque[tuple[float, list[int]]] = deque()
+        self._t_newest = -math.inf
+        self._history_s = GuardConfig().history_s
         self.failed_updates = 0
+        self.taken_back = 0  #: magnetic factors removed after a stuck run was found
         self.update_s: list[float] = []  #: wall time of each add_frame (s)
         #: CPU time of each add_frame (s): on a shared machine, free of time-slice preemption
         self.update_cpu_s: list[float] = []
@@ -721,15 +751,30 @@ class _Isam2Engine:
                 self._last_inc = fr
         graph.add(factor)
         values.insert(X(fr.i), guess)
+        sizes = []
         for f in fr.mag:
+            n0 = graph.size()
             self.factors.add_magnetic(graph, f)
+            sizes.append(graph.size() - n0)
+        remove = self._take_back(fr.takeback) if fr.takeback is not None else []
         try:
-            self.isam.update(graph, values)
+            result = self.isam.update(graph, values, remove)
         except RuntimeError:  # an indeterminate system: this frame without its magnetic data
             self.failed_updates += 1
             graph = gtsam.NonlinearFactorGraph()
             graph.add(factor)
-            self.isam.update(graph, values)
+            self.isam.update(graph, values, remove)
+        else:
+            idx = list(result.getNewFactorsIndices())[1:]
+            for f, k in zip(fr.mag, sizes, strict=True):
+                self._mag_index.append((f.t, idx[:k]))
+                idx = idx[k:]
+            for f in fr.mag:
+                if math.isfinite(f.t):
+                    self._t_newest = max(self._t_newest, f.t)
+            horizon = self._t_newest - self._history_s
+            while self._mag_index and not self._mag_index[0][0] >= horizon:
+                self._mag_index.popleft()
         pose = self.isam.calculateEstimatePose3(X(fr.i))
         self._poses[fr.i] = pose
         self._poses.pop(fr.i - int(self.config.max_span_s * 200) - 1, None)
@@ -738,6 +783,20 @@ class _Isam2Engine:
         self.update_s.append(time.perf_counter() - t0)
         self.update_cpu_s.append(time.thread_time() - c0)
         return pose
+
+    def _take_back(self, t_on: float) -> list[int]:
+        """Indices of the magnetic factors of samples at or after ``t_on`` (a stuck run found
+        now: the stuck samples used before the detection), forgotten here once removed."""
+        keep: deque[tuple[float, list[int]]] = deque()
+        out: list[int] = []
+        for t_s, idx in self._mag_index:
+            if t_s >= t_on:
+                out += idx
+            else:
+                keep.append((t_s, idx))
+        self._mag_index = keep
+        self.taken_back += len(out)
+        return out
 
     def smoothed(self, extra_updates: int) -> tuple[np.ndarray, np.ndarray]:
         """The whole trajectory after ``extra_updates`` more iSAM2 iterations (not causal)."""
@@ -982,6 +1041,7 @@ class GraphISAM2(_GraphFuser):
         consistent = self._consistent(inp, R, p)
         info["n_inconsistent"] = int((valid & ~consistent).sum())
         info["failed_updates"] = engine.failed_updates
+        info["mag_factors_taken_back"] = engine.taken_back
         valid &= consistent
         ms = np.asarray(engine.update_s[start:]) * 1e3
         cpu = np.asarray(engine.update_cpu_s[start:]) * 1e3
@@ -1057,7 +1117,8 @@ class GraphISAM2Stream(StreamingFuser):
     @property
     def counters(self) -> dict[str, Any]:
         return {"skipped": self.skipped, "n_jumps": self.n_jumps,
-                "failed_updates": self._engine.failed_updates, **self._guard.counters}
+                "failed_updates": self._engine.failed_updates,
+                "mag_factors_taken_back": self._engine.taken_back, **self._guard.counters}
 
     @property
     def update_s(self) -> list[float]:
@@ -1114,10 +1175,11 @@ class GraphISAM2Stream(StreamingFuser):
             rv, tr, ok = gtsam.Rot3.Logmap(d.rotation()), np.array(d.translation()), True
         self._guard.frame(t_i, R_np, p_np)
         mags = self._release(i, t_i, rv, tr)
+        takeback, self._guard.new_stuck = self._guard.new_stuck, None
         if self._first is None and mags:
             self._first = mags[0]
         fr = _Frame(i, 0.0 if self._t_prev is None else t_i - self._t_prev, rv, tr, ok, mags,
-                    span)
+                    span, takeback)
         self._T_VB_prev, self._t_prev, self._n = T_VB, t_i, i + 1
         if not self._started:
             if self._first is None:
@@ -1132,7 +1194,7 @@ class GraphISAM2Stream(StreamingFuser):
                     Rotation.from_quat(pose.rotation().toQuaternion().coeffs()))
 
     def _factor(self, frame: int, beta: float, to_next: bool, rv: np.ndarray, tr: np.ndarray,
-                p_W: np.ndarray, m_W: np.ndarray, weight: float) -> _MagFactor:
+                p_W: np.ndarray, m_W: np.ndarray, weight: float, t_s: float) -> _MagFactor:
         """One sample's factor; the same equations as :func:`_compensation`, with gtsam."""
         if to_next:  # D = (Exp(-(1 - beta) w), -(1 - beta) R^T t)
             R_D = gtsam.Rot3.Expmap((beta - 1.0) * rv)
@@ -1141,7 +1203,7 @@ class GraphISAM2Stream(StreamingFuser):
             R_D = gtsam.Rot3.Expmap(beta * rv)
             t_D = beta * tr
         return _MagFactor(frame, p_W, m_W, t_D + R_D.rotate(self._p_BM), R_D.rotate(self._m_B),
-                          weight)
+                          weight, t_s)
 
     def _release(self, i: int, t_i: float, rv: np.ndarray, tr: np.ndarray
                  ) -> tuple[_MagFactor, ...]:
@@ -1165,20 +1227,22 @@ class GraphISAM2Stream(StreamingFuser):
             if k == 0:  # before the first frame: attach uncompensated, or drop
                 if self._times[0] - t_s <= self.config.max_lead_s:
                     out.append(self._factor(0, 1.0, True, np.zeros(3), np.zeros(3), p_W, m_W,
-                                            1.0))
+                                            1.0, t_s))
                 continue
             t_a, t_b = self._times[k - 1], self._times[k]
             beta = (t_s - t_a) / (t_b - t_a)
             w, t = self._incs[k]
             if assoc is MagAssociation.NEXT_FRAME:
-                out.append(self._factor(k, beta, True, w, t, p_W, m_W, 1.0))
+                out.append(self._factor(k, beta, True, w, t, p_W, m_W, 1.0, t_s))
             elif assoc is MagAssociation.NEAREST:
                 nxt = beta >= 0.5
-                out.append(self._factor(k if nxt else k - 1, beta, nxt, w, t, p_W, m_W, 1.0))
+                out.append(self._factor(k if nxt else k - 1, beta, nxt, w, t, p_W, m_W, 1.0,
+                                        t_s))
             else:  # INTERPOLATE: (1 - beta) on X(k-1), beta on X(k); ordered prev, next
                 if beta < 1.0:
-                    out.append(self._factor(k - 1, beta, False, w, t, p_W, m_W, 1.0 - beta))
-                out.append(self._factor(k, beta, True, w, t, p_W, m_W, beta))
+                    out.append(self._factor(k - 1, beta, False, w, t, p_W, m_W, 1.0 - beta,
+                                            t_s))
+                out.append(self._factor(k, beta, True, w, t, p_W, m_W, beta, t_s))
         return tuple(out)
 
 

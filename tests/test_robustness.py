@@ -127,3 +127,86 @@ def test_graph_spans_across_dropouts_carry_no_relocalization(smoke: Dataset,
     spans = [s for s in inp.spans if s is not None]
     assert spans and sum(not s[3] for s in spans) >= 0.7 * len(spans)
     assert all(math.isfinite(float(np.sum(s[1]) + np.sum(s[2]))) for s in spans)
+
+
+# --- the magnetic guard: a stuck output, its onset, and the take-back -------------------------
+
+P_BM = np.array([0.0005, -0.0002, -0.012])
+
+
+def _guard_run(stuck_at: float | None, noise_m: float, outliers: tuple[float, ...] = ()
+               ) -> tuple[object, list[float], int]:
+    """A capsule moving at 10 mm/s (EVO exact); magnetic samples at 50 Hz with 1 mm noise, from
+    ``stuck_at`` s on stuck at the magnet's position then plus ``noise_m``; samples at the
+    times in ``outliers`` (s after the onset) 2.5 mm off the stuck value. Returns the guard and
+    the times of the samples it let through, and the number of samples."""
+    from baselines.common import MagGuard
+
+    rng = np.random.default_rng(7)
+    guard = MagGuard(P_BM, 1e-3)
+    v = np.array([0.01, 0.0, 0.0])
+    used: list[float] = []
+    t_mag = 0.0
+    stuck_p = None
+    n = 0
+    for i in range(int(12 * RATE_HZ)):
+        t = i / RATE_HZ
+        guard.frame(t, np.eye(3), v * t)
+        batch = []
+        while t_mag <= t + 1e-9:
+            p = v * t_mag + P_BM + rng.normal(0.0, 1e-3, 3)
+            if stuck_at is not None and t_mag >= stuck_at:
+                if stuck_p is None:
+                    stuck_p = v * t_mag + P_BM
+                p = stuck_p + rng.normal(0.0, noise_m, 3)
+                if any(abs(t_mag - stuck_at - o) < 1e-6 for o in outliers):
+                    p = stuck_p + np.array([2.5e-3, 0.0, 0.0])
+            batch.append((t_mag, p))
+            n += 1
+            t_mag = round(t_mag + 0.02, 9)
+        used += [s[0] for s in guard.samples(batch)]
+    return guard, used, n
+
+
+def test_guard_finds_a_stuck_output_and_its_onset() -> None:
+    guard, used, _ = _guard_run(5.0, 0.5e-3, outliers=(0.3, 0.64))
+    assert len(guard.stuck_runs) == 1
+    onset, found = guard.stuck_runs[0]
+    assert 5.0 < found < 7.0  # found within 2 s
+    # a sample beyond the radius inside the run (a noisy stuck output) does not end it
+    assert 4.7 <= onset <= 5.02
+    assert max(t for t in used if t > 4.0) <= found + 1e-9  # nothing used after it is found
+
+
+def test_guard_is_quiet_on_a_moving_output() -> None:
+    guard, used, n = _guard_run(None, 0.0)
+    assert guard.stuck_runs == [] and guard.counters["stuck_dropped"] == 0
+    assert len(used) == n
+
+
+def test_isam2_takes_back_the_stuck_samples(smoke: Dataset, calib: Calibration) -> None:
+    """mag-stuck-noisy: the factors of the samples between the stuck run's onset and its
+    detection are removed from iSAM2 (the batch API and the stream alike); none on clean
+    data."""
+    from baselines.common import recording_measurements
+    from baselines.calibration import clock_for
+    from baselines.graph import GraphISAM2
+
+    fault = F.FAULTS["mag-stuck-noisy"]
+    fuser = GraphISAM2(calibration=calib)
+    n_taken = 0
+    for rec in smoke.parts("paper", "test")[:2]:
+        t0 = rec.gt.poses[0]
+        clean = fuser.estimate(rec.stripped(), initial_pose=t0)
+        assert clean.info["mag_factors_taken_back"] == 0
+        bad = fault.apply(rec, F.fault_rng(0, fault.name, rec.name)).stripped()
+        e = fuser.estimate(bad, initial_pose=t0)
+        n_taken += e.info["mag_factors_taken_back"]
+        assert np.isfinite(e.trajectory.positions_m).all()
+        stream = fuser.stream(initial_pose=t0, recording=bad)
+        out = [p for m in recording_measurements(bad, clock_for(calib, bad))
+               if (p := stream.push(m)) is not None]
+        assert stream.counters["mag_factors_taken_back"] == e.info["mag_factors_taken_back"]
+        np.testing.assert_allclose(np.array([p.translation for p in out]),
+                                   e.trajectory.positions_m, atol=1e-10)
+    assert n_taken > 0
