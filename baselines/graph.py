@@ -47,7 +47,9 @@ GTSAM finds indeterminate without that frame's magnetic factors.
 Solvers. :class:`GraphBatch` builds the whole graph and runs Levenberg-Marquardt (a smoother).
 :class:`GraphISAM2` adds each frame's factors as the frame arrives (a sample is released at the
 first frame at or after it) and records the newest pose right after each update: causal, earlier
-outputs are never revised. Both build the identical graph, so they agree at the last frame.
+outputs are never revised. Both build the same graph, but for the smoother's tighter bridge
+across tracking losses (:attr:`GraphConfig.smoother_bridge_speed_m_s`) and its hindsight on
+stuck magnetic samples; with the same bridge they agree at the last frame.
 
 Speed (this 2-core machine, 3000 frames, ~14 800 factors): batch 0.3-0.5 s per recording (LM
 4-6 iterations with fitted noise); iSAM2 0.24 ms per frame on average, 99th percentile 0.8 ms
@@ -164,6 +166,15 @@ class GraphConfig:
         earlier ones, and samples after the last frame, are dropped.
     bridge, bridge_speed_m_s, bridge_rate_rad_s:
         The factor across tracking losses and its sigmas per second (sigma = rate * dt).
+    smoother_bridge_speed_m_s:
+        The batch smoother's ``bridge_speed_m_s`` (None: the same). A smoother has the samples
+        on both sides of every pose and gains from a tighter random walk across a loss (the
+        magnetic samples' errors are correlated over ~0.3 s, so more of their scatter is
+        noise than the per-sample sigma says), where the causal solver's newest pose would
+        lag behind a moving capsule. 10 mm/s, chosen on the benchmark's *training* parts
+        with a 30 s EVO loss injected (graph-batch translation RMSE 1.81 mm at 20 mm/s, 1.63
+        at 10, 1.25 vs 1.33 at 7.5 on half of them; clean 0.914 -> 0.883 mm); iSAM2 on the
+        same parts gets worse with it (1.48 -> 1.68 mm), so it keeps ``bridge_speed_m_s``.
     prior_trans_m, prior_rot_rad:
         Sigma of the prior at a given ``initial_pose`` (ground truth: tight).
     free_prior_trans_m, free_prior_tilt_rad, free_prior_roll_rad:
@@ -239,6 +250,7 @@ class GraphConfig:
     bridge: LossBridge = LossBridge.ZERO_MOTION
     bridge_speed_m_s: float = 0.02
     bridge_rate_rad_s: float = math.radians(60.0)
+    smoother_bridge_speed_m_s: float | None = 0.01
     prior_trans_m: float = 1.0e-4
     prior_rot_rad: float = math.radians(0.05)
     free_prior_trans_m: float = 0.01
@@ -297,6 +309,10 @@ class GraphConfig:
                 raise ConfigError(f"GraphConfig.{name} must be >= 1")
         if int(self.isam2_smoothed_updates) < 0:
             raise ConfigError("GraphConfig.isam2_smoothed_updates must be >= 0")
+        v = self.smoother_bridge_speed_m_s
+        if v is not None and not (math.isfinite(float(v)) and float(v) > 0):
+            raise ConfigError(f"GraphConfig.smoother_bridge_speed_m_s must be finite and > 0 "
+                              f"or None, got {v!r}")
 
     @classmethod
     def from_any(cls, config: GraphConfig | Mapping[str, Any] | None) -> GraphConfig:
@@ -916,6 +932,8 @@ class GraphBatch(_GraphFuser):
         if self.calibration is None:
             raise MethodError(f"method '{self.name}' has no calibration: call fit() first")
         cfg = self.config
+        if cfg.smoother_bridge_speed_m_s is not None:
+            cfg = dataclasses.replace(cfg, bridge_speed_m_s=cfg.smoother_bridge_speed_m_s)
         f = _Factors(cfg, self.calibration)
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()

@@ -169,9 +169,10 @@ def test_association_modes() -> None:
 
 # --- cross-checks: batch vs iSAM2, streaming vs batch API, causality --------------------------
 
+#: Tight solver tolerances, and the smoother's bridge as iSAM2's: the very same graph.
 TIGHT = dict(isam2_relinearize_rot_rad=1e-4, isam2_relinearize_trans_m=1e-5,
              isam2_partial_relinearization_check=False, lm_relative_tol=1e-10,
-             lm_max_iterations=100)
+             lm_max_iterations=100, smoother_bridge_speed_m_s=None)
 
 
 def test_batch_and_isam2_agree_at_the_last_frame(test_parts: list[Recording],
@@ -478,6 +479,9 @@ def test_config_validation_and_mapping() -> None:
         GraphConfig(robust_k=-1.0)
     with pytest.raises(ConfigError, match="unknown GraphConfig"):
         GraphConfig.from_any({"huber": 1.0})
+    with pytest.raises(ConfigError, match="smoother_bridge_speed_m_s"):
+        GraphConfig(smoother_bridge_speed_m_s=0.0)
+    assert GraphConfig(smoother_bridge_speed_m_s=None).smoother_bridge_speed_m_s is None
 
 
 def test_registry_modes(test_parts: list[Recording], calib: Calibration) -> None:
