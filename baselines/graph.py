@@ -110,7 +110,6 @@ __all__ = [
     "recording_measurements",
     "oracle_noise",
     "bench_graph",
-    "bench_rows",
 ]
 
 
@@ -1368,32 +1367,3 @@ def bench_graph(recording: Recording, *, calibration: Calibration | None = None,
     out["stream_ms_per_frame"] = 1e3 * out["stream_total_s"] / n
     return out
 
-
-def bench_rows(quick: bool = False) -> list[dict[str, Any]]:
-    """Rows for :mod:`evaluation.bench`: one simulated recording (3000 frames; 600 if quick)."""
-    from fusionlab.sim.simulate import SimConfig, draw_lab, simulate_recording
-
-    sim = SimConfig()
-    n_frames = 600 if quick else 3000
-    rec = simulate_recording(sim, draw_lab(sim, 0), seed=0, stomach=0, camera=0,
-                             n_frames=n_frames)
-    b = bench_graph(rec, repeats=1 if quick else 3)
-    span = b["duration_s"]
-    what = f"{b['n_frames']} frames, {b['n_factors']} factors"
-    return [
-        dict(component="graph", figure=f"graph-batch per recording ({what})",
-             value=b["batch_total_s"], unit="s", reference="recorded time", reference_value=span,
-             ratio=span / b["batch_total_s"], aim="<= 1 s per 3000-frame recording",
-             note=f"LM {b['batch_lm_iterations']} iterations; build {b['batch_build_s']:.3f} s"),
-        dict(component="graph", figure="graph-isam2 update per frame (mean)",
-             value=b["isam2_update_ms_mean"], unit="ms", reference="camera frame period",
-             reference_value=1e3 * span / max(b["n_frames"] - 1, 1),
-             ratio=1e3 * span / max(b["n_frames"] - 1, 1) / b["isam2_update_ms_mean"],
-             aim="<= 1 ms", note=f"p99 {b['isam2_update_ms_p99']:.2f} ms (CPU time: mean "
-             f"{b['isam2_update_cpu_ms_mean']:.3f}, p99 {b['isam2_update_cpu_ms_p99']:.2f})"),
-        dict(component="graph", figure="graph-isam2 streaming per frame (push, all samples)",
-             value=b["stream_ms_per_frame"], unit="ms", reference="camera frame period",
-             reference_value=1e3 * span / max(b["n_frames"] - 1, 1),
-             ratio=1e3 * span / max(b["n_frames"] - 1, 1) / b["stream_ms_per_frame"],
-             aim="<= 1 ms"),
-    ]

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from baselines.calibration_types import Calibration
-from baselines.common import EvoTrack, gap_continuous, prepare
+from baselines.calibration import clock_for
+from baselines.calibration.types import Calibration
+from baselines.common import EvoTrack, gap_continuous, prepare, recording_measurements
 from evaluation import faults as F
 from fusionlab.types import Dataset, Recording
 
@@ -188,8 +189,8 @@ def test_isam2_takes_back_the_stuck_samples(smoke: Dataset, calib: Calibration) 
     """mag-stuck-noisy: the factors of the samples between the stuck run's onset and its
     detection are removed from iSAM2 (the batch API and the stream alike); none on clean
     data."""
-    from baselines.common import recording_measurements
     from baselines.calibration import clock_for
+    from baselines.common import recording_measurements
     from baselines.graph import GraphISAM2
 
     fault = F.FAULTS["mag-stuck-noisy"]
@@ -210,3 +211,33 @@ def test_isam2_takes_back_the_stuck_samples(smoke: Dataset, calib: Calibration) 
         np.testing.assert_allclose(np.array([p.translation for p in out]),
                                    e.trajectory.positions_m, atol=1e-10)
     assert n_taken > 0
+
+
+@pytest.fixture(scope="module")
+def dropout_calib(smoke: Dataset) -> Calibration:
+    return Calibration.from_truth(list(smoke.recordings.values()))
+
+
+def test_ekf_replays_evo_dropouts_without_relocalization(
+        smoke: Dataset, dropout_calib: Calibration) -> None:
+    """Single invalid EVO frames (evo-invalid-nan) are replayed as dropouts, not bridged as
+    relocalizations; the simulator's own losses (5+ frames) stay bridges; stream = batch."""
+    from baselines.filters import EKF
+
+    fault = F.FAULTS["evo-invalid-nan"]
+    calib = dropout_calib
+    fuser = EKF(calibration=calib)
+    for rec in smoke.parts("paper", "test")[:2]:
+        t0 = rec.gt.poses[0]
+        clean = fuser.estimate(rec.stripped(), initial_pose=t0)
+        bad = fault.apply(rec, F.fault_rng(0, fault.name, rec.name)).stripped()
+        e = fuser.estimate(bad, initial_pose=t0)
+        gaps = int((rec.evo.valid & ~bad.evo.valid).sum())
+        assert e.info["replays"] - clean.info["replays"] >= 0.7 * gaps
+        assert e.info["bridges"] - clean.info["bridges"] <= 0.3 * gaps
+        assert np.isfinite(e.trajectory.positions_m).all()
+        stream = fuser.stream(initial_pose=t0, recording=bad)
+        out = [p for m in recording_measurements(bad, clock_for(calib, bad))
+               if (p := stream.push(m)) is not None]
+        np.testing.assert_allclose(np.array([p.translation for p in out]),
+                                   e.trajectory.positions_m, atol=1e-9)

@@ -152,6 +152,9 @@ class _Engine:
         if replay and not span.bridge:
             fs = self._replay(span, t, mags)
             c.replays += 1
+            if motion.kind is MotionKind.VELOCITY:  # a dropout: the chain follows EVO's span
+                sR, sp = self._snap_dr
+                self._dr_R, self._dr_p = sR @ span.dR, sp + sR @ span.dp
         else:
             fs = self._causal(motion, t, t_prev, mags)
             if replay and span.bridge:

@@ -17,6 +17,7 @@ import numpy as np
 
 from fusionlab.lie import so3_exp, so3_log
 
+from ..common import gap_continuous
 from .config import FilterConfig
 
 __all__ = ["MotionKind", "EvoSpan", "Motion", "MotionState", "advance_motion"]
@@ -128,9 +129,15 @@ def advance_motion(ms: MotionState, t: float, R_VB: np.ndarray | None, p_VB: np.
     phi = so3_log(dR)
     if not ms.tracking:  # first frame after a loss: a new segment; the increment may bridge it
         m = _velocity_motion(ms, t, dt, cfg)
-        bridge = EvoSpan(dR, dp, phi, ms.ref_t, k, True)
+        # a gap of a few frames whose increment continues the last accepted twist is a dropout,
+        # not a relocalization: replayed like skipped outlier frames (no relocalization error)
+        dropout = (ms.twist_known and ms.t_last_evo == ms.ref_t
+                   and gap_continuous(ms.last_omega, ms.last_vel, dR, dp, span, k - 1))
+        bridge = EvoSpan(dR, dp, phi, ms.ref_t, k, not dropout)
         new = replace(ms, t=t, i=i + 1, ref_R=R_VB, ref_p=p_VB, ref_t=t, ref_i=i, tracking=True,
                       acc_R=None, acc_p=None)
+        if dropout:
+            new = replace(new, last_omega=phi / span, last_vel=dp / span, t_last_evo=t)
         return new, Motion(m.dR, m.dp, m.phi, m.q, m.kind, False, bridge)
     outlier = False
     if ms.twist_known:
