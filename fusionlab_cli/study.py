@@ -46,6 +46,10 @@ def study_command(
                                "(comma-separated; seed 0 is the main grid's, the others add "
                                "deep-only cells to the training-seed table).")
     ] = "0",
+    train_seed_methods: Annotated[
+        str | None, typer.Option(help="The deep methods --train-seeds retrains (default: every "
+                                      "deep method in --methods).")
+    ] = None,
     backend: Annotated[
         str, typer.Option(help="ray (one task per cell; a local Ray unless --address) or "
                                "serial (in this process).")
@@ -101,9 +105,11 @@ def study_command(
     if extra:
         from fusionlab.registry import group_of
 
-        deep_names = tuple(n for n in names if group_of(n) == "deep")
+        deep_names = tuple(n for n in (parse_methods(train_seed_methods) or names)
+                           if group_of(n) == "deep")
         if not deep_names:
-            raise ConfigError("--train-seeds needs a deep method in --methods")
+            raise ConfigError("--train-seeds needs a deep method (--methods, "
+                              "--train-seed-methods)")
         # the long cells first: they train, and Ray starts them before the quick ones
         cells = [S.StudyCell(preset, seed_list[0], sp, deep_names, policy.value, t)
                  for sp in split_list for t in extra] + cells
