@@ -161,6 +161,8 @@ class OffsetSweep:
     offsets_s: tuple[float, ...]
     translation_mm: Mapping[str, Sequence[float | None]]
     rotation_deg: Mapping[str, Sequence[float | None]]
+    #: deep methods whose rows were left out: the sweep ran another network under that name
+    stale: tuple[str, ...] = ()
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> OffsetSweep:
@@ -506,7 +508,10 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
         sweep = offset_sweep
         add("C4", "No time synchronization needed", _sweep_checks(deep, sweep),
             source="clock-offset sweep",
-            notes=[other_deep(lambda f: _sweep_checks(f, sweep))])
+            notes=[other_deep(lambda f: _sweep_checks(f, sweep)),
+                   f"left out of the sweep: {', '.join(sweep.stale)} (the sweep evaluated "
+                   "another network under that name; run `fusionlab sweep offset` again)"
+                   if sweep.stale else None])
     else:
         c4 = [_compare(deep, "translation_mm", best_cal, "translation_mm", "matches"),
               _compare(deep, "rotation_deg", best_cal, "rotation_deg", "matches")]

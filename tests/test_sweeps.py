@@ -272,3 +272,18 @@ def test_cli_end_to_end(tmp_path: Path) -> None:
     assert d["protocol"]["noise_target"] == "hall"
     assert (out / "rmse_vs_noise.png").read_bytes()[:8] == PNG_MAGIC
     assert FACTORS[SweepKind.NOISE].display(3.0) == 3.0
+
+
+def test_a_sweep_of_another_network_under_the_same_name_is_stale() -> None:
+    from evaluation.sweeps.io import stale_deep_methods
+
+    def proto(name: str, checkpoint: str) -> dict:
+        return {name: {"source": "shipped checkpoint", "checkpoint": f"/x/{checkpoint}"}}
+
+    from deep.variants import VARIANTS
+
+    v = VARIANTS["endo-vmfusenet"]
+    assert stale_deep_methods({"protocol": {"deep_methods": proto(v.name, v.shipped)}}) == []
+    assert stale_deep_methods({"protocol": {"deep_methods": proto(v.name, "other.pt")}}) == \
+        [v.name]
+    assert stale_deep_methods({"protocol": {"deep_methods": proto("gone", "g.pt")}}) == ["gone"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -19,7 +19,7 @@ from .plots import plot_sweep
 if TYPE_CHECKING:
     from ..claims import OffsetSweep
 
-__all__ = ["write_sweep", "read_sweep", "read_offset_sweep"]
+__all__ = ["write_sweep", "read_sweep", "read_offset_sweep", "stale_deep_methods"]
 
 
 def write_sweep(result: SweepResult, out_dir: str | os.PathLike[str], *,
@@ -79,5 +79,28 @@ def read_offset_sweep(path: str | os.PathLike[str]) -> OffsetSweep:
     d = read_sweep(path)
     if d.get("kind") != SweepKind.OFFSET.value or "offset_sweep" not in d:
         raise ConfigError(f"a {d.get('kind')} sweep, not a clock-offset sweep", file=str(path))
-    return OffsetSweep.from_dict(d["offset_sweep"])
+    sweep = OffsetSweep.from_dict(d["offset_sweep"])
+    stale = stale_deep_methods(d)
+    if not stale:
+        return sweep
+    return OffsetSweep(sweep.offsets_s,
+                       {k: v for k, v in sweep.translation_mm.items() if k not in stale},
+                       {k: v for k, v in sweep.rotation_deg.items() if k not in stale},
+                       tuple(stale))
+
+
+def stale_deep_methods(d: Mapping[str, Any]) -> list[str]:
+    """Deep methods of a sweep's results whose network is not the one their name means now: a
+    shipped checkpoint other than the variant's (:mod:`deep.variants`), or a name no longer
+    registered. Their rows must not enter a claim about the current network."""
+    from deep.variants import VARIANTS
+
+    out = []
+    for name, info in ((d.get("protocol") or {}).get("deep_methods") or {}).items():
+        v = VARIANTS.get(name)
+        ck = (info or {}).get("checkpoint")
+        shipped = (info or {}).get("source") == "shipped checkpoint"
+        if v is None or (shipped and ck and Path(ck).name != v.shipped):
+            out.append(name)
+    return out
 
