@@ -24,13 +24,17 @@ magnet axis); baselines on the same data: magnetic-only 2.99 / - / 4.06, evo-onl
 4.35 / 3.27 / 2.74, a least-squares linear map of the raw magnetic sample to the body position
 3.00 mm (so 3 mm is what "learning T_WS and the lever arm" alone gives).
 
-Two configurations are registered and shipped:
+Three configurations are registered and shipped (:mod:`deep.variants`):
 
-- ``endo-vmfusenet`` (``benchmark.pt``): the paper's configuration. 3.22 / 104 / 27.9, roll
-  102 deg: without an anchor, roll about the capsule axis is unobservable (the magnetic stream is
-  5-DoF and EVO's origin differs in every recording), and with an Euler-vector L2 loss the
-  network averages over roll, which also corrupts the axis. It beats evo-only in translation,
-  not magnetic-only.
+- ``endo-vmfusenet`` (``benchmark-paper.pt``, :data:`deep.config.PAPER_CONFIG`): the paper's
+  network given the initial pose every method gets, the motion composed from it (anchor
+  ``residual``; docs/conventions.md, "Deep methods", says why). 5.30 / 7.55 / 6.26: worse than
+  either sensor alone in translation and than EVO in rotation.
+- ``endo-vmfusenet-unanchored`` (``benchmark.pt``): the paper's network read literally, without
+  the initial pose. 3.22 / 104 / 27.9, roll 102 deg: absolute Euler-vector regression with an
+  L2 loss averages over roll, which also corrupts the axis. That is a learning failure, not
+  physics: roll is observable without an anchor once the magnet axis turns (the unanchored EKF
+  recovers it; docs/conventions.md, "The one piece of ground truth a method gets").
 - ``endo-vmfusenet-anchored`` (``benchmark-anchored.pt``, :data:`deep.config.ANCHORED_CONFIG`):
   beyond the paper. 2.49 / 4.11 / 3.18: it beats both single sensors in translation (by 16 %
   and 43 %) and magnetic-only in direction (by 22 %), and does not beat evo-only in rotation
