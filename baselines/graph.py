@@ -77,6 +77,7 @@ from fusionlab.errors import ConfigError, MethodError
 from fusionlab.fuser import Estimate, Measurement, StreamingFuser, sample_time
 from fusionlab.geometry import Pose, angle_between, axis_to_rotation, interpolate_poses
 from fusionlab.options import config_from
+from fusionlab.lie import rotation_about
 from fusionlab.types import Recording, Trajectory
 
 from .calibration import clock_for
@@ -689,16 +690,6 @@ class _Factors:
         return gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Gaussian.Covariance(cov)), pose
 
 
-def _rodrigues(u: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation matrix of ``angle`` about the unit vector ``u``."""
-    x, y, z = float(u[0]), float(u[1]), float(u[2])
-    c, s_ = math.cos(angle), math.sin(angle)
-    k = 1.0 - c
-    return np.array([[c + x * x * k, x * y * k - z * s_, x * z * k + y * s_],
-                     [y * x * k + z * s_, c + y * y * k, y * z * k - x * s_],
-                     [z * x * k - y * s_, z * y * k + x * s_, c + z * z * k]])
-
-
 def _trajectory(t: np.ndarray, R: np.ndarray, p: np.ndarray, name: str, rec: str) -> Trajectory:
     return Trajectory(t, p, Rotation.from_matrix(R).as_quat(), name=name, recording=rec)
 
@@ -999,7 +990,7 @@ class GraphBatch(_GraphFuser):
                           a[0] * m[1] - a[1] * m[0]])
             sn = math.sqrt(float(c @ c))
             if sn > 1e-12:
-                R = _rodrigues(c / sn, gain * math.atan2(sn, cos)) @ R
+                R = rotation_about(c / sn, gain * math.atan2(sn, cos)) @ R
         return gtsam.Pose3(gtsam.Rot3(R), p)
 
     def _estimate(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
