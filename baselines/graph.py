@@ -76,8 +76,8 @@ from scipy.spatial.transform import Rotation
 from fusionlab.errors import ConfigError, MethodError
 from fusionlab.fuser import Estimate, Measurement, StreamingFuser, sample_time
 from fusionlab.geometry import Pose, angle_between, axis_to_rotation, interpolate_poses
-from fusionlab.options import config_from
 from fusionlab.lie import rotation_about
+from fusionlab.options import config_from
 from fusionlab.types import Recording, Trajectory
 
 from .calibration import clock_for
