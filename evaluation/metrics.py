@@ -31,6 +31,7 @@ from scipy.spatial.transform import Rotation
 from fusionlab.errors import ValidationError
 from fusionlab.fuser import Estimate
 from fusionlab.geometry import angle_between
+from fusionlab.jsonable import json_float
 from fusionlab.types import Trajectory
 
 __all__ = [
@@ -191,10 +192,6 @@ def rmse(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x * x)))
 
 
-def _json_float(x: float) -> float | None:
-    return None if not math.isfinite(x) else float(x)
-
-
 @dataclass(frozen=True)
 class ErrorSummary:
     """Statistics of a 1-D array of errors, in the units of the array (NaN entries excluded).
@@ -215,9 +212,9 @@ class ErrorSummary:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: NaN and infinities become None."""
-        return {"rmse": _json_float(self.rmse), "mean": _json_float(self.mean),
-                "median": _json_float(self.median), "std": _json_float(self.std),
-                "p95": _json_float(self.p95), "max": _json_float(self.max),
+        return {"rmse": json_float(self.rmse), "mean": json_float(self.mean),
+                "median": json_float(self.median), "std": json_float(self.std),
+                "p95": json_float(self.p95), "max": json_float(self.max),
                 "n": self.n, "n_excluded": self.n_excluded}
 
 
@@ -268,11 +265,11 @@ class EstimateMetrics:
         return {
             "method": self.method, "recording": self.recording, "dof": self.dof,
             "n_frames": self.n_frames, "n_valid": self.n_valid,
-            "coverage": _json_float(self.coverage),
+            "coverage": json_float(self.coverage),
             "translation_mm": self.translation_mm.to_dict(),
             "rotation_deg": None if self.rotation_deg is None else self.rotation_deg.to_dict(),
             "direction_deg": self.direction_deg.to_dict(),
-            "runtime_s": _json_float(self.runtime_s),
+            "runtime_s": json_float(self.runtime_s),
         }
 
 
@@ -373,7 +370,7 @@ class LengthErrors:
     def to_dict(self, *, segments: bool = False) -> dict[str, Any]:
         """JSON-ready summary (NaN as None); ``segments=True`` adds per-sub-trajectory RMSEs."""
         def floats(a: np.ndarray | None) -> list[float | None] | None:
-            return None if a is None else [_json_float(float(v)) for v in a]
+            return None if a is None else [json_float(float(v)) for v in a]
 
         d: dict[str, Any] = {
             "lengths_m": floats(self.lengths_m), "count": [int(c) for c in self.count],

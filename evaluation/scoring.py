@@ -15,15 +15,15 @@ the simulator's truth; estimation may not). The frame-by-frame errors come from
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
 from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fusionlab.fuser import Estimate
+from fusionlab.jsonable import json_clean, json_float
 from fusionlab.types import Trajectory
 
 from .metrics import (
@@ -59,33 +59,6 @@ __all__ = [
 COMPARE_LENGTHS_M: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
 #: The capsule's design axis: used for direction errors when no simulator truth is known.
 NOMINAL_M_B = np.array([0.0, 0.0, 1.0])
-
-
-def json_float(x: float | None) -> float | None:
-    """A JSON-safe float: NaN and infinities become None."""
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
-def json_clean(x: Any) -> Any:
-    """Plain JSON types, recursively, with NaN and infinities as None."""
-    if isinstance(x, Mapping):
-        return {str(k): json_clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [json_clean(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return json_clean(x.tolist())
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return json_float(float(x))
-    if isinstance(x, Enum):
-        return x.value
-    return x
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ import numpy as np
 from fusionlab.design import DESIGN_M_B, DESIGN_P_BM_M
 from fusionlab.errors import ConfigError
 from fusionlab.geometry import Pose
+from fusionlab.jsonable import json_clean
 from fusionlab.types import Recording, Truth
 
 __all__ = ["ClockModel", "NoiseModel", "Calibration", "NOMINAL_M_B", "NOMINAL_P_BM_M"]
@@ -156,7 +157,7 @@ class Calibration:
             "clocks": {k: {"offset_s": c.offset_s, "drift": c.drift}
                        for k, c in self.clocks.items()},
             "noise": self.noise.to_dict(),
-            "report": _jsonable(self.report),
+            "report": json_clean(self.report),
         }
 
     @classmethod
@@ -200,15 +201,3 @@ class Calibration:
             return cls.from_dict(d)
         except ConfigError as e:
             raise e.located(file=str(path)) from None
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
