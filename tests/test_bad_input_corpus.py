@@ -610,6 +610,39 @@ OPTION_CASES = [
 ]
 
 
+def _study_case(id: str, args: list[str], expect: str) -> Case:
+    """A bad option of ``fusionlab study``: refused before any cell runs (nothing to name)."""
+
+    def build(folder: Path) -> tuple[Path | None, list[str]]:
+        return None, ["study", *args, "--out", str(folder / "study"), "--quiet"]
+
+    return Case(id, build, (expect,), False)
+
+
+def _study_foreign_out(folder: Path) -> tuple[Path | None, list[str]]:
+    foreign = folder / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine\n")
+    return foreign, ["study", "--seeds", "0", "--preset", "smoke", "--backend", "serial",
+                     "--out", str(foreign), "--quiet"]
+
+
+STUDY_CASES = [
+    _study_case("study-seeds-word", ["--seeds", "some"], "--seeds must be 'final'"),
+    _study_case("study-seeds-repeated", ["--seeds", "1,1"], "distinct seeds"),
+    _study_case("study-backend", ["--seeds", "0", "--backend", "spark"], "--backend must be"),
+    _study_case("study-workers", ["--seeds", "0", "--workers", "0"], "--workers must be >= 1"),
+    _study_case("study-split", ["--seeds", "0", "--splits", "random"], "unknown split"),
+    _study_case("study-preset", ["--seeds", "0", "--preset", "huge"], "unknown preset"),
+    _study_case("study-deep", ["--seeds", "0", "--deep", "sometimes"], "--deep must be one of"),
+    _study_case("study-method", ["--seeds", "0", "--methods", "kalman"], "unknown method"),
+    _study_case("study-train-seeds-without-deep",
+                ["--seeds", "0", "--methods", "evo-only", "--train-seeds", "0,1"],
+                "--train-seeds needs a deep method"),
+    Case("study-out-foreign-folder", _study_foreign_out, ("is not a fusionlab report",), True),
+]
+
+
 FAMILIES = {
     "file": FILE_CASES,
     "attributes": ATTR_CASES,
@@ -619,6 +652,7 @@ FAMILIES = {
     "links": LINK_CASES,
     "tum-csv": TRAJ_CASES,
     "options": OPTION_CASES,
+    "study": STUDY_CASES,
 }
 ALL_CASES = [pytest.param(c, id=f"{family}:{c.id}") for family, cases in FAMILIES.items()
              for c in cases]
