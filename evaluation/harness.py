@@ -62,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from fusionlab.errors import ConfigError, UnavailableError
+from fusionlab.errors import ConfigError, UnavailableError, one_line
 from fusionlab.fuser import Estimate, FitContext, Fuser
 from fusionlab.geometry import Pose
 from fusionlab.progress import ProgressFn, noop_progress
@@ -210,12 +210,6 @@ def _worker_run(task: _Task) -> _Outcome:
     return _run_method(_WORKER["dataset"], _WORKER["fingerprint"], task, emit)
 
 
-def _one_line(e: BaseException) -> str:
-    msg = str(e).strip().splitlines()
-    text = msg[0] if msg else ""
-    return f"{type(e).__name__}: {text}" if text else type(e).__name__
-
-
 def _run_method(dataset: Dataset, fingerprint: str, task: _Task,
                 emit: Callable[..., None]) -> _Outcome:
     """Fit one method and estimate every test recording; never raises for the method's faults.
@@ -255,10 +249,10 @@ def _fit_and_estimate(dataset: Dataset, fingerprint: str, task: _Task,
     try:
         fuser = entry.factory()
     except ModuleNotFoundError as e:
-        out.status, out.error = MethodStatus.UNAVAILABLE, f"not implemented here: {_one_line(e)}"
+        out.status, out.error = MethodStatus.UNAVAILABLE, f"not implemented here: {one_line(e)}"
         return out
     except Exception as e:
-        out.status, out.error = MethodStatus.FAILED, f"cannot build: {_one_line(e)}"
+        out.status, out.error = MethodStatus.FAILED, f"cannot build: {one_line(e)}"
         out.traceback = traceback.format_exc()
         return out
     try:
@@ -270,7 +264,7 @@ def _fit_and_estimate(dataset: Dataset, fingerprint: str, task: _Task,
         out.status, out.error = MethodStatus.UNAVAILABLE, str(e)
         return out
     except Exception as e:
-        out.status, out.error = MethodStatus.FAILED, f"fit: {_one_line(e)}"
+        out.status, out.error = MethodStatus.FAILED, f"fit: {one_line(e)}"
         out.traceback = traceback.format_exc()
         return out
     for rec in test:
@@ -281,7 +275,7 @@ def _fit_and_estimate(dataset: Dataset, fingerprint: str, task: _Task,
             start = Pose(rec.gt.positions_m[0], rec.gt.rotations[0])
             out.estimates[rec.name] = fuser.estimate(rec.stripped(), initial_pose=start)
         except Exception as e:
-            out.recording_errors[rec.name] = f"estimate: {_one_line(e)}"
+            out.recording_errors[rec.name] = f"estimate: {one_line(e)}"
             if out.traceback is None:
                 out.traceback = traceback.format_exc()
     if not out.estimates:
@@ -298,7 +292,7 @@ def _fit_and_estimate(dataset: Dataset, fingerprint: str, task: _Task,
         try:
             out.learnt_extrinsics = learnt() or None
         except Exception as e:  # a report detail must not sink the run
-            out.notes.append(f"learnt extrinsics: {_one_line(e)}")
+            out.notes.append(f"learnt extrinsics: {one_line(e)}")
     calib = getattr(fuser, "calibration", None)
     if isinstance(calib, Calibration):
         out.calibration = calib
@@ -306,7 +300,7 @@ def _fit_and_estimate(dataset: Dataset, fingerprint: str, task: _Task,
             try:
                 out.test_clocks[rec.name] = clock_for(calib, rec.stripped())
             except Exception as e:  # a missing online clock estimator must not sink the run
-                out.notes.append(f"clock of {rec.name}: {_one_line(e)}")
+                out.notes.append(f"clock of {rec.name}: {one_line(e)}")
     return out
 
 
@@ -377,12 +371,12 @@ def _run_parallel(dataset_path: Path, fingerprint: str, tasks: list[_Task], work
                     heard = True
                 except BrokenProcessPool as e:
                     if not heard:
-                        raise _PoolStartFailure(_one_line(e)) from e
+                        raise _PoolStartFailure(one_line(e)) from e
                     outcome = _Outcome(task.index, MethodStatus.FAILED,
-                                       error=f"worker process died: {_one_line(e)}")
+                                       error=f"worker process died: {one_line(e)}")
                 except Exception as e:  # e.g. the worker could not load the dataset
                     outcome = _Outcome(task.index, MethodStatus.FAILED,
-                                       error=f"worker process: {_one_line(e)}",
+                                       error=f"worker process: {one_line(e)}",
                                        traceback="".join(traceback.format_exception(e)))
                 on_done(outcome)
         drain()
@@ -406,7 +400,7 @@ def _score(entry: MethodEntry, outcome: _Outcome, test: Mapping[str, Recording],
         try:
             scores[name] = score_recording(est, rec.gt, m_B, scoring)
         except Exception as e:  # an estimate that breaks the contract fails its recording only
-            errors[name] = f"scoring: {_one_line(e)}"
+            errors[name] = f"scoring: {one_line(e)}"
             tb = tb or traceback.format_exc()
     status, error = outcome.status, outcome.error
     if outcome.estimates and not scores:
