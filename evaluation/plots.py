@@ -18,7 +18,7 @@ black. Only methods with scores appear; the legend says which are missing.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -40,6 +40,7 @@ __all__ = [
     "plot_error_vs_length",
     "plot_error_over_time",
     "plot_rmse_bars",
+    "plot_intervals",
     "write_figures",
     "FIGURES",
     "GT_COLOR",
@@ -68,6 +69,7 @@ FIGURES: dict[str, str] = {
     "error_vs_length.png": "translational and rotational RMSE against sub-trajectory length",
     "error_over_time.png": "errors over time on one recording, sensor faults shaded",
     "rmse_by_method.png": "RMSE per method, calibrated and uncalibrated modes side by side",
+    "rmse_intervals.png": "RMSE per method on the common frames, with 95 % bootstrap intervals",
 }
 _DPI = 110
 
@@ -455,6 +457,50 @@ def plot_rmse_bars(result: ComparisonResult, path: str | Path) -> Path:
     return _save(fig, path)
 
 
+def plot_intervals(rows: Sequence[tuple[str, Mapping[str, Mapping[str, Any] | None]]],
+                   path: str | Path, title: str) -> Path:
+    """Pooled T and R RMSE per method with their 95 % intervals as error bars (log axis).
+
+    ``rows``: (method, {"translation_mm": interval, "rotation_deg": interval}), each interval
+    a dict with ``value``, ``low``, ``high`` (:meth:`evaluation.stats.Interval.to_dict`) or
+    None (no such metric)."""
+    names = [n for n, _ in rows]
+    styles = method_styles(names)
+    fig = _new_figure(11.0, 0.42 * len(rows) + 1.8)
+    for k, (metric, label) in enumerate((("translation_mm", "translation RMSE (mm)"),
+                                         ("rotation_deg", "rotation RMSE (deg)"))):
+        ax = fig.add_subplot(1, 2, k + 1)
+        for i, (name, ivs) in enumerate(rows):
+            iv = ivs.get(metric)
+            if not iv or iv.get("value") is None:
+                continue
+            v, lo, hi = iv["value"], iv["low"], iv["high"]
+            ax.errorbar([v], [i], xerr=[[v - lo], [hi - v]], fmt="o", capsize=3,
+                        color=styles[name].color)
+        ax.set_yticks(range(len(rows)), names if k == 0 else [""] * len(rows))
+        ax.set_ylim(len(rows) - 0.5, -0.5)
+        ax.set_xscale("log")
+        ax.set_xlabel(f"{label}, 95 % interval")
+        ax.grid(alpha=0.3, axis="x", which="both")
+    fig.suptitle(title, fontsize=11)
+    return _save(fig, path)
+
+
+def _interval_rows(result: ComparisonResult
+                   ) -> list[tuple[str, dict[str, dict[str, Any] | None]]]:
+    from .units import pooled_interval, unit_table
+
+    table = unit_table(result, "common")
+    rows = []
+    for name in table.methods:
+        ivs = {}
+        for metric in ("translation_mm", "rotation_deg"):
+            iv = pooled_interval(table, name, metric)
+            ivs[metric] = None if iv is None else iv.to_dict()
+        rows.append((name, ivs))
+    return rows
+
+
 def write_figures(result: ComparisonResult, out_dir: str | Path) -> dict[str, Path]:
     """Every figure of :data:`FIGURES` into ``out_dir``; a figure that needs scores and has none
     is skipped. Returns file name -> path of those written."""
@@ -468,4 +514,7 @@ def write_figures(result: ComparisonResult, out_dir: str | Path) -> dict[str, Pa
     written["error_vs_length.png"] = plot_error_vs_length(result, out / "error_vs_length.png")
     written["error_over_time.png"] = plot_error_over_time(result, out / "error_over_time.png")
     written["rmse_by_method.png"] = plot_rmse_bars(result, out / "rmse_by_method.png")
+    written["rmse_intervals.png"] = plot_intervals(
+        _interval_rows(result), out / "rmse_intervals.png",
+        "Pooled RMSE on the common frames, 95 % bootstrap intervals over the test recordings")
     return written

@@ -439,32 +439,13 @@ def render_markdown(d: Mapping[str, Any], figure: str | None, command: str) -> s
 
 def plot_study(d: Mapping[str, Any], path: Path) -> None:
     """Pooled T and R RMSE per method with 95 % error bars (common frames)."""
-    import matplotlib
+    from .plots import plot_intervals
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = list(d["methods"])
-    fig, axes = plt.subplots(1, 2, figsize=(11, 0.45 * len(names) + 1.6))
-    for ax, metric, unit in ((axes[0], "translation_mm", "mm"), (axes[1], "rotation_deg", "deg")):
-        ys, vals, lo, hi = [], [], [], []
-        for i, n in enumerate(names):
-            iv = d["methods"][n]["common"][metric]
-            if iv and iv.get("value") is not None:
-                ys.append(i)
-                vals.append(iv["value"])
-                lo.append(iv["value"] - iv["low"])
-                hi.append(iv["high"] - iv["value"])
-        ax.errorbar(vals, ys, xerr=[lo, hi], fmt="o", capsize=3)
-        ax.set_yticks(range(len(names)), names)
-        ax.invert_yaxis()
-        ax.set_xscale("log")
-        ax.set_xlabel(f"{'translation' if unit == 'mm' else 'rotation'} RMSE ({unit}), 95 % CI")
-        ax.grid(True, which="both", axis="x", alpha=0.3)
-    fig.suptitle(f"{d['preset']}, seeds {', '.join(str(s) for s in d['seeds'])}: common frames")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    rows = [(n, {k: m["common"][k] for k in ("translation_mm", "rotation_deg")})
+            for n, m in d["methods"].items()]
+    seeds = ", ".join(str(s) for s in d["seeds"])
+    plot_intervals(rows, path, f"{d['preset']}, dataset seeds {seeds}: pooled RMSE on the common "
+                               "frames, 95 % intervals over seeds and recordings")
 
 
 def check_study_target(out: str | os.PathLike[str], *, force: bool) -> None:
