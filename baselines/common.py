@@ -32,6 +32,7 @@ from fusionlab.fuser import (
     UNIT_NORM_TOL,
     Fuser,
     Measurement,
+    replay,
     sample_time,
     screen_measurement,
 )
@@ -191,23 +192,9 @@ class RepeatFilter:
 
 def recording_measurements(recording: Recording, clock: ClockModel | None = None
                            ) -> list[Measurement]:
-    """The recording's ``evo`` and ``mag`` samples as measurements in camera-clock time order.
-
-    Magnetic samples are ordered by ``clock.mag_to_cam(t)`` (raw time when no clock is given);
-    at equal times the magnetic sample comes first. Each keeps its raw timestamp.
-    """
-    clock = clock or ClockModel()
-    evo, mag = recording.evo, recording.mag
-    keys = np.concatenate([evo.t, clock.mag_to_cam(mag.t)])
-    kind = np.concatenate([np.ones(len(evo), int), np.zeros(len(mag), int)])
-    out: list[Measurement] = []
-    for o in np.lexsort((kind, keys)):
-        if o < len(evo):
-            out.append(Measurement("evo", float(evo.t[o]), evo.values[o], bool(evo.valid[o])))
-        else:
-            k = o - len(evo)
-            out.append(Measurement("mag", float(mag.t[k]), mag.values[k], bool(mag.valid[k])))
-    return out
+    """The recording replayed as measurements (:func:`fusionlab.fuser.replay`), magnetic samples
+    placed by ``clock.mag_to_cam`` (raw time when no clock is given)."""
+    return replay(recording, (clock or ClockModel()).mag_to_cam)
 
 
 class CalibratedFuser(Fuser):

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusionlab.fuser import Fuser, Measurement
+from fusionlab.fuser import Fuser, Measurement, replay
 from fusionlab.geometry import angle_between
 from fusionlab.types import Dataset, Recording
 
@@ -38,13 +38,9 @@ __all__ = ["bench_deep", "bench_rows", "evaluate_split", "stream_measurements", 
 
 
 def stream_measurements(rec: Recording) -> list[Measurement]:
-    """Both streams of a recording merged in raw-timestamp order, magnetic first on ties."""
-    items = [(float(t), 0, Measurement("mag", float(t), v, bool(ok)))
-             for t, v, ok in zip(rec.mag.t, rec.mag.values, rec.mag.valid, strict=True)]
-    items += [(float(t), 1, Measurement("evo", float(t), v, bool(ok)))
-              for t, v, ok in zip(rec.evo.t, rec.evo.values, rec.evo.valid, strict=True)]
-    items.sort(key=lambda x: (x[0], x[1]))
-    return [m for _, _, m in items]
+    """Both streams of a recording merged in raw-timestamp order, magnetic first on ties
+    (:func:`fusionlab.fuser.replay` without a clock model)."""
+    return replay(rec)
 
 
 def accuracy(fuser: Fuser, tests: Sequence[Recording]) -> dict[str, float]:

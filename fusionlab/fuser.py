@@ -27,7 +27,7 @@ from .geometry import Pose
 from .types import Recording, Trajectory
 
 __all__ = ["Estimate", "Fuser", "FitContext", "DeepPolicy", "StreamingFuser", "Measurement",
-           "SampleScreen", "sample_time", "screen_measurement", "check_test_recording"]
+           "SampleScreen", "sample_time", "screen_measurement", "check_test_recording", "replay"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -88,6 +88,28 @@ MAX_ABS_POSITION = {"evo": 1e3, "mag": 1.0}
 #: A quaternion or axis whose norm is within this of 1 is renormalised; beyond it the sample is
 #: corrupt (a zero quaternion, an axis of length 0.5) and dropped.
 UNIT_NORM_TOL = 1e-3
+
+
+def replay(recording: Recording,
+           mag_to_cam: Callable[[np.ndarray], np.ndarray] | None = None) -> list[Measurement]:
+    """The recording's ``evo`` and ``mag`` samples as the measurements a stream would receive.
+
+    In time order: magnetic samples are placed by ``mag_to_cam(t)`` (a clock model mapping the
+    magnetic clock onto the camera's; their raw time when None); at equal times the magnetic
+    sample comes first. Each keeps its raw timestamp and validity.
+    """
+    evo, mag = recording.evo, recording.mag
+    mag_keys = mag.t if mag_to_cam is None else mag_to_cam(mag.t)
+    keys = np.concatenate([evo.t, mag_keys])
+    kind = np.concatenate([np.ones(len(evo), int), np.zeros(len(mag), int)])
+    out: list[Measurement] = []
+    for o in np.lexsort((kind, keys)):
+        if o < len(evo):
+            out.append(Measurement("evo", float(evo.t[o]), evo.values[o], bool(evo.valid[o])))
+        else:
+            k = o - len(evo)
+            out.append(Measurement("mag", float(mag.t[k]), mag.values[k], bool(mag.valid[k])))
+    return out
 
 
 def sample_time(m: Measurement) -> float:
