@@ -43,6 +43,7 @@ from .stats import Interval
 from .units import FRAME_SETS, UnitTable, concat, length_interval, paired, pooled_interval
 
 __all__ = ["DEVELOPMENT_SEEDS", "FINAL_SEEDS", "STUDY_FORMAT", "StudyCell", "StudyResult",
+           "CellStore",
            "parse_seeds", "run_cell", "run_grid", "summarise", "write_study_report",
            "check_study_target", "BACKENDS"]
 
@@ -141,17 +142,57 @@ def _entries(cell: StudyCell) -> list[Any]:
     return out
 
 
-def _run_serial(cells: Sequence[StudyCell], progress: ProgressFn) -> list[dict[str, Any]]:
+class CellStore:
+    """Finished cells on disk, so that a study that stops (interrupted, out of time) resumes
+    where it was: running the same command again reuses every stored cell and runs the rest.
+
+    One JSON file per cell, named by a hash of the cell (preset, seed, split, methods, deep
+    policy, training seed), written atomically when the cell finishes. A stored cell is a
+    result of the code that ran it: after changing a method, remove the folder (or pass
+    another) so that nothing stale is reused.
+    """
+
+    def __init__(self, directory: str | os.PathLike[str]) -> None:
+        self.directory = Path(directory)
+
+    def path(self, cell: StudyCell) -> Path:
+        import hashlib
+
+        key = hashlib.sha256(json.dumps(asdict(cell), sort_keys=True).encode()).hexdigest()
+        return self.directory / f"{cell.preset}-seed{cell.seed}-{key[:16]}.json"
+
+    def load(self, cell: StudyCell) -> dict[str, Any] | None:
+        p = self.path(cell)
+        try:
+            d = json.loads(p.read_text())
+        except (OSError, ValueError):
+            return None
+        same = d.get("cell") == json.loads(json.dumps(asdict(cell)))  # tuples as lists
+        return d if same else None
+
+    def save(self, result: Mapping[str, Any]) -> None:
+        from fusionlab.io.atomic import atomic_write
+
+        cell = StudyCell(**{**result["cell"], "methods": tuple(result["cell"]["methods"])})
+        self.directory.mkdir(parents=True, exist_ok=True)
+        with atomic_write(self.path(cell)) as tmp:
+            tmp.write_text(json.dumps(result, allow_nan=False))
+
+
+def _run_serial(cells: Sequence[StudyCell], progress: ProgressFn,
+                on_done: Callable[[dict[str, Any]], None]) -> list[dict[str, Any]]:
     out = []
     for i, cell in enumerate(cells):
         progress(i, len(cells), f"{cell.label}: running")
         out.append(run_cell(cell))
+        on_done(out[-1])
         progress(i + 1, len(cells), f"{cell.label}: done")
     return out
 
 
 def _run_ray(cells: Sequence[StudyCell], progress: ProgressFn, *, address: str | None,
-             workers: int | None) -> list[dict[str, Any]]:
+             workers: int | None, on_done: Callable[[dict[str, Any]], None]
+             ) -> list[dict[str, Any]]:
     try:
         import ray
     except ImportError:
@@ -182,6 +223,7 @@ def _run_ray(cells: Sequence[StudyCell], progress: ProgressFn, *, address: str |
             done, _ = ray.wait(list(pending), num_returns=1)
             i = pending.pop(done[0])
             results[i] = ray.get(done[0])
+            on_done(results[i])
             progress(len(results), len(cells), f"{cells[i].label}: done")
         return [results[i] for i in range(len(cells))]
     finally:
@@ -190,18 +232,39 @@ def _run_ray(cells: Sequence[StudyCell], progress: ProgressFn, *, address: str |
 
 
 def run_grid(cells: Sequence[StudyCell], *, backend: str = "ray", address: str | None = None,
-             workers: int | None = None, progress: ProgressFn = noop_progress
-             ) -> list[dict[str, Any]]:
-    """Run every cell; results in the order of ``cells`` whatever the backend."""
+             workers: int | None = None, progress: ProgressFn = noop_progress,
+             store: CellStore | None = None) -> list[dict[str, Any]]:
+    """Run every cell; results in the order of ``cells`` whatever the backend. With ``store``,
+    cells it holds are reused and every finished cell is stored as soon as it finishes."""
     if backend not in BACKENDS:
         raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}, got '{backend}'")
     if not cells:
         raise ConfigError("the study has no cells")
     if workers is not None and workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
-    if backend == "serial":
-        return _run_serial(cells, progress)
-    return _run_ray(cells, progress, address=address, workers=workers)
+    done: dict[int, dict[str, Any]] = {}
+    if store is not None:
+        for i, c in enumerate(cells):
+            r = store.load(c)
+            if r is not None:
+                done[i] = {**r, "reused": True}
+        if done:
+            progress(0, len(cells), f"{len(done)} of {len(cells)} cells reused from "
+                                    f"{store.directory}")
+    todo = [c for i, c in enumerate(cells) if i not in done]
+
+    def on_done(r: dict[str, Any]) -> None:
+        if store is not None:
+            store.save(r)
+
+    if todo:
+        ran = (_run_serial(todo, progress, on_done) if backend == "serial" else
+               _run_ray(todo, progress, address=address, workers=workers, on_done=on_done))
+        it = iter(ran)
+        for i in range(len(cells)):
+            if i not in done:
+                done[i] = next(it)
+    return [done[i] for i in range(len(cells))]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -476,11 +539,12 @@ def write_study_report(result: StudyResult, out_dir: str | os.PathLike[str], *,
 
 def run_study(cells: Sequence[StudyCell], *, backend: str = "ray", address: str | None = None,
               workers: int | None = None, progress: ProgressFn = noop_progress,
-              on_cell: Callable[[Mapping[str, Any]], None] | None = None) -> StudyResult:
+              on_cell: Callable[[Mapping[str, Any]], None] | None = None,
+              store: CellStore | None = None) -> StudyResult:
     """:func:`run_grid` then :func:`summarise`; ``final`` when every seed is a final seed."""
     t0 = time.perf_counter()
     results = run_grid(cells, backend=backend, address=address, workers=workers,
-                       progress=progress)
+                       progress=progress, store=store)
     if on_cell is not None:
         for r in results:
             on_cell(r)

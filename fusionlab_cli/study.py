@@ -64,6 +64,10 @@ def study_command(
         Path, typer.Option("--out", "-o", help="Report folder (results.json, report.md, "
                                                "study.png).")
     ] = DEFAULT_OUT,
+    cells_dir: Annotated[
+        Path | None, typer.Option(help="Where finished cells are kept, so that the same command "
+                                       "run again resumes (default: <cache>/study-cells).")
+    ] = None,
     force: Annotated[
         bool, typer.Option(help="Refresh an existing study report there (only its own files).")
     ] = False,
@@ -113,9 +117,12 @@ def study_command(
         # the long cells first: they train, and Ray starts them before the quick ones
         cells = [S.StudyCell(preset, seed_list[0], sp, deep_names, policy.value, t)
                  for sp in split_list for t in extra] + cells
+    from fusionlab.paths import cache_dir
+
+    store = S.CellStore(cells_dir if cells_dir is not None else cache_dir() / "study-cells")
     with progress_bar("study", disable=quiet) as bar:
         result = S.run_study(cells, backend=backend, address=address, workers=workers,
-                             progress=bar)
+                             progress=bar, store=store)
     report = S.write_study_report(result, out, force=force,
                                   command="fusionlab study " + " ".join(_argv()))
     for name, m in result.methods.items():

@@ -250,3 +250,20 @@ def test_training_seed_cells_form_their_own_table() -> None:
     assert row["translation_mm"]["min"] == pytest.approx(math.sqrt(3.0))
     assert row["translation_mm"]["max"] == pytest.approx(2.0)
     assert len(s.cells) == 2
+
+
+def test_a_study_resumes_from_its_stored_cells(tmp_path: Path) -> None:
+    from evaluation.study import CellStore, StudyCell, run_grid
+
+    store = CellStore(tmp_path / "cells")
+    cells = [StudyCell("smoke", 0, "paper", ("evo-only",)),
+             StudyCell("smoke", 1, "paper", ("evo-only",))]
+    first = run_grid(cells[:1], backend="serial", store=store)
+    assert store.path(cells[0]).is_file() and not store.path(cells[1]).exists()
+    seen: list[str] = []
+    both = run_grid(cells, backend="serial", store=store,
+                    progress=lambda done, total, what: seen.append(what))
+    assert both[0].get("reused") and not both[1].get("reused")
+    assert both[0]["units"] == first[0]["units"]
+    assert any("1 of 2 cells reused" in w for w in seen)
+    assert store.load(StudyCell("smoke", 0, "paper", ("ekf",))) is None  # another cell
