@@ -1,4 +1,4 @@
-"""Tests of the GTSAM factor-graph fusers (baselines/graph.py).
+"""Tests of the GTSAM factor-graph fusers (baselines/graph/).
 
 Cross-checks of independent paths (batch LM vs iSAM2; streaming vs the batch API; vectorized vs
 per-sample compensation), factor conventions, causality, accuracy regression thresholds on the

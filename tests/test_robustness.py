@@ -1,5 +1,5 @@
 """Tests of the fault detectors the classical fusers share (baselines/common.py) and of their use
-in the factor graphs (baselines/graph.py): each fires on its fault and stays quiet on clean data.
+in the factor graphs (baselines/graph/): each fires on its fault and stays quiet on clean data.
 
 Synthetic streams (exact motion, known faults) and the smoke preset's parts (seconds).
 """
