@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from fusionlab.errors import MethodError
 from fusionlab.fuser import (
     MAX_ABS_POSITION,
     UNIT_NORM_TOL,
@@ -138,6 +139,27 @@ def screened_mag(repeats: RepeatFilter, m: Measurement) -> tuple[int, float, np.
     if v is None or repeated or not math.isfinite(t_mag):
         return 1, t_mag, None
     return 0, t_mag, v
+
+
+def screened_frame(repeats: RepeatFilter, m: Measurement, t_last: float | None, *,
+                   index: int | None = None) -> tuple[int, float, np.ndarray | None]:
+    """A streamed EVO frame as the classical streams consume it: ``(skipped, t, values)``.
+
+    ``t`` NaN: a frame without a usable time (skipped; nothing to report it at). A time not
+    after ``t_last`` (the previous frame's) is a :class:`MethodError` naming it. ``values`` is
+    None for an untracked frame: flagged invalid, or (skipped) corrupt or a bit-identical
+    repeat of the frame before."""
+    t = sample_time(m)
+    if not math.isfinite(t):
+        return 1, math.nan, None
+    if t_last is not None and not t > t_last:
+        raise MethodError(f"evo sample at t = {t!r} s is not after the previous frame",
+                          stream="evo", index=index)
+    repeated = repeats.repeats("evo", m.values)
+    v = clean_sample("evo", m.values) if m.valid else None
+    if m.valid and (v is None or repeated):
+        return 1, t, None  # a bad or frozen sample: this frame is untracked
+    return 0, t, v
 
 
 def usable_mask(stream: Stream, kind: str, limits: SampleLimits | None = None) -> np.ndarray:

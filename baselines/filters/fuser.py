@@ -18,13 +18,13 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fusionlab.errors import MethodError
-from fusionlab.fuser import Estimate, Measurement, StreamingFuser, sample_time
+from fusionlab.fuser import Estimate, Measurement, StreamingFuser
 from fusionlab.geometry import Pose
 from fusionlab.types import Recording, Trajectory
 
 from ..calibration import clock_for
 from ..calibration.types import Calibration, ClockModel
-from ..common import CalibratedFuser, RepeatFilter, clean_sample, prepare, screened_mag
+from ..common import CalibratedFuser, RepeatFilter, prepare, screened_frame, screened_mag
 from ..measurement import MagQueue, frame_batches
 from .config import FilterConfig
 from .cores import FilterState, _Core, _EkfCore, _UkfCore
@@ -191,19 +191,11 @@ class FilterStream(StreamingFuser):
             return None
         if m.stream != "evo":
             return None
-        t = sample_time(m)
+        skipped, t, v = screened_frame(self._repeats, m, self._t_last)
+        self.skipped += skipped
         if not math.isfinite(t):
-            self.skipped += 1  # a frame without a usable time: nothing to report it at
             return None
-        if self._t_last is not None and not t > self._t_last:
-            raise MethodError(f"evo sample at t = {m.t!r} s is not after the previous frame",
-                              stream="evo")
         self._t_last = t
-        repeated = self._repeats.repeats("evo", m.values)
-        v = clean_sample("evo", m.values) if m.valid else None
-        if m.valid and (v is None or repeated):
-            self.skipped += 1  # a bad or frozen sample: this frame is untracked
-            v = None
         R_VB = p_VB = None
         if v is not None:
             R_VC = Rotation.from_quat(v[3:7]).as_matrix()

@@ -10,12 +10,11 @@ import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fusionlab.errors import MethodError
-from fusionlab.fuser import Measurement, StreamingFuser, sample_time
+from fusionlab.fuser import Measurement, StreamingFuser
 from fusionlab.geometry import Pose
 
 from ..calibration.types import Calibration, ClockModel
-from ..common import GuardConfig, MagGuard, RepeatFilter, clean_sample, screened_mag
+from ..common import GuardConfig, MagGuard, RepeatFilter, screened_frame, screened_mag
 from .association import _MagFactor, _StreamAssociation
 from .config import GraphConfig
 from .engine import _Isam2Engine
@@ -98,18 +97,10 @@ class GraphISAM2Stream(StreamingFuser):
 
     def _push_frame(self, m: Measurement) -> Pose | None:
         i = self._n
-        t_i = sample_time(m)
+        skipped, t_i, v = screened_frame(self._repeats, m, self._t_prev, index=i)
+        self.skipped += skipped
         if not math.isfinite(t_i):
-            self.skipped += 1  # a frame without a usable time: nothing to report it at
             return None
-        if self._t_prev is not None and not t_i > self._t_prev:
-            raise MethodError(f"evo sample at t = {t_i!r} s is not after the previous frame",
-                              stream="evo", index=i)
-        repeated = self._repeats.repeats("evo", m.values)
-        v = clean_sample("evo", m.values) if m.valid else None
-        if m.valid and (v is None or repeated):
-            self.skipped += 1  # a bad or frozen sample: this frame is untracked
-            v = None
         T_VB = None
         if v is not None:
             q = v[3:7]
