@@ -1,14 +1,24 @@
 """Fault-injection benchmark: sensor faults are normal data (``fusionlab faults``).
 
-Every fault is a small pure function ``Recording -> Recording`` with a seeded
-``numpy.random.Generator``: it changes the sensor streams of one test part and nothing else
-(never the ground truth, never the training data). :func:`run_faults` injects each fault into
-the split's **test parts only** (the training and validation parts stay clean, so every method
-is fitted on clean data exactly as in ``fusionlab compare``), runs the methods through
-:func:`evaluation.harness.compare` and scores, per method and fault:
+Every fault is a small pure function ``(Recording, numpy.random.Generator) -> Injected`` (seeded):
+it changes the sensor streams of one test part and nothing else (never the ground truth, never
+the training data), and says which samples it corrupted, per stream (:class:`Injected`).
+:func:`run_faults` injects each fault into the split's **test parts only** (the training and
+validation parts stay clean, so every method is fitted on clean data exactly as in ``fusionlab
+compare``), runs the methods through :func:`evaluation.harness.compare` and scores, per method
+and fault:
 
 - the translational and rotational RMSE on the method's valid frames, and their ratio against
   the same method on the clean data (the same harness run without the fault);
+- the **attainable reference**: the same method on the clean test parts with the corrupted
+  samples flagged invalid (:func:`flagged`; a perfect detector), its ratio against clean and
+  the **detection gap** (fault ratio / reference ratio: 1.0 is as good as a perfect detector).
+  A fault that only flags samples invalid is its own reference (:func:`flags_only`: no second
+  run);
+- two aims for a fused method, both reported: the plain one (ratio <= :data:`RATIO_AIM`) and
+  the attainable one (ratio <= :func:`attainable_aim`: 1.5x, or 10 % above the reference where
+  a perfect detector cannot reach 1.5x either), each with no NaN, no exception and not worse
+  than the healthy single sensor;
 - the coverage (valid frames / test frames: a method that hides a fault by flagging frames
   invalid shows it here);
 - the number of non-finite values in its estimates, and the exceptions (failed recordings,
@@ -44,7 +54,7 @@ import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -59,7 +69,13 @@ __all__ = [
     "FAULTS_VERSION",
     "DEFAULT_METHODS",
     "RATIO_AIM",
+    "REFERENCE_SLACK",
     "Fault",
+    "Injected",
+    "flagged",
+    "flags_only",
+    "attainable_aim",
+    "aim_counts",
     "FAULTS",
     "STREAM_FAULTS",
     "fault_names",
@@ -84,9 +100,13 @@ __all__ = [
 ]
 
 FAULTS_FORMAT = "fusionlab-faults"
-FAULTS_VERSION = 1
-#: The fused methods' aim: within this factor of their clean RMSE under every fault.
+FAULTS_VERSION = 2  #: 2: the flagged reference, detection gap, attainable aim
+#: The fused methods' plain aim: within this factor of their clean RMSE under every fault.
 RATIO_AIM = 1.5
+#: The attainable aim: within this factor of the fault's flagged reference (a perfect
+#: detector) where that is above RATIO_AIM (:func:`attainable_aim`).
+REFERENCE_SLACK = 1.1
+_RATIO_CHECKS = ("ratio_ok", "attainable_ok")
 DEFAULT_METHODS = ("evo-only", "magnetic-only", "ekf", "ukf", "graph-batch", "graph-isam2")
 SINGLE_SENSOR = {"mag": "evo-only", "evo": "magnetic-only"}  #: faulty sensor -> healthy one
 #: Streams timestamped by the magnetic system's clock (a clock jump moves them all).
@@ -96,10 +116,64 @@ MAG_CLOCK_STREAMS = ("mag", "mag_quality", "hall")
 # ----------------------------------------------------------------------------------------------
 # helpers
 # ----------------------------------------------------------------------------------------------
+class Injected(NamedTuple):
+    """What a fault function returns: the faulted recording and, per stream it touched, the
+    mask of the samples it corrupted (aligned with the *input* recording's samples of that
+    stream; every fault keeps the number of samples).
+
+    Corrupted: a sample whose values the fault replaced (stuck, frozen, outliers, flipped,
+    garbage) or that it flagged invalid; for a change of offset (EVO relocalizing in a new frame,
+    the magnetic clock jumping) the first sample under the new offset only: the samples after it
+    are true measurements under another frame or clock, which no flag can express, and a
+    detector sees the discontinuity there. :func:`flagged` turns the mask into the fault's
+    attainable reference (a perfect detector's input)."""
+
+    recording: Recording
+    corrupted: Mapping[str, np.ndarray]
+
+
+def flagged(clean: Recording, corrupted: Mapping[str, np.ndarray]) -> Recording:
+    """``clean`` with the ``corrupted`` samples flagged invalid and nothing else changed: what a
+    perfect detector would hand a method (it knows which samples the fault corrupted)."""
+    return _with_streams(clean, **{k: clean.streams[k].with_(valid=clean.streams[k].valid & ~m)
+                                   for k, m in corrupted.items()})
+
+
 def _with_streams(rec: Recording, **streams: Stream) -> Recording:
     s = dict(rec.streams)
     s.update(streams)
     return dataclasses.replace(rec, streams=s)
+
+
+def _from(n: int, i0: int) -> np.ndarray:
+    """Mask of ``n`` samples, True from index ``i0`` on."""
+    mask = np.zeros(n, bool)
+    mask[i0:] = True
+    return mask
+
+
+def _at(n: int, indices: Sequence[int]) -> np.ndarray:
+    """Mask of ``n`` samples, True at ``indices`` (those inside the range)."""
+    mask = np.zeros(n, bool)
+    idx = [i for i in indices if 0 <= i < n]
+    mask[idx] = True
+    return mask
+
+
+def _freeze(stream: Stream, windows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(values, valid, frozen) of ``stream`` with each run of ``windows`` repeating the last
+    valid sample at its start, flagged valid; ``frozen``: the repeats (the window's samples but
+    the one repeated)."""
+    values, valid = stream.values.copy(), stream.valid.copy()
+    frozen = np.zeros(len(stream), bool)
+    for start, stop in _runs(windows):
+        src = _last_valid_before(stream, start + 1)
+        values[start:stop] = values[src]
+        valid[start:stop] = True
+        frozen[start:stop] = True
+        if start <= src < stop:
+            frozen[src] = False
+    return values, valid, frozen
 
 
 def _onset(t: np.ndarray, u: float) -> int:
@@ -150,7 +224,7 @@ def _last_valid_before(stream: Stream, i: int) -> int:
 # ----------------------------------------------------------------------------------------------
 # the magnetic faults (values in S: px, py, pz, mx, my, mz)
 # ----------------------------------------------------------------------------------------------
-def mag_stuck(rec: Recording, rng: np.random.Generator) -> Recording:
+def mag_stuck(rec: Recording, rng: np.random.Generator) -> Injected:
     """From a random time in the middle fifth of the part (40-60 %) on, the magnetic output is
     constant (its last good sample), every sample flagged valid."""
     mag = rec.mag
@@ -158,10 +232,11 @@ def mag_stuck(rec: Recording, rng: np.random.Generator) -> Recording:
     values, valid = mag.values.copy(), mag.valid.copy()
     values[i0:] = values[_last_valid_before(mag, i0)]
     valid[i0:] = True
-    return _with_streams(rec, mag=mag.with_(values=values, valid=valid))
+    return Injected(_with_streams(rec, mag=mag.with_(values=values, valid=valid)),
+                    {"mag": _from(len(mag), i0)})
 
 
-def mag_stuck_noisy(rec: Recording, rng: np.random.Generator) -> Recording:
+def mag_stuck_noisy(rec: Recording, rng: np.random.Generator) -> Injected:
     """As :func:`mag_stuck`, with white noise on the constant (0.5 mm per axis, 1 deg on the
     axis): a sensor stuck near one output, not bit-identical."""
     mag = rec.mag
@@ -172,23 +247,21 @@ def mag_stuck_noisy(rec: Recording, rng: np.random.Generator) -> Recording:
     values[i0:, :3] = base[:3] + rng.normal(0.0, 0.5e-3, size=(n, 3))
     values[i0:, 3:6] = _unit(base[3:6] + rng.normal(0.0, np.deg2rad(1.0), size=(n, 3)))
     valid[i0:] = True
-    return _with_streams(rec, mag=mag.with_(values=values, valid=valid))
+    return Injected(_with_streams(rec, mag=mag.with_(values=values, valid=valid)),
+                    {"mag": _from(len(mag), i0)})
 
 
-def mag_frozen(rec: Recording, rng: np.random.Generator) -> Recording:
+def mag_frozen(rec: Recording, rng: np.random.Generator) -> Injected:
     """Three windows (2 s each, at most 8 % of the part) in which the sensor repeats the sample
     at the window's start exactly, flagged valid; then it recovers."""
     mag = rec.mag
     length = min(2.0, 0.08 * _duration(rec))
-    mask = _windows(mag.t, rng, 3, length)
-    values, valid = mag.values.copy(), mag.valid.copy()
-    for start, stop in _runs(mask):
-        values[start:stop] = values[_last_valid_before(mag, start + 1)]
-        valid[start:stop] = True
-    return _with_streams(rec, mag=mag.with_(values=values, valid=valid))
+    values, valid, frozen = _freeze(mag, _windows(mag.t, rng, 3, length))
+    return Injected(_with_streams(rec, mag=mag.with_(values=values, valid=valid)),
+                    {"mag": frozen})
 
 
-def mag_clock_jump(rec: Recording, rng: np.random.Generator, jump_s: float = 0.5) -> Recording:
+def mag_clock_jump(rec: Recording, rng: np.random.Generator, jump_s: float = 0.5) -> Injected:
     """From a random time (30-50 % of the part) on, the magnetic clock reads ``jump_s`` (0.5 s)
     late: every magnetic-clock timestamp (``mag``, ``mag_quality``, ``hall``) from there on is
     shifted by +0.5 s. No sample is lost; the timestamps show a gap."""
@@ -198,10 +271,11 @@ def mag_clock_jump(rec: Recording, rng: np.random.Generator, jump_s: float = 0.5
     t[i0:] += jump_s
     changed = {k: rec.streams[k].with_(t=t) for k in MAG_CLOCK_STREAMS if k in rec.streams
                and np.array_equal(rec.streams[k].t, mag.t)}
-    return _with_streams(rec, **changed)
+    # an offset change: its first sample is the corrupted one (see Injected)
+    return Injected(_with_streams(rec, **changed), {k: _at(len(mag), [i0]) for k in changed})
 
 
-def mag_outlier_bursts(rec: Recording, rng: np.random.Generator) -> Recording:
+def mag_outlier_bursts(rec: Recording, rng: np.random.Generator) -> Injected:
     """Four bursts (0.4 s = 20 samples each) of consistent gross errors: within a burst the
     position is off by one 15-30 mm offset and the axis tilted by one 30-90 deg rotation (a
     solver locked onto a wrong solution), plus 1 mm / 2 deg noise; flagged valid."""
@@ -220,29 +294,31 @@ def mag_outlier_bursts(rec: Recording, rng: np.random.Generator) -> Recording:
         ax = rot.apply(base[:, 3:6]) + rng.normal(0, np.deg2rad(2.0), (n, 3))
         values[start:stop, 3:6] = _unit(ax)
         valid[start:stop] = True
-    return _with_streams(rec, mag=mag.with_(values=values, valid=valid))
+    return Injected(_with_streams(rec, mag=mag.with_(values=values, valid=valid)),
+                    {"mag": mask})
 
 
-def mag_axis_flips(rec: Recording, rng: np.random.Generator) -> Recording:
+def mag_axis_flips(rec: Recording, rng: np.random.Generator) -> Injected:
     """Three windows (1 s each, at most 4 % of the part) in which the solver reports the
     magnet axis sign-flipped (``m -> -m``, position right), flagged valid."""
     mag = rec.mag
     mask = _windows(mag.t, rng, 3, min(1.0, 0.04 * _duration(rec))) & mag.valid
     values = mag.values.copy()
     values[mask, 3:6] *= -1.0
-    return _with_streams(rec, mag=mag.with_(values=values))
+    return Injected(_with_streams(rec, mag=mag.with_(values=values)), {"mag": mask})
 
 
-def mag_outage(rec: Recording, rng: np.random.Generator) -> Recording:
+def mag_outage(rec: Recording, rng: np.random.Generator) -> Injected:
     """A 5 s magnetic outage (at most 15 % of the part): samples invalid, values NaN."""
     mag = rec.mag
     mask = _windows(mag.t, rng, 1, min(5.0, 0.15 * _duration(rec)), 0.2, 0.9)
     values = mag.values.copy()
     values[mask] = np.nan
-    return _with_streams(rec, mag=mag.with_(values=values, valid=mag.valid & ~mask))
+    return Injected(_with_streams(rec, mag=mag.with_(values=values, valid=mag.valid & ~mask)),
+                    {"mag": mask})
 
 
-def mag_invalid_nan(rec: Recording, rng: np.random.Generator) -> Recording:
+def mag_invalid_nan(rec: Recording, rng: np.random.Generator) -> Injected:
     """10 % of the samples flagged invalid, holding NaN, inf, zeros or 1e6 m garbage (invalid
     samples may hold anything: a method must not read them)."""
     mag = rec.mag
@@ -253,7 +329,8 @@ def mag_invalid_nan(rec: Recording, rng: np.random.Generator) -> Recording:
                         [np.full((len(kinds), 6), np.nan), np.full((len(kinds), 6), np.inf),
                          np.zeros((len(kinds), 6))], np.full((len(kinds), 6), 1e6))
     values[bad] = garbage
-    return _with_streams(rec, mag=mag.with_(values=values, valid=mag.valid & ~bad))
+    return Injected(_with_streams(rec, mag=mag.with_(values=values, valid=mag.valid & ~bad)),
+                    {"mag": bad})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -269,7 +346,7 @@ def _left_multiply(values: np.ndarray, rows: np.ndarray, rot: Rotation, centre: 
 
 
 def evo_tracking_loss(rec: Recording, rng: np.random.Generator,
-                      duration_s: float = 30.0) -> Recording:
+                      duration_s: float = 30.0) -> Injected:
     """EVO loses track for 30 s (at most 70 % of the part), starting at 10-20 % of the part:
     frames invalid, values NaN. It then relocalizes in its own frame with the simulator's
     relocalization error (1.5 deg about the camera, 1 mm), unflagged."""
@@ -280,16 +357,19 @@ def evo_tracking_loss(rec: Recording, rng: np.random.Generator,
     values = evo.values.copy()
     after = np.flatnonzero(evo.t >= t0 + d)
     after = after[evo.valid[after]]
+    corrupted = lost.copy()
     if len(after):
         rot = Rotation.from_rotvec(_random_unit(rng) * np.deg2rad(1.5))
         _left_multiply(values, after, rot, values[after[0], :3].copy(),
                        _random_unit(rng) * 1.0e-3)
+        corrupted[after[0]] = True  # the relocalization: a change of frame (see Injected)
     values[lost] = np.nan
-    return _with_streams(rec, evo=evo.with_(values=values, valid=evo.valid & ~lost))
+    return Injected(_with_streams(rec, evo=evo.with_(values=values, valid=evo.valid & ~lost)),
+                    {"evo": corrupted})
 
 
 def evo_silent_jumps(rec: Recording, rng: np.random.Generator, jump_m: float = 0.020
-                     ) -> Recording:
+                     ) -> Injected:
     """Three silent relocalizations: at random frames (20-90 % of the part) EVO's frame jumps by
     20 mm (random direction) and 2 deg (about the camera), kept from then on; every frame stays
     flagged valid."""
@@ -297,29 +377,29 @@ def evo_silent_jumps(rec: Recording, rng: np.random.Generator, jump_m: float = 0
     values = evo.values.copy()
     span = _duration(rec)
     times = np.sort(evo.t[0] + span * rng.uniform(0.2, 0.9, size=3))
+    jumps = np.zeros(len(evo), bool)
     for tj in times:
         rows = np.flatnonzero((evo.t >= tj) & evo.valid)
         if not len(rows):
             continue
         rot = Rotation.from_rotvec(_random_unit(rng) * np.deg2rad(2.0))
         _left_multiply(values, rows, rot, values[rows[0], :3].copy(), _random_unit(rng) * jump_m)
-    return _with_streams(rec, evo=evo.with_(values=values))
+        jumps[rows[0]] = True  # a change of frame: its first frame (see Injected)
+    return Injected(_with_streams(rec, evo=evo.with_(values=values)), {"evo": jumps})
 
 
-def evo_frozen(rec: Recording, rng: np.random.Generator) -> Recording:
+def evo_frozen(rec: Recording, rng: np.random.Generator) -> Injected:
     """Three windows (2 s each, at most 8 % of the part) in which EVO repeats its last pose,
     flagged valid (a tracker stuck on one keyframe); it then resumes in the same frame V, so
     the motion of the window shows up as one jump."""
     evo = rec.evo
-    mask = _windows(evo.t, rng, 3, min(2.0, 0.08 * _duration(rec)))
-    values, valid = evo.values.copy(), evo.valid.copy()
-    for start, stop in _runs(mask):
-        values[start:stop] = values[_last_valid_before(evo, start + 1)]
-        valid[start:stop] = True
-    return _with_streams(rec, evo=evo.with_(values=values, valid=valid))
+    values, valid, frozen = _freeze(evo, _windows(evo.t, rng, 3,
+                                                  min(2.0, 0.08 * _duration(rec))))
+    return Injected(_with_streams(rec, evo=evo.with_(values=values, valid=valid)),
+                    {"evo": frozen})
 
 
-def evo_invalid_nan(rec: Recording, rng: np.random.Generator) -> Recording:
+def evo_invalid_nan(rec: Recording, rng: np.random.Generator) -> Injected:
     """5 % of the frames (single frames) flagged invalid, holding NaN, inf, zero quaternions
     or 1e6 m garbage (invalid samples may hold anything: a method must not read them)."""
     evo = rec.evo
@@ -334,7 +414,8 @@ def evo_invalid_nan(rec: Recording, rng: np.random.Generator) -> Recording:
     g[kinds == 1] = np.inf
     g[kinds == 2] = 0.0
     values[bad] = g
-    return _with_streams(rec, evo=evo.with_(values=values, valid=evo.valid & ~bad))
+    return Injected(_with_streams(rec, evo=evo.with_(values=values, valid=evo.valid & ~bad)),
+                    {"evo": bad})
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -350,19 +431,26 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 # ----------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Fault:
-    """One fault: ``apply(recording, rng)`` for a recording fault, or ``stream_kind`` for a
-    streaming fault (a bad sample that a Recording cannot hold). ``sensor`` is the faulty
-    sensor (``mag`` or ``evo``): the other one is the healthy single sensor."""
+    """One fault: ``inject(recording, rng)`` (an :class:`Injected`: the faulted recording and the
+    samples it corrupted) for a recording fault, or ``stream_kind`` for a streaming fault (a bad
+    sample that a Recording cannot hold). ``sensor`` is the faulty sensor (``mag`` or ``evo``):
+    the other one is the healthy single sensor."""
 
     name: str
     sensor: str
     description: str
-    apply: Callable[[Recording, np.random.Generator], Recording] | None = None
+    inject: Callable[[Recording, np.random.Generator], Injected] | None = None
     stream_kind: str | None = None
 
     @property
     def streaming(self) -> bool:
         return self.stream_kind is not None
+
+    def apply(self, rec: Recording, rng: np.random.Generator) -> Recording:
+        """The faulted recording alone."""
+        if self.inject is None:
+            raise ConfigError(f"fault '{self.name}' is a streaming fault: see run_stream_fault")
+        return self.inject(rec, rng).recording
 
     @property
     def healthy_method(self) -> str:
@@ -407,7 +495,7 @@ STREAM_FAULTS = (
 )
 
 FAULTS: dict[str, Fault] = {
-    **{n: Fault(n, s, _doc(fn), apply=fn) for n, s, fn in _RECORDING_FAULTS},
+    **{n: Fault(n, s, _doc(fn), inject=fn) for n, s, fn in _RECORDING_FAULTS},
     **{n: Fault(n, s, d, stream_kind=k) for n, s, k, d in STREAM_FAULTS},
 }
 
@@ -445,22 +533,50 @@ def _splice(full: Stream, part: Stream, t_start: float, t_end: float) -> Stream:
     return concat_streams([p for p in pieces if len(p)] or [part.select(inside)])
 
 
-def inject_faults(dataset: Dataset, split: str, fault: Fault, seed: int = 0) -> Dataset:
+def inject_faults(dataset: Dataset, split: str, fault: Fault, seed: int = 0, *,
+                  flag: bool = False) -> Dataset:
     """``dataset`` with ``fault`` applied to every test part of ``split`` (in place in the
     full recordings, so the harness slices the faulty part exactly where it took the clean one;
-    training and validation parts are untouched; ground truth never changes)."""
-    if fault.apply is None:
+    training and validation parts are untouched; ground truth never changes).
+
+    ``flag=True``: the fault's attainable reference instead: each clean test part with the
+    samples the fault corrupts (the same draws) flagged invalid (:func:`flagged`)."""
+    if fault.inject is None:
         raise ConfigError(f"fault '{fault.name}' is a streaming fault: see run_stream_fault")
     sp = dataset.split(split)
     recs = dict(dataset.recordings)
     for part in sp.test:
         full = recs[part.recording]
         clean = full.slice_time(part.t_start, part.t_end)
-        bad = fault.apply(clean, fault_rng(seed, fault.name, part.recording))
+        bad, corrupted = fault.inject(clean, fault_rng(seed, fault.name, part.recording))
+        if flag:
+            bad = flagged(clean, corrupted)
         streams = {k: _splice(full.streams[k], bad.streams[k], part.t_start, part.t_end)
                    for k in full.streams}
         recs[part.recording] = dataclasses.replace(full, streams=streams)
-    return Dataset(f"{dataset.name}+{fault.name}", recs, dataset.splits, dataset.attrs)
+    tag = "+flagged" if flag else ""
+    return Dataset(f"{dataset.name}+{fault.name}{tag}", recs, dataset.splits, dataset.attrs)
+
+
+def _same_where_valid(a: Recording, b: Recording) -> bool:
+    """Whether two recordings hand a method the same data: the same streams, timestamps and
+    validity, and the same values wherever a sample is valid (invalid ones may hold anything)."""
+    if a.streams.keys() != b.streams.keys():
+        return False
+    for k, sa in a.streams.items():
+        sb = b.streams[k]
+        if not (np.array_equal(sa.t, sb.t) and np.array_equal(sa.valid, sb.valid)
+                and np.array_equal(sa.values[sa.valid], sb.values[sb.valid], equal_nan=True)):
+            return False
+    return True
+
+
+def flags_only(faulted: Dataset, reference: Dataset, split: str) -> bool:
+    """Whether a fault only flags samples invalid: its faulted test parts equal its flagged
+    reference's wherever valid (:func:`inject_faults` with and without ``flag``), so the fault
+    run is its own attainable reference."""
+    names = {p.recording for p in faulted.split(split).test}
+    return all(_same_where_valid(faulted[n], reference[n]) for n in sorted(names))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -675,10 +791,11 @@ class FaultResults:
     def to_dict(self) -> dict[str, Any]:
         from .scoring import json_clean
 
-        return json_clean({
+        d = json_clean({
             "format": FAULTS_FORMAT, "version": FAULTS_VERSION,
             "dataset": dict(self.dataset), "split": self.split, "seed": self.seed,
-            "ratio_aim": RATIO_AIM, "methods": list(self.methods),
+            "ratio_aim": RATIO_AIM, "reference_slack": REFERENCE_SLACK,
+            "methods": list(self.methods),
             "faults": [{"name": f.name, "sensor": f.sensor, "streaming": f.streaming,
                         "healthy_method": f.healthy_method, "description": f.description}
                        for f in self.faults],
@@ -686,6 +803,8 @@ class FaultResults:
             "cells": {f: {m: dict(c) for m, c in ms.items()} for f, ms in self.cells.items()},
             "wall_time_s": self.wall_time_s, "notes": list(self.notes),
         })
+        d["summary"] = aim_counts(d)
+        return d
 
 
 def _method_scores(m: Any) -> dict[str, Any]:
@@ -714,19 +833,52 @@ def _fused(group: str | None, name: str) -> bool:
     return name not in ("evo-only", "magnetic-only") and group != "single-sensor"
 
 
+def attainable_aim(reference_ratio: float | None) -> float:
+    """The ratio a method must stay within under a fault: :data:`RATIO_AIM` (1.5x its clean
+    RMSE), or :data:`REFERENCE_SLACK` (10 %) above what a perfect detector attains (the fault's
+    flagged reference, ``reference_ratio``: flagged / clean) when that is higher."""
+    if reference_ratio is None or not math.isfinite(reference_ratio):
+        return RATIO_AIM
+    return max(RATIO_AIM, REFERENCE_SLACK * reference_ratio)
+
+
 def _verdict(cell: dict[str, Any], healthy: float | None, fused: bool) -> dict[str, Any]:
+    """Add ``fused``, ``checks``, ``attainable_aim``, ``passed`` (the aim: within the attainable
+    aim, no NaN, no exception, not worse than the healthy single sensor) and ``passed_plain``
+    (the same with the plain 1.5x in place of the attainable aim) to ``cell``."""
     ratio = cell.get("translation_ratio")
     t = cell.get("translation_rmse_mm")
+    aim = attainable_aim(cell.get("reference_translation_ratio"))
+    finite = ratio is not None and math.isfinite(ratio)
     checks = {
-        "ratio_ok": ratio is not None and math.isfinite(ratio) and ratio <= RATIO_AIM,
+        "ratio_ok": finite and ratio <= RATIO_AIM,
+        "attainable_ok": finite and ratio <= aim,
         "no_nan": cell.get("n_nan", 0) == 0,
         "no_exception": cell.get("n_exceptions", 0) == 0 and cell.get("status") == "ok",
     }
     if fused and healthy is not None and t is not None and math.isfinite(healthy):
         checks["beats_healthy_sensor"] = bool(t <= healthy)
+    rest = all(ok for k, ok in checks.items() if k not in _RATIO_CHECKS)
+    cell["fused"] = fused
+    cell["attainable_aim"] = aim
     cell["checks"] = checks
-    cell["passed"] = all(checks.values())
+    cell["passed"] = bool(checks["attainable_ok"] and rest)
+    cell["passed_plain"] = bool(checks["ratio_ok"] and rest)
     return cell
+
+
+def _fused_cell(c: Any) -> bool:
+    """Whether a scored cell is a fused method's (the ones the aims count)."""
+    return isinstance(c, Mapping) and bool(c.get("fused")) and "passed" in c
+
+
+def aim_counts(d: Mapping[str, Any]) -> dict[str, int]:
+    """Fused cells of ``results.json``'s content (streaming ones included) and how many miss
+    the plain aim (``passed_plain``) and the attainable aim (``passed``)."""
+    fused = [c for row in d["cells"].values() for c in row.values() if _fused_cell(c)]
+    return {"fused_cells": len(fused),
+            "miss_plain_aim": sum(1 for c in fused if c.get("passed_plain") is False),
+            "miss_attainable_aim": sum(1 for c in fused if c.get("passed") is False)}
 
 
 class Prefitted(Fuser):
@@ -820,7 +972,7 @@ def run_faults(
     rec_faults = [f for f in chosen if not f.streaming]
     str_faults = [f for f in chosen if f.streaming]
     deep = [m for m in methods if groups[m] == "deep"]
-    total = len(methods) - len(deep) + 1 + len(rec_faults) + len(str_faults)
+    total = len(methods) - len(deep) + 1 + 2 * len(rec_faults) + len(str_faults)
     step = 0
     notes: list[str] = []
     fitted: dict[str, Fuser] = {}
@@ -858,22 +1010,39 @@ def run_faults(
     cells: dict[str, dict[str, dict[str, Any]]] = {}
     for f in rec_faults:
         progress(step, total, f.name)
-        scores = run(inject_faults(base, split, f, seed), f.name)
+        faulted = inject_faults(base, split, f, seed)
+        scores = run(faulted, f.name)
+        step += 1
+        reference = inject_faults(base, split, f, seed, flag=True)
+        if flags_only(faulted, reference, split):
+            ref_kind, ref_scores = "self", scores
+        else:
+            progress(step, total, f"{f.name} flagged")
+            ref_kind, ref_scores = "flagged", run(reference, f"{f.name} flagged")
+        step += 1
         healthy = scores.get(f.healthy_method, {}).get("translation_rmse_mm")
         row = {}
         for name, cell in scores.items():
             c = clean.get(name, {})
+            r = ref_scores.get(name, {})
             cell["clean_translation_rmse_mm"] = c.get("translation_rmse_mm")
             cell["clean_rotation_rmse_deg"] = c.get("rotation_rmse_deg")
             cell["translation_ratio"] = _ratio(cell["translation_rmse_mm"],
                                                c.get("translation_rmse_mm"))
             cell["rotation_ratio"] = _ratio(cell["rotation_rmse_deg"],
                                             c.get("rotation_rmse_deg"))
+            cell["reference"] = ref_kind
+            cell["reference_status"] = r.get("status")
+            cell["reference_translation_rmse_mm"] = r.get("translation_rmse_mm")
+            cell["reference_coverage"] = r.get("coverage")
+            cell["reference_translation_ratio"] = _ratio(r.get("translation_rmse_mm"),
+                                                         c.get("translation_rmse_mm"))
+            cell["detection_gap"] = _ratio(cell["translation_ratio"],
+                                           cell["reference_translation_ratio"])
             cell["healthy_method"] = f.healthy_method
             cell["healthy_translation_rmse_mm"] = healthy
             row[name] = _verdict(cell, healthy, _fused(groups.get(name), name))
         cells[f.name] = row
-        step += 1
     if str_faults:
         test = dataset.parts(split, "test")[:max(1, int(stream_recordings))]
         for f in str_faults:
@@ -888,7 +1057,8 @@ def run_faults(
                     row[name] = {"status": "n/a", "note": "no streaming form"}
                 else:
                     progress(step, total, f"{f.name}: {name}")
-                    row[name] = _verdict(run_stream_fault(fuser, f, test), None, False)
+                    row[name] = _verdict(run_stream_fault(fuser, f, test), None,
+                                         _fused(groups.get(name), name))
             cells[f.name] = row
             step += 1
     progress(total, total, "done")
@@ -908,10 +1078,42 @@ def _f(x: Any, spec: str = ".3g") -> str:
     return format(x, spec)
 
 
+def _ratio_cell(c: Mapping[str, Any], fused: bool) -> str:
+    """A ratio-table cell: ``1.67x``, NaN / exception / status notes, **bold** where a fused
+    method misses the attainable aim, a dagger where it misses the plain 1.5x."""
+    text = f"{_f(c.get('translation_ratio'), '.2f')}x"
+    extra = []
+    if c.get("n_nan"):
+        extra.append(f"{c['n_nan']} NaN")
+    if c.get("n_exceptions"):
+        extra.append(f"{c['n_exceptions']} exc")
+    if c.get("status") not in ("ok", None):
+        extra.append(c["status"])
+    if extra:
+        text += " (" + ", ".join(extra) + ")"
+    if fused and c.get("passed") is False:
+        text = f"**{text}**"
+    if fused and c.get("passed_plain") is False:
+        text += " †"
+    return text
+
+
+def _miss_line(fault: str, m: str, c: Mapping[str, Any], plain: bool) -> str:
+    skip = "attainable_ok" if plain else "ratio_ok"
+    why = [k for k, ok in c.get("checks", {}).items() if not ok and k != skip]
+    return (f"- {fault} / {m}: {', '.join(why)} (ratio {_f(c.get('translation_ratio'), '.2f')}"
+            f", reference {_f(c.get('reference_translation_ratio'), '.2f')}, gap "
+            f"{_f(c.get('detection_gap'), '.2f')}, attainable aim "
+            f"{_f(c.get('attainable_aim'), '.2f')}; T {_f(c.get('translation_rmse_mm'))} mm, "
+            f"healthy sensor {_f(c.get('healthy_translation_rmse_mm'))} mm)")
+
+
 def render_markdown(d: Mapping[str, Any], figure: str | None = "faults.png",
                     command: str = "fusionlab faults") -> str:
     """The report's text from ``results.json``'s content."""
     methods = d["methods"]
+    aim, slack = d["ratio_aim"], d.get("reference_slack", REFERENCE_SLACK)
+    counts = aim_counts(d)
     lines = [
         "# Fault-injection benchmark",
         "",
@@ -920,12 +1122,36 @@ def render_markdown(d: Mapping[str, Any], figure: str | None = "faults.png",
         f"{_f(d['wall_time_s'], '.0f')} s.",
         "",
         "Each fault is injected into the split's **test parts only**; every method is fitted on "
-        "the clean training part. A cell shows the translational RMSE ratio under the fault "
-        "against the same method on clean data (valid frames), then `NaN` count and "
-        "exceptions when not zero; **bold** marks a fused method that misses the aim (ratio > "
-        f"{d['ratio_aim']}, worse than the healthy single sensor, NaN or an exception). "
-        "Streaming faults (`stream-*`) run the causal methods' streaming forms on the first "
-        "test parts, with and without the bad sample.",
+        "the clean training part. Per method and fault:",
+        "",
+        "- **ratio**: translational RMSE under the fault / the same method on clean data (valid "
+        "frames);",
+        "- **reference ratio** (the attainable reference): the same method on the clean test "
+        "parts with exactly the samples the fault corrupted *flagged invalid* (a perfect "
+        "detector: the injector knows which samples it corrupted or froze; for a change of "
+        "frame or clock, the first sample under the new offset), / clean. A fault that only "
+        "flags samples invalid (outage, invalid NaN) is its own reference (`self`);",
+        "- **detection gap**: ratio / reference ratio; 1.00 means the method does as well as a "
+        "perfect detector.",
+        "",
+        "A fused method's aim, counted both ways: the **plain aim**, ratio <= "
+        f"{_f(aim, 'g')}; the **attainable aim**, ratio <= max({_f(aim, 'g')}, {_f(slack, 'g')}"
+        f" x reference ratio): within {_f(aim, 'g')}x of clean, or within "
+        f"{_f(100 * (slack - 1), '.0f')} % of what a perfect detector attains where that is "
+        f"above {_f(aim, 'g')}x. Both also ask: not worse than the healthy single sensor, no "
+        "NaN, no exception. In the ratio table **bold** marks a miss of the attainable aim and "
+        f"† a miss of the plain {_f(aim, 'g')}x. Streaming faults (`stream-*`) run the causal "
+        "methods' streaming forms on the first test parts, with and without the bad sample "
+        "(no reference: the aim there is the plain one).",
+        "",
+        "## Aims",
+        "",
+        "| aim | fused cells missing it |",
+        "|---|---|",
+        f"| plain: ratio <= {_f(aim, 'g')} | {counts['miss_plain_aim']} of "
+        f"{counts['fused_cells']} |",
+        f"| attainable: ratio <= max({_f(aim, 'g')}, {_f(slack, 'g')} x reference ratio) | "
+        f"{counts['miss_attainable_aim']} of {counts['fused_cells']} |",
         "",
         "## Clean",
         "",
@@ -938,8 +1164,9 @@ def render_markdown(d: Mapping[str, Any], figure: str | None = "faults.png",
                      f"{_f(c.get('rotation_rmse_deg'))} | "
                      f"{_f(100 * c['coverage'], '.1f') + ' %' if c.get('coverage') else '–'} |")
     lines += ["", "## Translation RMSE ratio (fault / clean)", "",
-              "| fault | healthy sensor (T mm) | " + " | ".join(methods) + " |",
-              "|---|---|" + "---|" * len(methods)]
+              "| fault | healthy sensor (T mm) | " + " | ".join(methods) +
+              f" | fused misses ({_f(aim, 'g')}x / attainable) |",
+              "|---|---|" + "---|" * (len(methods) + 1)]
     for f in d["faults"]:
         row = d["cells"].get(f["name"], {})
         healthy = "–"
@@ -953,21 +1180,36 @@ def render_markdown(d: Mapping[str, Any], figure: str | None = "faults.png",
             if c.get("status") in ("n/a", "unavailable"):
                 cells.append(c["status"])
                 continue
-            text = f"{_f(c.get('translation_ratio'), '.2f')}x"
-            extra = []
-            if c.get("n_nan"):
-                extra.append(f"{c['n_nan']} NaN")
-            if c.get("n_exceptions"):
-                extra.append(f"{c['n_exceptions']} exc")
-            if c.get("status") not in ("ok", None):
-                extra.append(c["status"])
-            if extra:
-                text += " (" + ", ".join(extra) + ")"
-            fused = m not in ("evo-only", "magnetic-only")
-            if fused and c.get("passed") is False:
+            cells.append(_ratio_cell(c, _fused_cell(c)))
+        fused = [c for m, c in row.items() if _fused_cell(c)]
+        n_plain = sum(1 for c in fused if c.get("passed_plain") is False)
+        n_att = sum(1 for c in fused if c.get("passed") is False)
+        lines.append(f"| {f['name']} | {healthy} | " + " | ".join(cells) +
+                     f" | {n_plain} / {n_att} |")
+    rec_rows = [f for f in d["faults"] if not f["streaming"]]
+    lines += ["", "## Attainable reference (flagged / clean) and detection gap", "",
+              "Reference ratio per method, then the detection gap (ratio / reference ratio) in "
+              "parentheses and the reference run's coverage in brackets where below 99.5 %; the "
+              "reference column says whether the fault run is its own reference (`self`) or a "
+              "run on the flagged copy (`flagged`).", "",
+              "| fault | reference | " + " | ".join(methods) + " |",
+              "|---|---|" + "---|" * len(methods)]
+    for f in rec_rows:
+        row = d["cells"].get(f["name"], {})
+        kind = next((c.get("reference") for c in row.values()
+                     if isinstance(c, Mapping) and c.get("reference")), "–")
+        cells = []
+        for m in methods:
+            c = row.get(m, {})
+            text = (f"{_f(c.get('reference_translation_ratio'), '.2f')}x "
+                    f"({_f(c.get('detection_gap'), '.2f')})")
+            cov = c.get("reference_coverage")
+            if cov is not None and cov < 0.995:
+                text += f" [{100 * cov:.0f} %]"
+            if _fused_cell(c) and c.get("passed") is False:
                 text = f"**{text}**"
             cells.append(text)
-        lines.append(f"| {f['name']} | {healthy} | " + " | ".join(cells) + " |")
+        lines.append(f"| {f['name']} | {kind} | " + " | ".join(cells) + " |")
     lines += ["", "## Translation RMSE (mm) under each fault", "",
               "| fault | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     for f in d["faults"]:
@@ -1003,18 +1245,21 @@ def render_markdown(d: Mapping[str, Any], figure: str | None = "faults.png",
                              f"{' (' + err + ')' if err else ''} | {_f(c.get('skipped'))} | "
                              f"{_f(c.get('max_diff_after_mm'), '.2g')} | "
                              f"{_f(c.get('translation_ratio'), '.3f')} |")
-    failures = []
+    attainable, plain = [], []
     for f in d["faults"]:
         for m, c in d["cells"].get(f["name"], {}).items():
-            if m in ("evo-only", "magnetic-only") or c.get("passed") is not False:
+            if not _fused_cell(c):
                 continue
-            why = [k for k, ok in c.get("checks", {}).items() if not ok]
-            failures.append(f"- {f['name']} / {m}: {', '.join(why)} (ratio "
-                            f"{_f(c.get('translation_ratio'), '.2f')}, T "
-                            f"{_f(c.get('translation_rmse_mm'))} mm, healthy sensor "
-                            f"{_f(c.get('healthy_translation_rmse_mm'))} mm)")
-    lines += ["", "## Misses", ""] + (failures or ["None: every fused method met the aim under "
-                                                   "every fault."])
+            if c.get("passed") is False:
+                attainable.append(_miss_line(f["name"], m, c, plain=False))
+            if c.get("passed_plain") is False:
+                plain.append(_miss_line(f["name"], m, c, plain=True))
+    lines += ["", "## Misses", "", "### The attainable aim", ""]
+    lines += attainable or ["None: every fused method met the attainable aim under every "
+                            "fault."]
+    lines += ["", f"### The plain {_f(aim, 'g')}x aim", ""]
+    lines += plain or [f"None: every fused method met the plain {_f(aim, 'g')}x aim under "
+                       "every fault."]
     lines += ["", "## Faults", ""]
     for f in d["faults"]:
         lines.append(f"- **{f['name']}** ({f['sensor']}): {f['description']}")
@@ -1027,7 +1272,8 @@ def render_markdown(d: Mapping[str, Any], figure: str | None = "faults.png",
 
 def plot_faults(d: Mapping[str, Any], path: Path) -> None:
     """Grouped bars: translation RMSE ratio per fault (x) and method (bars), log scale, a line
-    at the aim (1.5x)."""
+    at the plain aim (1.5x); a black dash on each bar marks the fault's attainable reference
+    (the method on the flagged copy / clean: a perfect detector)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1038,13 +1284,20 @@ def plot_faults(d: Mapping[str, Any], path: Path) -> None:
     width = 0.8 / max(len(methods), 1)
     fig, ax = plt.subplots(figsize=(max(8.0, 0.9 * len(faults) + 2), 4.8))
     x = np.arange(len(faults))
-    for j, m in enumerate(methods):
-        vals = []
+    def values(m: str, key: str) -> list[float]:
+        out = []
         for f in faults:
-            r = d["cells"].get(f, {}).get(m, {}).get("translation_ratio")
-            vals.append(np.nan if r is None else float(r))
-        ax.bar(x + (j - (len(methods) - 1) / 2) * width, vals, width, label=m)
-    ax.axhline(d["ratio_aim"], color="k", ls="--", lw=1, label=f"{d['ratio_aim']}x aim")
+            r = d["cells"].get(f, {}).get(m, {}).get(key)
+            out.append(np.nan if r is None else float(r))
+        return out
+
+    for j, m in enumerate(methods):
+        xs = x + (j - (len(methods) - 1) / 2) * width
+        ax.bar(xs, values(m, "translation_ratio"), width, label=m)
+        ax.hlines(values(m, "reference_translation_ratio"), xs - width / 2, xs + width / 2,
+                  colors="k", lw=1.6, zorder=3,
+                  label="flagged reference (perfect detector)" if j == 0 else None)
+    ax.axhline(d["ratio_aim"], color="k", ls="--", lw=1, label=f"{d['ratio_aim']}x plain aim")
     ax.axhline(1.0, color="0.6", lw=0.8)
     ax.set_yscale("log")
     ax.set_xticks(x)

@@ -117,22 +117,28 @@ def faults_command(
                               dataset_info=info)
     report = F.write_fault_report(result, out)
     shown = list(result.methods)
-    typer.echo(f"{'fault':<22}" + "".join(f"{m[:13]:>14}" for m in shown))
+    typer.echo(f"{'fault':<22}" + "".join(f"{m[:15]:>16}" for m in shown))
     for f in result.faults:
         row = result.cells.get(f.name, {})
         cells = []
         for m in shown:
             c = row.get(m, {})
             if c.get("status") in ("n/a", "unavailable"):
-                cells.append(f"{c['status']:>14}")
+                cells.append(f"{c['status']:>16}")
                 continue
             text = _fmt(c.get("translation_ratio")) + "x"
+            if c.get("reference_translation_ratio") is not None:
+                text += "/" + _fmt(c["reference_translation_ratio"])
             if c.get("n_nan") or c.get("n_exceptions"):
                 text += "!"
-            cells.append(f"{text:>14}")
+            if c.get("fused") and c.get("passed") is False:
+                text += "*"
+            cells.append(f"{text:>16}")
         typer.echo(f"{f.name:<22}" + "".join(cells))
-    misses = sum(1 for f in result.faults for m, c in result.cells.get(f.name, {}).items()
-                 if m not in ("evo-only", "magnetic-only") and c.get("passed") is False)
-    typer.echo(f"translation RMSE ratio fault / clean (aim <= {F.RATIO_AIM}x; '!' NaN or "
-               f"exception); {misses} fused cells miss the aim")
+    counts = F.aim_counts(result.to_dict())
+    typer.echo(f"translation RMSE ratio fault / clean, then flagged reference / clean (a perfect "
+               f"detector); '!' NaN or exception, '*' misses the attainable aim. Of "
+               f"{counts['fused_cells']} fused cells, {counts['miss_plain_aim']} miss the plain "
+               f"aim (<= {F.RATIO_AIM}x) and {counts['miss_attainable_aim']} the attainable aim "
+               f"(<= max({F.RATIO_AIM}x, {F.REFERENCE_SLACK} x reference))")
     typer.echo(f"wrote {report} in {result.wall_time_s:.1f} s")

@@ -168,6 +168,111 @@ def test_injection_touches_only_the_test_parts(smoke: Dataset) -> None:
         assert len(b.mag) < len(a.mag)  # the shifted samples past the part's end are cut
 
 
+# --- the attainable reference (a perfect detector) ---------------------------------------------
+
+#: Faults that only flag samples invalid: the fault run is their own reference.
+FLAGGING = ("mag-outage", "mag-invalid-nan", "evo-invalid-nan")
+
+
+def test_every_fault_says_which_samples_it_corrupted(part: Recording) -> None:
+    for name, fault in F.FAULTS.items():
+        if fault.streaming:
+            continue
+        bad, corrupted = fault.inject(part, F.fault_rng(0, name, part.name))
+        assert corrupted and all(m.any() for m in corrupted.values()), name
+        for k, m in corrupted.items():
+            assert m.dtype == bool and m.shape == (len(part.streams[k]),), (name, k)
+        ref = F.flagged(part, corrupted)
+        for k, s in part.streams.items():  # flagged: validity cleared, nothing else changed
+            np.testing.assert_array_equal(ref.streams[k].t, s.t)
+            np.testing.assert_array_equal(ref.streams[k].values, s.values)
+            np.testing.assert_array_equal(ref.streams[k].valid,
+                                          s.valid & ~corrupted.get(k, np.zeros(len(s), bool)))
+
+
+def test_flagged_mag_stuck_has_exactly_the_stuck_samples_invalid(part: Recording) -> None:
+    for name in ("mag-stuck", "mag-stuck-noisy"):
+        bad, corrupted = F.FAULTS[name].inject(part, F.fault_rng(0, name, part.name))
+        stuck = np.any(bad.mag.values != part.mag.values, axis=1)
+        i0 = int(np.argmax(stuck))
+        assert i0 > 0 and stuck[i0:].all()  # stuck from the onset to the end of the part
+        ref = F.flagged(part, corrupted)
+        np.testing.assert_array_equal(ref.mag.valid, part.mag.valid & ~stuck)
+        assert not ref.mag.valid[i0:].any() and (ref.mag.valid[:i0] == part.mag.valid[:i0]).all()
+        assert ref.evo is part.evo and set(corrupted) == {"mag"}
+
+
+def test_clock_jump_and_frame_changes_flag_their_first_sample_only(part: Recording) -> None:
+    _, jump = F.FAULTS["mag-clock-jump"].inject(part, F.fault_rng(0, "mag-clock-jump", part.name))
+    assert {k: int(m.sum()) for k, m in jump.items()} == {k: 1 for k in jump}
+    assert "mag" in jump
+    _, rel = F.FAULTS["evo-silent-jumps"].inject(part, F.fault_rng(0, "evo-silent-jumps",
+                                                                   part.name))
+    assert int(rel["evo"].sum()) == 3
+
+
+def test_flags_only_detects_the_faults_that_are_their_own_reference(smoke: Dataset) -> None:
+    for name, fault in F.FAULTS.items():
+        if fault.streaming:
+            continue
+        faulted = F.inject_faults(smoke, "paper", fault, seed=0)
+        reference = F.inject_faults(smoke, "paper", fault, seed=0, flag=True)
+        assert F.flags_only(faulted, reference, "paper") == (name in FLAGGING), name
+
+
+def test_reference_of_a_flagging_fault_equals_its_fault_run(smoke: Dataset) -> None:
+    """The shortcut is sound: a method on the flagged copy (clean values behind the invalid
+    flags) returns exactly what it returns on the fault (garbage behind them)."""
+    from evaluation.harness import MethodEntry, compare
+
+    base = F.trimmed_to_test(smoke, "paper")
+    fuser = F.Prefitted(F.fit_method("ekf", smoke, "paper"))
+    for name in ("mag-outage", "evo-invalid-nan"):
+        rmse = []
+        for flag in (False, True):
+            ds = F.inject_faults(base, "paper", F.FAULTS[name], seed=0, flag=flag)
+            res = compare(ds, [MethodEntry.from_fuser(fuser, "ekf", group="classical")],
+                          "paper", workers=1)
+            rmse.append(res.methods[0].pooled.translation_mm.rmse)
+        assert rmse[0] == rmse[1], name
+
+
+def _cell(ratio: float, reference: float | None, *, t: float = 2.0, n_nan: int = 0,
+          status: str = "ok") -> dict[str, object]:
+    return {"translation_ratio": ratio, "reference_translation_ratio": reference,
+            "translation_rmse_mm": t, "n_nan": n_nan, "n_exceptions": 0, "status": status}
+
+
+def test_attainable_aim_rule() -> None:
+    assert F.attainable_aim(None) == F.attainable_aim(math.nan) == F.RATIO_AIM == 1.5
+    assert F.attainable_aim(1.2) == 1.5
+    assert F.attainable_aim(1.65) == pytest.approx(1.815)
+
+    def judge(cell: dict[str, object]) -> tuple[bool, bool]:
+        c = F._verdict(cell, 4.35, True)
+        return c["passed"], c["passed_plain"]
+
+    assert judge(_cell(1.4, 1.0)) == (True, True)
+    assert judge(_cell(1.67, 1.65)) == (True, False)  # a perfect detector gets 1.65x
+    assert judge(_cell(1.81, 1.65)) == (True, False)
+    assert judge(_cell(1.82, 1.65)) == (False, False)  # more than 10 % above it
+    assert judge(_cell(1.67, 1.2)) == (False, False)  # the detector reaches 1.5x: 1.5x it is
+    assert judge(_cell(1.67, None)) == (False, False)
+    assert judge(_cell(1.2, 1.0, t=5.0)) == (False, False)  # worse than the healthy sensor
+    assert judge(_cell(1.2, 1.0, n_nan=3)) == (False, False)
+    assert judge(_cell(1.7, 1.65, status="partial")) == (False, False)
+    c = F._verdict(_cell(1.67, 1.65), 4.35, True)
+    assert c["checks"]["ratio_ok"] is False and c["checks"]["attainable_ok"] is True
+    single = F._verdict(_cell(1.2, 1.0, t=9.0), 4.35, False)  # a single sensor: no healthy bar
+    assert single["passed"] and "beats_healthy_sensor" not in single["checks"]
+    d = {"cells": {"a": {"ekf": F._verdict(_cell(1.67, 1.65), 4.35, True),
+                         "ukf": F._verdict(_cell(1.67, 1.2), 4.35, True),
+                         "evo-only": F._verdict(_cell(3.0, 3.0), None, False),
+                         "deep": {"status": "n/a"}},
+                   "b": {"ekf": F._verdict(_cell(1.1, None), None, True)}}}
+    assert F.aim_counts(d) == {"fused_cells": 3, "miss_plain_aim": 2, "miss_attainable_aim": 1}
+
+
 # --- the estimators under the faults ----------------------------------------------------------
 
 #: Translation RMSE ratios (fault / clean, smoke test parts, valid frames) measured after the
@@ -219,6 +324,23 @@ def test_fault_grid_report(grid: F.FaultResults, tmp_path) -> None:
     json.dumps(d, allow_nan=False)
     text = F.render_markdown(d)
     assert "| mag-stuck |" in text and "ekf" in text
+    assert d["version"] == 2 and d["reference_slack"] == 1.1
+    counts = d["summary"]
+    assert counts == F.aim_counts(d) and counts["fused_cells"] == 3 * len(GRID_FAULTS)
+    assert (f"| plain: ratio <= 1.5 | {counts['miss_plain_aim']} of {counts['fused_cells']} |"
+            in text)
+    assert f"{counts['miss_attainable_aim']} of {counts['fused_cells']} |" in text
+    assert "## Attainable reference" in text and "### The plain 1.5x aim" in text
+    for fault in GRID_FAULTS:
+        for method in GRID_METHODS:
+            c = grid.cell(fault, method)
+            assert c["reference"] == ("self" if fault in FLAGGING else "flagged")
+            assert c["detection_gap"] == pytest.approx(
+                c["translation_ratio"] / c["reference_translation_ratio"])
+            if fault in FLAGGING:
+                assert c["reference_translation_ratio"] == c["translation_ratio"]
+    # a perfect detector on a stuck sensor: the magnetic-only method's reference is near clean
+    assert grid.cell("mag-stuck", "magnetic-only")["reference_translation_ratio"] < 1.2
     # the single-sensor references: a magnetic fault breaks magnetic-only, not evo-only
     assert grid.cell("mag-stuck", "magnetic-only")["translation_ratio"] > 2.0
     assert grid.cell("mag-stuck", "evo-only")["translation_ratio"] == pytest.approx(1.0)
