@@ -282,20 +282,29 @@ def _unit_value(units: UnitTable, name: str, metric: str) -> float | None:
     return pooled_rmse(units, name, metric)
 
 
+def _unit_interval(units: UnitTable, name: str, metric: str) -> Interval | None:
+    """A claim metric's pooled value and 95 % interval over the units (None: no such value)."""
+    from .units import length_interval, pooled_interval
+
+    if metric in _AT_LENGTH:
+        j = _length_index(units)
+        return None if j is None else length_interval(units, name, _AT_LENGTH[metric], j)
+    return pooled_interval(units, name, metric)
+
+
 def _unit_stats(units: UnitTable, na: str, a_metric: str, nb: str, b_metric: str
                 ) -> tuple[Interval | None, Interval | None, PairedComparison | None]:
     """Both pooled intervals and the paired test (per-unit values) of A against B."""
-    from .units import length_interval, paired, pooled_interval
+    from .units import paired
 
+    ia, ib = _unit_interval(units, na, a_metric), _unit_interval(units, nb, b_metric)
     if a_metric in _AT_LENGTH or b_metric in _AT_LENGTH:
         j = _length_index(units)
         if j is None:
             return None, None, None
         ma, mb = _AT_LENGTH.get(a_metric, a_metric), _AT_LENGTH.get(b_metric, b_metric)
-        return (length_interval(units, na, ma, j), length_interval(units, nb, mb, j),
-                paired(units, na, ma, nb, mb, alpha=ALPHA, length=j))
-    return (pooled_interval(units, na, a_metric), pooled_interval(units, nb, b_metric),
-            paired(units, na, a_metric, nb, b_metric, alpha=ALPHA))
+        return ia, ib, paired(units, na, ma, nb, mb, alpha=ALPHA, length=j)
+    return ia, ib, paired(units, na, a_metric, nb, b_metric, alpha=ALPHA)
 
 
 def _compare(a: _Pick, a_metric: str, b: _Pick, b_metric: str, relation: str) -> Check:
@@ -338,7 +347,7 @@ def _below(a: _Pick, metric: str, threshold: float) -> Check:
     if v is None:
         return Check(what, "missing: " + (a.missing if not a.members else f"no {sym}"), None)
     if a.units is not None and name in a.units.methods:
-        iv, _, _ = _unit_stats(a.units, name, metric, name, metric)
+        iv = _unit_interval(a.units, name, metric)
         if iv is not None:
             return Check(what, f"{iv.format()} {unit} [{name}]", iv.high < threshold)
     return Check(what, f"{_fmt(v, unit)} [{name}]", v < threshold)

@@ -488,9 +488,9 @@ def plot_intervals(rows: Sequence[tuple[str, Mapping[str, Mapping[str, Any] | No
 
 def _interval_rows(result: ComparisonResult
                    ) -> list[tuple[str, dict[str, dict[str, Any] | None]]]:
-    from .units import pooled_interval, unit_table
+    from .units import pooled_interval
 
-    table = unit_table(result, "common")
+    table = result.unit_tables()["common"]
     rows = []
     for name in table.methods:
         ivs = {}

@@ -9,6 +9,7 @@ weights, lives beside the fitting protocol in the core and is re-exported here.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
@@ -149,7 +150,12 @@ class ComparisonResult:
 
     def unit_tables(self) -> dict[str, UnitTable]:
         """Per-recording sums of every scored method, on the common frames (the headline) and
-        on each method's own valid frames (:mod:`evaluation.units`)."""
+        on each method's own valid frames (:mod:`evaluation.units`); computed once per result
+        (``results.json``, the report and the figures read the same tables)."""
+        return dict(self._unit_tables)
+
+    @functools.cached_property
+    def _unit_tables(self) -> dict[str, UnitTable]:
         from .units import FRAME_SETS, unit_table
 
         return {k: unit_table(self, k) for k in FRAME_SETS}

@@ -324,8 +324,7 @@ def _method_summary(tables: Mapping[str, UnitTable], name: str, n_frames: float
     return d
 
 
-def _scores_for_claims(tables: Mapping[str, UnitTable], methods: Mapping[str, Any]
-                       ) -> list[MethodScores]:
+def _scores_for_claims(methods: Mapping[str, Any]) -> list[MethodScores]:
     out = []
     for name, m in methods.items():
         out.append(MethodScores(name, m["group"], m["calibrated"], "ok", m["dof"],
@@ -372,7 +371,7 @@ def summarise(cells: Sequence[Mapping[str, Any]], *, final: bool = False,
         pc = paired(tables["common"], a, metric, b, metric)
         if pc is not None:
             comparisons.append({"a": a, "b": b, "metric": metric, **pc.to_dict()})
-    claims = evaluate_claims(_scores_for_claims(tables, methods), units=tables["common"])
+    claims = evaluate_claims(_scores_for_claims(methods), units=tables["common"])
     return StudyResult(tuple(all_cells), tables, methods, tuple(comparisons), tuple(claims),
                        final, wall_time_s, tuple(notes), _training_seeds(all_cells))
 
