@@ -286,6 +286,18 @@ class EndoVMFuseNet(Fuser):
         """Batched inference over several recordings at once (one padded pass)."""
         return predict_recordings(self._require_model(), recordings, initial_poses)
 
+    #: the checkpoint's training facts :meth:`training_info` passes on (deep/train.py)
+    TRAINING_FACTS = ("train_seconds", "seconds_per_epoch", "epochs_run", "best_epoch",
+                      "stopped_early", "train_frames", "threads", "device", "val_trans_rmse_mm",
+                      "val_rot_rmse_deg")
+
+    def training_info(self) -> dict[str, Any]:
+        """How the weights in use were trained, as their checkpoint records it (seconds, epochs,
+        training frames, device, the kept epoch's validation error); empty when unknown. The
+        harness keeps it in the method's result (the learning curves' time per epoch)."""
+        info = (self.checkpoint.info if self.checkpoint is not None else None) or {}
+        return {k: info[k] for k in self.TRAINING_FACTS if k in info}
+
     def learnt_extrinsics(self) -> dict[str, dict[str, Any]]:
         """Per training camera, the hand-eye transform and EVO scale the network learnt
         (``camera_extrinsics``): ``{camera: {"T_BC": Pose, "evo_scale": s}}``; empty for a

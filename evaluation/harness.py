@@ -181,6 +181,8 @@ class _Outcome:
     calibration: Any = None  #: the fitted method's Calibration, if it exposes one
     #: a deep method's learnt extrinsics (``learnt_extrinsics()``), if it has any
     learnt_extrinsics: dict[str, Any] | None = None
+    #: how a trained method's weights were trained (``training_info()``), if it says
+    training: dict[str, Any] | None = None
     test_clocks: dict[str, Any] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
@@ -304,6 +306,12 @@ def _fit_and_estimate(dataset: Dataset, fingerprint: str, task: _Task,
     elif out.recording_errors:
         out.status = MethodStatus.PARTIAL
         out.error = f"failed on {len(out.recording_errors)} of {n_test} test recordings"
+    info = getattr(fuser, "training_info", None)
+    if callable(info):
+        try:
+            out.training = info() or None
+        except Exception as e:  # a report detail must not sink the run
+            out.notes.append(f"training info: {one_line(e)}")
     learnt = getattr(fuser, "learnt_extrinsics", None)
     if callable(learnt) and out.estimates:
         try:
@@ -441,7 +449,7 @@ def _score(entry: MethodEntry, outcome: _Outcome, test: Mapping[str, Recording],
         pooled=pooled, calibration=calib_dict, calibration_check=check,
         extrinsics_check=(None if outcome.learnt_extrinsics is None
                           else check_learnt_extrinsics(outcome.learnt_extrinsics, test)),
-        notes=tuple(outcome.notes))
+        training=outcome.training, notes=tuple(outcome.notes))
 
 
 def _dataset_info(dataset: Dataset, path: Path | None, s: Mapping[str, Any]) -> dict[str, Any]:

@@ -83,6 +83,9 @@ class MethodResult:
     #: a deep method's learnt per-camera extrinsics against the truth
     #: (:func:`evaluation.calibration_check.check_learnt_extrinsics`)
     extrinsics_check: Mapping[str, Any] | None = None
+    #: how a trained method's weights were trained (a deep method's checkpoint: seconds, seconds
+    #: per epoch, epochs, training frames; ``deep.fuser.EndoVMFuseNet.training_info``)
+    training: Mapping[str, Any] | None = None
     notes: tuple[str, ...] = ()
 
     @property
@@ -115,6 +118,7 @@ class MethodResult:
                                   else dict(self.calibration_check)),
             "extrinsics_check": (None if self.extrinsics_check is None
                                  else dict(self.extrinsics_check)),
+            **({} if self.training is None else {"training": dict(self.training)}),
             "notes": list(self.notes),
         }
 

@@ -96,33 +96,65 @@ class StudyCell:
     #: the deep methods' training seed (:attr:`deep.config.DeepConfig.seed`); a cell with a
     #: seed other than 0 runs the deep methods only and enters the training-seed table
     train_seed: int = 0
+    #: the preset scaled by recording each pair this many times (``cached_preset(takes=)``)
+    takes: int = 1
+    #: the learning curves' sizes whose splits the dataset carries (``cached_preset(scaling=)``)
+    scaling: tuple[float, ...] = ()
+    #: options of the deep methods' configs for this cell (run-only ones such as the epoch
+    #: budget: :mod:`evaluation.scaling`), as (name, value) pairs
+    deep_options: tuple[tuple[str, Any], ...] = ()
 
     @property
     def label(self) -> str:
         extra = f" (training seed {self.train_seed})" if self.train_seed else ""
         return f"{self.preset} seed {self.seed} {self.split}{extra}"
 
+    def key_fields(self) -> dict[str, Any]:
+        """The cell as stored: the fields added later are left out at their defaults, so a
+        store written before they existed is still found."""
+        d = asdict(self)
+        for name, default in (("takes", 1), ("scaling", ()), ("deep_options", ())):
+            if d[name] == default:
+                del d[name]
+        return json.loads(json.dumps(d))  # tuples as lists
+
+    @classmethod
+    def from_fields(cls, d: Mapping[str, Any]) -> StudyCell:
+        """The cell of :meth:`key_fields` (or of ``asdict``) again."""
+        d = dict(d)
+        d["methods"] = tuple(d["methods"])
+        d["scaling"] = tuple(float(x) for x in d.get("scaling", ()))
+        d["deep_options"] = tuple((str(k), v) for k, v in d.get("deep_options", ()))
+        return cls(**d)
+
 
 def run_cell(cell: StudyCell) -> dict[str, Any]:
     """Run one cell (in this process) and return its JSON-ready summary."""
+    import resource
+
     from .datasets import cached_preset
     from .harness import compare
     from .results import CompareOptions, DeepPolicy
 
     t0 = time.perf_counter()
-    cached = cached_preset(cell.preset, cell.seed)
+    cached = cached_preset(cell.preset, cell.seed, takes=cell.takes, scaling=cell.scaling)
     result = compare(cached.path, _entries(cell), cell.split, workers=1,
                      options=CompareOptions(deep=DeepPolicy(cell.deep)))
     tables = result.unit_tables()
     n_frames = {rec: len(r.frame_times) for rec, r in result.recordings.items()}
     return {
-        "cell": asdict(cell),
+        "cell": cell.key_fields(),
         "fingerprint": result.dataset.get("fingerprint"),
         "methods": {m.name: {"status": m.status.value, "error": m.error, "group": m.group,
-                             "calibrated": m.calibrated} for m in result.methods},
+                             "calibrated": m.calibrated, "fit_time_s": m.fit_time_s,
+                             **({"training": dict(m.training)} if m.training else {})}
+                    for m in result.methods},
         "n_frames": n_frames,
         "units": {k: tables[k].to_dict() for k in FRAME_SETS},
         "wall_time_s": time.perf_counter() - t0,
+        # the largest resident size of the process that ran it, this cell or one before it
+        # (Linux reports KiB)
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
 
 
@@ -132,14 +164,17 @@ def _entries(cell: StudyCell) -> list[Any]:
 
     from .harness import MethodEntry
 
-    if not cell.train_seed:
+    if not cell.train_seed and not cell.deep_options:
         return list(cell.methods)
-    out = []
+    options = {**dict(cell.deep_options), **({"seed": cell.train_seed} if cell.train_seed else {})}
+    out: list[Any] = []
     for name in cell.methods:
         if group_of(name) == "deep":
-            fuser = make_method(name, {"seed": cell.train_seed})
+            fuser = make_method(name, options)
             out.append(MethodEntry.from_fuser(fuser, name, group="deep"))
-    if not out:
+        elif not cell.train_seed:
+            out.append(name)
+    if not any(isinstance(e, MethodEntry) for e in out):
         raise ConfigError("a training-seed cell needs a deep method")
     return out
 
@@ -160,7 +195,7 @@ class CellStore:
     def path(self, cell: StudyCell) -> Path:
         import hashlib
 
-        key = hashlib.sha256(json.dumps(asdict(cell), sort_keys=True).encode()).hexdigest()
+        key = hashlib.sha256(json.dumps(cell.key_fields(), sort_keys=True).encode()).hexdigest()
         return self.directory / f"{cell.preset}-seed{cell.seed}-{key[:16]}.json"
 
     def load(self, cell: StudyCell) -> dict[str, Any] | None:
@@ -169,13 +204,13 @@ class CellStore:
             d = json.loads(p.read_text())
         except (OSError, ValueError):
             return None
-        same = d.get("cell") == json.loads(json.dumps(asdict(cell)))  # tuples as lists
+        same = d.get("cell") == cell.key_fields()
         return d if same else None
 
     def save(self, result: Mapping[str, Any]) -> None:
         from fusionlab.io.atomic import atomic_write
 
-        cell = StudyCell(**{**result["cell"], "methods": tuple(result["cell"]["methods"])})
+        cell = StudyCell.from_fields(result["cell"])
         self.directory.mkdir(parents=True, exist_ok=True)
         with atomic_write(self.path(cell)) as tmp:
             tmp.write_text(json.dumps(result, allow_nan=False))

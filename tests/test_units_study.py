@@ -192,8 +192,11 @@ def test_ray_and_serial_give_the_same_cells() -> None:
     serial = run_grid(cells, backend="serial")
     remote = run_grid(cells, backend="ray", workers=2)
 
-    def same(r: dict) -> str:
-        return json.dumps({k: v for k, v in r.items() if k != "wall_time_s"}, sort_keys=True)
+    def same(r: dict) -> str:  # everything but what is measured (times, memory)
+        kept = {k: v for k, v in r.items() if k not in ("wall_time_s", "peak_rss_mib")}
+        kept["methods"] = {n: {k: v for k, v in m.items() if k != "fit_time_s"}
+                           for n, m in r["methods"].items()}
+        return json.dumps(kept, sort_keys=True)
 
     assert [same(r) for r in serial] == [same(r) for r in remote]
     s = summarise(serial)
