@@ -52,7 +52,7 @@ def study_command(
         str | None, typer.Option(help="The deep methods --train-seeds retrains (default: every "
                                       "deep method in --methods).")
     ] = None,
-    backend: backend_option("cell") = "ray",
+    backend: backend_option("cell", "ray when Ray is installed, else serial") = None,
     address: Address = None,
     workers: Annotated[
         int | None, typer.Option(help="Cells at once on the local Ray (default: the cores).")
@@ -96,6 +96,11 @@ def study_command(
         raise ConfigError(f"--deep must be one of {', '.join(p.value for p in DeepPolicy)}, "
                           f"got '{deep}'") from None
     check_engine_options(backend, address, workers)
+    from evaluation.engine import resolve_backend
+
+    backend, fallback = resolve_backend(backend, address)
+    if fallback:
+        typer.echo(f"note: {fallback}", err=True)
     S.check_study_target(out, force=force)
     extra = [t for t in S.parse_seeds(train_seeds) if t != 0]
     cells = [S.StudyCell(preset, sd, sp, tuple(names), policy.value)
