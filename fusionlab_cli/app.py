@@ -183,6 +183,7 @@ def _register_package_commands() -> None:
         ("fusionlab_cli.faults", {"faults": "faults_command"}),
         ("fusionlab_cli.study", {"study": "study_command"}),
         ("fusionlab_cli.scaling", {"scaling": "scaling_command"}),
+        ("fusionlab_cli.tune", {"tune": "tune_command"}),
         ("fusionlab_cli.importer", {"import": "import_command"}),
     ):
         try:

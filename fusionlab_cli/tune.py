@@ -1,0 +1,85 @@
+"""``fusionlab tune``: the matched tuning budget, thin over :mod:`evaluation.tuning`.
+
+Registered by :mod:`fusionlab_cli.app`. Only typer and the standard library are imported here at
+module level (``fusionlab --help`` stays fast). Bad input raises a
+:class:`~fusionlab.errors.ConfigError`, which the CLI prints as one line with exit code 2.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+__all__ = ["tune_command", "DEFAULT_OUT"]
+
+DEFAULT_OUT = Path("reports/tuning")
+
+
+def tune_command(
+    methods: Annotated[
+        str, typer.Option(help="Methods to tune, comma-separated (deep methods, filters, "
+                               "factor graphs); each gets the same number of trials.")
+    ] = "endo-vmfusenet-anchored,ekf,graph-batch",
+    trials: Annotated[int, typer.Option(help="Trials per method (the matched budget).")] = 20,
+    preset: Annotated[str, typer.Option(help="Simulated preset.")] = "benchmark",
+    seed: Annotated[int, typer.Option(help="Dataset seed (a development seed; final seeds are "
+                                           "refused).")] = 0,
+    split: Annotated[str, typer.Option(help="Split whose training and validation parts are "
+                                            "used (never its test part).")] = "paper",
+    epochs: Annotated[int, typer.Option(help="A deep trial's epoch budget.")] = 25,
+    patience: Annotated[int, typer.Option(help="A deep trial's early-stopping patience.")] = 8,
+    rotation_weight: Annotated[
+        float, typer.Option(help="mm per degree in the value T + w R.")
+    ] = 1.0,
+    sampler_seed: Annotated[int, typer.Option(help="Seed of the TPE sampler.")] = 0,
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Report folder (results.json, report.md, "
+                                               "trials.png).")
+    ] = DEFAULT_OUT,
+    journal_dir: Annotated[
+        Path | None, typer.Option(help="Where the Optuna journals are kept, so that the same "
+                                       "command resumes (default: <cache>/tuning).")
+    ] = None,
+    force: Annotated[
+        bool, typer.Option(help="Refresh an existing tuning report there (only its own "
+                                "files).")
+    ] = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Matched tuning budget: the same number of Optuna trials per method on the validation
+    parts only; the best configuration beside the registered one."""
+    from evaluation import tuning as TU
+    from fusionlab.errors import ConfigError
+    from fusionlab.paths import cache_dir
+    from fusionlab.progress import progress_bar
+    from fusionlab.sim import PRESETS
+
+    from .compare import parse_methods
+
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset '{preset}'; known: {', '.join(PRESETS)}")
+    plan = TU.TunePlan(methods=tuple(parse_methods(methods) or ()), trials=trials,
+                       preset=preset, seed=seed, split=split, epochs=epochs, patience=patience,
+                       rotation_weight=rotation_weight, sampler_seed=sampler_seed)
+    TU.require_optuna()
+    TU.check_tuning_target(out, force=force)
+    with progress_bar("tune", disable=quiet) as bar:
+        d = TU.run_tuning(plan, journal_dir if journal_dir is not None
+                          else cache_dir() / "tuning", progress=bar)
+    report = TU.write_tuning_report(d, out, force=force,
+                                    command="fusionlab tune " + " ".join(_argv()))
+    for name, m in d["methods"].items():
+        b = m["best"]
+        best = "none complete" if b is None else f"best {b['value']:.3g}"
+        typer.echo(f"{name:<26} registered {m['registered']['value']:.3g}, {best} "
+                   f"({m['n_complete']} complete, {m['n_pruned']} pruned)")
+    typer.echo(f"wrote {report} in {d['wall_time_s']:.0f} s")
+
+
+def _argv() -> list[str]:
+    import sys
+
+    args = sys.argv[1:]
+    return args[1:] if args and args[0] == "tune" else args

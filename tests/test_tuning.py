@@ -1,0 +1,71 @@
+"""The matched tuning budget (evaluation/tuning.py, fusionlab tune): the validation score
+equals the harness's on the same frames, every method gets the trials it is given, a search
+resumes, final seeds are refused."""
+
+from __future__ import annotations
+
+import pytest
+
+from fusionlab.errors import ConfigError
+
+optuna = pytest.importorskip("optuna")
+
+
+def test_suggest_follows_the_space() -> None:
+    from evaluation.tuning import DEEP_SPACE, FILTER_SPACE, suggest
+
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    for _ in range(20):
+        t = study.ask()
+        p = suggest(t, {**DEEP_SPACE, **FILTER_SPACE})
+        assert p["hidden_size"] in (64, 128, 200, 256) and p["beta"] in (None, 0.01, 0.03, 0.1, 0.3)
+        assert 1e-4 <= p["lr"] <= 3e-3 and 0.0 <= p["dropout"] <= 0.4
+        assert 0.3 <= p["evo_noise_scale"] <= 10.0
+        study.tell(t, 0.0)
+
+
+def test_validation_error_equals_the_harness_on_the_same_frames() -> None:
+    """Two paths: the tuner's own loop over the validation parts, and compare() on a split
+    whose test part is that validation part."""
+    from evaluation.datasets import cached_preset
+    from evaluation.harness import compare
+    from evaluation.tuning import validation_error
+    from fusionlab.registry import make_method
+    from fusionlab.types import Dataset, Split
+
+    ds = cached_preset("smoke", 0).dataset
+    paper = ds.split("paper")
+    # (a split whose test part is a validation part is a leak, and refused: no validation here)
+    probe = Split("probe", paper.train, (), paper.validation)
+    mem = Dataset(ds.name, {n: ds.recording(n) for n in ds.recordings},
+                  {**ds.splits, "probe": probe}, ds.attrs)
+    res = compare(mem, ["ekf"], "probe", workers=1)
+    pooled = res.methods[0].pooled
+    fuser = make_method("ekf").fit(ds.parts("paper", "train"))
+    t, r = validation_error(fuser, ds.parts("paper", "validation"))
+    assert t == pytest.approx(pooled.translation_mm.rmse, rel=1e-9)
+    assert r == pytest.approx(pooled.rotation_deg.rmse, rel=1e-9)
+
+
+def test_search_runs_resumes_and_refuses_final_seeds(tmp_path) -> None:
+    from evaluation.tuning import TunePlan, run_tuning, write_tuning_report
+
+    with pytest.raises(ConfigError, match="final seed"):
+        TunePlan(seed=1000)
+    plan = TunePlan(methods=("endo-vmfusenet", "ekf"), trials=3, preset="smoke", epochs=1,
+                    patience=1)
+    d = run_tuning(plan, tmp_path / "journal")
+    for name in plan.methods:
+        m = d["methods"][name]
+        assert m["n_trials"] == 3 and m["n_complete"] + m["n_pruned"] == 3
+        values = [t["value"] for t in m["trials"] if t["state"] == "complete"]
+        assert m["best"]["value"] == min(values)
+        assert m["registered"]["value"] > 0
+    # the ekf trials all share one calibration: a trial at the registered values scores as the
+    # registered configuration does (the multipliers are the only change)
+    more = run_tuning(TunePlan(methods=("ekf",), trials=5, preset="smoke"), tmp_path / "journal")
+    assert more["methods"]["ekf"]["n_trials"] == 5  # 3 kept, 2 more run
+    assert [t["params"] for t in more["methods"]["ekf"]["trials"][:3]] == \
+        [t["params"] for t in d["methods"]["ekf"]["trials"]]
+    report = write_tuning_report(d, tmp_path / "out")
+    assert "Matched tuning budget" in report.read_text()
