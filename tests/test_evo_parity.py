@@ -182,3 +182,17 @@ def test_associate_nearest_equals_evo_with_duplicates_and_offsets() -> None:
         else:
             e_est, e_ref = sync.matching_time_indices(est_t, ref_t, max_diff, -offset)
         assert i_ref.tolist() == list(e_ref) and i_est.tolist() == list(e_est)
+
+
+def test_gzip_files_are_read_as_their_content(files: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """The shipped .gz files evaluated directly give exactly what their decompressed copies
+    give (every text reader goes through gzip for a name ending in .gz)."""
+    case = next(c for c in RESULTS["cases"] if c["tool"] == "ape" and c["flags"] == ["-as"])
+    plain = fusionlab_json(capsys, files, case["ref"], case["est"], ("-as",))
+    capsys.readouterr()
+    argv = ["evaluate", "--ref", str(DATA / case["ref"]), "--est", str(DATA / case["est"]),
+            "-as", "--json"]
+    assert case["ref"].endswith(".gz") and main(argv) == 0, capsys.readouterr().err
+    packed = json.loads(capsys.readouterr().out)
+    assert packed["ape"] == plain["ape"] and packed["alignment"] == plain["alignment"]

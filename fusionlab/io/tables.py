@@ -25,7 +25,6 @@ import gzip
 import io
 import os
 import tempfile
-import zlib
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +34,7 @@ import numpy as np
 
 from ..errors import DatasetFormatError, FusionlabError, ValidationError
 from .atomic import atomic_write
-from .tum import check_regular_file, parse_number, read_text
+from .tum import parse_number, read_text
 
 __all__ = [
     "DELIMITERS",
@@ -63,21 +62,9 @@ def header_key(name: str) -> str:
 
 
 def read_text_file(path: PathLike) -> str:
-    """The UTF-8 text of a file (through gzip when its name ends in ``.gz``)."""
-    if not str(path).endswith(".gz"):
-        return read_text(path)
-    file = str(path)
-    check_regular_file(path)
-    try:
-        with gzip.open(path, "rb") as f:
-            data = f.read()
-    except (OSError, EOFError, zlib.error) as e:
-        raise DatasetFormatError(f"not a readable gzip file ({e})", file=file) from None
-    try:
-        return data.decode("utf-8-sig")
-    except UnicodeDecodeError as e:
-        raise DatasetFormatError(f"not a UTF-8 text file (byte {e.start} of its content)",
-                                 file=file) from None
+    """The UTF-8 text of a file (through gzip when its name ends in ``.gz``):
+    :func:`fusionlab.io.tum.read_text`, which every text reader shares."""
+    return read_text(path)
 
 
 @contextlib.contextmanager

@@ -81,7 +81,9 @@ def _content_format(text: str) -> TrajectoryFormat | None:
 
 
 def _name_format(path: PathLike) -> TrajectoryFormat:
-    return TrajectoryFormat.CSV if Path(path).suffix.lower() == ".csv" else TrajectoryFormat.TUM
+    p = Path(path)
+    suffix = Path(p.stem).suffix if p.suffix.lower() == ".gz" else p.suffix  # x.csv.gz: CSV
+    return TrajectoryFormat.CSV if suffix.lower() == ".csv" else TrajectoryFormat.TUM
 
 
 def detect_format(path: PathLike, text: str, given: TrajectoryFormat | str = "auto"

@@ -18,8 +18,10 @@ device is refused before it is opened, so nothing blocks.
 
 from __future__ import annotations
 
+import gzip
 import os
 import stat
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -127,11 +129,24 @@ def check_regular_file(path: PathLike) -> None:
 
 def read_text(path: PathLike) -> str:
     """A text file's content as UTF-8 (a leading BOM is dropped); binary files are an error.
+    A file whose name ends in ``.gz`` is read through gzip (every text reader of fusionlab:
+    TUM, CSV, the importer's tables, ``fusionlab evaluate``).
 
     Only a regular file is opened: a directory, FIFO, device or socket is refused first.
     """
     file = str(path)
     check_regular_file(path)
+    if file.endswith(".gz"):
+        try:
+            with gzip.open(path, "rb") as f:
+                data = f.read()
+        except (OSError, EOFError, zlib.error) as e:
+            raise DatasetFormatError(f"not a readable gzip file ({e})", file=file) from None
+        try:
+            return data.decode("utf-8-sig")
+        except UnicodeDecodeError as e:
+            raise DatasetFormatError(f"not a UTF-8 text file (byte {e.start} of its content)",
+                                     file=file) from None
     try:
         with open(path, encoding="utf-8-sig") as f:
             return f.read()
