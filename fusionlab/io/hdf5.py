@@ -83,6 +83,7 @@ __all__ = [
     "load_dataset",
     "open_dataset",
     "read_dataset_attrs",
+    "check_output_path",
 ]
 
 #: Value of the root attribute ``format`` that marks a fusionlab dataset.
@@ -146,7 +147,7 @@ def save_dataset(dataset: Dataset, path: PathLike) -> None:
     non-regular file, or whose directory does not exist. Errors name ``path``, never the
     temporary file.
     """
-    _check_output_path(path)
+    check_output_path(path)
     for rec_name, rec in dataset.recordings.items():
         _check_name(rec_name, recording=rec_name)
         for key, stream in rec.streams.items():
@@ -180,7 +181,7 @@ def save_dataset(dataset: Dataset, path: PathLike) -> None:
         raise OSError(e.errno or errno.EIO, text, str(path)) from None
 
 
-def _check_output_path(path: PathLike) -> None:
+def check_output_path(path: PathLike) -> None:
     """Refuse a target that is a directory (``--out ""`` is ``.``), a FIFO or device, or lies in a
     directory that does not exist, before anything is written."""
     file = str(path)

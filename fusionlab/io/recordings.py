@@ -133,7 +133,7 @@ def check_import_target(out: PathLike, manifest: Manifest, *, force: bool) -> No
     (even with ``force``), is a directory or another non-regular file, or lies in a folder
     that does not exist: a :class:`~fusionlab.errors.ConfigError` naming ``out``, before any
     data file is read."""
-    from .hdf5 import _check_output_path
+    from .hdf5 import check_output_path
 
     target = Path(out)
     if target.exists():
@@ -143,7 +143,7 @@ def check_import_target(out: PathLike, manifest: Manifest, *, force: bool) -> No
                                   "it", file=str(out))
         if target.is_file() and not force:
             raise ConfigError("exists; give --force to replace it", file=str(out))
-    _check_output_path(target)
+    check_output_path(target)
 
 
 # ------------------------------------------------------------------------------------------------
