@@ -576,7 +576,7 @@ def compare(
                         on_done(_run_method(dataset, fingerprint, task,
                                             functools.partial(on_event, task.index)))
 
-    summary = dataset.summary()  # one more read of every recording, one at a time
+    summary = dataset.summary()  # kept from the verifying read when the file was opened
     result = ComparisonResult(
         dataset=_dataset_info(dataset, path, summary),
         protocol=_protocol(dataset, split, test, summary),

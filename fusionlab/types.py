@@ -910,31 +910,29 @@ class Dataset:
         """:meth:`fingerprint`, always computed from the content."""
         h = hashlib.sha256()
         h.update(self.name.encode())
+        rows: dict[str, tuple[dict[str, Any], np.ndarray]] = {}
         for name in sorted(self.recordings):
             r = self.recordings[name]
             h.update(name.encode())
             h.update(json.dumps(r.meta.to_dict(), sort_keys=True).encode())
             r.hash_arrays(h)
+            rows[name] = _summary_row(r)
         h.update(json.dumps({k: s.to_dict() for k, s in sorted(self.splits.items())},
                             sort_keys=True).encode())
+        # what summary() needs, kept from this read (a file-backed dataset is not read again)
+        object.__setattr__(self, "_summary_rows", rows)
         return h.hexdigest()[:16]
 
     def summary(self) -> dict[str, Any]:
         """Recordings, rates, frames and split sizes (what ``fusionlab info`` prints); each
-        recording is read once (the raw readings not at all)."""
-        recs = []
-        frame_times: dict[str, np.ndarray] = {}
-        for name in self.recordings:
-            r = self.recording(name, skip_streams=OPTIONAL_RAW_STREAMS)
-            frame_times[name] = r.frame_times
-            recs.append({
-                "name": r.name, "stomach": r.meta.stomach, "camera": r.meta.camera,
-                "kind": r.meta.trajectory_kind, "camera_rate_hz": r.evo.rate_hz,
-                "frames": len(r.evo), "evo_valid": r.evo.n_valid,
-                "mag_samples": len(r.mag), "mag_valid": r.mag.n_valid,
-                "mag_rate_hz": r.mag.rate_hz,
-                "duration_s": float(r.evo.t[-1] - r.evo.t[0]) if len(r.evo) else 0.0,
-            })
+        recording is read once (the raw readings not at all), or not at all when
+        :meth:`content_fingerprint` has read them already."""
+        rows = getattr(self, "_summary_rows", None)
+        if rows is None or set(rows) != set(self.recordings):
+            rows = {name: _summary_row(self.recording(name, skip_streams=OPTIONAL_RAW_STREAMS))
+                    for name in self.recordings}
+        recs = [rows[name][0] for name in self.recordings]
+        frame_times = {name: rows[name][1] for name in self.recordings}
         splits = {}
         for s in self.splits.values():
             sizes = {}
@@ -947,6 +945,17 @@ class Dataset:
             splits[s.name] = sizes
         return {"name": self.name, "fingerprint": self.fingerprint(), "recordings": recs,
                 "splits": splits, "frames": sum(x["frames"] for x in recs)}
+
+
+def _summary_row(r: Recording) -> tuple[dict[str, Any], np.ndarray]:
+    """One recording's line of :meth:`Dataset.summary`, and its frame times."""
+    return ({"name": r.name, "stomach": r.meta.stomach, "camera": r.meta.camera,
+             "kind": r.meta.trajectory_kind, "camera_rate_hz": r.evo.rate_hz,
+             "frames": len(r.evo), "evo_valid": r.evo.n_valid,
+             "mag_samples": len(r.mag), "mag_valid": r.mag.n_valid,
+             "mag_rate_hz": r.mag.rate_hz,
+             "duration_s": float(r.evo.t[-1] - r.evo.t[0]) if len(r.evo) else 0.0},
+            r.frame_times)
 
 
 def _check_no_leak(split: Split) -> None:
