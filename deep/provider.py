@@ -13,7 +13,10 @@ name or an unfitted instance, and training data:
 2. else, when the policy allows it (``AUTO``, ``RETRAIN``), training now
    (:meth:`deep.fuser.EndoVMFuseNet.fit_split`: early stopping on the validation part,
    progress per epoch) and, under ``AUTO``, caching the checkpoint for the next run
-   (:func:`fusionlab.paths.checkpoint_cache_dir`);
+   (:func:`fusionlab.paths.checkpoint_cache_dir`). ``RETRAIN`` does not cache: a checkpoint's
+   identity leaves out the run-only options (epochs, time budget), so a retrain under a short
+   budget would otherwise replace a fully trained cached network that the next ``AUTO`` run
+   then takes for it;
 3. else (``CHECKPOINT``) an :class:`~fusionlab.errors.UnavailableError` saying why no
    checkpoint fits.
 
