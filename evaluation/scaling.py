@@ -316,8 +316,9 @@ def render_scaling(d: Mapping[str, Any], figure: str | None, command: str) -> st
              "ones calibrated on the same training part; epoch budgets scale as 1/size "
              "(`evaluation/scaling.py`).", ""]
     if d.get("missing_cells"):
-        lines += [f"**Partial**: {len(d['missing_cells'])} cells of the plan have not finished "
-                  "(the same command resumes them): " + "; ".join(d["missing_cells"]) + ".", ""]
+        lines += [f"**Partial**: {len(d['missing_cells'])} cells of the plan have not finished; "
+                  "the same command without `--report-only` resumes them (finished cells are "
+                  "reused): " + "; ".join(d["missing_cells"]) + ".", ""]
     if figure:
         lines += [f"![learning curves]({figure})", ""]
     names = plan["classical_methods"] + plan["deep_methods"]
@@ -384,7 +385,7 @@ def render_scaling(d: Mapping[str, Any], figure: str | None, command: str) -> st
             elif "translation_mm" in m:
                 lines.append(f"| {row['size']:g}x | {n} | – | – | – | – | {fit} |")
     lines += ["", "Largest resident memory of a process that ran a size's cells (MiB; the "
-              "process may have run smaller cells before): "
+              "process may have run smaller cells, or simulated the dataset, before): "
               + ", ".join(f"{row['size']:g}x {row['peak_rss_mib']:.0f}" for row in d["sizes"])
               + ".", "",
               "Training seconds come from each checkpoint's record (a shipped or cached "
