@@ -32,6 +32,8 @@ __all__ = [
     "CAMERAS",
     "CameraProfile",
     "EvoSimResult",
+    "EvoStepModel",
+    "evo_step_model",
     "frame_times",
     "simulate_evo",
 ]
@@ -308,6 +310,71 @@ def _segments(invalid: np.ndarray) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(starts, stops, strict=True)]
 
 
+@dataclass(frozen=True, eq=False)
+class EvoStepModel:
+    """What EVO's error does on each frame-to-frame step, from the true motion alone (no random
+    draw): the model :func:`simulate_evo` draws from, and what the Cramér-Rao bound of a
+    recording (``evaluation/bound.py``) takes as EVO's noise.
+
+    Step ``k`` goes from frame ``k`` to ``k + 1`` (``m = N - 1`` steps). Measured (while tracked),
+    in the camera frame of the step's first frame::
+
+        dp_meas = s dp + l_k b_t,k + trans_noise_k xi,     R_meas = R_rel Exp(l_k b_r,k +
+        rot_noise_k xi'),
+
+    ``xi``, ``xi'`` standard normal per axis, ``l_k`` the image travel, and the biases ``b`` random
+    walks in the travel: ``b_k = b_{k-1} + w_k``, ``w_k ~ N(0, walk_std_k^2)`` per axis, from
+    ``b ~ N(0, init_std^2)`` before the first step (:meth:`bias_std`, :meth:`bias_walk_std`).
+    """
+
+    profile: CameraProfile
+    R_rel: Rotation  #: (m) true relative rotations R_{C_k C_k+1}
+    dp_rel: np.ndarray  #: (m, 3) true relative translations in C_k (m)
+    step_m: np.ndarray  #: (m,) |dp|
+    step_rad: np.ndarray  #: (m,) |dtheta|
+    travel_m: np.ndarray  #: (m,) image travel |dp| + scene depth |dtheta|
+    texture: float | np.ndarray  #: the stomach's texture, times the step factors if any
+    bias_texture: float  #: the stomach's texture alone (what multiplies the biases)
+    trans_noise: np.ndarray  #: (m,) white translation noise, std per axis (EVO units)
+    rot_noise: np.ndarray  #: (m,) white rotation noise, std per axis (rad)
+
+    def bias_walk_std(self) -> tuple[np.ndarray, np.ndarray]:
+        """(m,) std per axis of each step's bias increment ``w_k``: translation (m of error
+        per m of travel), rotation (rad per m)."""
+        pr, root = self.profile, np.sqrt(self.travel_m)
+        return (self.bias_texture * pr.trans_bias_walk_per_sqrt_m * root,
+                self.bias_texture * pr.rot_bias_walk_rad_per_m_sqrt_m * root)
+
+    def bias_std(self) -> tuple[np.ndarray, np.ndarray]:
+        """(m,) std per axis of the bias at each step (its prior there: the initial spread and
+        the walk up to and including the step), translation and rotation."""
+        pr, cum = self.profile, np.cumsum(self.travel_m)
+        tex = self.bias_texture
+        return (tex * np.sqrt(pr.trans_bias_init**2 + pr.trans_bias_walk_per_sqrt_m**2 * cum),
+                tex * np.sqrt(pr.rot_bias_init_rad_per_m**2
+                              + pr.rot_bias_walk_rad_per_m_sqrt_m**2 * cum))
+
+
+def evo_step_model(p_WC: np.ndarray, R_WC: Rotation, profile: CameraProfile, texture: float,
+                   step_factor: np.ndarray | None = None) -> EvoStepModel:
+    """:class:`EvoStepModel` of a camera moving along ``p_WC`` (N, 3), ``R_WC`` (N rotations, N
+    >= 2), with the stomach's ``texture`` and the optional per-step ``step_factor`` (N - 1,) of
+    :func:`simulate_evo`."""
+    pr = profile
+    R_prev_inv = R_WC[:-1].inv()
+    R_rel = R_prev_inv * R_WC[1:]
+    dp_rel = R_prev_inv.apply(np.diff(p_WC, axis=0))
+    step_m = np.linalg.norm(dp_rel, axis=1)  # |dp|
+    step_rad = np.linalg.norm(R_rel.as_rotvec(), axis=1)  # |dtheta|
+    travel_m = step_m + pr.scene_depth_m * step_rad  # image travel of each step
+    tex = texture if step_factor is None else texture * step_factor
+    return EvoStepModel(
+        profile=pr, R_rel=R_rel, dp_rel=dp_rel, step_m=step_m, step_rad=step_rad,
+        travel_m=travel_m, texture=tex, bias_texture=float(texture),
+        trans_noise=tex * (pr.trans_noise_frac * step_m + pr.trans_noise_floor_m),
+        rot_noise=tex * (pr.rot_noise_rad + pr.rot_noise_frac * step_rad))
+
+
 def simulate_evo(
     t_frames: np.ndarray,
     T_WC_positions: np.ndarray,
@@ -404,12 +471,9 @@ def simulate_evo(
             map_index=_frozen(np.zeros(1, dtype=np.int64)),
             scale=_frozen(np.array([pr.scale])),
         )
-    R_prev_inv = R_WC[:-1].inv()
-    R_rel = R_prev_inv * R_WC[1:]
-    dp_rel = R_prev_inv.apply(np.diff(p_WC, axis=0))
-    step_m = np.linalg.norm(dp_rel, axis=1)  # |dp|
-    step_rad = np.linalg.norm(R_rel.as_rotvec(), axis=1)  # |dtheta|
-    travel_m = step_m + pr.scene_depth_m * step_rad  # image travel of each step
+    steps = evo_step_model(p_WC, R_WC, pr, texture, step_factor)
+    R_rel, dp_rel = steps.R_rel, steps.dp_rel
+    step_m, step_rad, travel_m = steps.step_m, steps.step_rad, steps.travel_m
 
     # ---- wandering biases: b_k = b_0 + sum_j sigma_w sqrt(l_j) xi_j ------------------------
     walk = xi_bw * np.sqrt(travel_m)[:, None, None]
@@ -429,7 +493,7 @@ def simulate_evo(
     if pr.noise_dof > 0.0:
         xi_t, xi_r = _student_t(xi_t, u_tail[:, 0], pr.noise_dof), \
             _student_t(xi_r, u_tail[:, 1], pr.noise_dof)
-    tex = texture if step_factor is None else texture * step_factor
+    tex = steps.texture
 
     # ---- tracking losses ------------------------------------------------------------------
     invalid = forced.copy()
@@ -475,10 +539,10 @@ def simulate_evo(
 
     # ---- measured relative motion ---------------------------------------------------------
     # dp_meas = s dp + l b_t + texture (frac |dp| + floor) xi
-    sig_t = tex * (pr.trans_noise_frac * step_m + pr.trans_noise_floor_m)
+    sig_t = steps.trans_noise
     dp_meas = scale_step * dp_rel + travel_m[:, None] * b_t + sig_t[:, None] * xi_t
     # R_meas = R_rel Exp(e), e = l b_r + texture (sigma + frac |dtheta|) xi
-    sig_r = tex * (pr.rot_noise_rad + pr.rot_noise_frac * step_rad)
+    sig_r = steps.rot_noise
     e_r = travel_m[:, None] * b_r + sig_r[:, None] * xi_r
     R_meas = R_rel * Rotation.from_rotvec(e_r)
 

@@ -68,6 +68,9 @@ __all__ = [
     "make_splits",
     "unseen_lab_split",
     "UNSEEN_LAB",
+    "RECORDING_STREAMS",
+    "recording_rngs",
+    "dataset_layout",
 ]
 
 #: The simulator's version, recorded in every simulated dataset (``attrs["sim_version"]``) and so
@@ -199,6 +202,21 @@ class _ShiftedTrajectory:
         return Pose(self.traj.positions(tp) + self.shift + c.breathing(t), self.traj.rotations(tp))
 
 
+#: The order of the independent random streams of one recording (:func:`recording_rngs`).
+RECORDING_STREAMS = ("trajectory", "evo", "clock", "magnetics", "in_vivo")
+
+
+def recording_rngs(seed: int, stomach_id: int, camera: int, take: int = 0
+                   ) -> tuple[np.random.Generator, ...]:
+    """The independent generators of one recording, in :data:`RECORDING_STREAMS` order:
+    children of ``SeedSequence([seed, stomach_id, camera] (+ [take] for take > 0))``, with
+    ``stomach_id`` the stomach's 1-based ``index`` and ``camera`` the profile's index in the
+    configuration. The fifth child (in-vivo conditions) leaves the first four as they were
+    without it."""
+    ss = np.random.SeedSequence([seed, stomach_id, camera] + ([take] if take else []))
+    return tuple(np.random.default_rng(s) for s in ss.spawn(len(RECORDING_STREAMS)))
+
+
 def simulate_recording(
     config: SimConfig,
     lab: LabSetup,
@@ -227,10 +245,7 @@ def simulate_recording(
     if not 0 <= camera < len(config.cameras):
         raise ConfigError(f"camera index {camera} outside 0..{len(config.cameras) - 1}")
     st, cam = config.stomachs[stomach], config.cameras[camera]
-    ss = np.random.SeedSequence([seed, st.index, camera] + ([take] if take else []))
-    # the fifth child (in-vivo conditions) leaves the first four as they were without it
-    rng_traj, rng_evo, rng_clock, rng_mag, rng_vivo = (np.random.default_rng(s)
-                                                       for s in ss.spawn(5))
+    rng_traj, rng_evo, rng_clock, rng_mag, rng_vivo = recording_rngs(seed, st.index, camera, take)
     name = recording_name(st, cam) + (f"-t{take + 1}" if take else "")
     kind = kind or KIND_CYCLE[(stomach + camera + take) % len(KIND_CYCLE)]
 
@@ -448,13 +463,27 @@ def simulate_dataset(
         splits["unseen-lab"] = unseen_lab_split(splits["paper"], other,
                                                 test_fraction=test_fraction, lab=UNSEEN_LAB)
         recordings = recordings + other
+    layout = dataset_layout(name, config, stomachs=stomachs, cameras=cameras, n_frames=n_frames,
+                            test_fraction=test_fraction, validation_fraction=validation_fraction,
+                            unseen_test_stomachs=unseen_test_stomachs, takes=takes,
+                            unseen_lab=with_lab)
+    return Dataset(name, {r.name: r for r in recordings}, splits,
+                   {"seed": seed, "generator": "fusionlab.sim", "sim_version": SIM_VERSION,
+                    "config_hash": config_hash(layout), **(attrs or {})})
+
+
+def dataset_layout(name: str, config: SimConfig, *, stomachs: tuple[int, ...],
+                   cameras: tuple[int, ...], n_frames: int, test_fraction: float,
+                   validation_fraction: float, unseen_test_stomachs: tuple[int, ...],
+                   takes: int = 1, unseen_lab: bool = False) -> dict:
+    """What :func:`simulate_dataset` hashes into a dataset's ``config_hash`` attribute
+    (:func:`fusionlab.provenance.config_hash`): the layout and the whole configuration, so a
+    reader can tell which configuration made a dataset."""
     layout = {"name": name, "stomachs": stomachs, "cameras": cameras, "n_frames": n_frames,
               "test_fraction": test_fraction, "validation_fraction": validation_fraction,
               "unseen_test_stomachs": unseen_test_stomachs, "config": config}
     if takes != 1:  # one take: the layout (and its hash) of every preset before takes existed
         layout["takes"] = takes
-    if with_lab:
+    if unseen_lab:
         layout["unseen_lab"] = UNSEEN_LAB
-    return Dataset(name, {r.name: r for r in recordings}, splits,
-                   {"seed": seed, "generator": "fusionlab.sim", "sim_version": SIM_VERSION,
-                    "config_hash": config_hash(layout), **(attrs or {})})
+    return layout
