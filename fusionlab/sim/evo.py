@@ -473,7 +473,7 @@ def simulate_evo(
         )
     steps = evo_step_model(p_WC, R_WC, pr, texture, step_factor)
     R_rel, dp_rel = steps.R_rel, steps.dp_rel
-    step_m, step_rad, travel_m = steps.step_m, steps.step_rad, steps.travel_m
+    step_rad, travel_m = steps.step_rad, steps.travel_m
 
     # ---- wandering biases: b_k = b_0 + sum_j sigma_w sqrt(l_j) xi_j ------------------------
     walk = xi_bw * np.sqrt(travel_m)[:, None, None]

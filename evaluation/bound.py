@@ -1,0 +1,930 @@
+"""The physical limit of the fused problem: the Cramér-Rao bound of a whole recording.
+
+What no method can beat on a simulated test part, whatever it does with the data: the inverse of
+the Fisher information of **every raw Hall reading** (64 B_z per magnetic sample, the ``hall``
+stream) and of **EVO's relative motion**, accumulated along the test part, at the simulator's
+true trajectory and lab. The bound of frame ``i`` is the marginal covariance of its body pose
+(right perturbation ``[omega, v]`` of ``T_WB``, in B) under the inverse of the total
+information; its "RMSE equivalents" over a set of frames are the square roots of the mean traces
+(position: ``tr Sigma_vv``; rotation: ``tr Sigma_ww``; direction of the magnet axis:
+``tr (I - m m^T) Sigma_ww``; roll about it: ``m^T Sigma_ww m``), directly comparable with a
+method's pooled RMSE on the same frames (``evaluation/scoring.py``).
+
+How (a GTSAM factor graph at the truth, one Gaussian factor per measurement, linearised there:
+with Gaussian noise that is exactly the Fisher information, and ``gtsam.Marginals`` gives the
+marginals of its inverse):
+
+- one pose variable ``x_i`` per camera frame of the test part; the first is **known** (the
+  protocol's one piece of ground truth, docs/conventions.md, "The one piece of ground truth a
+  method gets"; ``BoundOptions.anchored``);
+- one factor per **magnetic sample** on its 64 readings: the analytic Jacobian of the dipole
+  field (:func:`fusionlab.sim.magnetics.dipole_bz_jacobian`) through the array pose, each
+  sensor's true position, sensitive axis and gain, the lever arm ``p_BM`` and the axis ``m_B``,
+  white noise of the simulator's level (``HallArrayParams.noise_T``). The samples run on their
+  own clock: each is attached to the **nearest camera frame** with the body's motion from that
+  frame to the sample's instant (camera clock, the true clock map) taken from the ground truth;
+  the uniform background field of the recording is one unknown shared by all samples, with the
+  simulator's spread as its prior (``BoundOptions.background``);
+- one factor per **EVO step** (``fusionlab.sim.evo.EvoStepModel``): the relative motion of the
+  camera between consecutive tracked frames, its white noise per step (a share of the step plus a
+  floor, times the stomach's texture), and its **drift**, the translation and rotation biases
+  that multiply each step's image travel, as random-walk variables (one per step; their prior at
+  the test part's first step is the simulator's initial spread and its walk over the recording up
+  to there). After a **tracking loss** EVO relocalizes: one factor across the gap, whose error is
+  the relocalization jump's spread. A frame whose EVO pose is an **outlier** (a wrong match, not
+  propagated) gets a second pose variable, the pose as EVO saw it, tied to the true one by the
+  outlier's spread. Which frames are lost or outliers is a random draw of the simulator, not in
+  the data: EVO is simulated again from the recording's seed and the lab's truth, and the bound
+  is refused unless that gives the recording's EVO stream back (to 1e-9 m).
+
+Every approximation, stated (also in each report, :data:`APPROXIMATIONS`):
+
+1. **The calibration is known** (array pose, each sensor's position, axis, gain and offset, the
+   actuation-coil residual, lever arm, magnet axis and moment, hand-eye transform, EVO's scale,
+   the clock): the bound of a lab that knows its set-up exactly. A fuser that calibrates from
+   data, or estimates it online, can only do worse. Known terms of the readings (offsets, coil
+   residual) carry neither information nor uncertainty.
+2. **The dipole's Jacobian stands for the ring magnet's**: the readings are simulated with
+   magpylib's exact ring, whose field departs from the dipole's by about 1 % at 60 mm
+   (:func:`fusionlab.sim.magnetics.ring_dipole_error`); the information is that of the dipole.
+3. **First order**: the noise enters linearly at the truth (EVO's rotation noise is 1e-4 rad per
+   step, the Hall noise 1e-2 of the signal), so the Fisher information is ``J^T Sigma^-1 J`` at the
+   true values; the bound is that of unbiased estimators.
+4. **Samples between frames**: the motion from the nearest frame to a sample (at most half a
+   frame, 20 ms) is taken as known; this can only lower the bound (a lower bound still).
+   Attaching each sample to the frame before it instead moves the benchmark's bound by well under
+   1 % (``tests/test_bound.py``).
+5. **Time stamps**: a sample's camera-clock instant is its time stamp mapped by the true clock;
+   the simulator's 0.3 ms stamping jitter is ignored (about 1 um at capsule speeds).
+6. **Outliers** are known to be outliers (the re-simulation says which frames): an estimator has
+   to find them, so this too can only lower the bound.
+7. **Scope**: EVO's Gaussian white noise and random-walk drift, and the benchmark's magnetic
+   model. A configuration whose EVO noise is heavy-tailed or time-correlated, whose scale walks or
+   restarts with new maps, with in-vivo conditions (breathing, wall motion, texture stretches) or
+   a soft-iron plane (the ``realistic`` preset) is refused: the Gaussian bound would not bound it.
+
+Only defined for data the simulator made and can make again: a dataset whose attributes name a
+preset whose configuration hashes to the dataset's ``config_hash``
+(:func:`fusionlab.sim.simulate.dataset_layout`). Imported recordings (no truth of the lab), a
+sweep's datasets and edited files get "not available" and the reason.
+
+:func:`recording_bound` is one recording; :func:`comparison_bound` is what ``fusionlab compare``
+puts beside the methods (``results.json`` ``bound``; the report's rows "bound"), with the
+single-sample magnetic bound (5-DoF, one sample's readings alone; the precedent
+:func:`fusionlab.sim.mag_solver.crb`) beside it for contrast.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from fusionlab.errors import FusionlabError
+from fusionlab.lie import axis_to_rotation, tangent_bases
+from fusionlab.sim.magnetics import dipole_bz_jacobian
+from fusionlab.types import Dataset, Recording
+
+if TYPE_CHECKING:
+    from fusionlab.sim.evo import CameraProfile, EvoSimResult
+    from fusionlab.sim.simulate import LabSetup, SimConfig
+
+__all__ = ["APPROXIMATIONS", "BoundOptions", "BoundUnavailable", "HallModel", "SimulatorSource",
+           "RecordingBound", "LinearProblem", "reading_gradients", "pose_jacobian",
+           "sample_pose5_jacobian", "evo_step_jacobians", "single_sample_covariance",
+           "simulator_source", "recording_bound", "comparison_bound", "BOUND_METRICS"]
+
+#: The regularising prior on every pose (rad, m): far above any bound, it only keeps the system
+#: solvable where the data leave a pose undetermined.
+WEAK_PRIOR_STD = 1.0
+#: A per-frame variance (rad^2 or m^2) above this is the weak prior's: the data do not bound it.
+UNBOUNDED_VAR = 1e-2 * WEAK_PRIOR_STD**2
+
+#: The stated approximations (module docstring), as the report lists them.
+APPROXIMATIONS = (
+    "calibration known (array pose, sensors' positions, axes, gains and offsets, coil residual, "
+    "lever arm, magnet axis and moment, hand-eye, EVO scale, clock): a lower bound for any "
+    "method that calibrates",
+    "the dipole's Jacobian for the ring magnet's (about 1 % apart at 60 mm)",
+    "first order at the truth (unbiased estimators)",
+    "each magnetic sample attached to its nearest camera frame, the motion between taken as "
+    "known",
+    "time stamps mapped by the true clock, the 0.3 ms jitter ignored",
+    "EVO: white noise per step and its drift (random-walk biases), relocalization jumps across "
+    "losses, outlier frames known as such",
+)
+
+#: The bound's per-frame quantities, by the metric names of ``evaluation/units.py`` (and two of
+#: the single-sample bound's: the magnet centre's position and the axis).
+BOUND_METRICS = ("translation_mm", "rotation_deg", "direction_deg", "roll_deg")
+_SINGLE_METRICS = ("translation_mm", "direction_deg")
+_SCALE = {"translation_mm": 1e3, "rotation_deg": math.degrees(1.0),
+          "direction_deg": math.degrees(1.0), "roll_deg": math.degrees(1.0)}
+
+
+class BoundUnavailable(FusionlabError):
+    """The bound cannot be computed for these data (the message says why)."""
+
+
+@dataclass(frozen=True)
+class BoundOptions:
+    """How the bound is set up (defaults: the comparison's protocol)."""
+
+    #: the first frame's pose known (the protocol's initial pose); False: no anchor
+    anchored: bool = True
+    #: the recording's uniform background field as an unknown with the simulator's prior;
+    #: False: known (zero)
+    background: bool = True
+    #: ``"nearest"`` camera frame for each magnetic sample, or the ``"previous"`` one
+    attach: str = "nearest"
+
+    def __post_init__(self) -> None:
+        if self.attach not in ("nearest", "previous"):
+            raise ValueError(f"attach must be 'nearest' or 'previous', got {self.attach!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"anchored": self.anchored, "background": self.background, "attach": self.attach}
+
+
+# ----------------------------------------------------------------------------------------------
+# small SE(3) / SO(3) helpers on stacks of matrices
+# ----------------------------------------------------------------------------------------------
+def _skew(v: np.ndarray) -> np.ndarray:
+    """[v]x of (..., 3) -> (..., 3, 3)."""
+    v = np.asarray(v, dtype=np.float64)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+def _adjoint_of_inverse(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(..., 6, 6) adjoint of ``(R, t)^-1`` on the tangent ``[omega, v]`` (GTSAM's Pose3 order):
+    ``T Exp(d) Delta = T Delta Exp(Ad_{Delta^-1} d)``."""
+    Rt = np.swapaxes(R, -1, -2)
+    ti = -np.einsum("...ij,...j->...i", Rt, t)
+    out = np.zeros(R.shape[:-2] + (6, 6))
+    out[..., :3, :3] = Rt
+    out[..., 3:, 3:] = Rt
+    out[..., 3:, :3] = _skew(ti) @ Rt
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the raw readings: what the bound knows of the array, and their Jacobians
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class HallModel:
+    """The readings as the bound models them: reading_k = g_k n_k . B(s_k) (+ known terms +
+    g_k n_k . B_background) + white noise, B the field of a dipole of the true moment along the
+    magnet axis, at the lever arm. Everything here is known (the calibration)."""
+
+    sensors_S: np.ndarray  #: (K, 3) true positions of the sensing elements in S
+    axes_S: np.ndarray  #: (K, 3) true unit sensitive axes
+    gains: np.ndarray  #: (K,) true relative sensitivities
+    moment_Am2: float
+    noise_T: float  #: white noise per reading, rms
+    background_std_T: float  #: prior spread of each component of the uniform background
+    R_SW: np.ndarray  #: (3, 3) rotation W -> S (the true array pose, inverted)
+    t_SW: np.ndarray  #: (3,)
+    p_BM_m: np.ndarray  #: (3,) lever arm
+    m_B: np.ndarray  #: (3,) unit magnet axis in B
+
+    @property
+    def n_sensors(self) -> int:
+        return int(self.sensors_S.shape[0])
+
+    @cached_property
+    def _to_z(self) -> np.ndarray:
+        """(K, 3, 3) rotations Q_k taking each sensitive axis onto z (Q_k n_k = e_z)."""
+        return axis_to_rotation(self.axes_S).inv().as_matrix()
+
+    @classmethod
+    def from_lab(cls, lab: LabSetup, config: SimConfig) -> HallModel:
+        """The true array and capsule of a simulated lab, with the simulator's noise level."""
+        T_SW = lab.T_WS.inv()
+        return cls(
+            sensors_S=np.array(lab.array.true_positions_S), axes_S=np.array(lab.array.true_axes_S),
+            gains=np.array(lab.array.gains), moment_Am2=float(lab.moment_Am2),
+            noise_T=float(config.magnetic.array.noise_T),
+            background_std_T=float(config.magnetic.background_std_T),
+            R_SW=T_SW.rotation.as_matrix(), t_SW=np.array(T_SW.translation),
+            p_BM_m=np.array(lab.p_BM_m), m_B=np.array(lab.m_B))
+
+    def magnet_S(self, R_WB: np.ndarray, p_WB: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Magnet centre (N, 3) and axis (N, 3) in S at body poses ``R_WB`` (N, 3, 3), ``p_WB``."""
+        p_W = p_WB + np.einsum("nij,j->ni", R_WB, self.p_BM_m)
+        m_W = np.einsum("nij,j->ni", R_WB, self.m_B)
+        return p_W @ self.R_SW.T + self.t_SW, m_W @ self.R_SW.T
+
+    def background_jacobian(self) -> np.ndarray:
+        """(K, 3) d reading / d B_background (the uniform field, in S)."""
+        return self.gains[:, None] * self.axes_S
+
+
+def reading_gradients(model: HallModel, p_S: np.ndarray, u_S: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The readings (N, K) of dipoles at ``p_S`` (N, 3) along unit ``u_S`` and their gradients:
+    d/dp_S (N, K, 3) and the tangent gradient d/du_S (N, K, 3) (perpendicular to u: the
+    derivative along a tangent direction d is ``G_u . d``).
+
+    Sensor k reads ``g_k n_k . B``: in the frame rotated by ``Q_k`` (``Q_k n_k = z``) that is the
+    B_z of the dipole at ``Q_k (p - s_k)`` along ``Q_k u`` at a sensor in the origin, so one call of
+    :func:`fusionlab.sim.magnetics.dipole_bz_jacobian` gives every sensor's value and gradient.
+    """
+    p_S = np.atleast_2d(np.asarray(p_S, dtype=np.float64))
+    u_S = np.atleast_2d(np.asarray(u_S, dtype=np.float64))
+    n, k = len(p_S), model.n_sensors
+    Q = model._to_z
+    P = (Q @ (p_S[:, None, :] - model.sensors_S[None, :, :])[..., None])[..., 0]
+    U = (Q[None] @ u_S[:, None, :, None])[..., 0]
+    bz, jac = dipole_bz_jacobian(P.reshape(-1, 3), U.reshape(-1, 3), model.moment_Am2,
+                                 np.zeros((1, 3)))
+    jac = jac[:, 0, :].reshape(n, k, 5)
+    e1, e2 = (e.reshape(n, k, 3) for e in tangent_bases(U.reshape(-1, 3)))
+    g = model.gains[None, :, None]
+    Qt = np.swapaxes(Q, 1, 2)
+    G_p = g * (Qt @ jac[..., :3, None])[..., 0]  # Q_k^T dBz/dP
+    G_u = g * (Qt @ (jac[..., 3:4] * e1 + jac[..., 4:5] * e2)[..., None])[..., 0]
+    return model.gains[None, :] * bz.reshape(n, k), G_p, G_u
+
+
+def pose_jacobian(model: HallModel, R_WB: np.ndarray, p_WB: np.ndarray,
+                  gradients: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(N, K, 6) d readings / d body pose at ``R_WB`` (N, 3, 3), ``p_WB`` (N, 3), for the right
+    perturbation ``[omega, v]`` (``R Exp(omega)``, ``p + R v``). ``gradients``: the
+    :func:`reading_gradients` ``(G_p, G_u)`` at these poses, when already computed."""
+    if gradients is None:
+        _, G_p, G_u = reading_gradients(model, *model.magnet_S(R_WB, p_WB))
+    else:
+        G_p, G_u = gradients
+    R_SB = model.R_SW @ R_WB
+    dp_dw = -R_SB @ _skew(model.p_BM_m)  # d p_S / d omega
+    du_dw = -R_SB @ _skew(model.m_B)  # d u_S / d omega
+    return np.concatenate([G_p @ dp_dw + G_u @ du_dw, G_p @ R_SB], axis=2)
+
+
+def sample_pose5_jacobian(model: HallModel, R_WB: np.ndarray, p_WB: np.ndarray) -> np.ndarray:
+    """(N, 5, 6) d (magnet centre in S, axis in its tangent basis) / d body pose ``[omega, v]``:
+    what one sample can determine (5-DoF), as a function of the pose."""
+    _, u_S = model.magnet_S(R_WB, p_WB)
+    R_SB = np.einsum("ij,njk->nik", model.R_SW, R_WB)
+    out = np.zeros((len(R_WB), 5, 6))
+    out[:, :3, :3] = -R_SB @ _skew(model.p_BM_m)
+    out[:, :3, 3:] = R_SB
+    e1, e2 = tangent_bases(u_S)
+    du_dw = -R_SB @ _skew(model.m_B)
+    out[:, 3, :3] = np.einsum("nc,ncj->nj", e1, du_dw)
+    out[:, 4, :3] = np.einsum("nc,ncj->nj", e2, du_dw)
+    return out
+
+
+def single_sample_covariance(model: HallModel, p_S: np.ndarray, u_S: np.ndarray, *,
+                             background: bool = True,
+                             gradients: tuple[np.ndarray, np.ndarray] | None = None
+                             ) -> np.ndarray:
+    """(N, 5, 5) CRB of one sample's magnet pose (centre in S, axis in the tangent basis of
+    :func:`fusionlab.lie.tangent_bases`) from its readings alone, with the background field as a
+    nuisance with its prior when ``background``: the 5-DoF bound of
+    :func:`fusionlab.sim.mag_solver.crb` for the true array. ``gradients`` as for
+    :func:`pose_jacobian`."""
+    if gradients is None:
+        _, G_p, G_u = reading_gradients(model, p_S, u_S)
+    else:
+        G_p, G_u = gradients
+    e1, e2 = tangent_bases(np.atleast_2d(u_S))
+    H = np.concatenate([G_p, np.einsum("nkc,nc->nk", G_u, e1)[..., None],
+                        np.einsum("nkc,nc->nk", G_u, e2)[..., None]], axis=2)
+    if background:
+        Hg = np.broadcast_to(model.background_jacobian(), (len(H), model.n_sensors, 3))
+        H = np.concatenate([H, Hg], axis=2)
+    info = np.einsum("nki,nkj->nij", H, H) / model.noise_T**2
+    if background:
+        info[:, 5:, 5:] += np.eye(3) / model.background_std_T**2
+    return np.linalg.inv(info)[:, :5, :5]
+
+
+# ----------------------------------------------------------------------------------------------
+# EVO
+# ----------------------------------------------------------------------------------------------
+def evo_step_jacobians(R_BC: np.ndarray, t_BC: np.ndarray, R_a: np.ndarray, p_a: np.ndarray,
+                       R_b: np.ndarray, p_b: np.ndarray, scale: np.ndarray | float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 6, 6) Jacobians of EVO's measured relative motion from body pose a to body pose b
+    (``R_*`` (M, 3, 3), ``p_*`` (M, 3)) with respect to each pose's ``[omega, v]``.
+
+    Rows: the rotation error ``psi`` in ``R_meas = R_rel Exp(psi)`` (rad, camera frame b), then
+    the translation ``s dp`` in EVO's units (camera frame a), ``dp = R_Ca^T (p_Cb - p_Ca)``, ``s``
+    the scale, the camera ``T_WC = T_WB T_BC``: the measurement of ``fusionlab/sim/evo.py``.
+    """
+    R_Ca, R_Cb = R_a @ R_BC, R_b @ R_BC
+    p_Ca = p_a + R_a @ t_BC
+    p_Cb = p_b + R_b @ t_BC
+    R_rel = np.swapaxes(R_Ca, 1, 2) @ R_Cb
+    dp = np.einsum("nji,nj->ni", R_Ca, p_Cb - p_Ca)
+    s = np.broadcast_to(np.asarray(scale, dtype=np.float64), (len(R_a),))[:, None, None]
+    m = len(R_a)
+    A_a = np.zeros((m, 6, 6))
+    A_b = np.zeros((m, 6, 6))
+    eye = np.eye(3)
+    A_a[:, :3, :3] = -np.swapaxes(R_rel, 1, 2)
+    A_a[:, 3:, :3] = s * _skew(dp)
+    A_a[:, 3:, 3:] = -s * eye
+    A_b[:, :3, :3] = eye
+    A_b[:, 3:, 3:] = s * R_rel
+    ad = _adjoint_of_inverse(R_BC, t_BC)  # body tangent -> camera tangent
+    return A_a @ ad, A_b @ ad
+
+
+# ----------------------------------------------------------------------------------------------
+# the linear problem and its marginals (GTSAM)
+# ----------------------------------------------------------------------------------------------
+class LinearProblem:
+    """Whitened linear Gaussian factors ``sum_j A_j x_{keys_j} ~ N(0, I)`` on vector variables:
+    the Fisher information of the linearised measurements. Keys in ``known`` are not variables
+    (their blocks are dropped: the quantity is known exactly)."""
+
+    def __init__(self, known: Sequence[int] = ()) -> None:
+        self.factors: list[tuple[tuple[int, ...], tuple[np.ndarray, ...]]] = []
+        self.dims: dict[int, int] = {}
+        self.known = set(int(k) for k in known)
+
+    def add(self, keys: Sequence[int], blocks: Sequence[np.ndarray]) -> None:
+        kept = [(int(k), b) for k, b in zip(keys, blocks, strict=True) if int(k) not in self.known]
+        if not kept:
+            return
+        for k, b in kept:
+            d = self.dims.setdefault(k, b.shape[1])
+            if d != b.shape[1]:
+                raise ValueError(f"key {k}: blocks of {d} and {b.shape[1]} columns")
+        self.factors.append((tuple(k for k, _ in kept), tuple(b for _, b in kept)))
+
+    def add_many(self, keys: Sequence[np.ndarray], blocks: Sequence[np.ndarray]) -> None:
+        """One factor per row of the key arrays (M,) and block stacks (M, r, d)."""
+        blocks = [np.asarray(b, dtype=np.float64) for b in blocks]
+        for row in zip(*(np.asarray(k).tolist() for k in keys), *blocks, strict=True):
+            half = len(keys)
+            self.add(row[:half], row[half:])
+
+    def gaussian_graph(self) -> Any:
+        import gtsam
+
+        g = gtsam.GaussianFactorGraph()
+        for keys, blocks in self.factors:
+            rows = blocks[0].shape[0]
+            unit = gtsam.noiseModel.Unit.Create(rows)
+            args: list[Any] = []
+            for k, b in zip(keys, blocks, strict=True):
+                args += [k, b]
+            g.add(gtsam.JacobianFactor(*args, np.zeros(rows), unit))
+        return g
+
+    def marginal_covariances(self, keys: Sequence[int]) -> np.ndarray:
+        """(len(keys), d, d) marginal covariances (``gtsam.Marginals`` on the Gaussian graph);
+        a known key's is zero."""
+        import gtsam
+
+        values = gtsam.VectorValues()
+        for k, d in self.dims.items():
+            values.insert(k, np.zeros(d))
+        marg = gtsam.Marginals(self.gaussian_graph(), values)
+        d0 = max(self.dims.values())
+        out = np.zeros((len(keys), d0, d0))
+        for i, k in enumerate(keys):
+            if int(k) in self.dims:
+                out[i] = marg.marginalCovariance(int(k))
+        return out
+
+    def information(self, order: Sequence[int]) -> np.ndarray:
+        """The dense information matrix over the keys in ``order`` (for tests)."""
+        start, off = {}, 0
+        for k in order:
+            start[int(k)] = off
+            off += self.dims[int(k)]
+        info = np.zeros((off, off))
+        for keys, blocks in self.factors:
+            for ki, bi in zip(keys, blocks, strict=True):
+                for kj, bj in zip(keys, blocks, strict=True):
+                    si, sj = start[ki], start[kj]
+                    info[si:si + bi.shape[1], sj:sj + bj.shape[1]] += bi.T @ bj
+        return info
+
+
+def _qr_r(M: np.ndarray) -> np.ndarray:
+    """(N, d, d) R of the QR decomposition of each (N, r, d) stack, r >= d (R^T R = M^T M)."""
+    return np.linalg.qr(M, mode="r")
+
+
+# ----------------------------------------------------------------------------------------------
+# the simulator's truth: which configuration, lab and random streams made a recording
+# ----------------------------------------------------------------------------------------------
+_NAME = re.compile(r"^s(?P<stomach>\d+)-(?P<camera>[^-]+)(?:-t(?P<take>\d+))?"
+                   r"(?:-lab(?P<lab>\d+))?$")
+
+
+def _unsupported(config: SimConfig) -> list[str]:
+    """What of a configuration the Gaussian bound does not model (docstring, item 7)."""
+    why = []
+    if config.in_vivo.active:
+        why.append("in-vivo conditions (breathing, wall motion, texture stretches)")
+    for c in config.cameras:
+        if c.noise_dof or c.noise_corr_s:
+            why.append(f"EVO noise of {c.name} heavy-tailed or time-correlated")
+        if c.scale_walk_per_sqrt_m or c.map_restart_prob or c.map_scale_log_std:
+            why.append(f"EVO scale of {c.name} walking or restarting with new maps")
+    if config.magnetic.iron_plane_coupling > 0:
+        why.append("a soft-iron plane under the workspace")
+    return list(dict.fromkeys(why))
+
+
+@dataclass(frozen=True)
+class _Origin:
+    stomach: int  #: index into config.stomachs
+    camera: int  #: index into config.cameras
+    take: int
+    lab: int
+
+
+@dataclass(eq=False)
+class SimulatorSource:
+    """The simulator that made a dataset: its configuration and seed, and its labs."""
+
+    config: SimConfig
+    seed: int
+    preset: str
+    _labs: dict[int, LabSetup] = field(default_factory=dict)
+
+    def lab(self, index: int) -> LabSetup:
+        from fusionlab.sim.simulate import draw_lab
+
+        if index not in self._labs:
+            self._labs[index] = draw_lab(self.config, self.seed, index)
+        return self._labs[index]
+
+    def origin(self, rec: Recording) -> _Origin:
+        m = _NAME.match(rec.name)
+        if m is None:
+            raise BoundUnavailable(f"recording name {rec.name!r} is not the simulator's")
+        stomachs = [i for i, s in enumerate(self.config.stomachs)
+                    if s.index == int(m["stomach"]) == rec.meta.stomach]
+        cameras = [i for i, c in enumerate(self.config.cameras) if c.name == rec.meta.camera
+                   and c.name.split("-")[0] == m["camera"]]
+        if not stomachs or not cameras:
+            raise BoundUnavailable(f"recording {rec.name}: stomach or camera not in the "
+                                   "configuration")
+        take = int(m["take"]) - 1 if m["take"] else 0
+        return _Origin(stomachs[0], cameras[0], take, int(m["lab"] or 0))
+
+
+def simulator_source(attrs: Mapping[str, Any]) -> SimulatorSource:
+    """The simulator that made a dataset with these attributes, or :class:`BoundUnavailable`
+    with the reason: the dataset must name a preset whose configuration (and layout) hashes to
+    its ``config_hash``, from this simulator version, and that configuration must lie within the
+    bound's model."""
+    from fusionlab.provenance import config_hash
+    from fusionlab.sim.presets import PRESETS
+    from fusionlab.sim.simulate import SIM_VERSION, dataset_layout
+
+    if attrs.get("generator") != "fusionlab.sim":
+        raise BoundUnavailable("not simulated data (no ground truth of the lab)")
+    if attrs.get("sim_version") != SIM_VERSION:
+        raise BoundUnavailable(f"simulator version {attrs.get('sim_version')} is not this one "
+                               f"({SIM_VERSION})")
+    name = attrs.get("preset")
+    if name not in PRESETS or "config_hash" not in attrs or "seed" not in attrs:
+        raise BoundUnavailable("the dataset does not name the preset it was simulated from")
+    p = PRESETS[str(name)]
+    layout = dataset_layout(p.name, p.config, stomachs=p.stomachs, cameras=p.cameras,
+                            n_frames=p.n_frames, test_fraction=p.test_fraction,
+                            validation_fraction=p.validation_fraction,
+                            unseen_test_stomachs=p.unseen_test_stomachs,
+                            takes=int(attrs.get("takes", 1)),
+                            unseen_lab=bool(attrs.get("unseen_lab", False)))
+    if config_hash(layout) != attrs["config_hash"]:
+        raise BoundUnavailable(f"the dataset's configuration is not preset {name}'s (its "
+                               "config_hash differs: another configuration made it)")
+    why = _unsupported(p.config)
+    if why:
+        raise BoundUnavailable("outside the bound's Gaussian model: " + "; ".join(why))
+    return SimulatorSource(p.config, int(attrs["seed"]), str(name))
+
+
+def _check_lab(lab: LabSetup, camera: int, rec: Recording) -> None:
+    tr = rec.truth
+    if tr is None:
+        raise BoundUnavailable(f"recording {rec.name} has no truth")
+    pairs = [(lab.T_WS.translation, tr.T_WS.translation),
+             (lab.T_WS.rotation.as_matrix(), tr.T_WS.rotation.as_matrix()),
+             (lab.T_BC[camera].translation, tr.T_BC.translation),
+             (lab.T_BC[camera].rotation.as_matrix(), tr.T_BC.rotation.as_matrix()),
+             (lab.p_BM_m, tr.p_BM_m), (lab.m_B, tr.m_B),
+             (lab.moment_Am2, tr.magnet_moment_Am2)]
+    if not all(np.allclose(a, b, rtol=0, atol=1e-12) for a, b in pairs):
+        raise BoundUnavailable(f"recording {rec.name}: the lab drawn again is not its truth")
+
+
+def _resimulate_evo(source: SimulatorSource, origin: _Origin, full: Recording
+                    ) -> tuple[EvoSimResult, CameraProfile, float]:
+    """EVO of the whole recording simulated again (its losses, outliers and scale), checked
+    against the recording's own EVO stream."""
+    from fusionlab.sim.evo import simulate_evo
+    from fusionlab.sim.simulate import recording_rngs
+
+    cfg = source.config
+    st, cam = cfg.stomachs[origin.stomach], cfg.cameras[origin.camera]
+    T_BC = source.lab(origin.lab).T_BC[origin.camera]
+    gt = full.gt
+    assert gt is not None
+    R_WB = gt.rotations.as_matrix()
+    p_WC = np.asarray(gt.positions_m) + R_WB @ np.asarray(T_BC.translation)
+    R_WC = Rotation.from_matrix(R_WB @ T_BC.rotation.as_matrix())
+    rng_evo = recording_rngs(source.seed, st.index, origin.camera, origin.take)[1]
+    sim = simulate_evo(np.asarray(gt.t), p_WC, R_WC, cam, st.texture, rng_evo)
+    evo = full.streams["evo"]
+    same = (np.array_equal(sim.valid, np.asarray(evo.valid))
+            and np.allclose(sim.positions_V, np.asarray(evo.values)[:, :3], rtol=0, atol=1e-9,
+                            equal_nan=True))
+    if not same:
+        raise BoundUnavailable(f"recording {full.name}: EVO simulated again from its seed and "
+                               "lab is not the recording's EVO")
+    return sim, cam, float(st.texture)
+
+
+# ----------------------------------------------------------------------------------------------
+# one recording
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class RecordingBound:
+    """The bound on one test part: per camera frame, the marginal covariance of the body pose
+    and, for contrast, the single-sample bound of the magnetic sample nearest in time."""
+
+    name: str
+    t: np.ndarray  #: (n,) camera frame times
+    cov: np.ndarray  #: (n, 6, 6) marginal covariance of [omega, v] (rad, m; B frame)
+    m_B: np.ndarray  #: (3,) the magnet axis in B (direction and roll)
+    single_position_var: np.ndarray  #: (n,) m^2: one sample's magnet centre, tr of its CRB
+    single_axis_var: np.ndarray  #: (n,) rad^2: its axis
+    counts: Mapping[str, int]  #: frames, samples, EVO steps, relocalizations, outliers
+    time_s: float
+
+    @property
+    def variances(self) -> dict[str, np.ndarray]:
+        """(n,) per-frame variance of each :data:`BOUND_METRICS` quantity (m^2 / rad^2); NaN
+        where the data do not bound it (above :data:`UNBOUNDED_VAR`). Where the roll is not
+        bounded (inside a tracking loss), neither are the rotation and the position: turning
+        about the magnet axis through the magnet moves the body by the lever arm's off-axis
+        part, which no sample sees."""
+        w = self.cov[:, :3, :3]
+        m = self.m_B
+        P = np.eye(3) - np.outer(m, m)
+        out = {"translation_mm": np.einsum("nii->n", self.cov[:, 3:, 3:]),
+               "rotation_deg": np.einsum("nii->n", w),
+               "direction_deg": np.einsum("ij,nji->n", P, w),
+               "roll_deg": np.einsum("i,nij,j->n", m, w, m)}
+        roll_free = out["roll_deg"] > UNBOUNDED_VAR
+        return {k: np.where((v > UNBOUNDED_VAR) | (roll_free & (k != "direction_deg")), np.nan,
+                            v) for k, v in out.items()}
+
+    def unbounded(self) -> dict[str, int]:
+        """Frames without a finite bound, per metric."""
+        return {k: int(np.isnan(v).sum()) for k, v in self.variances.items()}
+
+    @property
+    def single_variances(self) -> dict[str, np.ndarray]:
+        return {"translation_mm": self.single_position_var, "direction_deg": self.single_axis_var}
+
+    def rms(self, mask: np.ndarray | None = None) -> dict[str, float]:
+        """RMSE equivalents (mm, deg) over the frames in ``mask`` (default: all)."""
+        keep = np.ones(len(self.t), dtype=bool) if mask is None else np.asarray(mask, bool)
+        out = {}
+        for k, v in self.variances.items():
+            ok = keep & np.isfinite(v)
+            out[k] = _SCALE[k] * math.sqrt(float(v[ok].sum()) / ok.sum()) if ok.any() else None
+        return out
+
+
+def _interpolated_poses(full: Recording, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth body poses (R (N, 3, 3), p (N, 3)) at camera times ``t``: linear in
+    position, Slerp in rotation, held at the ends."""
+    gt = full.gt
+    assert gt is not None
+    tg = np.asarray(gt.t)
+    tc = np.clip(t, tg[0], tg[-1])
+    p = np.column_stack([np.interp(tc, tg, np.asarray(gt.positions_m)[:, i]) for i in range(3)])
+    R = Slerp(tg, gt.rotations)(tc).as_matrix()
+    return R, p
+
+
+@dataclass(frozen=True, eq=False)
+class EvoFactors:
+    """EVO's measurements on a stretch of frames (local indices), as the bound models them.
+
+    Measurement ``j`` is the camera's relative motion from frame ``a[j]`` to ``b[j]`` with white
+    noise ``rot_std``, ``trans_std`` per axis (rad; EVO's units), in EVO's ``scale``; a ``step``
+    (consecutive tracked frames) also carries the drift ``travel[j] * bias_b`` with the bias of
+    its step ``b[j]`` (rotation, translation); otherwise it is a relocalization across a loss.
+    The biases of the steps into frames 1 .. n-1: prior ``bias_prior_std`` (rot, trans) at step 1,
+    random walk ``bias_walk_std`` (n, 2) from step k - 1 to k (rows 2 .. n-1 used). An outlier
+    frame's EVO pose is its pose moved by ``outlier_std`` (rot, trans; camera frame, EVO units).
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    step: np.ndarray  #: (M,) bool
+    scale: np.ndarray
+    rot_std: np.ndarray
+    trans_std: np.ndarray
+    travel: np.ndarray
+    bias_prior_std: tuple[float, float] = (1.0, 1.0)
+    bias_walk_std: np.ndarray | None = None
+    outliers: tuple[int, ...] = ()
+    outlier_std: tuple[float, float] = (0.0, 0.0)
+    outlier_scale: np.ndarray | None = None  #: (n,) EVO's scale at each frame (outliers)
+
+
+@dataclass(frozen=True, eq=False)
+class BoundInputs:
+    """Everything the bound of one stretch of frames is computed from (all at the truth)."""
+
+    R: np.ndarray  #: (n, 3, 3) body rotations at the frames
+    p: np.ndarray  #: (n, 3) body positions
+    sample_R: np.ndarray  #: (N, 3, 3) body rotations at the magnetic samples
+    sample_p: np.ndarray  #: (N, 3)
+    sample_frame: np.ndarray  #: (N,) the frame each sample is attached to
+    model: HallModel
+    R_BC: np.ndarray
+    t_BC: np.ndarray
+    evo: EvoFactors | None
+    options: BoundOptions
+
+
+def _frame_key(i: int) -> int:
+    import gtsam
+
+    return int(gtsam.symbol("x", i))
+
+
+def build_problem(inp: BoundInputs) -> LinearProblem:
+    """The whitened linear factors of :class:`BoundInputs`: the bound is the inverse of their
+    information (:meth:`LinearProblem.marginal_covariances` of the frame keys)."""
+    import gtsam
+
+    opts, model = inp.options, inp.model
+    n = len(inp.R)
+    X = _frame_key
+    prob = LinearProblem(known=[X(0)] if opts.anchored else [])
+    G = int(gtsam.symbol("g", 0))
+
+    # ---- magnetic samples: 64 readings each, reduced to their 6 (or 9) informative rows ----
+    f = np.asarray(inp.sample_frame, dtype=np.int64)
+    R_f, p_f = inp.R[f], inp.p[f]
+    R_d = np.swapaxes(R_f, 1, 2) @ inp.sample_R  # Delta_j = X_f^-1 T(tau_j)
+    t_d = np.einsum("nji,nj->ni", R_f, inp.sample_p - p_f)
+    H = pose_jacobian(model, inp.sample_R, inp.sample_p) @ _adjoint_of_inverse(R_d, t_d)
+    H = H / model.noise_T
+    xkeys = np.array([X(i) for i in f], dtype=np.int64)
+    if len(f) and opts.background:
+        Hg = np.broadcast_to(model.background_jacobian() / model.noise_T, H.shape[:2] + (3,))
+        Rq = _qr_r(np.concatenate([H, Hg], axis=2))
+        prob.add_many([xkeys, np.full(len(f), G)], [Rq[:, :, :6], Rq[:, :, 6:]])
+    elif len(f):
+        prob.add_many([xkeys], [_qr_r(H)])
+    if opts.background:
+        prob.add([G], [np.eye(3) / model.background_std_T])
+
+    # ---- EVO ------------------------------------------------------------------------------
+    evo = inp.evo
+    if evo is not None and len(evo.a):
+        out = set(evo.outliers)
+
+        def pose_key(i: int) -> int:  # the pose EVO saw at frame i
+            return int(gtsam.symbol("y", i)) if i in out else X(i)
+
+        a, b = np.asarray(evo.a), np.asarray(evo.b)
+        A_a, A_b = evo_step_jacobians(inp.R_BC, inp.t_BC, inp.R[a], inp.p[a], inp.R[b],
+                                      inp.p[b], evo.scale)
+        sig = np.column_stack([np.repeat(np.asarray(evo.rot_std)[:, None], 3, 1),
+                               np.repeat(np.asarray(evo.trans_std)[:, None], 3, 1)])
+        W = 1.0 / sig[:, :, None]
+        ka = np.array([pose_key(i) for i in a])
+        kb = np.array([pose_key(i) for i in b])
+        st = np.asarray(evo.step, dtype=bool)
+        if (~st).any():
+            prob.add_many([ka[~st], kb[~st]], [(W * A_a)[~st], (W * A_b)[~st]])
+        if st.any():  # the drift: travel * b, b = [b_r, b_t] of the step into frame b
+            kbias = np.array([int(gtsam.symbol("b", i)) for i in b[st]])
+            drift = np.asarray(evo.travel)[st, None, None] * np.eye(6)[None]
+            prob.add_many([ka[st], kb[st], kbias], [(W * A_a)[st], (W * A_b)[st], W[st] * drift])
+            r0, t0 = evo.bias_prior_std
+            prob.add([int(gtsam.symbol("b", 1))], [np.diag(1.0 / np.r_[[r0] * 3, [t0] * 3])])
+            if n > 2 and evo.bias_walk_std is not None:
+                w = np.asarray(evo.bias_walk_std)[2:n]
+                ww = np.column_stack([np.repeat(w[:, :1], 3, 1), np.repeat(w[:, 1:], 3, 1)])
+                eye_w = np.eye(6)[None] / ww[:, :, None]
+                ks = np.arange(2, n)
+                prob.add_many([np.array([int(gtsam.symbol("b", k - 1)) for k in ks]),
+                               np.array([int(gtsam.symbol("b", k)) for k in ks])],
+                              [-eye_w, eye_w])
+        # an outlier frame: the pose EVO saw is the true one moved by the outlier's spread
+        # (camera frame: rotation on the right, translation in EVO's units, / scale in metres)
+        ad_cb = np.linalg.inv(_adjoint_of_inverse(inp.R_BC, inp.t_BC))  # camera -> body tangent
+        for i in sorted(out):
+            s = 1.0 if evo.outlier_scale is None else float(evo.outlier_scale[i])
+            r_out, t_out = evo.outlier_std
+            cov_c = np.diag(np.r_[[r_out**2] * 3, [(t_out / s) ** 2] * 3])
+            L_inv = np.linalg.inv(np.linalg.cholesky(ad_cb @ cov_c @ ad_cb.T))
+            prob.add([X(i), int(gtsam.symbol("y", i))], [-L_inv, L_inv])
+
+    # a pose the data do not determine (inside a tracking loss the roll about the magnet axis,
+    # and with it the lever arm's off-axis part; a frame with no measurement at all) has no
+    # finite bound: a weak prior keeps the system solvable and marks those frames, whose
+    # variance is then the prior's (:data:`UNBOUNDED_VAR`)
+    prob.add_many([np.array([X(i) for i in range(n)])],
+                  [np.broadcast_to(np.eye(6) / WEAK_PRIOR_STD, (n, 6, 6))])
+    return prob
+
+
+def frame_covariances(inp: BoundInputs) -> np.ndarray:
+    """(n, 6, 6) the bound: marginal covariance of each frame's ``[omega, v]`` (GTSAM)."""
+    return build_problem(inp).marginal_covariances([_frame_key(i) for i in range(len(inp.R))])
+
+
+def _nearest(t_from: np.ndarray, t_to: np.ndarray) -> np.ndarray:
+    """Index into ``t_to`` (increasing, non-empty) of the nearest to each of ``t_from``."""
+    if len(t_to) == 1:
+        return np.zeros(len(t_from), dtype=np.int64)
+    j = np.clip(np.searchsorted(t_to, t_from), 1, len(t_to) - 1)
+    return np.where(np.abs(t_from - t_to[j - 1]) <= np.abs(t_to[j] - t_from), j - 1, j)
+
+
+def simulated_inputs(part: Recording, full: Recording, source: SimulatorSource,
+                     options: BoundOptions | None = None
+                     ) -> tuple[BoundInputs, np.ndarray, dict[str, int]]:
+    """:class:`BoundInputs` of a test ``part`` (a time slice of the simulated recording ``full``,
+    with ``gt`` and ``truth``; its magnetic samples as the slice holds them), with the samples'
+    camera times and the counts of what entered. Raises :class:`BoundUnavailable` when the lab
+    or EVO drawn again are not the recording's."""
+    from fusionlab.sim.evo import evo_step_model
+
+    options = options or BoundOptions()
+    origin = source.origin(full)
+    lab = source.lab(origin.lab)
+    _check_lab(lab, origin.camera, full)
+    sim, cam, texture = _resimulate_evo(source, origin, full)
+    assert full.gt is not None and full.truth is not None and part.gt is not None
+    truth = full.truth
+    t_full = np.asarray(full.gt.t)
+    t_part = np.asarray(part.gt.t)
+    i0 = int(np.searchsorted(t_full, t_part[0]))
+    n = len(t_part)
+    if not np.array_equal(t_full[i0:i0 + n], t_part):
+        raise BoundUnavailable(f"recording {part.name}: the part is not a slice of its frames")
+    R_full = full.gt.rotations.as_matrix()
+    p_full = np.asarray(full.gt.positions_m)
+
+    # magnetic samples: the slice's, on the camera clock by the true clock map
+    stream = part.streams["hall"] if "hall" in part.streams else part.streams["mag"]
+    use = np.asarray(stream.valid) if "hall" in part.streams else np.ones(len(stream.t), bool)
+    t_cam = (np.asarray(stream.t)[use] - truth.clock_offset_s) / (1.0 + truth.clock_drift)
+    R_s, p_s = _interpolated_poses(full, t_cam)
+    if options.attach == "nearest":
+        f = _nearest(t_cam, t_part)
+    else:
+        f = np.clip(np.searchsorted(t_part, t_cam, side="right") - 1, 0, n - 1)
+
+    # EVO of the part: steps between consecutive tracked frames, relocalizations across losses
+    # (none into a new map's first frame), both ends inside the part
+    R_BC, t_BC = truth.T_BC.rotation.as_matrix(), np.asarray(truth.T_BC.translation)
+    steps = evo_step_model(p_full + R_full @ t_BC, Rotation.from_matrix(R_full @ R_BC), cam,
+                           texture)
+    valid = np.asarray(sim.valid)
+    restart = np.zeros(len(valid), bool)
+    if sim.map_index is not None:
+        restart[1:] = np.diff(np.asarray(sim.map_index)) > 0
+    scale = np.asarray(sim.scale) if sim.scale is not None else np.full(len(valid),
+                                                                        truth.evo_scale)
+    pairs: list[tuple[int, int]] = []
+    last = i0 if valid[i0] else None
+    for k in range(i0 + 1, i0 + n):
+        if not valid[k]:
+            continue
+        if not restart[k] and last is not None:
+            pairs.append((last, k))
+        last = k
+    a, b = (np.array([q[i] for q in pairs], dtype=np.int64) for i in (0, 1))
+    is_step = a == b - 1
+    reloc_rot, reloc_trans = texture * cam.reloc_rot_rad, texture * cam.reloc_trans_m
+    b_t, b_r = steps.bias_std()
+    w_t, w_r = steps.bias_walk_std()
+    walk = np.zeros((n, 2))
+    walk[1:] = np.column_stack([w_r[i0:i0 + n - 1], w_t[i0:i0 + n - 1]])
+    walk[1:] = np.maximum(walk[1:], 1e-9 * np.column_stack([b_r[i0:i0 + n - 1],
+                                                            b_t[i0:i0 + n - 1]]))
+    outliers = tuple(int(i - i0) for i in np.flatnonzero(np.asarray(sim.outliers)[i0:i0 + n]) + i0)
+    evo = EvoFactors(
+        a=a - i0, b=b - i0, step=is_step, scale=scale[b],
+        rot_std=np.where(is_step, steps.rot_noise[b - 1], reloc_rot),
+        trans_std=np.where(is_step, steps.trans_noise[b - 1], reloc_trans),
+        travel=np.where(is_step, steps.travel_m[b - 1], 0.0),
+        bias_prior_std=(float(b_r[i0]), float(b_t[i0])) if n > 1 else (1.0, 1.0),
+        bias_walk_std=walk, outliers=outliers,
+        outlier_std=(cam.outlier_rot_rad, cam.outlier_trans_m),
+        outlier_scale=scale[i0:i0 + n])
+    inputs = BoundInputs(R=R_full[i0:i0 + n], p=p_full[i0:i0 + n], sample_R=R_s, sample_p=p_s,
+                         sample_frame=f, model=HallModel.from_lab(lab, source.config),
+                         R_BC=R_BC, t_BC=t_BC, evo=evo, options=options)
+    counts = {"frames": n, "magnetic_samples": len(t_cam), "evo_steps": int(is_step.sum()),
+              "relocalizations": int((~is_step).sum()), "outliers": len(outliers)}
+    return inputs, t_cam, counts
+
+
+def recording_bound(part: Recording, full: Recording, source: SimulatorSource,
+                    options: BoundOptions | None = None) -> RecordingBound:
+    """The bound on a test ``part`` of the simulated recording ``full``
+    (:func:`simulated_inputs`), with the single-sample bound of the sample nearest each frame."""
+    t_start = time.perf_counter()
+    inp, t_cam, counts = simulated_inputs(part, full, source, options)
+    cov = frame_covariances(inp)
+    assert part.gt is not None
+    t_part = np.asarray(part.gt.t)
+    n = len(t_part)
+    if len(t_cam):
+        p_S, u_S = inp.model.magnet_S(inp.sample_R, inp.sample_p)
+        single = single_sample_covariance(inp.model, p_S, u_S, background=inp.options.background)
+        j = _nearest(t_part, t_cam)
+        s_pos = np.einsum("nii->n", single[j, :3, :3])
+        s_ax = np.einsum("nii->n", single[j, 3:, 3:])
+    else:
+        s_pos = s_ax = np.full(n, np.nan)
+    return RecordingBound(part.name, t_part, cov, np.array(inp.model.m_B), s_pos, s_ax, counts,
+                          time.perf_counter() - t_start)
+
+
+# ----------------------------------------------------------------------------------------------
+# a comparison: every test part, pooled
+# ----------------------------------------------------------------------------------------------
+def _pooled(bounds: Sequence[RecordingBound], masks: Mapping[str, np.ndarray] | None,
+            seed: int) -> dict[str, Any]:
+    from .stats import bootstrap_rmse
+
+    out: dict[str, Any] = {}
+    for label, which in (("fused", "variances"), ("single_sample", "single_variances")):
+        rows: dict[str, Any] = {}
+        keys = BOUND_METRICS if which == "variances" else _SINGLE_METRICS
+        for metric in keys:
+            ss, nn = [], []
+            for b in bounds:
+                v = getattr(b, which)[metric]
+                keep = np.isfinite(v) if masks is None else \
+                    np.asarray(masks.get(b.name, np.ones(len(v), bool)), bool) & np.isfinite(v)
+                ss.append(_SCALE[metric] ** 2 * float(v[keep].sum()))
+                nn.append(float(keep.sum()))
+            if sum(nn) == 0:
+                rows[metric] = None
+                continue
+            iv = bootstrap_rmse([ss], [nn], seed=seed)
+            rows[metric] = {"value": iv.value, "low": iv.low, "high": iv.high,
+                            "n_frames": int(sum(nn))}
+        out[label] = rows
+    return out
+
+
+def comparison_bound(dataset: Dataset, split: str, test: Mapping[str, Recording],
+                     masks: Mapping[str, np.ndarray] | None = None,
+                     options: BoundOptions | None = None) -> dict[str, Any]:
+    """The bound beside a comparison (JSON-ready): ``status`` ok / not available (``reason``),
+    the pooled RMSE equivalents with their cluster-bootstrap interval over the test recordings
+    on all test frames (``all``) and on the comparison's common frames (``common``, ``masks``),
+    the single-sample bound beside it, per recording, the stated approximations and the time."""
+    from fusionlab.types import OPTIONAL_RAW_STREAMS
+
+    options = options or BoundOptions()
+    t0 = time.perf_counter()
+    head: dict[str, Any] = {"options": options.to_dict(), "approximations": list(APPROXIMATIONS)}
+    try:
+        source = simulator_source(dataset.attrs)
+        bounds = []
+        for name, part in test.items():
+            full = dataset.recording(name, skip_streams=OPTIONAL_RAW_STREAMS)
+            bounds.append(recording_bound(part, full, source, options))
+    except BoundUnavailable as e:
+        return {"status": "not available", "reason": str(e), **head,
+                "time_s": time.perf_counter() - t0}
+    seed = int(dataset.attrs.get("seed") or 0)
+    per = {}
+    for b in bounds:
+        mask = None if masks is None else masks.get(b.name)
+        per[b.name] = {"all": b.rms(), "common": b.rms(mask) if mask is not None else None,
+                       **b.counts, "unbounded_frames": b.unbounded(), "time_s": b.time_s}
+    return {"status": "ok", "reason": None, **head, "preset": source.preset,
+            "all": _pooled(bounds, None, seed),
+            "common": _pooled(bounds, masks, seed) if masks is not None else None,
+            "recordings": per, "time_s": time.perf_counter() - t0}

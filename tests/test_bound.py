@@ -1,0 +1,651 @@
+"""The trajectory Cramér-Rao bound (evaluation/bound.py): its Jacobians against numerical ones,
+the graph's marginals against a dense inverse, what more information does, the single-sample
+bound, EVO's noise model against the simulator, a Monte-Carlo efficient estimator, and the bound
+of a simulated dataset (and "not available" where it is not defined)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from evaluation.bound import (
+    BoundInputs,
+    BoundOptions,
+    BoundUnavailable,
+    EvoFactors,
+    HallModel,
+    RecordingBound,
+    comparison_bound,
+    evo_step_jacobians,
+    frame_covariances,
+    pose_jacobian,
+    reading_gradients,
+    sample_pose5_jacobian,
+    simulated_inputs,
+    simulator_source,
+    single_sample_covariance,
+)
+from fusionlab.sim.magnetics import dipole_field, nominal_sensor_positions
+from fusionlab.sim.presets import PRESETS
+from fusionlab.types import OPTIONAL_RAW_STREAMS, Dataset
+
+
+# ----------------------------------------------------------------------------------------------
+# a small hand-built case
+# ----------------------------------------------------------------------------------------------
+def _model(rng: np.random.Generator, *, noise_T: float = 1e-6, grid: int = 8,
+           pitch: float = 0.02) -> HallModel:
+    xs = (np.arange(grid) - (grid - 1) / 2) * pitch
+    gx, gy = np.meshgrid(xs, xs)
+    sensors = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
+    k = len(sensors)
+    sensors = sensors + rng.normal(scale=3e-4, size=(k, 3))
+    tilt = np.zeros((k, 3))
+    tilt[:, :2] = rng.normal(scale=math.radians(2.0), size=(k, 2))
+    axes = Rotation.from_rotvec(tilt).apply([0.0, 0.0, 1.0])
+    R_WS = Rotation.from_rotvec(rng.normal(scale=0.02, size=3))
+    t_WS = rng.normal(scale=3e-3, size=3)
+    m_B = np.array([0.03, -0.02, 1.0])
+    return HallModel(sensors_S=sensors, axes_S=axes, gains=1.0 + rng.normal(scale=0.01, size=k),
+                     moment_Am2=0.16, noise_T=noise_T, background_std_T=0.5e-6,
+                     R_SW=R_WS.inv().as_matrix(), t_SW=-R_WS.inv().apply(t_WS),
+                     p_BM_m=np.array([6e-4, -5e-4, -0.012]), m_B=m_B / np.linalg.norm(m_B))
+
+
+def _poses(rng: np.random.Generator, n: int, *, depth: float = 0.065
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """A capsule turning and moving below the array (tens of degrees, a few cm)."""
+    rv = np.cumsum(rng.normal(scale=0.15, size=(n, 3)), axis=0)
+    R = Rotation.from_rotvec(rv).as_matrix()
+    p = np.array([0.0, 0.0, -depth]) + np.cumsum(rng.normal(scale=4e-3, size=(n, 3)), axis=0)
+    return R, p
+
+
+def _case(seed: int = 0, *, n: int = 6, per_frame: int = 2, noise_T: float = 1e-6,
+          grid: int = 8, evo: bool = True, background: bool = True, anchored: bool = True,
+          lost: tuple[int, ...] = (3,), outlier: int | None = 2, evo_scale: float = 1.0
+          ) -> BoundInputs:
+    """n frames; ``per_frame`` samples between each frame and the next, each attached to its
+    nearest frame; EVO steps between tracked frames, a relocalization across each lost frame,
+    an outlier frame; drift; the background field."""
+    rng = np.random.default_rng(seed)
+    model = _model(rng, noise_T=noise_T, grid=grid)
+    R, p = _poses(rng, n)
+    # samples at fractions of the way to the next frame: the pose there by a small extra turn
+    f, sR, sp = [], [], []
+    for i in range(n):
+        for j in range(per_frame):
+            frac = (j + 0.5) / per_frame - 0.5  # -0.25 .. 0.25 of a frame around frame i
+            dR = Rotation.from_rotvec(frac * rng.normal(scale=0.05, size=3)).as_matrix()
+            sR.append(R[i] @ dR)
+            sp.append(p[i] + frac * rng.normal(scale=1e-3, size=3))
+            f.append(i)
+    R_BC = Rotation.from_rotvec([0.05, -0.03, 0.02]).as_matrix()
+    t_BC = np.array([1e-3, -5e-4, 8e-4])
+    factors = None
+    if evo:
+        tracked = [i for i in range(n) if i not in lost]
+        a = np.array(tracked[:-1])
+        b = np.array(tracked[1:])
+        step = a == b - 1
+        m = len(a)
+        factors = EvoFactors(
+            a=a, b=b, step=step, scale=np.full(m, evo_scale),
+            rot_std=np.where(step, 2e-4, 0.015), trans_std=np.where(step, 6e-6, 6e-4),
+            travel=np.where(step, 2e-3, 0.0), bias_prior_std=(0.02, 0.003),
+            bias_walk_std=np.column_stack([np.full(n, 2e-3), np.full(n, 4e-4)]),
+            outliers=() if outlier is None else (outlier,), outlier_std=(0.035, 0.002),
+            outlier_scale=np.full(n, evo_scale))
+    return BoundInputs(R=R, p=p, sample_R=np.array(sR), sample_p=np.array(sp),
+                       sample_frame=np.array(f), model=model, R_BC=R_BC, t_BC=t_BC,
+                       evo=factors, options=BoundOptions(anchored=anchored,
+                                                         background=background))
+
+
+def _psd_at_least(big: np.ndarray, small: np.ndarray, rtol: float = 1e-9) -> bool:
+    """big - small is positive semi-definite (to rounding), for every stacked matrix."""
+    d = big - small
+    ev = np.linalg.eigvalsh(0.5 * (d + np.swapaxes(d, -1, -2)))
+    scale = np.abs(np.linalg.eigvalsh(big)).max(axis=-1, keepdims=True)
+    return bool(np.all(ev >= -rtol * scale))
+
+
+# ----------------------------------------------------------------------------------------------
+# Jacobians against numerical ones
+# ----------------------------------------------------------------------------------------------
+def _readings(model: HallModel, p_S: np.ndarray, u_S: np.ndarray) -> np.ndarray:
+    """g_k n_k . B(s_k) from the dipole's full field (not the rotated-frame B_z)."""
+    b = dipole_field(p_S[None], model.moment_Am2 * u_S[None], model.sensors_S)[0]
+    return model.gains * np.einsum("kc,kc->k", b, model.axes_S)
+
+
+def test_reading_gradients_match_the_dipole_field_numerically() -> None:
+    rng = np.random.default_rng(1)
+    model = _model(rng)
+    p = np.array([0.004, -0.007, -0.07])
+    u = np.array([0.3, -0.2, 0.93])
+    u /= np.linalg.norm(u)
+    val, G_p, G_u = reading_gradients(model, p[None], u[None])
+    assert np.allclose(val[0], _readings(model, p, u), rtol=1e-12, atol=1e-18)
+    h = 1e-7
+    num_p = np.column_stack([(_readings(model, p + h * e, u) - _readings(model, p - h * e, u))
+                             / (2 * h) for e in np.eye(3)])
+    assert np.allclose(G_p[0], num_p, rtol=1e-6, atol=1e-6 * np.abs(num_p).max())
+    for d in (np.cross(u, [1.0, 0, 0]), np.cross(u, [0, 1.0, 0])):  # tangent directions
+        d = d / np.linalg.norm(d)
+        plus = (u + h * d) / np.linalg.norm(u + h * d)
+        minus = (u - h * d) / np.linalg.norm(u - h * d)
+        num = (_readings(model, p, plus) - _readings(model, p, minus)) / (2 * h)
+        assert np.allclose(G_u[0] @ d, num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
+
+
+def _pose(R: np.ndarray, p: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3(R), p)
+
+
+def test_pose_jacobian_matches_numerical() -> None:
+    rng = np.random.default_rng(2)
+    model = _model(rng)
+    R, p = _poses(rng, 3)
+    H = pose_jacobian(model, R, p)
+    h = 1e-7
+    for i in range(3):
+        X = _pose(R[i], p[i])
+
+        def read(d: np.ndarray, X: gtsam.Pose3 = X) -> np.ndarray:
+            Y = X.compose(gtsam.Pose3.Expmap(d))
+            p_S, u_S = model.magnet_S(Y.rotation().matrix()[None], Y.translation()[None])
+            return _readings(model, p_S[0], u_S[0])
+
+        num = np.column_stack([(read(h * e) - read(-h * e)) / (2 * h) for e in np.eye(6)])
+        assert np.allclose(H[i], num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
+def test_sample_pose5_jacobian_matches_numerical() -> None:
+    rng = np.random.default_rng(3)
+    model = _model(rng)
+    R, p = _poses(rng, 2)
+    J = sample_pose5_jacobian(model, R, p)
+    p_S0, u_S0 = model.magnet_S(R, p)
+    from fusionlab.lie import tangent_bases
+
+    e1, e2 = tangent_bases(u_S0)
+    h = 1e-7
+    for i in range(2):
+        X = _pose(R[i], p[i])
+
+        def five(d: np.ndarray, X: gtsam.Pose3 = X, i: int = i) -> np.ndarray:
+            Y = X.compose(gtsam.Pose3.Expmap(d))
+            ps, us = model.magnet_S(Y.rotation().matrix()[None], Y.translation()[None])
+            return np.r_[ps[0], e1[i] @ us[0], e2[i] @ us[0]]
+
+        num = np.column_stack([(five(h * e) - five(-h * e)) / (2 * h) for e in np.eye(6)])
+        assert np.allclose(J[i], num, rtol=1e-6, atol=1e-9)
+
+
+def test_evo_step_jacobians_match_numerical() -> None:
+    rng = np.random.default_rng(4)
+    R, p = _poses(rng, 2)
+    R_BC = Rotation.from_rotvec([0.05, -0.03, 0.02]).as_matrix()
+    t_BC = np.array([1e-3, -5e-4, 8e-4])
+    s = 1.07
+    A_a, A_b = evo_step_jacobians(R_BC, t_BC, R[:1], p[:1], R[1:], p[1:], s)
+    T_BC = _pose(R_BC, t_BC)
+
+    def meas(Xa: gtsam.Pose3, Xb: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray]:
+        Ca, Cb = Xa.compose(T_BC), Xb.compose(T_BC)
+        rel = Ca.between(Cb)
+        return rel.rotation().matrix(), s * rel.translation()
+
+    Xa, Xb = _pose(R[0], p[0]), _pose(R[1], p[1])
+    R0, t0 = meas(Xa, Xb)
+    h = 1e-7
+
+    def residual(da: np.ndarray, db: np.ndarray) -> np.ndarray:
+        Rm, tm = meas(Xa.compose(gtsam.Pose3.Expmap(da)), Xb.compose(gtsam.Pose3.Expmap(db)))
+        return np.r_[Rotation.from_matrix(R0.T @ Rm).as_rotvec(), tm - t0]
+
+    z = np.zeros(6)
+    num_a = np.column_stack([(residual(h * e, z) - residual(-h * e, z)) / (2 * h)
+                             for e in np.eye(6)])
+    num_b = np.column_stack([(residual(z, h * e) - residual(z, -h * e)) / (2 * h)
+                             for e in np.eye(6)])
+    assert np.allclose(A_a[0], num_a, rtol=1e-6, atol=1e-8)
+    assert np.allclose(A_b[0], num_b, rtol=1e-6, atol=1e-8)
+
+
+def test_single_sample_bound_is_the_solvers_crb_for_an_ideal_array() -> None:
+    from fusionlab.sim.mag_solver import crb
+    from fusionlab.sim.magnetics import DEFAULT_MAGNETIC_PARAMS
+
+    sensors = nominal_sensor_positions(DEFAULT_MAGNETIC_PARAMS.array)
+    k = len(sensors)
+    model = HallModel(sensors_S=sensors, axes_S=np.tile([0.0, 0, 1], (k, 1)), gains=np.ones(k),
+                      moment_Am2=0.16, noise_T=2e-6, background_std_T=0.5e-6,
+                      R_SW=np.eye(3), t_SW=np.zeros(3), p_BM_m=np.zeros(3),
+                      m_B=np.array([0.0, 0, 1]))
+    rng = np.random.default_rng(5)
+    p = np.column_stack([rng.uniform(-0.03, 0.03, (20, 2)), rng.uniform(-0.09, -0.04, 20)])
+    u = rng.normal(size=(20, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    cov = single_sample_covariance(model, p, u, background=False)
+    ref = crb(p, u, sensors, 0.16, 2e-6)
+    assert np.allclose(np.sqrt(np.einsum("nii->n", cov[:, :3, :3])), ref.position_std_m,
+                       rtol=1e-10)
+    assert np.allclose(np.sqrt(np.einsum("nii->n", cov[:, 3:, 3:])), ref.axis_std_rad,
+                       rtol=1e-10)
+    # the background as a nuisance only adds uncertainty
+    assert _psd_at_least(single_sample_covariance(model, p, u, background=True), cov)
+
+
+# ----------------------------------------------------------------------------------------------
+# the graph's marginals against an independent dense computation
+# ----------------------------------------------------------------------------------------------
+def _dense_covariances(inp: BoundInputs) -> np.ndarray:
+    """The bound by stacking every raw row (64 per sample, 6 per EVO measurement, the priors)
+    of J and Sigma^-1, numpy's inverse of J^T Sigma^-1 J, the frame blocks read off. Independent
+    of the factor graph: no QR reduction, no whitening per factor, the outlier as its own
+    6-vector (camera frame) instead of a second pose, adjoints from GTSAM's Pose3."""
+    from evaluation.bound import WEAK_PRIOR_STD
+
+    n = len(inp.R)
+    opts, model, evo = inp.options, inp.model, inp.evo
+    cols: dict[tuple[str, int], int] = {}
+
+    def col(kind: str, i: int, d: int = 6) -> int:
+        if (kind, i) not in cols:
+            cols[(kind, i)] = sum(_DIMS[k] for k, _ in cols)
+        return cols[(kind, i)]
+
+    _DIMS = {"x": 6, "b": 6, "z": 6, "g": 3}
+    rows: list[tuple[dict[tuple[str, int], np.ndarray], np.ndarray]] = []  # blocks, sigmas
+    first = 1 if opts.anchored else 0
+    for i in range(first, n):
+        col("x", i)
+    if opts.background:
+        col("g", 0)
+    # samples
+    H = pose_jacobian(model, inp.sample_R, inp.sample_p)
+    for j, f in enumerate(inp.sample_frame):
+        Delta = _pose(inp.R[f], inp.p[f]).between(_pose(inp.sample_R[j], inp.sample_p[j]))
+        blocks = {("x", int(f)): H[j] @ Delta.inverse().AdjointMap()}
+        if opts.background:
+            blocks[("g", 0)] = model.background_jacobian()
+        rows.append((blocks, np.full(model.n_sensors, model.noise_T)))
+    if opts.background:
+        rows.append(({("g", 0): np.eye(3)}, np.full(3, model.background_std_T)))
+    if evo is not None:
+        ad_bc = _pose(inp.R_BC, inp.t_BC).AdjointMap()  # camera tangent -> body tangent
+        A_a, A_b = evo_step_jacobians(inp.R_BC, inp.t_BC, inp.R[evo.a], inp.p[evo.a],
+                                      inp.R[evo.b], inp.p[evo.b], evo.scale)
+        for m in range(len(evo.a)):
+            blocks: dict[tuple[str, int], np.ndarray] = {}
+            for i, A in ((int(evo.a[m]), A_a[m]), (int(evo.b[m]), A_b[m])):
+                blocks[("x", i)] = blocks.get(("x", i), 0) + A
+                if i in evo.outliers:
+                    blocks[("z", i)] = A @ ad_bc
+            if evo.step[m]:
+                blocks[("b", int(evo.b[m]))] = evo.travel[m] * np.eye(6)
+            rows.append((blocks, np.r_[[evo.rot_std[m]] * 3, [evo.trans_std[m]] * 3]))
+        if evo.step.any():
+            r0, t0 = evo.bias_prior_std
+            rows.append(({("b", 1): np.eye(6)}, np.r_[[r0] * 3, [t0] * 3]))
+            for k in range(2, n):
+                w = evo.bias_walk_std[k]
+                rows.append(({("b", k - 1): -np.eye(6), ("b", k): np.eye(6)},
+                             np.r_[[w[0]] * 3, [w[1]] * 3]))
+        for i in evo.outliers:
+            rows.append(({("z", i): np.eye(6)}, np.r_[[evo.outlier_std[0]] * 3,
+                                                      [evo.outlier_std[1] / evo.scale[0]] * 3]))
+    for i in range(n):
+        rows.append(({("x", i): np.eye(6)}, np.full(6, WEAK_PRIOR_STD)))
+    for blocks, _ in rows:  # every variable a column
+        for kind, i in blocks:
+            if not (kind == "x" and i == 0 and opts.anchored):
+                col(kind, i)
+    dim = sum(_DIMS[k] for k, _ in cols)
+    J, sig = [], []
+    for blocks, s in rows:
+        r = np.zeros((len(s), dim))
+        for (kind, i), A in blocks.items():
+            if kind == "x" and i == 0 and opts.anchored:
+                continue  # known
+            c = cols[(kind, i)]
+            r[:, c:c + A.shape[1]] += A
+        J.append(r)
+        sig.append(s)
+    J = np.vstack(J)
+    info = J.T @ (J / np.concatenate(sig)[:, None] ** 2)
+    d = np.sqrt(np.diag(info))
+    C = np.linalg.inv(info / np.outer(d, d)) / np.outer(d, d)
+    out = np.zeros((n, 6, 6))
+    for i in range(first, n):
+        c = cols[("x", i)]
+        out[i] = C[c:c + 6, c:c + 6]
+    return out
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"background": False}, {"anchored": False},
+                                    {"outlier": None, "lost": ()}, {"evo_scale": 0.93}])
+def test_graph_bound_equals_the_dense_inverse(kwargs: dict) -> None:
+    inp = _case(7, **kwargs)
+    got = frame_covariances(inp)
+    ref = _dense_covariances(inp)
+    assert np.all(np.isfinite(got))
+    scale = np.abs(ref).max(axis=(1, 2), keepdims=True) + 1e-300
+    assert np.abs(got - ref).max() / scale.max() < 1e-9
+    assert np.allclose(got, ref, rtol=1e-7, atol=1e-9 * scale.max())
+
+
+# ----------------------------------------------------------------------------------------------
+# more information never raises the bound; the trajectory below one sample
+# ----------------------------------------------------------------------------------------------
+def test_more_information_never_raises_the_bound() -> None:
+    base = frame_covariances(_case(11, grid=6))
+    assert _psd_at_least(base, frame_covariances(_case(11, grid=6, noise_T=0.5e-6)))
+    assert _psd_at_least(frame_covariances(_case(11, grid=6, evo=False)), base)
+    # more sensors: the same case with a 10x10 array of the same pitch (every 6x6 sensor kept
+    # would need the same drawn errors; the bigger array is drawn anew, so compare each against
+    # its own fewer-sensors version: the first 36 of its own sensors)
+    big = _case(12, grid=10)
+    keep = np.arange(36)
+    m = big.model
+    small = replace(big, model=replace(m, sensors_S=m.sensors_S[keep], axes_S=m.axes_S[keep],
+                                       gains=m.gains[keep]))
+    assert _psd_at_least(frame_covariances(small), frame_covariances(big))
+    # more samples: the same frames with only every other sample
+    half = replace(big, sample_R=big.sample_R[::2], sample_p=big.sample_p[::2],
+                   sample_frame=big.sample_frame[::2])
+    assert _psd_at_least(frame_covariances(half), frame_covariances(big))
+
+
+def test_the_trajectory_bound_is_below_the_single_sample_bound_at_each_sample() -> None:
+    for kwargs in ({}, {"background": False}, {"evo": False}):
+        inp = _case(13, **kwargs)
+        cov = frame_covariances(inp)
+        f = inp.sample_frame
+        Delta = [_pose(inp.R[i], inp.p[i]).between(_pose(inp.sample_R[j], inp.sample_p[j]))
+                 for j, i in enumerate(f)]
+        ad = np.array([D.inverse().AdjointMap() for D in Delta])
+        J5 = sample_pose5_jacobian(inp.model, inp.sample_R, inp.sample_p) @ ad
+        traj5 = J5 @ cov[f] @ np.swapaxes(J5, 1, 2)
+        p_S, u_S = inp.model.magnet_S(inp.sample_R, inp.sample_p)
+        single = single_sample_covariance(inp.model, p_S, u_S, background=inp.options.background)
+        assert _psd_at_least(single, traj5, rtol=1e-7)
+        assert np.all(np.einsum("nii->n", traj5[:, :3, :3])
+                      < np.einsum("nii->n", single[:, :3, :3]))
+
+
+def test_frames_inside_a_loss_have_no_finite_bound_but_their_axis_direction() -> None:
+    inp = _case(14, n=8, lost=(3, 4, 5), outlier=None)
+    cov = frame_covariances(inp)
+    b = RecordingBound("hand", np.arange(8.0), cov, inp.model.m_B, np.ones(8), np.ones(8), {},
+                       0.0)
+    v = b.variances
+    lost = [3, 4, 5]
+    for k in ("translation_mm", "rotation_deg", "roll_deg"):
+        assert np.isnan(v[k][lost]).all() and np.isfinite(v[k][[1, 2, 6, 7]]).all()
+    assert np.isfinite(v["direction_deg"]).all()
+    assert b.unbounded()["roll_deg"] == 3 and b.rms()["translation_mm"] is not None
+
+
+# ----------------------------------------------------------------------------------------------
+# EVO's noise model is the simulator's
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("white", [1.0, 0.01])
+def test_evo_step_model_is_the_covariance_of_the_simulators_errors(white: float) -> None:
+    """simulate_evo on one camera path, 4000 seeds, no losses and no outliers: the empirical
+    covariance of its measured steps' errors (rotation, translation, every step) is the model's
+    white noise plus the drift of the random-walk biases (EvoStepModel). Per step the white
+    noise dominates (5 % of the step against 0.35 % of the travel); with it scaled by 0.01 the
+    drift does, and the steps' errors are correlated by the shared biases."""
+    from fusionlab.sim.evo import CAMERAS, evo_step_model, simulate_evo
+
+    c = CAMERAS[1]
+    cam = replace(c, loss_rate_per_min=0.0, outlier_prob=0.0,
+                  trans_noise_frac=white * c.trans_noise_frac,
+                  trans_noise_floor_m=white * c.trans_noise_floor_m,
+                  rot_noise_rad=white * c.rot_noise_rad, rot_noise_frac=white * c.rot_noise_frac)
+    rng = np.random.default_rng(20)
+    m = 6
+    R, p = _poses(rng, m + 1)
+    R_WC = Rotation.from_matrix(R)
+    t = np.arange(m + 1) / 25.0
+    texture = 1.2
+    steps = evo_step_model(p, R_WC, cam, texture)
+    R_rel_T = np.swapaxes(steps.R_rel.as_matrix(), 1, 2)
+    errs = []
+    for s in range(4000):
+        e = simulate_evo(t, p, R_WC, cam, texture, np.random.default_rng(1000 + s))
+        Rv = Rotation.from_quat(e.quats_V).as_matrix()
+        Rv_T = np.swapaxes(Rv[:-1], 1, 2)
+        rot = Rotation.from_matrix(R_rel_T @ Rv_T @ Rv[1:]).as_rotvec()
+        dp = np.einsum("kij,kj->ki", Rv_T, np.diff(e.positions_V, axis=0))
+        errs.append(np.column_stack([rot, dp - cam.scale * steps.dp_rel]).ravel())
+    emp = np.cov(np.array(errs).T)
+    # the model: white per step, drift l_j l_k Cov(b_j, b_k), Cov = prior up to min(j, k)
+    b_t, b_r = steps.bias_std()
+    model = np.zeros((6 * m, 6 * m))
+    for j in range(m):
+        for k in range(m):
+            i = min(j, k)
+            lj, lk = steps.travel_m[j], steps.travel_m[k]
+            blk = np.diag(np.r_[[lj * lk * b_r[i] ** 2] * 3, [lj * lk * b_t[i] ** 2] * 3])
+            if j == k:
+                blk += np.diag(np.r_[[steps.rot_noise[k] ** 2] * 3,
+                                     [steps.trans_noise[k] ** 2] * 3])
+            model[6 * j:6 * j + 6, 6 * k:6 * k + 6] = blk
+    d = np.sqrt(np.diag(model))
+    corr_err = np.abs(emp / np.outer(d, d) - model / np.outer(d, d))
+    assert np.allclose(np.diag(emp) / np.diag(model), 1.0, atol=0.1)  # 4000 draws: ~2 % sd
+    assert corr_err.max() < 0.08
+    if white < 1:  # the drift shows: neighbouring steps' errors strongly correlated
+        corr = model / np.outer(d, d)
+        assert corr[0, 6] > 0.5 and corr[3, 9] > 0.5
+
+
+# ----------------------------------------------------------------------------------------------
+# an efficient estimator reaches the bound
+# ----------------------------------------------------------------------------------------------
+def test_least_squares_on_simulated_measurements_reaches_the_bound() -> None:
+    """Measurements simulated from the bound's own nonlinear model (the dipole readings of each
+    sample at its true pose, EVO's relative camera motion with drift), solved by GTSAM's
+    Levenberg-Marquardt with custom factors whose Jacobians are numerical (not the bound's):
+    the estimates' errors have the bound's covariance (normalised error 6 per frame, within
+    sampling error)."""
+    inp = _case(21, n=4, per_frame=1, lost=(), outlier=None, background=False, grid=6,
+                noise_T=1.0e-6)
+    cov = frame_covariances(inp)
+    model, evo = inp.model, inp.evo
+    T_BC = _pose(inp.R_BC, inp.t_BC)
+    truth = [_pose(inp.R[i], inp.p[i]) for i in range(4)]
+    Delta = [truth[f].between(_pose(inp.sample_R[j], inp.sample_p[j]))
+             for j, f in enumerate(inp.sample_frame)]
+
+    def read(X: gtsam.Pose3, D: gtsam.Pose3) -> np.ndarray:
+        Y = X.compose(D)
+        p_S, u_S = model.magnet_S(Y.rotation().matrix()[None], Y.translation()[None])
+        return _readings(model, p_S[0], u_S[0])
+
+    def evo_meas(Xa: gtsam.Pose3, Xb: gtsam.Pose3, bias: np.ndarray, l: float) -> np.ndarray:
+        rel = Xa.compose(T_BC).between(Xb.compose(T_BC))
+        return np.r_[rel.rotation().matrix().ravel(), evo.scale[0] * rel.translation(),
+                     l * bias]
+
+    def numeric(fun, values, keys, kinds, eps=1e-7):
+        cols = []
+        base = fun(values)
+        for key, kind in zip(keys, kinds, strict=True):
+            J = np.zeros((len(base), 6))
+            for c in range(6):
+                e = np.zeros(6)
+                e[c] = eps
+                plus, minus = gtsam.Values(values), gtsam.Values(values)
+                if kind == "pose":
+                    x = values.atPose3(key)
+                    plus.update(key, x.retract(e))
+                    minus.update(key, x.retract(-e))
+                else:
+                    x = values.atVector(key)
+                    plus.update(key, x + e)
+                    minus.update(key, x - e)
+                J[:, c] = (fun(plus) - fun(minus)) / (2 * eps)
+            cols.append(J)
+        return base, cols
+
+    X = [gtsam.symbol("x", i) for i in range(4)]
+    Bk = [gtsam.symbol("b", i) for i in range(4)]
+    rng = np.random.default_rng(22)
+    errors = []
+    n_trials = 150
+    for _ in range(n_trials):
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.NonlinearEqualityPose3(X[0], truth[0]))
+        for j, f in enumerate(inp.sample_frame):
+            z = read(truth[f], Delta[j]) + model.noise_T * rng.standard_normal(model.n_sensors)
+            noise = gtsam.noiseModel.Isotropic.Sigma(model.n_sensors, model.noise_T)
+
+            def err_mag(this, v, jac, f=int(f), D=Delta[j], z=z):
+                key = this.keys()[0]
+                def fun(vals):
+                    return read(vals.atPose3(key), D) - z
+
+                if jac is None:
+                    return fun(v)
+                r, J = numeric(fun, v, [key], ["pose"])
+                jac[0] = J[0]
+                return r
+
+            graph.add(gtsam.CustomFactor(noise, [X[f]], err_mag))
+        # biases: drawn from their prior and walk
+        r0, t0 = evo.bias_prior_std
+        bias = {1: np.r_[r0 * rng.standard_normal(3), t0 * rng.standard_normal(3)]}
+        for k in range(2, 4):
+            w = evo.bias_walk_std[k]
+            bias[k] = bias[k - 1] + np.r_[w[0] * rng.standard_normal(3),
+                                          w[1] * rng.standard_normal(3)]
+        graph.add(gtsam.PriorFactorVector(Bk[1], np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[[r0] * 3, [t0] * 3])))
+        for k in range(2, 4):
+            w = evo.bias_walk_std[k]
+            graph.add(gtsam.BetweenFactorVector(Bk[k - 1], Bk[k], np.zeros(6),
+                                                gtsam.noiseModel.Diagonal.Sigmas(
+                                                    np.r_[[w[0]] * 3, [w[1]] * 3])))
+        for m_ in range(len(evo.a)):
+            a, b, l = int(evo.a[m_]), int(evo.b[m_]), float(evo.travel[m_])
+            rel = truth[a].compose(T_BC).between(truth[b].compose(T_BC))
+            e_r = l * bias[b][:3] + evo.rot_std[m_] * rng.standard_normal(3)
+            e_t = l * bias[b][3:] + evo.trans_std[m_] * rng.standard_normal(3)
+            R_meas = rel.rotation().matrix() @ Rotation.from_rotvec(e_r).as_matrix()
+            t_meas = evo.scale[0] * rel.translation() + e_t
+            noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[[evo.rot_std[m_]] * 3,
+                                                           [evo.trans_std[m_]] * 3])
+
+            def err_evo(this, v, jac, R_meas=R_meas, t_meas=t_meas, l=l):
+                ka, kb, kbias = this.keys()
+
+                def fun(vals):
+                    Xa, Xb = vals.atPose3(ka), vals.atPose3(kb)
+                    bv = vals.atVector(kbias)
+                    rel_ = Xa.compose(T_BC).between(Xb.compose(T_BC))
+                    rot = Rotation.from_matrix(rel_.rotation().matrix().T @ R_meas).as_rotvec()
+                    return np.r_[rot - l * bv[:3],
+                                 t_meas - evo.scale[0] * rel_.translation() - l * bv[3:]]
+
+                if jac is None:
+                    return fun(v)
+                r, J = numeric(fun, v, [ka, kb, kbias], ["pose", "pose", "vector"])
+                for i_, Ji in enumerate(J):
+                    jac[i_] = Ji
+                return r
+
+            graph.add(gtsam.CustomFactor(noise, [X[a], X[b], Bk[b]], err_evo))
+        init = gtsam.Values()
+        for i in range(4):
+            init.insert(X[i], truth[i])
+        for k in range(1, 4):
+            init.insert(Bk[k], np.zeros(6))
+        est = gtsam.LevenbergMarquardtOptimizer(graph, init).optimize()
+        errors.append([truth[i].localCoordinates(est.atPose3(X[i])) for i in range(1, 4)])
+    errors = np.array(errors)  # (trials, 3 frames, 6)
+    for i in range(3):
+        C = cov[i + 1]
+        nees = np.einsum("ti,ij,tj->t", errors[:, i], np.linalg.inv(C), errors[:, i])
+        # chi-square with 6 degrees of freedom: mean 6, sd of the mean sqrt(12 / trials)
+        assert abs(nees.mean() - 6.0) < 4.0 * math.sqrt(12.0 / n_trials), (i, nees.mean())
+        emp = np.cov(errors[:, i].T)
+        assert 0.75 < np.trace(emp[3:, 3:]) / np.trace(C[3:, 3:]) < 1.3
+        assert 0.75 < np.trace(emp[:3, :3]) / np.trace(C[:3, :3]) < 1.3
+
+
+# ----------------------------------------------------------------------------------------------
+# simulated data, and what is not simulated
+# ----------------------------------------------------------------------------------------------
+def _smoke_test(smoke: Dataset) -> dict:
+    return {r.name: r for r in smoke.iter_parts("paper", "test",
+                                                skip_streams=OPTIONAL_RAW_STREAMS)}
+
+
+def test_bound_of_the_smoke_test_parts(smoke: Dataset) -> None:
+    test = _smoke_test(smoke)
+    out = comparison_bound(smoke, "paper", test)
+    assert out["status"] == "ok", out.get("reason")
+    fused, single = out["all"]["fused"], out["all"]["single_sample"]
+    for k in ("translation_mm", "rotation_deg", "direction_deg", "roll_deg"):
+        assert 0 < fused[k]["low"] <= fused[k]["value"] <= fused[k]["high"]
+    # a whole test part's readings and EVO: far below one sample's bound
+    assert fused["translation_mm"]["value"] < 0.5 * single["translation_mm"]["value"]
+    assert fused["direction_deg"]["value"] < 0.5 * single["direction_deg"]["value"]
+    for v in out["recordings"].values():
+        assert v["magnetic_samples"] > v["frames"] and v["evo_steps"] > 0
+    # the raw readings' own stream gives the same samples as the 5-DoF stream's clock
+    name = next(iter(test))
+    with_hall = next(r for r in smoke.iter_parts("paper", "test") if r.name == name)
+    src = simulator_source(smoke.attrs)
+    a = simulated_inputs(test[name], smoke.recording(name), src)
+    b = simulated_inputs(with_hall, smoke.recording(name), src)
+    assert np.array_equal(a[1], b[1])
+
+
+def test_attaching_samples_to_the_previous_frame_changes_little(smoke: Dataset) -> None:
+    test = _smoke_test(smoke)
+    near = comparison_bound(smoke, "paper", test)["all"]["fused"]
+    prev = comparison_bound(smoke, "paper", test, options=BoundOptions(attach="previous"))
+    for k, v in prev["all"]["fused"].items():
+        assert abs(v["value"] / near[k]["value"] - 1) < 0.02, k
+
+
+def test_bound_not_available_without_the_simulators_truth(smoke: Dataset) -> None:
+    test = _smoke_test(smoke)
+    imported = Dataset("lab", smoke.recordings, smoke.splits, {"generator": "fusionlab.import"})
+    out = comparison_bound(imported, "paper", test)
+    assert out["status"] == "not available" and "not simulated" in out["reason"]
+    edited = Dataset("smoke", smoke.recordings, smoke.splits,
+                     {**smoke.attrs, "config_hash": "0" * 16})
+    out = comparison_bound(edited, "paper", test)
+    assert out["status"] == "not available" and "config_hash" in out["reason"]
+    with pytest.raises(BoundUnavailable, match="outside the bound's Gaussian model"):
+        from fusionlab.provenance import config_hash
+        from fusionlab.sim.simulate import dataset_layout
+
+        p = PRESETS["realistic"]
+        lay = dataset_layout(p.name, p.config, stomachs=p.stomachs, cameras=p.cameras,
+                             n_frames=p.n_frames, test_fraction=p.test_fraction,
+                             validation_fraction=p.validation_fraction,
+                             unseen_test_stomachs=p.unseen_test_stomachs)
+        simulator_source({"generator": "fusionlab.sim", "sim_version": smoke.attrs["sim_version"],
+                          "preset": "realistic", "seed": 0, "config_hash": config_hash(lay)})
+    # EVO that is not what the seed gives: refused, not bounded wrongly
+    name = next(iter(test))
+    rec = smoke.recording(name)
+    evo = rec.streams["evo"]
+    vals = np.array(evo.values)
+    vals[5:, 0] += 1e-6
+    moved = replace(rec, streams={**rec.streams, "evo": replace(evo, values=vals)})
+    with pytest.raises(BoundUnavailable, match="EVO simulated again"):
+        simulated_inputs(test[name], moved, simulator_source(smoke.attrs))
