@@ -56,7 +56,7 @@ import time
 import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -580,6 +580,8 @@ def compare(
         notes=tuple(run_notes),
         diagnostics=sensor_diagnostics(test.values(), cited=dataset.attrs.get("cited_figures")),
     )
+    result = replace(result, bound=_bound(dataset, split, test, result, options, progress,
+                                          total))
     result = _with_wall_time(result, time.perf_counter() - t_start)
     if out_dir is not None:
         from .report import write_report
@@ -590,7 +592,23 @@ def compare(
     return result
 
 
-def _with_wall_time(result: ComparisonResult, wall_time_s: float) -> ComparisonResult:
-    from dataclasses import replace
+def _bound(dataset: Dataset, split: str, test: Mapping[str, Recording],
+           result: ComparisonResult, options: CompareOptions, progress: ProgressFn,
+           total: int) -> dict[str, Any]:
+    """The Cramér-Rao bound on the same test frames (:mod:`evaluation.bound`), its common
+    frames those of the methods' common set; a failure of it is reported, never raised."""
+    if not options.bound:
+        return {"status": "off", "reason": "not computed (compare --no-bound)"}
+    from .bound import comparison_bound
+    from .units import common_masks
 
+    progress(total, total, "the Cramér-Rao bound")
+    t0 = time.perf_counter()
+    try:
+        return comparison_bound(dataset, split, test, common_masks(result))
+    except Exception as e:  # a report detail must not sink the run
+        return {"status": "failed", "reason": one_line(e), "time_s": time.perf_counter() - t0}
+
+
+def _with_wall_time(result: ComparisonResult, wall_time_s: float) -> ComparisonResult:
     return replace(result, wall_time_s=float(wall_time_s))

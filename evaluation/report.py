@@ -129,7 +129,8 @@ def _summary_cells(s: Mapping[str, Any] | None) -> list[str]:
     return [_f(s.get("rmse")), _f(s.get("mean")), _f(s.get("p95"))]
 
 
-def _methods_table(methods: Sequence[Mapping[str, Any]]) -> list[str]:
+def _methods_table(methods: Sequence[Mapping[str, Any]],
+                   bound: Mapping[str, Any] | None = None) -> list[str]:
     head = ("| method | mode | status | T RMSE | T mean | T p95 | R RMSE | R mean | R p95 | "
             "D RMSE | D mean | D p95 | roll RMSE | coverage | frames/s | fit (s) | CPU (s) |")
     lines = [head, "|" + "---|" * 17]
@@ -148,6 +149,11 @@ def _methods_table(methods: Sequence[Mapping[str, Any]]) -> list[str]:
                 f"{100 * cov:.1f} %" if cov is not None else "–",
                 _f(p.get("frames_per_s"), 4), _f(m.get("fit_time_s")),
                 _f(m.get("cpu_time_s"))]) + " |")
+    # the bound on all test frames: its RMSE equivalents under the RMSE columns
+    rmse_cols = ("", "", "translation_mm", "", "", "rotation_deg", "", "", "direction_deg", "",
+                 "", "roll_deg")
+    for row in _bound_rows(bound, "all", intervals=False, width=16, cells=rmse_cols):
+        lines.append(row)
     return lines
 
 
@@ -278,8 +284,11 @@ def _per_recording_table(d: Mapping[str, Any]) -> list[str]:
     if not ok:
         return []
     recs = d["protocol"]["test_recordings"]
-    lines = ["| recording | " + " | ".join(m["name"] for m in ok) + " |",
-             "|---|" + "---|" * len(ok)]
+    bound = d.get("bound") or {}
+    per_bound = bound.get("recordings") if bound.get("status") == "ok" else None
+    lines = ["| recording | " + " | ".join(m["name"] for m in ok)
+             + (" | bound (CRB) |" if per_bound else " |"),
+             "|---|" + "---|" * (len(ok) + bool(per_bound))]
     for rec in recs:
         cells = []
         for m in ok:
@@ -290,6 +299,9 @@ def _per_recording_table(d: Mapping[str, Any]) -> list[str]:
             t = r["translation_mm"]["rmse"]
             rot = r["rotation_deg"]["rmse"] if r.get("rotation_deg") else None
             cells.append(f"{_f(t)} / {_f(rot)}")
+        if per_bound:
+            b = (per_bound.get(rec) or {}).get("all") or {}
+            cells.append(f"{_f(b.get('translation_mm'))} / {_f(b.get('rotation_deg'))}")
         lines.append(f"| {rec} | " + " | ".join(cells) + " |")
     return lines
 
@@ -325,6 +337,80 @@ def _interval_table(d: Mapping[str, Any]) -> list[str]:
         lines.append(f"| {name} | {iv(name, 'translation_mm')} | {iv(name, 'rotation_deg')} | "
                      f"{iv(name, 'direction_deg')} | {iv(name, 'roll_deg')} | "
                      f"{wins(name, 'evo-only')} | {wins(name, 'magnetic-only')} |")
+    return lines + _bound_rows(d.get("bound"), "common", intervals=True, width=6)
+
+
+#: The bound's rows: the whole trajectory's, and one sample's for contrast.
+_BOUND_LABELS = (("fused", "**bound: whole test part** (CRB, raw Hall + EVO)"),
+                 ("single_sample", "bound: one magnetic sample (5-DoF, magnet centre)"))
+_BOUND_METRICS = ("translation_mm", "rotation_deg", "direction_deg", "roll_deg")
+
+
+def _bound_cell(x: Mapping[str, Any] | None, intervals: bool) -> str:
+    if not x:
+        return "–"
+    if intervals:
+        return f"{_f(x['value'])} [{_f(x['low'])}, {_f(x['high'])}]"
+    return _f(x["value"])
+
+
+def _bound_rows(bound: Mapping[str, Any] | None, frames: str, *, intervals: bool,
+                width: int, cells: Sequence[str] = _BOUND_METRICS) -> list[str]:
+    """The Cramér-Rao bound as rows of a method table (``width`` cells after the name): the
+    whole test part's and one sample's, on ``frames`` ("common" or "all"); one row saying
+    why when it is not available."""
+    if not bound:
+        return []
+    if bound.get("status") != "ok" or not bound.get(frames):
+        why = str(bound.get("reason") or bound.get("status")).replace("|", "/")
+        return [f"| bound (CRB) | {bound.get('status')}: {why} |" + " – |" * (width - 1)]
+    out = []
+    for key, label in _BOUND_LABELS:
+        row = bound[frames][key]
+        vals = [_bound_cell(row.get(m), intervals) if m else "–" for m in cells]
+        out.append(f"| {label} | " + " | ".join(vals) + " |" + " – |" * (width - len(cells)))
+    return out
+
+
+def _bound_section(d: Mapping[str, Any]) -> list[str]:
+    """What the bound is, its figures on all test frames and on the common frames, the frames
+    it does not bound, what it assumes and what it cost."""
+    b = d.get("bound")
+    if not b:
+        return []
+    lines = ["## The physical limit: Cramér-Rao bound of the whole test part", ""]
+    if b.get("status") != "ok":
+        return lines + [f"{b.get('status')}: {b.get('reason')}.", ""]
+    recs = b["recordings"]
+    n = sum(r["frames"] for r in recs.values())
+    unb = {k: sum(r["unbounded_frames"][k] for r in recs.values()) for k in _BOUND_METRICS}
+    fused_all = b["all"]["fused"]
+    lines += [
+        "What no method can beat on these data: the marginal covariance of each frame's body "
+        "pose under the inverse of the Fisher information of every raw Hall reading (64 per "
+        "magnetic sample) and of EVO's relative motion over the whole test part, at the "
+        "simulator's true trajectory and lab (`evaluation/bound.py`). Figures: square root of "
+        "the mean variance over the frames (an RMSE equivalent), with the 95 % cluster-bootstrap "
+        "interval over the test recordings, beside one sample's bound (5-DoF magnet centre and "
+        "axis from its 64 readings alone).", "",
+        "| frames | | T mm | R deg | D deg | roll deg |", "|---|---|---|---|---|---|"]
+    for frames, what in (("all", "all test frames"), ("common", "the common frames")):
+        if not b.get(frames):
+            continue
+        for key, label in _BOUND_LABELS:
+            row = b[frames][key]
+            lines.append(f"| {what} | {label} | " + " | ".join(
+                _bound_cell(row.get(m), True) for m in _BOUND_METRICS) + " |")
+    t_n, d_n = (fused_all[k]["n_frames"] if fused_all.get(k) else 0
+                for k in ("translation_mm", "direction_deg"))
+    lines += ["", f"- frames bounded: T {t_n}, D {d_n} of {n}" + (
+              f"; {unb['roll_deg']} frames inside EVO tracking losses have no finite bound on "
+              "roll, rotation and position (no measurement sees the roll about the magnet axis "
+              "there, and the lever arm's off-axis part turns with it): they are left out of T, "
+              "R and roll" if unb["roll_deg"] else ""),
+              f"- options: {', '.join(f'{k} {v}' for k, v in b['options'].items())}; "
+              f"computed in {_f(b.get('time_s'), 3)} s for {len(recs)} test recordings",
+              "- assumes: " + "; ".join(b["approximations"]), ""]
     return lines
 
 
@@ -365,7 +451,7 @@ def render_markdown(d: Mapping[str, Any], claims: Sequence[ClaimResult],
         "## Methods on the common frames, with 95 % intervals", "",
         *_interval_table(d), "",
         "## Methods (each on its own valid frames)", "",
-        *_methods_table(d["methods"]),
+        *_methods_table(d["methods"], d.get("bound")),
         *_problems(d["methods"]), "",
         "## Claims", "",
         RULES_TEXT, "",
@@ -374,6 +460,7 @@ def render_markdown(d: Mapping[str, Any], claims: Sequence[ClaimResult],
         *_calibration_table(d["methods"]), "",
         *_selfcal_table(d["methods"]),
         *_extrinsics_table(d["methods"]),
+        *_bound_section(d),
         *render_sensor_section(d.get("diagnostics", {})),
         "## Figures", "",
     ]

@@ -56,6 +56,9 @@ class CompareOptions:
 
     scoring: ScoringOptions = field(default_factory=ScoringOptions)
     deep: DeepPolicy = DeepPolicy.AUTO
+    #: the Cramér-Rao bound beside the methods (``evaluation/bound.py``); False: not computed
+    #: (``results.json`` ``bound.status`` says "off")
+    bound: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.scoring.to_dict(), "deep": self.deep.value}
@@ -136,6 +139,9 @@ class ComparisonResult:
     wall_time_s: float
     notes: tuple[str, ...] = ()
     diagnostics: Mapping[str, Any] = field(default_factory=dict)
+    #: the physical limit on the same test frames (:func:`evaluation.bound.comparison_bound`:
+    #: ``status`` ok, not available with the reason, off or failed); None: not asked for
+    bound: Mapping[str, Any] | None = None
 
     def method(self, name: str) -> MethodResult:
         for m in self.methods:
@@ -176,6 +182,8 @@ class ComparisonResult:
             "methods": [m.to_dict(tum_paths=tum_paths.get(m.name)) for m in self.methods],
             "diagnostics": dict(self.diagnostics),
         }
+        if self.bound is not None:
+            d["bound"] = dict(self.bound)
         tables = self.unit_tables()
         d["units"] = {k: t.to_dict() for k, t in tables.items()}
         if claims is None:

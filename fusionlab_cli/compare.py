@@ -117,6 +117,10 @@ def compare_command(
                                      "reports/smoke) is refreshed without it; a folder that is "
                                      "not a fusionlab report is always refused."),
     ] = False,
+    bound: Annotated[bool, typer.Option(
+        help="The Cramér-Rao bound of each test part (raw Hall readings and EVO at the "
+             "simulator's truth) beside the methods; simulated data only, a few seconds "
+             "for the benchmark.")] = True,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Fit and run every method on a split, score them, write the report (Markdown, JSON, PNG)."""
@@ -185,7 +189,7 @@ def compare_command(
         from evaluation.sweeps import read_offset_sweep
 
         sweep = read_offset_sweep(sweep_path)
-    options = CompareOptions(deep=DeepPolicy.RETRAIN if retrain else policy)
+    options = CompareOptions(deep=DeepPolicy.RETRAIN if retrain else policy, bound=bound)
     with progress_bar("compare", disable=quiet) as bar:
         result = compare(data, names, split, workers=workers, progress=bar, options=options)
         bar(1, 1, "writing the report")
@@ -202,6 +206,15 @@ def compare_command(
                    f"{_fmt(p.rotation_deg.rmse if p.rotation_deg else None):>9}"
                    f"{_fmt(p.direction_deg.rmse):>9}{_fmt(100 * p.coverage, '.1f'):>7}%"
                    f"{_fmt(p.frames_per_s, '.0f'):>11}")
+    b = result.bound or {}
+    if b.get("status") == "ok":
+        fused = b["all"]["fused"]
+        typer.echo(f"{'bound (CRB, all test frames)':<41}"
+                   + "".join(f"{_fmt((fused.get(k) or {}).get('value')):>9}"
+                             for k in ("translation_mm", "rotation_deg", "direction_deg"))
+                   + f"   ({b['time_s']:.1f} s)")
+    elif b:
+        typer.echo(f"bound (CRB): {b.get('status')}: {b.get('reason')}")
     with open(out_dir / "results.json", encoding="utf-8") as f:
         claims = json.load(f)["claims"]
     for c in claims:

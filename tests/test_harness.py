@@ -181,6 +181,29 @@ def test_serial_run_gives_the_same_numbers(run: tuple[ComparisonResult, Path],
     assert a["claims"] == b["claims"]
 
 
+def test_the_bound_stands_beside_the_methods_on_the_same_frames(
+        run: tuple[ComparisonResult, Path], results: dict, smoke: Dataset) -> None:
+    from evaluation.bound import comparison_bound
+    from evaluation.units import common_masks
+
+    result, out = run
+    b = results["bound"]
+    assert b["status"] == "ok" and b["preset"] == "smoke"
+    ref = comparison_bound(smoke, "paper", result.recordings, common_masks(result))
+    for frames in ("all", "common"):
+        for key in ("fused", "single_sample"):
+            for metric, v in ref[frames][key].items():
+                assert b[frames][key][metric]["value"] == pytest.approx(v["value"], rel=1e-12)
+    n_common = int(sum(m.sum() for m in common_masks(result).values()))
+    assert b["common"]["fused"]["direction_deg"]["n_frames"] == n_common < 800
+    text = (out / "report.md").read_text()
+    assert "| **bound: whole test part** (CRB, raw Hall + EVO) |" in text
+    assert "## The physical limit" in text and "| bound (CRB) |" in text  # per recording
+    off = compare(smoke, [DeadReckoning()], "paper", workers=1,
+                  options=CompareOptions(bound=False))
+    assert off.bound is not None and off.bound["status"] == "off"
+
+
 def test_bad_arguments_raise_config_errors_before_running(smoke: Dataset) -> None:
     with pytest.raises(ConfigError, match="unknown split 'nope'"):
         compare(smoke, [DeadReckoning()], "nope")
