@@ -21,10 +21,11 @@ marginals of its inverse):
   field (:func:`fusionlab.sim.magnetics.dipole_bz_jacobian`) through the array pose, each
   sensor's true position, sensitive axis and gain, the lever arm ``p_BM`` and the axis ``m_B``,
   white noise of the simulator's level (``HallArrayParams.noise_T``). The samples run on their
-  own clock: each is attached to the **nearest camera frame** with the body's motion from that
-  frame to the sample's instant (camera clock, the true clock map) taken from the ground truth;
-  the uniform background field of the recording is one unknown shared by all samples, with the
-  simulator's spread as its prior (``BoundOptions.background``);
+  own clock: a sample between two camera frames (its instant on the camera clock by the true
+  clock map) **interpolates** them, its pose perturbation ``(1 - a)`` of the frame before's and
+  ``a`` of the frame after's, ``a`` its place between them, each carried to the sample's pose
+  (``BoundOptions.attach``); the uniform background field of the recording is one unknown
+  shared by all samples, with the simulator's spread as its prior (``BoundOptions.background``);
 - one factor per **EVO step** (``fusionlab.sim.evo.EvoStepModel``): the relative motion of the
   camera between consecutive tracked frames, its white noise per step (a share of the step plus a
   floor, times the stomach's texture), and its **drift**, the translation and rotation biases
@@ -50,10 +51,14 @@ Every approximation, stated (also in each report, :data:`APPROXIMATIONS`):
 3. **First order**: the noise enters linearly at the truth (EVO's rotation noise is 1e-4 rad per
    step, the Hall noise 1e-2 of the signal), so the Fisher information is ``J^T Sigma^-1 J`` at the
    true values; the bound is that of unbiased estimators.
-4. **Samples between frames**: the motion from the nearest frame to a sample (at most half a
-   frame, 20 ms) is taken as known; this can only lower the bound (a lower bound still).
-   Attaching each sample to the frame before it instead moves the benchmark's bound by well under
-   1 % (``tests/test_bound.py``).
+4. **Samples between frames**: the interpolation is first order in the motion over a frame
+   (0.1 mm and a few tenths of a degree on the benchmark), and the true pose's departure from the
+   frames' geodesic is taken from the ground truth. Attaching each sample whole to its nearest
+   or to its previous frame instead, the motion from there taken as known, moves the benchmark's
+   bound in translation from 0.0934 mm to 0.0977 and 0.0912 mm, in rotation by under 1.5 %
+   (``BoundOptions.attach``). Inside a tracking loss that known motion would turn two samples'
+   axes into a roll measurement that no estimator has: the roll of a frame no EVO measurement
+   touches is therefore not bounded (:func:`roll_seen`).
 5. **Time stamps**: a sample's camera-clock instant is its time stamp mapped by the true clock;
    the simulator's 0.3 ms stamping jitter is ignored (about 1 um at capsule speeds).
 6. **Outliers** are known to be outliers (the re-simulation says which frames): an estimator has
@@ -114,8 +119,8 @@ APPROXIMATIONS = (
     "method that calibrates",
     "the dipole's Jacobian for the ring magnet's (about 1 % apart at 60 mm)",
     "first order at the truth (unbiased estimators)",
-    "each magnetic sample attached to its nearest camera frame, the motion between taken as "
-    "known",
+    "each magnetic sample interpolating its two camera frames (first order in a frame's "
+    "motion)",
     "time stamps mapped by the true clock, the 0.3 ms jitter ignored",
     "EVO: white noise per step and its drift (random-walk biases), relocalization jumps across "
     "losses, outlier frames known as such",
@@ -127,6 +132,10 @@ BOUND_METRICS = ("translation_mm", "rotation_deg", "direction_deg", "roll_deg")
 _SINGLE_METRICS = ("translation_mm", "direction_deg")
 _SCALE = {"translation_mm": 1e3, "rotation_deg": math.degrees(1.0),
           "direction_deg": math.degrees(1.0), "roll_deg": math.degrees(1.0)}
+
+
+#: :attr:`BoundOptions.attach`'s values.
+ATTACH_MODES = ("interpolate", "nearest", "previous")
 
 
 class BoundUnavailable(FusionlabError):
@@ -142,12 +151,16 @@ class BoundOptions:
     #: the recording's uniform background field as an unknown with the simulator's prior;
     #: False: known (zero)
     background: bool = True
-    #: ``"nearest"`` camera frame for each magnetic sample, or the ``"previous"`` one
-    attach: str = "nearest"
+    #: how a magnetic sample between two camera frames enters: ``"interpolate"`` (its pose
+    #: perturbation the interpolation of the two frames' by its place between them), or all
+    #: of it on the ``"nearest"`` or the ``"previous"`` frame, the motion from that frame to the
+    #: sample taken as known
+    attach: str = "interpolate"
 
     def __post_init__(self) -> None:
-        if self.attach not in ("nearest", "previous"):
-            raise ValueError(f"attach must be 'nearest' or 'previous', got {self.attach!r}")
+        if self.attach not in ATTACH_MODES:
+            raise ValueError(f"attach must be one of {', '.join(ATTACH_MODES)}, got "
+                             f"{self.attach!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {"anchored": self.anchored, "background": self.background, "attach": self.attach}
@@ -574,14 +587,17 @@ class RecordingBound:
     single_axis_var: np.ndarray  #: (n,) rad^2: its axis
     counts: Mapping[str, int]  #: frames, samples, EVO steps, relocalizations, outliers
     time_s: float
+    #: (n,) frames whose roll a measurement sees (:func:`roll_seen`); None: every frame
+    roll_seen: np.ndarray | None = None
 
     @property
     def variances(self) -> dict[str, np.ndarray]:
         """(n,) per-frame variance of each :data:`BOUND_METRICS` quantity (m^2 / rad^2); NaN
-        where the data do not bound it (above :data:`UNBOUNDED_VAR`). Where the roll is not
-        bounded (inside a tracking loss), neither are the rotation and the position: turning
-        about the magnet axis through the magnet moves the body by the lever arm's off-axis
-        part, which no sample sees."""
+        where the data do not bound it (above :data:`UNBOUNDED_VAR`, or the roll of a frame no
+        EVO measurement touches: :func:`roll_seen`). Where the roll is not bounded (inside a
+        tracking loss), neither are the rotation and the position: turning about the magnet axis
+        through the magnet moves the body by the lever arm's off-axis part, which no sample
+        sees."""
         w = self.cov[:, :3, :3]
         m = self.m_B
         P = np.eye(3) - np.outer(m, m)
@@ -590,6 +606,8 @@ class RecordingBound:
                "direction_deg": np.einsum("ij,nji->n", P, w),
                "roll_deg": np.einsum("i,nij,j->n", m, w, m)}
         roll_free = out["roll_deg"] > UNBOUNDED_VAR
+        if self.roll_seen is not None:
+            roll_free |= ~np.asarray(self.roll_seen, dtype=bool)
         return {k: np.where((v > UNBOUNDED_VAR) | (roll_free & (k != "direction_deg")), np.nan,
                             v) for k, v in out.items()}
 
@@ -658,12 +676,15 @@ class BoundInputs:
     p: np.ndarray  #: (n, 3) body positions
     sample_R: np.ndarray  #: (N, 3, 3) body rotations at the magnetic samples
     sample_p: np.ndarray  #: (N, 3)
-    sample_frame: np.ndarray  #: (N,) the frame each sample is attached to
+    sample_frame: np.ndarray  #: (N,) the frame each sample is attached to (the one before it)
     model: HallModel
     R_BC: np.ndarray
     t_BC: np.ndarray
     evo: EvoFactors | None
     options: BoundOptions
+    #: (N,) where each sample lies between its frame and the next (0: on its frame, all of
+    #: it there); None: all zero
+    sample_alpha: np.ndarray | None = None
 
 
 def _frame_key(i: int) -> int:
@@ -683,20 +704,38 @@ def build_problem(inp: BoundInputs) -> LinearProblem:
     prob = LinearProblem(known=[X(0)] if opts.anchored else [])
     G = int(gtsam.symbol("g", 0))
 
-    # ---- magnetic samples: 64 readings each, reduced to their 6 (or 9) informative rows ----
+    # ---- magnetic samples: 64 readings each, reduced to their informative rows (QR) --------
+    # the sample's pose perturbation: (1 - alpha) of its frame's and alpha of the next's, each
+    # carried to the sample (T(tau) = X_f Delta: X_f Exp(d) Delta = T Exp(Ad_{Delta^-1} d))
     f = np.asarray(inp.sample_frame, dtype=np.int64)
-    R_f, p_f = inp.R[f], inp.p[f]
-    R_d = np.swapaxes(R_f, 1, 2) @ inp.sample_R  # Delta_j = X_f^-1 T(tau_j)
-    t_d = np.einsum("nji,nj->ni", R_f, inp.sample_p - p_f)
-    H = pose_jacobian(model, inp.sample_R, inp.sample_p) @ _adjoint_of_inverse(R_d, t_d)
-    H = H / model.noise_T
-    xkeys = np.array([X(i) for i in f], dtype=np.int64)
-    if len(f) and opts.background:
-        Hg = np.broadcast_to(model.background_jacobian() / model.noise_T, H.shape[:2] + (3,))
-        Rq = _qr_r(np.concatenate([H, Hg], axis=2))
-        prob.add_many([xkeys, np.full(len(f), G)], [Rq[:, :, :6], Rq[:, :, 6:]])
-    elif len(f):
-        prob.add_many([xkeys], [_qr_r(H)])
+    alpha = np.zeros(len(f)) if inp.sample_alpha is None else np.asarray(inp.sample_alpha)
+    H = pose_jacobian(model, inp.sample_R, inp.sample_p) / model.noise_T
+
+    def carried(frames: np.ndarray) -> np.ndarray:
+        R_f, p_f = inp.R[frames], inp.p[frames]
+        R_d = np.swapaxes(R_f, 1, 2) @ inp.sample_R  # Delta_j = X_f^-1 T(tau_j)
+        t_d = np.einsum("nji,nj->ni", R_f, inp.sample_p - p_f)
+        return H @ _adjoint_of_inverse(R_d, t_d)
+
+    between = alpha > 0
+    groups = [(~between, [f], [(1.0 - alpha)[:, None, None] * carried(f)])]
+    if between.any():
+        g = np.minimum(f + 1, n - 1)
+        groups = [(~between, [f], [carried(f)]),
+                  (between, [f, g], [(1.0 - alpha)[:, None, None] * carried(f),
+                                     alpha[:, None, None] * carried(g)])]
+    Hg = model.background_jacobian() / model.noise_T
+    for rows, frames, blocks in groups:
+        if not rows.any():
+            continue
+        keys = [np.array([X(i) for i in fr[rows]], dtype=np.int64) for fr in frames]
+        stack = [b[rows] for b in blocks]
+        if opts.background:
+            keys.append(np.full(int(rows.sum()), G))
+            stack.append(np.broadcast_to(Hg, (int(rows.sum()),) + Hg.shape))
+        Rq = _qr_r(np.concatenate(stack, axis=2))
+        cuts = np.cumsum([0] + [b.shape[2] for b in stack])
+        prob.add_many(keys, [Rq[:, :, a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True)])
     if opts.background:
         prob.add([G], [np.eye(3) / model.background_std_T])
 
@@ -752,6 +791,20 @@ def build_problem(inp: BoundInputs) -> LinearProblem:
     return prob
 
 
+def roll_seen(inp: BoundInputs) -> np.ndarray:
+    """(n,) the frames whose roll about the magnet axis a measurement sees: an end of an EVO
+    measurement, or the known first frame. A sample sees only 5 DoF; between two samples the
+    motion that the bound takes from the ground truth (item 4 of the module docstring) would
+    turn their axes into a roll measurement inside a tracking loss, which no estimator has."""
+    seen = np.zeros(len(inp.R), dtype=bool)
+    if inp.evo is not None:
+        seen[np.asarray(inp.evo.a, dtype=np.int64)] = True
+        seen[np.asarray(inp.evo.b, dtype=np.int64)] = True
+    if inp.options.anchored and len(seen):
+        seen[0] = True
+    return seen
+
+
 def frame_covariances(inp: BoundInputs) -> np.ndarray:
     """(n, 6, 6) the bound: marginal covariance of each frame's ``[omega, v]`` (GTSAM)."""
     return build_problem(inp).marginal_covariances([_frame_key(i) for i in range(len(inp.R))])
@@ -795,10 +848,16 @@ def simulated_inputs(part: Recording, full: Recording, source: SimulatorSource,
     use = np.asarray(stream.valid) if "hall" in part.streams else np.ones(len(stream.t), bool)
     t_cam = (np.asarray(stream.t)[use] - truth.clock_offset_s) / (1.0 + truth.clock_drift)
     R_s, p_s = _interpolated_poses(full, t_cam)
+    alpha = None
     if options.attach == "nearest":
         f = _nearest(t_cam, t_part)
     else:
         f = np.clip(np.searchsorted(t_part, t_cam, side="right") - 1, 0, n - 1)
+        if options.attach == "interpolate" and n > 1:  # outside the frames: the end frame
+            f = np.minimum(f, n - 2)
+            alpha = np.clip((t_cam - t_part[f]) / (t_part[f + 1] - t_part[f]), 0.0, 1.0)
+            f = np.where(alpha >= 1.0, f + 1, f)
+            alpha = np.where(alpha >= 1.0, 0.0, alpha)
 
     # EVO of the part: steps between consecutive tracked frames, relocalizations across losses
     # (none into a new map's first frame), both ends inside the part
@@ -840,7 +899,7 @@ def simulated_inputs(part: Recording, full: Recording, source: SimulatorSource,
         outlier_scale=scale[i0:i0 + n])
     inputs = BoundInputs(R=R_full[i0:i0 + n], p=p_full[i0:i0 + n], sample_R=R_s, sample_p=p_s,
                          sample_frame=f, model=HallModel.from_lab(lab, source.config),
-                         R_BC=R_BC, t_BC=t_BC, evo=evo, options=options)
+                         R_BC=R_BC, t_BC=t_BC, evo=evo, options=options, sample_alpha=alpha)
     counts = {"frames": n, "magnetic_samples": len(t_cam), "evo_steps": int(is_step.sum()),
               "relocalizations": int((~is_step).sum()), "outliers": len(outliers)}
     return inputs, t_cam, counts
@@ -865,7 +924,7 @@ def recording_bound(part: Recording, full: Recording, source: SimulatorSource,
     else:
         s_pos = s_ax = np.full(n, np.nan)
     return RecordingBound(part.name, t_part, cov, np.array(inp.model.m_B), s_pos, s_ax, counts,
-                          time.perf_counter() - t_start)
+                          time.perf_counter() - t_start, roll_seen(inp))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -907,7 +966,7 @@ def comparison_bound(dataset: Dataset, split: str, test: Mapping[str, Recording]
     from fusionlab.types import OPTIONAL_RAW_STREAMS
 
     options = options or BoundOptions()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     head: dict[str, Any] = {"options": options.to_dict(), "approximations": list(APPROXIMATIONS)}
     try:
         source = simulator_source(dataset.attrs)
@@ -927,4 +986,5 @@ def comparison_bound(dataset: Dataset, split: str, test: Mapping[str, Recording]
     return {"status": "ok", "reason": None, **head, "preset": source.preset,
             "all": _pooled(bounds, None, seed),
             "common": _pooled(bounds, masks, seed) if masks is not None else None,
-            "recordings": per, "time_s": time.perf_counter() - t0}
+            "recordings": per, "time_s": time.perf_counter() - t0,
+            "cpu_s": time.process_time() - c0}

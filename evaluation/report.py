@@ -409,7 +409,8 @@ def _bound_section(d: Mapping[str, Any]) -> list[str]:
               "there, and the lever arm's off-axis part turns with it): they are left out of T, "
               "R and roll" if unb["roll_deg"] else ""),
               f"- options: {', '.join(f'{k} {v}' for k, v in b['options'].items())}; "
-              f"computed in {_f(b.get('time_s'), 3)} s for {len(recs)} test recordings",
+              f"computed in {_f(b.get('time_s'), 3)} s ({_f(b.get('cpu_s'), 3)} s of CPU) for "
+              f"{len(recs)} test recordings",
               "- assumes: " + "; ".join(b["approximations"]), ""]
     return lines
 

@@ -57,34 +57,44 @@ def _model(rng: np.random.Generator, *, noise_T: float = 1e-6, grid: int = 8,
                      p_BM_m=np.array([6e-4, -5e-4, -0.012]), m_B=m_B / np.linalg.norm(m_B))
 
 
-def _poses(rng: np.random.Generator, n: int, *, depth: float = 0.065
+def _pose(R: np.ndarray, p: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3(R), p)
+
+
+def _poses(rng: np.random.Generator, n: int, *, depth: float = 0.065, motion: float = 1.0
            ) -> tuple[np.ndarray, np.ndarray]:
-    """A capsule turning and moving below the array (tens of degrees, a few cm)."""
-    rv = np.cumsum(rng.normal(scale=0.15, size=(n, 3)), axis=0)
+    """A capsule turning and moving below the array (``motion`` 1: 0.15 rad and 4 mm per axis
+    and frame, so that every term of the Jacobians shows)."""
+    rv = np.cumsum(rng.normal(scale=0.15 * motion, size=(n, 3)), axis=0)
     R = Rotation.from_rotvec(rv).as_matrix()
-    p = np.array([0.0, 0.0, -depth]) + np.cumsum(rng.normal(scale=4e-3, size=(n, 3)), axis=0)
+    p = np.array([0.0, 0.0, -depth]) + np.cumsum(rng.normal(scale=4e-3 * motion, size=(n, 3)),
+                                                 axis=0)
     return R, p
 
 
 def _case(seed: int = 0, *, n: int = 6, per_frame: int = 2, noise_T: float = 1e-6,
           grid: int = 8, evo: bool = True, background: bool = True, anchored: bool = True,
-          lost: tuple[int, ...] = (3,), outlier: int | None = 2, evo_scale: float = 1.0
-          ) -> BoundInputs:
-    """n frames; ``per_frame`` samples between each frame and the next, each attached to its
-    nearest frame; EVO steps between tracked frames, a relocalization across each lost frame,
-    an outlier frame; drift; the background field."""
+          lost: tuple[int, ...] = (3,), outlier: int | None = 2, evo_scale: float = 1.0,
+          attach: str = "nearest", motion: float = 1.0) -> BoundInputs:
+    """n frames; ``per_frame`` samples between each frame and the next (near the geodesic
+    between them), attached to the nearest frame or interpolated; EVO steps between tracked
+    frames, a relocalization across each lost frame, an outlier frame; drift; the background."""
     rng = np.random.default_rng(seed)
     model = _model(rng, noise_T=noise_T, grid=grid)
-    R, p = _poses(rng, n)
-    # samples at fractions of the way to the next frame: the pose there by a small extra turn
-    f, sR, sp = [], [], []
-    for i in range(n):
+    R, p = _poses(rng, n, motion=motion)
+    f, alpha, sR, sp = [], [], [], []
+    for i in range(n - 1):
         for j in range(per_frame):
-            frac = (j + 0.5) / per_frame - 0.5  # -0.25 .. 0.25 of a frame around frame i
-            dR = Rotation.from_rotvec(frac * rng.normal(scale=0.05, size=3)).as_matrix()
-            sR.append(R[i] @ dR)
-            sp.append(p[i] + frac * rng.normal(scale=1e-3, size=3))
-            f.append(i)
+            frac = (j + 0.5) / per_frame
+            T = _pose(R[i], p[i]).slerp(frac, _pose(R[i + 1], p[i + 1]))
+            T = T.compose(gtsam.Pose3.Expmap(rng.normal(scale=1e-4 * motion, size=6)))
+            sR.append(T.rotation().matrix())
+            sp.append(T.translation())
+            if attach == "interpolate":
+                f.append(i)
+                alpha.append(frac)
+            else:
+                f.append(i if frac < 0.5 else i + 1)
     R_BC = Rotation.from_rotvec([0.05, -0.03, 0.02]).as_matrix()
     t_BC = np.array([1e-3, -5e-4, 8e-4])
     factors = None
@@ -104,7 +114,8 @@ def _case(seed: int = 0, *, n: int = 6, per_frame: int = 2, noise_T: float = 1e-
     return BoundInputs(R=R, p=p, sample_R=np.array(sR), sample_p=np.array(sp),
                        sample_frame=np.array(f), model=model, R_BC=R_BC, t_BC=t_BC,
                        evo=factors, options=BoundOptions(anchored=anchored,
-                                                         background=background))
+                                                         background=background, attach=attach),
+                       sample_alpha=np.array(alpha) if attach == "interpolate" else None)
 
 
 def _psd_at_least(big: np.ndarray, small: np.ndarray, rtol: float = 1e-9) -> bool:
@@ -142,10 +153,6 @@ def test_reading_gradients_match_the_dipole_field_numerically() -> None:
         minus = (u - h * d) / np.linalg.norm(u - h * d)
         num = (_readings(model, p, plus) - _readings(model, p, minus)) / (2 * h)
         assert np.allclose(G_u[0] @ d, num, rtol=1e-6, atol=1e-6 * np.abs(num).max())
-
-
-def _pose(R: np.ndarray, p: np.ndarray) -> gtsam.Pose3:
-    return gtsam.Pose3(gtsam.Rot3(R), p)
 
 
 def test_pose_jacobian_matches_numerical() -> None:
@@ -271,9 +278,14 @@ def _dense_covariances(inp: BoundInputs) -> np.ndarray:
         col("g", 0)
     # samples
     H = pose_jacobian(model, inp.sample_R, inp.sample_p)
+    alpha = np.zeros(len(inp.sample_frame)) if inp.sample_alpha is None else inp.sample_alpha
     for j, f in enumerate(inp.sample_frame):
-        Delta = _pose(inp.R[f], inp.p[f]).between(_pose(inp.sample_R[j], inp.sample_p[j]))
-        blocks = {("x", int(f)): H[j] @ Delta.inverse().AdjointMap()}
+        T = _pose(inp.sample_R[j], inp.sample_p[j])
+        blocks = {}
+        for i, w in ((int(f), 1.0 - alpha[j]), (int(f) + 1, alpha[j])):
+            if w > 0:
+                Delta = _pose(inp.R[i], inp.p[i]).between(T)
+                blocks[("x", i)] = w * H[j] @ Delta.inverse().AdjointMap()
         if opts.background:
             blocks[("g", 0)] = model.background_jacobian()
         rows.append((blocks, np.full(model.n_sensors, model.noise_T)))
@@ -331,7 +343,9 @@ def _dense_covariances(inp: BoundInputs) -> np.ndarray:
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"background": False}, {"anchored": False},
-                                    {"outlier": None, "lost": ()}, {"evo_scale": 0.93}])
+                                    {"outlier": None, "lost": ()}, {"evo_scale": 0.93},
+                                    {"attach": "interpolate"},
+                                    {"attach": "interpolate", "anchored": False}])
 def test_graph_bound_equals_the_dense_inverse(kwargs: dict) -> None:
     inp = _case(7, **kwargs)
     got = frame_covariances(inp)
@@ -382,16 +396,23 @@ def test_the_trajectory_bound_is_below_the_single_sample_bound_at_each_sample() 
 
 
 def test_frames_inside_a_loss_have_no_finite_bound_but_their_axis_direction() -> None:
-    inp = _case(14, n=8, lost=(3, 4, 5), outlier=None)
-    cov = frame_covariances(inp)
-    b = RecordingBound("hand", np.arange(8.0), cov, inp.model.m_B, np.ones(8), np.ones(8), {},
-                       0.0)
-    v = b.variances
+    from evaluation.bound import UNBOUNDED_VAR, roll_seen
+
     lost = [3, 4, 5]
-    for k in ("translation_mm", "rotation_deg", "roll_deg"):
-        assert np.isnan(v[k][lost]).all() and np.isfinite(v[k][[1, 2, 6, 7]]).all()
-    assert np.isfinite(v["direction_deg"]).all()
-    assert b.unbounded()["roll_deg"] == 3 and b.rms()["translation_mm"] is not None
+    for attach in ("nearest", "interpolate"):
+        inp = _case(14, n=8, lost=tuple(lost), outlier=None, attach=attach, motion=0.02)
+        cov = frame_covariances(inp)
+        assert list(np.flatnonzero(~roll_seen(inp))) == lost
+        b = RecordingBound("hand", np.arange(8.0), cov, inp.model.m_B, np.ones(8), np.ones(8),
+                           {}, 0.0, roll_seen(inp))
+        v = b.variances
+        for k in ("translation_mm", "rotation_deg", "roll_deg"):
+            assert np.isnan(v[k][lost]).all() and np.isfinite(v[k][[1, 2, 6, 7]]).all()
+        assert np.isfinite(v["direction_deg"]).all()
+        assert b.unbounded()["roll_deg"] == 3 and b.rms()["translation_mm"] is not None
+        # with realistic motion between samples the roll there is all but the weak prior's
+        m = inp.model.m_B
+        assert (np.einsum("i,nij,j->n", m, cov[lost, :3, :3], m) > 0.1 * UNBOUNDED_VAR).all()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -454,21 +475,25 @@ def test_evo_step_model_is_the_covariance_of_the_simulators_errors(white: float)
 # ----------------------------------------------------------------------------------------------
 def test_least_squares_on_simulated_measurements_reaches_the_bound() -> None:
     """Measurements simulated from the bound's own nonlinear model (the dipole readings of each
-    sample at its true pose, EVO's relative camera motion with drift), solved by GTSAM's
-    Levenberg-Marquardt with custom factors whose Jacobians are numerical (not the bound's):
-    the estimates' errors have the bound's covariance (normalised error 6 per frame, within
-    sampling error)."""
+    sample at its pose between two frames, EVO's relative camera motion with drift), solved by
+    GTSAM's Levenberg-Marquardt with custom factors whose Jacobians are numerical (not the
+    bound's) and the sample's pose the geodesic between its frames (``Pose3.slerp``, not the
+    bound's first-order interpolation): the estimates' errors have the bound's covariance
+    (normalised error 6 per frame, within sampling error)."""
     inp = _case(21, n=4, per_frame=1, lost=(), outlier=None, background=False, grid=6,
-                noise_T=1.0e-6)
+                noise_T=1.0e-6, attach="interpolate", motion=0.05)
     cov = frame_covariances(inp)
     model, evo = inp.model, inp.evo
     T_BC = _pose(inp.R_BC, inp.t_BC)
     truth = [_pose(inp.R[i], inp.p[i]) for i in range(4)]
-    Delta = [truth[f].between(_pose(inp.sample_R[j], inp.sample_p[j]))
-             for j, f in enumerate(inp.sample_frame)]
+    alpha = inp.sample_alpha
+    # a sample's pose: the geodesic between its two frames at its place, times the (known)
+    # departure of the true pose from that geodesic
+    E = [truth[f].slerp(alpha[j], truth[f + 1]).between(_pose(inp.sample_R[j], inp.sample_p[j]))
+         for j, f in enumerate(inp.sample_frame)]
 
-    def read(X: gtsam.Pose3, D: gtsam.Pose3) -> np.ndarray:
-        Y = X.compose(D)
+    def read(Xa: gtsam.Pose3, Xb: gtsam.Pose3, a: float, E_j: gtsam.Pose3) -> np.ndarray:
+        Y = Xa.slerp(a, Xb).compose(E_j)
         p_S, u_S = model.magnet_S(Y.rotation().matrix()[None], Y.translation()[None])
         return _readings(model, p_S[0], u_S[0])
 
@@ -507,21 +532,23 @@ def test_least_squares_on_simulated_measurements_reaches_the_bound() -> None:
         graph = gtsam.NonlinearFactorGraph()
         graph.add(gtsam.NonlinearEqualityPose3(X[0], truth[0]))
         for j, f in enumerate(inp.sample_frame):
-            z = read(truth[f], Delta[j]) + model.noise_T * rng.standard_normal(model.n_sensors)
+            z = read(truth[f], truth[f + 1], alpha[j], E[j]) \
+                + model.noise_T * rng.standard_normal(model.n_sensors)
             noise = gtsam.noiseModel.Isotropic.Sigma(model.n_sensors, model.noise_T)
 
-            def err_mag(this, v, jac, f=int(f), D=Delta[j], z=z):
-                key = this.keys()[0]
+            def err_mag(this, v, jac, a=float(alpha[j]), E_j=E[j], z=z):
+                ka, kb = this.keys()
+
                 def fun(vals):
-                    return read(vals.atPose3(key), D) - z
+                    return read(vals.atPose3(ka), vals.atPose3(kb), a, E_j) - z
 
                 if jac is None:
                     return fun(v)
-                r, J = numeric(fun, v, [key], ["pose"])
-                jac[0] = J[0]
+                r, J = numeric(fun, v, [ka, kb], ["pose", "pose"])
+                jac[0], jac[1] = J
                 return r
 
-            graph.add(gtsam.CustomFactor(noise, [X[f]], err_mag))
+            graph.add(gtsam.CustomFactor(noise, [X[f], X[f + 1]], err_mag))
         # biases: drawn from their prior and walk
         r0, t0 = evo.bias_prior_std
         bias = {1: np.r_[r0 * rng.standard_normal(3), t0 * rng.standard_normal(3)]}
@@ -612,12 +639,14 @@ def test_bound_of_the_smoke_test_parts(smoke: Dataset) -> None:
     assert np.array_equal(a[1], b[1])
 
 
-def test_attaching_samples_to_the_previous_frame_changes_little(smoke: Dataset) -> None:
+@pytest.mark.parametrize("attach", ["nearest", "previous"])
+def test_attaching_samples_whole_to_one_frame_changes_little(smoke: Dataset, attach: str
+                                                             ) -> None:
     test = _smoke_test(smoke)
-    near = comparison_bound(smoke, "paper", test)["all"]["fused"]
-    prev = comparison_bound(smoke, "paper", test, options=BoundOptions(attach="previous"))
-    for k, v in prev["all"]["fused"].items():
-        assert abs(v["value"] / near[k]["value"] - 1) < 0.02, k
+    interp = comparison_bound(smoke, "paper", test)["all"]["fused"]
+    whole = comparison_bound(smoke, "paper", test, options=BoundOptions(attach=attach))
+    for k, v in whole["all"]["fused"].items():
+        assert abs(v["value"] / interp[k]["value"] - 1) < 0.03, k
 
 
 def test_bound_not_available_without_the_simulators_truth(smoke: Dataset) -> None:
