@@ -8,13 +8,14 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__all__ = ["compare", "ComparisonResult", "write_report", "evaluate_claims"]
+__all__ = ["compare", "ComparisonResult", "write_report", "evaluate_claims", "comparison_bound"]
 
 _WHERE = {
     "compare": "evaluation.harness",
     "ComparisonResult": "evaluation.harness",
     "write_report": "evaluation.report",
     "evaluate_claims": "evaluation.claims",
+    "comparison_bound": "evaluation.bound",
 }
 
 

@@ -101,10 +101,12 @@ if TYPE_CHECKING:
     from fusionlab.sim.evo import CameraProfile, EvoSimResult
     from fusionlab.sim.simulate import LabSetup, SimConfig
 
-__all__ = ["APPROXIMATIONS", "BoundOptions", "BoundUnavailable", "HallModel", "SimulatorSource",
-           "RecordingBound", "LinearProblem", "reading_gradients", "pose_jacobian",
-           "sample_pose5_jacobian", "evo_step_jacobians", "single_sample_covariance",
-           "simulator_source", "recording_bound", "comparison_bound", "BOUND_METRICS"]
+__all__ = ["APPROXIMATIONS", "ATTACH_MODES", "BOUND_METRICS", "WEAK_PRIOR_STD", "UNBOUNDED_VAR",
+           "BoundOptions", "BoundUnavailable", "HallModel", "SimulatorSource", "EvoFactors",
+           "BoundInputs", "RecordingBound", "LinearProblem", "reading_gradients",
+           "pose_jacobian", "sample_pose5_jacobian", "evo_step_jacobians",
+           "single_sample_covariance", "build_problem", "frame_covariances", "roll_seen",
+           "simulator_source", "simulated_inputs", "recording_bound", "comparison_bound"]
 
 #: The regularising prior on every pose (rad, m): far above any bound, it only keeps the system
 #: solvable where the data leave a pose undetermined.
@@ -409,26 +411,12 @@ class LinearProblem:
         for k, d in self.dims.items():
             values.insert(k, np.zeros(d))
         marg = gtsam.Marginals(self.gaussian_graph(), values)
-        d0 = max(self.dims.values())
+        d0 = max((self.dims.get(int(k), 0) for k in keys), default=0) or 6
         out = np.zeros((len(keys), d0, d0))
         for i, k in enumerate(keys):
             if int(k) in self.dims:
                 out[i] = marg.marginalCovariance(int(k))
         return out
-
-    def information(self, order: Sequence[int]) -> np.ndarray:
-        """The dense information matrix over the keys in ``order`` (for tests)."""
-        start, off = {}, 0
-        for k in order:
-            start[int(k)] = off
-            off += self.dims[int(k)]
-        info = np.zeros((off, off))
-        for keys, blocks in self.factors:
-            for ki, bi in zip(keys, blocks, strict=True):
-                for kj, bj in zip(keys, blocks, strict=True):
-                    si, sj = start[ki], start[kj]
-                    info[si:si + bi.shape[1], sj:sj + bj.shape[1]] += bi.T @ bj
-        return info
 
 
 def _qr_r(M: np.ndarray) -> np.ndarray:
