@@ -678,3 +678,20 @@ def test_bound_not_available_without_the_simulators_truth(smoke: Dataset) -> Non
     moved = replace(rec, streams={**rec.streams, "evo": replace(evo, values=vals)})
     with pytest.raises(BoundUnavailable, match="EVO simulated again"):
         simulated_inputs(test[name], moved, simulator_source(smoke.attrs))
+
+
+def test_bound_of_another_lab_and_of_whole_recordings() -> None:
+    """The unseen-lab split's test recordings (``-lab1``: another capsule, array and mountings,
+    drawn again and checked against their truth) and the unseen-stomach split's (whole
+    recordings, from EVO's first frame)."""
+    from fusionlab.sim import simulate_preset
+
+    ds = simulate_preset("smoke", seed=0, unseen_lab=True)
+    for split in ("unseen-lab", "unseen-stomach"):
+        test = {r.name: r for r in ds.iter_parts(split, "test",
+                                                 skip_streams=OPTIONAL_RAW_STREAMS)}
+        out = comparison_bound(ds, split, test)
+        assert out["status"] == "ok", (split, out.get("reason"))
+        assert 0 < out["all"]["fused"]["translation_mm"]["value"] < 0.2
+    assert all(name.endswith("-lab1") for name in
+               (p.recording for p in ds.split("unseen-lab").test))
