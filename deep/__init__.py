@@ -5,7 +5,9 @@ Public API (imported lazily: ``import deep`` imports no torch):
 - :class:`~deep.fuser.EndoVMFuseNet` — the ``endo-vmfusenet`` method (``fit``, ``fit_split``,
   ``estimate``, ``estimate_many``, ``stream``, ``learnt_extrinsics``, ``from_checkpoint``,
   ``save``); :class:`~deep.fuser.EndoVMFuseNetAnchored` — ``endo-vmfusenet-anchored``
-  (:data:`~deep.config.ANCHORED_CONFIG`).
+  (:data:`~deep.config.ANCHORED_CONFIG`); :class:`~deep.fuser.EndoVMFuseNetHall` —
+  ``endo-vmfusenet-hall`` (:data:`~deep.config.HALL_CONFIG`: the raw Hall readings in place of
+  the solver's pose).
 - :data:`~deep.variants.VARIANTS`, :class:`~deep.variants.DeepVariant`,
   :func:`~deep.variants.variant` — the registered networks (registry name, ``--variant`` key,
   config, shipped checkpoint).
@@ -13,7 +15,8 @@ Public API (imported lazily: ``import deep`` imports no torch):
   fits, else training now, else :class:`~fusionlab.errors.UnavailableError`);
   :func:`~deep.provider.find_checkpoint`, :func:`~deep.provider.find_shipped_checkpoint`.
 - :class:`~deep.config.DeepConfig`, :class:`~deep.config.RotationRep`,
-  :class:`~deep.config.AnchorMode` — options.
+  :class:`~deep.config.AnchorMode`, :class:`~deep.config.MagInput`,
+  :class:`~deep.config.HallScale` — options.
 - :func:`~deep.train.train_model` -> :class:`~deep.train.TrainResult` — training;
   ``fusionlab train`` (``fusionlab_cli.train``) calls it; data-parallel inside a process group
   (:mod:`deep.distributed`: torchrun, ``fusionlab train --nproc``).
@@ -44,6 +47,8 @@ __all__ = [
     "DeepConfig",
     "RotationRep",
     "AnchorMode",
+    "MagInput",
+    "HallScale",
     "train_model",
     "TrainResult",
     "save_checkpoint",
@@ -58,6 +63,7 @@ _WHERE = {
     "obtain": "provider", "find_checkpoint": "provider", "find_shipped_checkpoint": "provider",
     "DeepVariant": "variants", "VARIANTS": "variants", "variant": "variants",
     "DeepConfig": "config", "RotationRep": "config", "AnchorMode": "config",
+    "MagInput": "config", "HallScale": "config",
     "train_model": "train", "TrainResult": "train",
     "save_checkpoint": "checkpoint", "load_checkpoint": "checkpoint",
     "predict_recordings": "infer", "DeepStream": "infer",
@@ -67,7 +73,7 @@ _WHERE = {
 if TYPE_CHECKING:
     from .bench import bench_deep
     from .checkpoint import load_checkpoint, save_checkpoint
-    from .config import AnchorMode, DeepConfig, RotationRep
+    from .config import AnchorMode, DeepConfig, HallScale, MagInput, RotationRep
     from .fuser import EndoVMFuseNet
     from .infer import DeepStream, predict_recordings
     from .provider import find_checkpoint, find_shipped_checkpoint, obtain

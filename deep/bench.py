@@ -8,8 +8,9 @@ meaningful on a shared, noisy machine):
   reference: the three bare ``nn.LSTM`` of the same size, forward + backward over one chunk;
 - offline inference: frames per second, one pass per test recording (the Fuser API) and all test
   recordings in one padded batch; reference: the bare LSTMs' forward pass;
-- streaming: latency per camera frame (the EVO push plus the magnetic pushes since the previous
-  frame), median and 99th percentile; reference: one bare ``nn.LSTM`` step at batch 1;
+- streaming: latency per camera frame (the EVO push plus the magnetic pushes, ``mag`` and, where
+  the data carry them, ``hall``, since the previous frame), median and 99th percentile;
+  reference: one bare ``nn.LSTM`` step at batch 1;
 - accuracy on the test part of the split (when the data carry ground truth and the simulator's
   truth): translational RMSE (mm), rotational RMSE (deg), direction RMSE (deg) of the magnet axis
   ``R m_B`` with the true ``m_B``.
@@ -38,9 +39,22 @@ __all__ = ["bench_deep", "bench_rows", "evaluate_split", "stream_measurements", 
 
 
 def stream_measurements(rec: Recording) -> list[Measurement]:
-    """Both streams of a recording merged in raw-timestamp order, magnetic first on ties
-    (:func:`fusionlab.fuser.replay` without a clock model)."""
-    return replay(rec)
+    """The streams of a recording merged in raw-timestamp order, magnetic first on ties
+    (:func:`fusionlab.fuser.replay` without a clock model); where the recording carries the raw
+    readings, each ``hall`` sample right after the ``mag`` sample of its timestamp (the same
+    magnetic clock), as an array would deliver both: each network reads the one it takes."""
+    out = replay(rec)
+    if "hall" not in rec.streams:
+        return out
+    hall = rec.streams["hall"]
+    merged: list[Measurement] = []
+    k = 0
+    for m in out:
+        merged.append(m)
+        if m.stream == "mag":
+            merged.append(Measurement("hall", m.t, hall.values[k], bool(hall.valid[k])))
+            k += 1
+    return merged
 
 
 def accuracy(fuser: Fuser, tests: Sequence[Recording]) -> dict[str, float]:

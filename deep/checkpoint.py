@@ -115,6 +115,9 @@ def _payload(ck: Checkpoint) -> dict[str, Any]:
         "version": CHECKPOINT_VERSION,
         "config": ck.config.to_dict(),
         "cameras": list(ck.model.cameras),  # rows of the per-camera extrinsics, if any
+        # the raw readings per magnetic sample of a network that reads them (only then, so
+        # that the payload of every other network is what it was)
+        **({"hall_sensors": ck.model.hall_sensors} if ck.model.hall_sensors else {}),
         "state_dict": state,
         "beta": float(ck.beta),
         "dataset_fingerprint": ck.dataset_fingerprint,
@@ -184,7 +187,8 @@ def load_checkpoint(path: Path | str, *, expected_fingerprint: str | None = None
                               file=str(path))
     try:
         config = DeepConfig.from_dict(payload["config"])
-        model = EndoVMFuseNetModel(config, cameras=[str(c) for c in payload.get("cameras", [])])
+        model = EndoVMFuseNetModel(config, cameras=[str(c) for c in payload.get("cameras", [])],
+                                   hall_sensors=int(payload.get("hall_sensors", 0)))
         model.load_state_dict(payload["state_dict"])
     except (KeyError, RuntimeError, TypeError, ValueError, ConfigError) as exc:
         raise CheckpointError(f"checkpoint does not match the model ({exc})",

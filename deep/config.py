@@ -23,8 +23,8 @@ from typing import Any
 from fusionlab.errors import ConfigError
 from fusionlab.options import option, parse_enum
 
-__all__ = ["RotationRep", "AnchorMode", "DeepConfig", "ANCHORED_CONFIG", "ADAM_BETAS", "ADAM_EPS",
-           "resolve_device"]
+__all__ = ["RotationRep", "AnchorMode", "MagInput", "HallScale", "DeepConfig", "ANCHORED_CONFIG",
+           "HALL_CONFIG", "ADAM_BETAS", "ADAM_EPS", "resolve_device"]
 
 #: Adam's moment decay rates and epsilon, as the paper sets them (Kingma & Ba defaults).
 ADAM_BETAS: tuple[float, float] = (0.9, 0.999)
@@ -81,6 +81,37 @@ class AnchorMode(Enum):
     def has_base(self) -> bool:
         """Whether the output is built on the anchored EVO pose (a residual mode)."""
         return self in (AnchorMode.RESIDUAL, AnchorMode.RESIDUAL_ROTATION)
+
+
+class MagInput(Enum):
+    """What the magnetic LSTM reads.
+
+    ``POSE`` is the paper's: the 5-DoF solver's output (``mag`` stream: the magnet's position and
+    unit axis in S). ``HALL`` is the array's raw readings in its place (``hall`` stream: one B_z
+    per sensor after coil subtraction, on the same magnetic clock; docs/conventions.md,
+    "Streams of a recording"), so the network learns the localization itself: the paper's claim
+    that it is agnostic to sensor type and dimensionality, put to the test. The number of
+    readings is the training data's (:attr:`deep.model.EndoVMFuseNetModel.hall_sensors`).
+    """
+
+    POSE = "pose"
+    HALL = "hall"
+
+
+class HallScale(Enum):
+    """How the raw readings are normalised (``MagInput.HALL``; fitted on the training part).
+
+    ``LINEAR``: every reading divided by one scale shared by all sensors, the RMS of the usable
+    training readings (zero stays zero field, and the pattern across the array, which encodes
+    where the magnet is, keeps its shape). ``LOG``: first the signed log-magnitude
+    ``sign(b) log(1 + |b| / b0)`` with ``b0`` the median magnitude of the usable training
+    readings, then one shared scale as for ``LINEAR``: the dipole field falls as the cube of
+    the distance, so the readings of a magnet 40 mm and 100 mm below the array differ by a
+    factor of about 15, which the log brings to an offset.
+    """
+
+    LINEAR = "linear"
+    LOG = "log"
 
 
 @dataclass(frozen=True)
@@ -146,6 +177,18 @@ class DeepConfig:
     #: only through the head's correction (0: off)
     base_loss: float = option(0.0, "weight of the auxiliary loss on the calibrated base pose "
                                    "(camera extrinsics)")
+    #: what the magnetic LSTM reads: the solver's pose (paper) or the raw Hall readings
+    mag_input: MagInput = option(MagInput.POSE, "magnetic input: pose (the 5-DoF solver's "
+                                                "output, paper) or hall (the raw B_z readings)")
+    #: ``MagInput.HALL`` only: the normalisation of the readings (:class:`HallScale`)
+    hall_scale: HallScale = option(HallScale.LOG, "hall input: normalisation of the readings, "
+                                                  "log (signed log-magnitude) or linear")
+    #: ``MagInput.HALL`` only: a reading whose magnitude reaches this is saturated (the sensor
+    #: at its rail, or garbage) and masked as a missing one; the default is the range of a
+    #: common Hall sensor, far above what the benchmark's magnet gives (at most 0.33 mT)
+    hall_full_scale_T: float = option(0.02, "hall input: readings of this magnitude (T) or more "
+                                            "are saturated and masked (default: 0.02)",
+                                      flag="hall-full-scale")
     # --- windows and back-propagation through time (ours) ---------------------------------------
     #: camera frames per back-propagation window
     window_frames: int = option(100, "camera frames per back-propagation window (default: 100)")
@@ -210,6 +253,10 @@ class DeepConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "rotation", parse_enum(RotationRep, self.rotation, "rotation"))
         object.__setattr__(self, "anchor", parse_enum(AnchorMode, self.anchor, "anchor mode"))
+        object.__setattr__(self, "mag_input", parse_enum(MagInput, self.mag_input,
+                                                         "magnetic input"))
+        object.__setattr__(self, "hall_scale", parse_enum(HallScale, self.hall_scale,
+                                                          "Hall scale"))
         checks = [
             (self.hidden_size >= 1, "hidden_size must be >= 1"),
             (0.0 <= self.dropout < 1.0, "dropout must be in [0, 1)"),
@@ -228,6 +275,9 @@ class DeepConfig:
                                         and self.rotation is RotationRep.SIX_D),
              "body_rotation needs anchor mode 'residual-rotation' and rotation '6d'"),
             (self.base_loss >= 0, "base_loss must be >= 0"),
+            (self.hall_full_scale_T > 0, "hall_full_scale_T must be > 0"),
+            (not self.body_rotation or self.mag_input is MagInput.POSE,
+             "body_rotation reads the solver's magnet axis: it needs mag_input 'pose'"),
             (self.base_loss == 0 or self.camera_extrinsics, "base_loss needs camera_extrinsics"),
             (not self.base_input or self.anchor is AnchorMode.RESIDUAL_ROTATION,
              "base_input needs anchor mode 'residual-rotation'"),
@@ -261,6 +311,8 @@ class DeepConfig:
         d = asdict(self)
         d["rotation"] = self.rotation.value
         d["anchor"] = self.anchor.value
+        d["mag_input"] = self.mag_input.value
+        d["hall_scale"] = self.hall_scale.value
         return d
 
     @classmethod
@@ -304,6 +356,10 @@ UNANCHORED_CONFIG = DeepConfig()
 ANCHORED_CONFIG = DeepConfig(anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
                              head_skip=True, mag_to_core=True, body_rotation=True,
                              camera_extrinsics=True, base_input=True, chunks_per_sequence=10)
+#: The paper's configuration (:data:`PAPER_CONFIG`, anchored as ``endo-vmfusenet`` is) with the
+#: raw Hall readings in place of the solver's pose in its magnetic branch, and nothing else
+#: changed: pose input against raw input (docs/conventions.md, "Deep methods").
+HALL_CONFIG = PAPER_CONFIG.with_(mag_input=MagInput.HALL)
 
 
 def resolve_device(device: str = "auto") -> str:

@@ -14,12 +14,18 @@ every chunk. Magnetic samples belong to the chunk of the first frame at or after
 
 Normalisation statistics come from the training sequences only and are written into the model's
 buffers (:func:`fit_normalization`).
+
+The magnetic input is the solver's pose (``mag`` stream) or, for a network on the raw readings
+(:class:`~deep.config.MagInput` ``HALL``), the ``hall`` stream, on the same magnetic clock: a
+:class:`PreparedRecording` holds whichever its network reads, and :func:`build_sequence` computes
+the matching features.
 """
 
 from __future__ import annotations
 
 import functools
 import hashlib
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
@@ -31,21 +37,21 @@ from fusionlab.errors import MethodError
 from fusionlab.geometry import Pose
 from fusionlab.types import Recording, chain_evo_maps
 
-from .config import AnchorMode, DeepConfig, RotationRep
+from .config import AnchorMode, DeepConfig, HallScale, MagInput, RotationRep
 from .features import (
     ANCHOR_LAYOUT,
     ANCHOR_REL_COLUMNS,
     EVO_LAYOUT,
-    MAG_LAYOUT,
     Column,
     anchor_base,
     anchor_features,
     evo_features,
+    hall_features,
     mag_features,
     rotation_to_target,
     target_to_rotation,
 )
-from .model import EndoVMFuseNetModel, NetInput
+from .model import EndoVMFuseNetModel, HallNorm, NetInput
 
 __all__ = [
     "PreparedRecording",
@@ -58,6 +64,7 @@ __all__ = [
     "Step",
     "epoch_batches",
     "fit_normalization",
+    "hall_sensor_count",
     "init_head_skip",
     "recordings_fingerprint",
     "carve_validation",
@@ -66,7 +73,10 @@ __all__ = [
 
 @dataclass(frozen=True, eq=False)
 class PreparedRecording:
-    """The raw arrays of one recording (streams on their own clocks, gt if present)."""
+    """The raw arrays of one recording (streams on their own clocks, gt if present).
+
+    ``mag_*`` are the magnetic input the network reads (``mag_input``): the solver's pose (M, 6)
+    or the raw readings (M, K) with the level at which one is saturated."""
 
     name: str
     t_cam: np.ndarray
@@ -78,9 +88,13 @@ class PreparedRecording:
     gt_pos: np.ndarray | None = None
     gt_rot: Rotation | None = None
     camera: str = ""  #: ``meta.camera`` (per-camera learnt extrinsics)
+    mag_input: MagInput = MagInput.POSE
+    hall_full_scale_T: float = math.inf  #: ``MagInput.HALL``: readings this large are masked
 
     @classmethod
-    def from_recording(cls, rec: Recording) -> PreparedRecording:
+    def from_recording(cls, rec: Recording, mag_input: MagInput = MagInput.POSE,
+                       hall_full_scale_T: float = math.inf) -> PreparedRecording:
+        """The arrays of ``rec`` for a network whose magnetic LSTM reads ``mag_input``."""
         if len(rec.evo) == 0:
             raise MethodError("recording has no camera frames", recording=rec.name, stream="evo")
         if rec.evo.values.shape[1] < 7 or rec.mag.values.shape[1] < 6:
@@ -92,10 +106,19 @@ class PreparedRecording:
                 raise MethodError("ground truth is not given at the camera frames",
                                   recording=rec.name, stream="gt")
             gt_pos, gt_rot = np.asarray(rec.gt.positions_m), rec.gt.rotations
+        if mag_input is MagInput.HALL:
+            if "hall" not in rec.streams:
+                raise MethodError("this network reads the raw Hall readings, and the recording "
+                                  "has no 'hall' stream (docs/conventions.md, \"Streams of a "
+                                  "recording\")", recording=rec.name, stream="hall")
+            hall = rec.streams["hall"]  # on the mag clock (Recording checks the timestamps)
+            t_mag, mag_values, mag_valid = hall.t, hall.values, hall.valid
+        else:
+            t_mag, mag_values, mag_valid = rec.mag.t, rec.mag.values[:, :6], rec.mag.valid
         return cls(rec.name, np.asarray(rec.evo.t), np.asarray(rec.evo.values[:, :7]),
-                   np.asarray(rec.evo.valid), np.asarray(rec.mag.t),
-                   np.asarray(rec.mag.values[:, :6]), np.asarray(rec.mag.valid), gt_pos, gt_rot,
-                   rec.meta.camera)
+                   np.asarray(rec.evo.valid), np.asarray(t_mag), np.asarray(mag_values),
+                   np.asarray(mag_valid), gt_pos, gt_rot, rec.meta.camera, mag_input,
+                   float(hall_full_scale_T))
 
     def __len__(self) -> int:
         return len(self.t_cam)
@@ -135,7 +158,8 @@ class PreparedRecording:
             np.concatenate([self.evo_valid, later.evo_valid]),
             np.concatenate([self.t_mag, later.t_mag]),
             np.concatenate([self.mag_values, later.mag_values]),
-            np.concatenate([self.mag_valid, later.mag_valid]), gt_pos, gt_rot, self.camera)
+            np.concatenate([self.mag_valid, later.mag_valid]), gt_pos, gt_rot, self.camera,
+            self.mag_input, self.hall_full_scale_T)
 
 
 @dataclass(frozen=True, eq=False)
@@ -171,7 +195,11 @@ def build_sequence(prep: PreparedRecording, i0: int, i1: int, rep: RotationRep,
     t_mag = prep.t_mag[j0:j1]
     evo_values = prep.evo_chained
     evo = evo_features(t, evo_values[i0:i1], prep.evo_valid[i0:i1])
-    mag = mag_features(t_mag, prep.mag_values[j0:j1], prep.mag_valid[j0:j1])
+    if prep.mag_input is MagInput.HALL:
+        mag = hall_features(t_mag, prep.mag_values[j0:j1], prep.mag_valid[j0:j1],
+                            prep.hall_full_scale_T)
+    else:
+        mag = mag_features(t_mag, prep.mag_values[j0:j1], prep.mag_valid[j0:j1])
     mag_idx = np.searchsorted(t_mag, t, side="right")
     anchor = base = None
     if anchor_mode.uses_anchor:
@@ -228,7 +256,7 @@ def collate(chunks: Sequence[Chunk | None], *, n_frames: int | None = None,
     anchor_dim = None if real[0].seq.anchor is None else real[0].seq.anchor.shape[1]
     rot_dim = None if real[0].seq.target_rot is None else real[0].seq.target_rot.shape[1]
     evo = np.zeros((b, n, len(EVO_LAYOUT)), np.float32)
-    mag = np.zeros((b, L, len(MAG_LAYOUT)), np.float32)
+    mag = np.zeros((b, L, real[0].seq.mag.shape[1]), np.float32)
     idx = np.zeros((b, n), np.int64)
     mlen = np.zeros(b, np.int64)
     mask = np.zeros((b, n), bool)
@@ -378,7 +406,11 @@ def fit_normalization(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecordi
     mag = np.concatenate([s.mag for s in seqs])
     pos = np.concatenate([s.target_pos for s in seqs if s.target_pos is not None])
     model.evo_norm.set_stats(*map(_f32, _column_stats(evo, EVO_LAYOUT)))
-    model.mag_norm.set_stats(*map(_f32, _column_stats(mag, MAG_LAYOUT)))
+    if config.mag_input is MagInput.HALL:
+        m_shift, m_scale = _hall_stats(model, mag, config)
+    else:
+        m_shift, m_scale = _column_stats(mag, model.mag_layout)
+    model.mag_norm.set_stats(_f32(m_shift), _f32(m_scale))
     if model.anchor_norm is not None:
         anchor = np.concatenate([s.anchor for s in seqs if s.anchor is not None])
         a_shift, a_scale = _column_stats(anchor, ANCHOR_LAYOUT)
@@ -409,6 +441,41 @@ def fit_normalization(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecordi
             model.residual_scale.fill_(float(max(np.sqrt(np.mean(res ** 2)), 1e-5)))
 
 
+def hall_sensor_count(preps: Sequence[PreparedRecording]) -> int:
+    """The number of raw readings per magnetic sample of training recordings that read them
+    (0 for the solver's pose); a MethodError when the recordings disagree."""
+    counts = {p.mag_values.shape[1] for p in preps if p.mag_input is MagInput.HALL}
+    if len(counts) > 1:
+        raise MethodError(f"the training recordings carry different numbers of Hall readings "
+                          f"per sample ({', '.join(map(str, sorted(counts)))}): one network "
+                          "reads one array")
+    return counts.pop() if counts else 0
+
+
+@torch.no_grad()
+def _hall_stats(model: EndoVMFuseNetModel, mag: np.ndarray,
+                config: DeepConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The raw-reading layout's statistics from the training features ``mag``: the
+    time-interval column as :func:`_column_stats` gives it; the readings (after the signed log
+    of :class:`~deep.config.HallScale` ``LOG``, whose reference ``b0``, the median magnitude of
+    the usable readings, goes into the norm's buffer) not shifted and divided by one scale
+    shared by every sensor, the RMS of the usable readings."""
+    k, norm = model.hall_sensors, model.mag_norm
+    assert isinstance(norm, HallNorm)
+    shift, scale = _column_stats(mag, model.mag_layout)
+    ok = mag[:, k:2 * k] > 0.5
+    readings = mag[:, :k][ok]
+    if config.hall_scale is HallScale.LOG and len(readings):
+        ref = float(np.median(np.abs(readings)))
+        if ref > 0:
+            norm.log_ref.fill_(ref)
+            readings = np.sign(readings) * np.log1p(np.abs(readings) / ref)
+    rms = float(np.sqrt(np.mean(readings ** 2))) if len(readings) else 0.0
+    shift[:k] = 0.0
+    scale[:k] = rms if rms > 0 else 1.0
+    return shift, scale
+
+
 @torch.no_grad()
 def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording],
                    config: DeepConfig, ridge: float = 1e-3, lstm_gain: float = 0.1) -> None:
@@ -429,7 +496,7 @@ def init_head_skip(model: EndoVMFuseNetModel, preps: Sequence[PreparedRecording]
     """
     residual = config.anchor is AnchorMode.RESIDUAL
     rot_residual = config.anchor is AnchorMode.RESIDUAL_ROTATION
-    h, n_mag = model.hidden_size, len(MAG_LAYOUT)
+    h, n_mag = model.hidden_size, model.n_mag
     xs, ys = [], []
     for s in sample_sequences(preps, config, np.random.default_rng([config.seed, 1])):
         if s.target_pos is None or s.target_rot is None:

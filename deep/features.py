@@ -13,7 +13,11 @@ and ``log dt`` to the previous frame and to ``p``.
 
 Magnetic (its own clock, one row per sample): position and unit axis in S as measured, a
 validity flag, has-a-previous-sample, ``log dt`` to the previous sample (a dropped sample shows as
-a doubled interval).
+a doubled interval). With the raw readings as the magnetic input (:class:`~deep.config.MagInput`
+``HALL``, :func:`hall_layout`) the position and axis are replaced by the K readings (T), each
+with a flag of its own: a reading is *usable* when it is finite and below the saturation level
+(:func:`hall_usable`), so a dead, NaN or saturated sensor is masked alone and the other sensors
+of its sample still count; ``valid`` then says that at least one reading is usable.
 
 Anchor modes (:class:`~deep.config.AnchorMode`, per frame): the anchor pose, the anchor composed
 with EVO's motion since its first tracked frame of the sequence, ``T_anchor T_C0Ct`` (the body
@@ -47,12 +51,16 @@ __all__ = [
     "EVO_LAYOUT",
     "MAG_LAYOUT",
     "ANCHOR_LAYOUT",
+    "hall_layout",
+    "hall_usable",
     "evo_features",
     "mag_features",
+    "hall_features",
     "anchor_features",
     "anchor_base",
     "EvoFeatureState",
     "MagFeatureState",
+    "HallFeatureState",
     "AnchorFeatureState",
     "rotation_to_target",
     "target_to_rotation",
@@ -101,6 +109,24 @@ MAG_LAYOUT: tuple[Column, ...] = _layout(
     Column("has_prev", "flag"),
     Column("logdt_prev", "logdt", "has_prev"),
 )
+
+
+
+def hall_layout(n_sensors: int) -> tuple[Column, ...]:
+    """The magnetic layout of the raw-reading input (:class:`~deep.config.MagInput` ``HALL``):
+    the ``n_sensors`` readings ``b00, b01, ...`` (T), each gated by its own usability flag
+    ``ok00, ok01, ...``, then those flags, ``valid`` (at least one usable reading),
+    ``has_prev`` and ``logdt_prev`` as in :data:`MAG_LAYOUT`."""
+    if n_sensors < 1:
+        raise ValueError(f"a Hall layout needs at least one sensor, got {n_sensors}")
+    return _layout(
+        *(Column(f"b{k:02d}", "value", f"ok{k:02d}") for k in range(n_sensors)),
+        *(Column(f"ok{k:02d}", "flag") for k in range(n_sensors)),
+        Column("valid", "flag"),
+        Column("has_prev", "flag"),
+        Column("logdt_prev", "logdt", "has_prev"),
+    )
+
 
 ANCHOR_LAYOUT: tuple[Column, ...] = _layout(
     *(Column(f"anchor_{n}", "value") for n in ("x", "y", "z")),
@@ -259,6 +285,39 @@ def mag_features(t: np.ndarray, values: np.ndarray, valid: np.ndarray) -> np.nda
     return out
 
 
+def hall_usable(values: np.ndarray, valid: np.ndarray | bool, full_scale_T: float) -> np.ndarray:
+    """Which raw readings of (M, K) samples (or one (K,) sample) the network may read: finite
+    and of magnitude below ``full_scale_T`` (a saturated sensor reads its rail, a broken
+    converter garbage). The stream's flag says every reading of a sample is finite
+    (``fusionlab.sim.simulate``, ``fusionlab.io.recordings``): a sample flagged invalid that
+    has a missing reading keeps its other readings; one flagged invalid although every reading
+    is there is invalid for another reason, and none of its readings is used."""
+    v = np.asarray(values, dtype=np.float64)
+    finite = np.isfinite(v)
+    with np.errstate(invalid="ignore"):
+        ok = finite & (np.abs(v) < full_scale_T)
+    keep = np.asarray(np.asarray(valid, dtype=bool) | ~finite.all(axis=-1))
+    return ok & keep[..., None]
+
+
+def hall_features(t: np.ndarray, values: np.ndarray, valid: np.ndarray,
+                  full_scale_T: float) -> np.ndarray:
+    """Raw-reading features of one sequence, (M, len(hall_layout(K))) float64, all finite:
+    the usable readings (0 where masked), their flags, ``valid``, ``has_prev``, ``log dt``."""
+    m = len(t)
+    k = np.asarray(values).shape[1] if np.ndim(values) == 2 else 0
+    out = np.zeros((m, 2 * k + 3))
+    if m == 0:
+        return out
+    ok = hall_usable(values, valid, full_scale_T)
+    out[:, :k] = np.where(ok, np.nan_to_num(np.asarray(values, dtype=np.float64)), 0.0)
+    out[:, k:2 * k] = ok
+    out[:, 2 * k] = ok.any(axis=1)
+    out[1:, 2 * k + 1] = 1.0
+    out[1:, 2 * k + 2] = _log(np.diff(t))
+    return out
+
+
 def anchor_features(t: np.ndarray, values: np.ndarray, valid: np.ndarray,
                     anchor: Pose) -> np.ndarray:
     """Anchor-mode features of one sequence, (N, len(ANCHOR_LAYOUT)) float64 (the anchor is
@@ -410,6 +469,32 @@ class MagFeatureState:
         if self._t_prev is not None:
             row[7] = 1.0
             row[8] = _log(t - self._t_prev)
+        self._t_prev = t
+        return row
+
+
+class HallFeatureState:
+    """Computes :func:`hall_features` rows one sample at a time. A sample of the wrong length
+    (which the batch path never sees: a stream's values have one width) is a sample without
+    usable readings."""
+
+    def __init__(self, n_sensors: int, full_scale_T: float) -> None:
+        self._k = int(n_sensors)
+        self._full_scale = float(full_scale_T)
+        self._t_prev: float | None = None
+
+    def step(self, t: float, values: np.ndarray, valid: bool) -> np.ndarray:
+        k = self._k
+        row = np.zeros(2 * k + 3)
+        v = np.asarray(values, dtype=np.float64).reshape(-1)
+        if v.shape == (k,):
+            ok = hall_usable(v, bool(valid), self._full_scale)
+            row[:k] = np.where(ok, np.nan_to_num(v), 0.0)
+            row[k:2 * k] = ok
+            row[2 * k] = float(ok.any())
+        if self._t_prev is not None:
+            row[2 * k + 1] = 1.0
+            row[2 * k + 2] = _log(t - self._t_prev)
         self._t_prev = t
         return row
 

@@ -8,6 +8,10 @@ every EVO push returns the pose at that frame. Both paths run the same sub-steps
 :class:`~deep.model.EndoVMFuseNetModel` and the same features, so they agree to float rounding
 (tested).
 
+A network on the raw readings (:class:`~deep.config.MagInput` ``HALL``) reads the ``hall``
+samples in place of the ``mag`` ones (both on the magnetic clock) and ignores the ``mag`` ones;
+the others ignore ``hall``.
+
 A frame whose output does not decode (non-finite, degenerate rotation) is reported invalid and
 carries the last good pose instead: a valid frame is never NaN. A streamed sample that cannot be
 right (wrong length, non-finite, a zero quaternion or axis, a magnetic position beyond 1 m:
@@ -30,10 +34,12 @@ from fusionlab.fuser import Measurement, SampleScreen, StreamingFuser
 from fusionlab.geometry import Pose
 from fusionlab.types import EvoMapChain, Recording
 
+from .config import MagInput
 from .data import Chunk, PreparedRecording, SequenceArrays, build_sequence, collate
 from .features import (
     AnchorFeatureState,
     EvoFeatureState,
+    HallFeatureState,
     MagFeatureState,
     row_to_rotation,
     target_to_rotation,
@@ -107,7 +113,7 @@ def predict_recordings(model: EndoVMFuseNetModel, recordings: Sequence[Recording
             raise MethodError(f"this Endo-VMFuseNet uses the anchor (anchor mode "
                               f"'{model.anchor_mode.value}'): pass initial_pose",
                               recording=rec.name)
-        prep = PreparedRecording.from_recording(rec)
+        prep = PreparedRecording.from_recording(rec, model.mag_input, model.hall_full_scale_T)
         seqs.append(build_sequence(prep, 0, len(prep), model.rotation_rep, model.anchor_mode,
                                    anchor))
     raw = predict_sequences(model, seqs, batch_size=batch_size)
@@ -139,7 +145,12 @@ class DeepStream(StreamingFuser):
         self._cell = StepCell(self._model)
         self._evo = EvoFeatureState()
         self._chain = EvoMapChain()  # EVO's new maps chained, as the batch features see them
-        self._mag = MagFeatureState()
+        #: the magnetic stream the network reads (the other one is ignored) and its features
+        self._hall = model.mag_input is MagInput.HALL
+        self._mag_stream = "hall" if self._hall else "mag"
+        self._mag: MagFeatureState | HallFeatureState = (
+            HallFeatureState(model.hall_sensors, model.hall_full_scale_T) if self._hall
+            else MagFeatureState())
         self._anchor = None
         if initial_pose is not None and model.anchor_mode.uses_anchor:
             rep = model.rotation_rep if model.anchor_mode.has_base else None
@@ -155,16 +166,30 @@ class DeepStream(StreamingFuser):
         """Samples consumed as invalid or skipped, counted by reason."""
         return dict(self._screen.skipped)
 
+    def _hall_values(self, m: Measurement) -> np.ndarray:
+        """A streamed raw-reading sample as K floats: one of another length (or not numbers) is
+        consumed as a sample without usable readings and counted; a NaN or saturated reading
+        is masked alone by the features (:func:`deep.features.hall_usable`), not counted."""
+        k = self._model.hall_sensors
+        try:
+            values = np.asarray(m.values, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            values = np.empty(0)
+        if values.shape != (k,):
+            self._screen.count(f"hall: {values.size} values, not {k}")
+            return np.full(k, np.nan)
+        return values
+
     def push(self, m: Measurement) -> Pose | None:
-        if m.stream not in ("mag", "evo"):
-            return None  # other streams (hall) are not network inputs
+        if m.stream not in (self._mag_stream, "evo"):
+            return None  # the other magnetic stream (hall or mag) is not this network's input
         admitted = self._screen.admit(m)
         if admitted is None:
             return self._last_pose if m.stream == "evo" else None
         m = admitted
-        if m.stream == "mag":
-            self._cell.mag(self._norm_mag(self._mag.step(m.t, np.asarray(m.values),
-                                                         bool(m.valid))))
+        if m.stream == self._mag_stream:
+            values = self._hall_values(m) if self._hall else np.asarray(m.values)
+            self._cell.mag(self._norm_mag(self._mag.step(m.t, values, bool(m.valid))))
             return None
         values = self._chain.step(np.asarray(m.values), bool(m.valid))
         x = self._norm_evo(self._evo.step(m.t, values, bool(m.valid)))

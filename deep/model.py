@@ -24,6 +24,11 @@ training and batch inference. Streaming steps the same weights one sample at a t
 :class:`StepCell` (``torch.lstm_cell``, the geometry in float64 numpy), tested equal to batch.
 Input normalisation statistics and target scaling are buffers, saved in the state dict.
 
+The magnetic LSTM reads the solver's 5-DoF sample or, with :class:`~deep.config.MagInput`
+``HALL``, the array's raw readings in its place (:func:`deep.features.hall_layout`, normalised
+by :class:`HallNorm`); the rest of the network is the same, so the two inputs are compared with
+everything else equal.
+
 Beyond the paper (options of :class:`~deep.config.DeepConfig`): in the residual anchor modes the
 output is built on a *base pose*, EVO composed onto the initial pose; with ``camera_extrinsics``
 the base first goes through a hand-eye transform and EVO scale that the network holds per
@@ -43,10 +48,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .config import AnchorMode, DeepConfig, RotationRep
-from .features import ANCHOR_LAYOUT, EVO_LAYOUT, MAG_LAYOUT, Column
+from .config import AnchorMode, DeepConfig, MagInput, RotationRep
+from .features import ANCHOR_LAYOUT, EVO_LAYOUT, MAG_LAYOUT, Column, hall_layout
 
-__all__ = ["FeatureNorm", "NetInput", "NetState", "NetOutput", "EndoVMFuseNetModel",
+__all__ = ["FeatureNorm", "HallNorm", "NetInput", "NetState", "NetOutput", "EndoVMFuseNetModel",
            "StepCell"]
 
 
@@ -99,6 +104,48 @@ class FeatureNorm(nn.Module):
         return apply
 
 
+class HallNorm(FeatureNorm):
+    """:class:`FeatureNorm` of the raw-reading layout (:func:`deep.features.hall_layout`), whose
+    first ``n_readings`` columns are the readings: with ``log_ref`` > 0 each reading first
+    becomes its signed log-magnitude ``sign(b) log(1 + |b| / log_ref)``
+    (:class:`deep.config.HallScale` ``LOG``), then every column is normalised as
+    :class:`FeatureNorm` does (the readings by one shared scale,
+    :func:`deep.data.fit_normalization`). ``log_ref`` is a buffer, fitted on the training part
+    with the other statistics."""
+
+    log_ref: Tensor
+
+    def __init__(self, layout: tuple[Column, ...], n_readings: int) -> None:
+        super().__init__(layout)
+        self.n_readings = int(n_readings)
+        self.register_buffer("log_ref", torch.zeros(1))
+
+    def compress(self, x: Tensor) -> Tensor:
+        """The readings' columns through the signed log (``log_ref`` > 0), the rest as they are."""
+        ref = float(self.log_ref[0])
+        if ref <= 0:
+            return x
+        k = self.n_readings
+        b = x[..., :k]
+        return torch.cat([torch.sign(b) * torch.log1p(b.abs() / ref), x[..., k:]], dim=-1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(self.compress(x))
+
+    def numpy_fn(self) -> Callable[[np.ndarray], np.ndarray]:
+        base = super().numpy_fn()
+        ref, k = float(self.log_ref[0]), self.n_readings
+        if ref <= 0:
+            return base
+
+        def apply(row: np.ndarray) -> np.ndarray:
+            y = np.array(row, dtype=np.float64)
+            y[:k] = np.sign(y[:k]) * np.log1p(np.abs(y[:k]) / ref)
+            return base(y)
+
+        return apply
+
+
 @dataclass
 class NetInput:
     """One batch of (chunks of) sequences. B lanes, N frames, L magnetic samples.
@@ -111,7 +158,7 @@ class NetInput:
     """
 
     evo: Tensor  # (B, N, len(EVO_LAYOUT)) float32
-    mag: Tensor  # (B, L, len(MAG_LAYOUT)) float32
+    mag: Tensor  # (B, L, Fm) float32: the model's magnetic layout (pose or raw readings)
     mag_idx: Tensor  # (B, N) int64
     mag_len: Tensor | None = None  # (B,) int64
     anchor: Tensor | None = None
@@ -129,7 +176,7 @@ class NetInput:
 
 class NetState(NamedTuple):
     """Recurrent state of the three LSTMs (B, H), the carried last magnetic output (B, H) and
-    the carried last normalised magnetic input row (B, len(MAG_LAYOUT), read by the head skip)."""
+    the carried last normalised magnetic input row (B, Fm, read by the head skip)."""
 
     mag_h: Tensor
     mag_c: Tensor
@@ -216,19 +263,36 @@ class EndoVMFuseNetModel(nn.Module):
     target_shift: Tensor
     target_scale: Tensor
 
-    def __init__(self, config: DeepConfig, cameras: Sequence[str] = ()) -> None:
+    def __init__(self, config: DeepConfig, cameras: Sequence[str] = (),
+                 hall_sensors: int = 0) -> None:
+        """``cameras``: the training cameras (``camera_extrinsics``); ``hall_sensors``: the
+        number of raw readings per magnetic sample (``mag_input`` ``hall``: the training
+        data's, saved in the checkpoint beside the cameras)."""
         super().__init__()
         self.hidden_size = h = config.hidden_size
         self.rotation_rep: RotationRep = config.rotation
         self.anchor_mode: AnchorMode = config.anchor
         n_anchor = len(ANCHOR_LAYOUT) if config.anchor.uses_anchor else 0
         self.evo_norm = FeatureNorm(EVO_LAYOUT)
-        self.mag_norm = FeatureNorm(MAG_LAYOUT)
+        #: what the magnetic LSTM reads, and (raw readings) how many and when one is saturated
+        self.mag_input: MagInput = config.mag_input
+        self.hall_full_scale_T = float(config.hall_full_scale_T)
+        self.hall_sensors = int(hall_sensors) if self.mag_input is MagInput.HALL else 0
+        if self.mag_input is MagInput.HALL:
+            if self.hall_sensors < 1:
+                raise ValueError("a network on the raw Hall readings needs their number "
+                                 f"(hall_sensors >= 1, got {hall_sensors})")
+            self.mag_layout = hall_layout(self.hall_sensors)
+            self.mag_norm: FeatureNorm = HallNorm(self.mag_layout, self.hall_sensors)
+        else:
+            self.mag_layout = MAG_LAYOUT
+            self.mag_norm = FeatureNorm(MAG_LAYOUT)
+        self.n_mag = n_mag = len(self.mag_layout)
         self.anchor_norm = FeatureNorm(ANCHOR_LAYOUT) if n_anchor else None
-        self.mag_lstm = nn.LSTM(len(MAG_LAYOUT), h, batch_first=True)
+        self.mag_lstm = nn.LSTM(n_mag, h, batch_first=True)
         self.evo_lstm = nn.LSTM(len(EVO_LAYOUT), h, batch_first=True)
         self.mag_to_core = bool(config.mag_to_core)
-        n_core_mag = len(MAG_LAYOUT) if self.mag_to_core else 0
+        n_core_mag = n_mag if self.mag_to_core else 0
         self.body_rotation = bool(config.body_rotation)
         self.base_input = bool(config.base_input)
         # extras read by the core LSTM and the head skip: the axis feature, the base position
@@ -237,7 +301,7 @@ class EndoVMFuseNetModel(nn.Module):
         self.drop_in = nn.Dropout(config.dropout)
         self.drop_out = nn.Dropout(config.dropout)
         self.head_skip = bool(config.head_skip)
-        n_skip = (len(MAG_LAYOUT) + n_anchor + n_extra) if self.head_skip else 0
+        n_skip = (n_mag + n_anchor + n_extra) if self.head_skip else 0
         self.head = nn.Linear(h + n_skip, 3 + (3 if self.body_rotation else config.rotation.dim))
         self.residual = config.anchor.has_base
         self.residual_translation = config.anchor is AnchorMode.RESIDUAL
@@ -312,7 +376,7 @@ class EndoVMFuseNetModel(nn.Module):
     def initial_state(self, batch: int, device: torch.device | str | None = None) -> NetState:
         dev = device if device is not None else self.target_shift.device
         z = torch.zeros(batch, self.hidden_size, device=dev)
-        zx = torch.zeros(batch, len(MAG_LAYOUT), device=dev)
+        zx = torch.zeros(batch, self.n_mag, device=dev)
         return NetState(z, z, z, zx, z, z, z, z)
 
     # --- sub-steps ------------------------------------------------------------------------------
@@ -503,7 +567,7 @@ class StepCell:
         if self._body_rotation:
             self._axis_map, self._axis_bias = f64(model.axis_map), f64(model.axis_bias)
         # float32 inputs, written in place (torch reads them through the shared memory)
-        n_mag = len(MAG_LAYOUT)
+        n_mag = model.n_mag
         self._mag_in = np.zeros((1, n_mag), np.float32)
         self._evo_in = np.zeros((1, len(EVO_LAYOUT)), np.float32)
         self._core_in = np.zeros((1, model.core_lstm.input_size), np.float32)

@@ -58,6 +58,7 @@ from .data import (
     build_sequence,
     epoch_batches,
     fit_normalization,
+    hall_sensor_count,
     init_head_skip,
     recordings_fingerprint,
     sample_sequences,
@@ -267,14 +268,18 @@ def _train(train: Sequence[Recording], validation: Sequence[Recording], config: 
     train_fp = recordings_fingerprint(train)
     val_fp = recordings_fingerprint(validation)
     train_val_fp = recordings_fingerprint(list(train) + list(validation))
-    preps = [PreparedRecording.from_recording(r) for r in train]
-    val_seqs = _val_sequences([PreparedRecording.from_recording(r) for r in validation], config,
-                              preps)
+
+    def prepare(r: Recording) -> PreparedRecording:
+        return PreparedRecording.from_recording(r, config.mag_input, config.hall_full_scale_T)
+
+    preps = [prepare(r) for r in train]
+    val_seqs = _val_sequences([prepare(r) for r in validation], config, preps)
     rep = config.rotation
 
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    model = EndoVMFuseNetModel(config, cameras=sorted({p.camera for p in preps if p.camera}))
+    model = EndoVMFuseNetModel(config, cameras=sorted({p.camera for p in preps if p.camera}),
+                               hall_sensors=hall_sensor_count(preps))
     fit_normalization(model, preps, config)
     if config.head_skip and config.anchor is not AnchorMode.RESIDUAL:
         # residual mode keeps its zero head (anchored EVO): a linear warm start on EVO's
