@@ -484,7 +484,8 @@ def compare(
     ``dataset`` is a :class:`Dataset` or the path of its HDF5 file (workers load the file; an
     in-memory dataset is written to a temporary file first when ``workers > 1``). ``methods``
     are registry names, unfitted :class:`Fuser` instances or :class:`MethodEntry` objects
-    (default: every registry method, both modes). ``workers`` defaults to
+    (default: every registry method in compare's default list, both modes:
+    :func:`fusionlab.registry.method_names` ``default_only``). ``workers`` defaults to
     :func:`default_workers`. With ``out_dir``, the report folder is written there atomically
     (:func:`evaluation.report.write_report`). Bad arguments (unknown split, method, duplicate
     name) raise :class:`~fusionlab.errors.ConfigError` before anything runs.
@@ -506,7 +507,8 @@ def compare(
         # is bounded by what is held, the test parts (without raw readings) and the estimates
         dataset = open_dataset(path)
     dataset.split(split)  # unknown split: ConfigError now
-    entries = [MethodEntry.coerce(m) for m in (method_names() if methods is None else methods)]
+    names = method_names(default_only=True) if methods is None else methods
+    entries = [MethodEntry.coerce(m) for m in names]
     if not entries:
         raise ConfigError("no methods to compare")
     seen: set[str] = set()

@@ -43,6 +43,8 @@ class MethodSpec:
     group: str = "classical"
     #: whether the registry offers ``<name>-unanchored`` (run without the initial pose)
     has_unanchored: bool = False
+    #: whether ``fusionlab compare`` runs it when no methods are named (False: only by name)
+    in_default: bool = True
 
 
 METHODS: dict[str, MethodSpec] = {
@@ -79,18 +81,24 @@ METHODS: dict[str, MethodSpec] = {
         MethodSpec("endo-vmfusenet-unanchored", "deep.fuser:EndoVMFuseNetUnanchored",
                    "the paper's network without the initial pose (sensitivity variant)",
                    group="deep"),
+        MethodSpec("endo-vmfusenet-hall", "deep.fuser:EndoVMFuseNetHall",
+                   "the paper's network (as endo-vmfusenet) reading the 64 raw Hall readings in "
+                   "place of the solver's pose", group="deep", in_default=False),
     )
 }
 
 
-def method_names(*, include_uncalibrated: bool = True, include_unanchored: bool = True
-                 ) -> list[str]:
-    """Every registry name, calibrated modes first, then uncalibrated, then unanchored."""
-    names = list(METHODS)
+def method_names(*, include_uncalibrated: bool = True, include_unanchored: bool = True,
+                 default_only: bool = False) -> list[str]:
+    """Every registry name, calibrated modes first, then uncalibrated, then unanchored;
+    ``default_only``: those ``fusionlab compare`` runs when none are named
+    (:attr:`MethodSpec.in_default`)."""
+    specs = {n: s for n, s in METHODS.items() if s.in_default or not default_only}
+    names = list(specs)
     if include_uncalibrated:
-        names += [n + UNCALIBRATED_SUFFIX for n, s in METHODS.items() if s.has_uncalibrated]
+        names += [n + UNCALIBRATED_SUFFIX for n, s in specs.items() if s.has_uncalibrated]
     if include_unanchored:
-        names += [n + UNANCHORED_SUFFIX for n, s in METHODS.items() if s.has_unanchored]
+        names += [n + UNANCHORED_SUFFIX for n, s in specs.items() if s.has_unanchored]
     return names
 
 

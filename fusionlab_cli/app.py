@@ -152,7 +152,8 @@ def methods() -> None:
         also = [name + suffix for suffix, has in ((UNCALIBRATED_SUFFIX, spec.has_uncalibrated),
                                                   (UNANCHORED_SUFFIX, spec.has_unanchored)) if has]
         modes = f" (also {', '.join(also)})" if also else ""
-        typer.echo(f"{name:<{width}}  {spec.description}{modes}")
+        by_name = "" if spec.in_default else " [compare runs it only by name]"
+        typer.echo(f"{name:<{width}}  {spec.description}{modes}{by_name}")
 
 
 @app.command()
