@@ -180,9 +180,14 @@ class DeepConfig:
     #: what the magnetic LSTM reads: the solver's pose (paper) or the raw Hall readings
     mag_input: MagInput = option(MagInput.POSE, "magnetic input: pose (the 5-DoF solver's "
                                                 "output, paper) or hall (the raw B_z readings)")
-    #: ``MagInput.HALL`` only: the normalisation of the readings (:class:`HallScale`)
-    hall_scale: HallScale = option(HallScale.LOG, "hall input: normalisation of the readings, "
-                                                  "log (signed log-magnitude) or linear")
+    #: ``MagInput.HALL`` only: the normalisation of the readings (:class:`HallScale`). Chosen
+    #: on the validation part of the benchmark (development seed 0), the paper's configuration
+    #: otherwise, 60 epochs each, best epoch kept: linear 4.406 mm / 10.03 deg (epoch 14),
+    #: log 4.412 mm / 10.01 deg (epoch 14). A tie; the lower validation loss and translation
+    #: (the criterion fixed before the runs) and the simpler map decide for linear
+    hall_scale: HallScale = option(HallScale.LINEAR, "hall input: normalisation of the readings, "
+                                                     "linear (one shared scale) or log (signed "
+                                                     "log-magnitude)")
     #: ``MagInput.HALL`` only: a reading whose magnitude reaches this is saturated (the sensor
     #: at its rail, or garbage) and masked as a missing one; the default is the range of a
     #: common Hall sensor, far above what the benchmark's magnet gives (at most 0.33 mT)

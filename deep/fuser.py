@@ -5,7 +5,7 @@ is :func:`deep.provider.obtain`, the one provider of a deep method's weights: a 
 checkpoint under ``deep/checkpoints`` (or one cached by ``fusionlab compare`` under
 :func:`fusionlab.paths.checkpoint_cache_dir`) trained on these recordings with a compatible
 config (:func:`deep.provider.match_checkpoint`), else training now and caching, as the
-context's :class:`~fusionlab.fuser.DeepPolicy` allows. The two registered configurations are
+context's :class:`~fusionlab.fuser.DeepPolicy` allows. The registered configurations are
 :mod:`deep.variants`. Plain ``fit(train)`` (the Fuser API, without a context) loads a fitting
 checkpoint the same way when ``checkpoint='auto'``, else trains on the training recordings
 only: the last ``config.val_fraction`` of each is carved off for early stopping
@@ -24,7 +24,7 @@ magnet axis); baselines on the same data: magnetic-only 2.99 / - / 4.06, evo-onl
 4.35 / 3.27 / 2.74, a least-squares linear map of the raw magnetic sample to the body position
 3.00 mm (so 3 mm is what "learning T_WS and the lever arm" alone gives).
 
-Three configurations are registered and shipped (:mod:`deep.variants`):
+Four configurations are registered and shipped (:mod:`deep.variants`):
 
 - ``endo-vmfusenet`` (``benchmark-paper.pt``, :data:`deep.config.PAPER_CONFIG`): the paper's
   network given the initial pose every method gets, the motion composed from it (anchor
@@ -35,6 +35,13 @@ Three configurations are registered and shipped (:mod:`deep.variants`):
   L2 loss averages over roll, which also corrupts the axis. That is a learning failure, not
   physics: roll is observable without an anchor once the magnet axis turns (the unanchored EKF
   recovers it; docs/conventions.md, "The one piece of ground truth a method gets").
+- ``endo-vmfusenet-hall`` (``benchmark-hall.pt``, :data:`deep.config.HALL_CONFIG`): the paper's
+  configuration, anchored as ``endo-vmfusenet``, with the 64 raw Hall readings in place of the
+  solver's pose as its magnetic input (``mag_input``; docs/conventions.md, "Deep methods").
+  5.36 / 7.57 / 6.25 against the pose input's 5.30 / 7.55 / 6.26: the network does as well
+  without the solver, and as badly. In this configuration its output stays anchored EVO plus a
+  small correction whichever magnetic input it reads (the untrained network, anchored EVO with
+  identity calibration, gives 5.52 / 8.52 / 7.08).
 - ``endo-vmfusenet-anchored`` (``benchmark-anchored.pt``, :data:`deep.config.ANCHORED_CONFIG`):
   beyond the paper. 2.49 / 4.11 / 3.18: it beats both single sensors in translation (by 16 %
   and 43 %) and magnetic-only in direction (by 22 %), and does not beat evo-only in rotation
@@ -163,9 +170,10 @@ from .provider import (
     match_checkpoint,
     obtain,
 )
-from .variants import ANCHORED, PAPER, UNANCHORED, DeepVariant
+from .variants import ANCHORED, HALL, PAPER, UNANCHORED, DeepVariant
 
 __all__ = ["EndoVMFuseNet", "EndoVMFuseNetAnchored", "EndoVMFuseNetUnanchored",
+           "EndoVMFuseNetHall",
            "CheckpointMatch", "checkpoint_dirs",
            "find_checkpoint", "find_shipped_checkpoint", "match_checkpoint"]
 
@@ -338,3 +346,12 @@ class EndoVMFuseNetUnanchored(EndoVMFuseNet):
 
     variant = UNANCHORED
     name = UNANCHORED.name
+
+
+class EndoVMFuseNetHall(EndoVMFuseNet):
+    """The paper's configuration on the raw readings (:data:`deep.variants.HALL`,
+    :data:`deep.config.HALL_CONFIG`): the magnetic LSTM reads the ``hall`` stream's readings in
+    place of the 5-DoF solver's pose, everything else as ``endo-vmfusenet``."""
+
+    variant = HALL
+    name = HALL.name

@@ -14,9 +14,9 @@ from typing import Any
 
 from fusionlab.errors import ConfigError
 
-from .config import ANCHORED_CONFIG, PAPER_CONFIG, UNANCHORED_CONFIG, DeepConfig
+from .config import ANCHORED_CONFIG, HALL_CONFIG, PAPER_CONFIG, UNANCHORED_CONFIG, DeepConfig
 
-__all__ = ["DeepVariant", "PAPER", "ANCHORED", "UNANCHORED", "VARIANTS", "variant"]
+__all__ = ["DeepVariant", "PAPER", "ANCHORED", "UNANCHORED", "HALL", "VARIANTS", "variant"]
 
 
 @dataclass(frozen=True)
@@ -53,9 +53,14 @@ ANCHORED = DeepVariant("endo-vmfusenet-anchored", "anchored", ANCHORED_CONFIG,
 UNANCHORED = DeepVariant("endo-vmfusenet-unanchored", "unanchored", UNANCHORED_CONFIG,
                          "benchmark.pt",
                          "the paper's network without the initial pose (sensitivity variant)")
+#: The paper's configuration with the raw Hall readings in place of the solver's pose
+#: (:data:`deep.config.HALL_CONFIG`): does the network need the solver?
+HALL = DeepVariant("endo-vmfusenet-hall", "hall", HALL_CONFIG, "benchmark-hall.pt",
+                   "the paper's configuration with the 64 raw Hall readings in place of the "
+                   "solver's pose")
 
 #: Every variant by registry name, in the registry's order.
-VARIANTS: dict[str, DeepVariant] = {v.name: v for v in (PAPER, ANCHORED, UNANCHORED)}
+VARIANTS: dict[str, DeepVariant] = {v.name: v for v in (PAPER, ANCHORED, UNANCHORED, HALL)}
 
 
 def variant(name: str) -> DeepVariant:

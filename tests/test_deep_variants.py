@@ -12,7 +12,7 @@ from deep.checkpoint import SHIPPED_DIR
 from deep.config import ANCHORED_CONFIG, AnchorMode, DeepConfig
 from deep.fuser import EndoVMFuseNet
 from deep.provider import obtain
-from deep.variants import ANCHORED, PAPER, UNANCHORED, VARIANTS, variant
+from deep.variants import ANCHORED, HALL, PAPER, UNANCHORED, VARIANTS, variant
 from fusionlab.errors import ConfigError, UnavailableError
 from fusionlab.fuser import DeepPolicy, FitContext
 from fusionlab.options import option_specs
@@ -41,6 +41,16 @@ def test_one_variant_per_deep_registry_entry() -> None:
     assert make_method(ANCHORED.name, {"hidden_size": 8}).deep_config == \
         ANCHORED_CONFIG.with_(hidden_size=8)
     assert make_method(ANCHORED.name, DeepConfig()).deep_config == DeepConfig()
+
+
+def test_the_raw_reading_variant_runs_only_when_named() -> None:
+    """``endo-vmfusenet-hall`` is registered (group deep, ``--variant hall``) but not in the
+    methods ``fusionlab compare`` runs when none are named: the list is what it was."""
+    from fusionlab.registry import method_names
+
+    assert variant("hall") is HALL and METHODS[HALL.name].group == "deep"
+    assert HALL.name in method_names() and HALL.name not in method_names(default_only=True)
+    assert method_names(default_only=True) == [n for n in method_names() if n != HALL.name]
 
 
 def test_variants_are_found_by_registry_name_or_train_key() -> None:
