@@ -9,13 +9,16 @@ of the data model (docs/conventions.md); it is not the physical simulator.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fusionlab.geometry import Pose
 from fusionlab.types import EVO_COLUMNS, MAG_COLUMNS, Recording, RecordingMeta, Stream, Trajectory
 
-__all__ = ["synthetic_recording", "synthetic_set", "train_synthetic"]
+__all__ = ["synthetic_recording", "synthetic_set", "train_synthetic", "untrained_fuser"]
 
 _T_WS = Pose(np.array([0.01, -0.02, 0.12]), Rotation.from_euler("xyz", [180.0, 0.0, 5.0],
                                                                   degrees=True))
@@ -119,3 +122,29 @@ def train_synthetic(config: dict, n_train: int = 4, n_frames: int = 200,
         if ctx is not None:
             distributed.finish()
 
+
+def untrained_fuser(config: Any, train: Sequence[Recording], *, cameras: Sequence[str] = (),
+                    head_std: float = 0.1, seed: int = 0) -> Any:
+    """An untrained :class:`deep.fuser.EndoVMFuseNet` of ``config`` behind the Fuser API, its
+    normalisation fitted on ``train`` and its head drawn from N(0, ``head_std``) (a residual
+    head starts at zero, which would hide the network behind its base pose): what the tests of
+    batch against streaming run, without training. ``cameras``: the learnt extrinsics' rows."""
+    import torch
+
+    from .checkpoint import Checkpoint
+    from .data import PreparedRecording, fit_normalization, hall_sensor_count
+    from .fuser import EndoVMFuseNet
+    from .model import EndoVMFuseNetModel
+
+    torch.manual_seed(seed)
+    preps = [PreparedRecording.from_recording(r, config.mag_input, config.hall_full_scale_T)
+             for r in train]
+    model = EndoVMFuseNetModel(config, cameras=cameras, hall_sensors=hall_sensor_count(preps))
+    fit_normalization(model, preps, config)
+    with torch.no_grad():
+        for p in model.head.parameters():
+            p.normal_(0.0, head_std)
+    fuser = EndoVMFuseNet(config, checkpoint=None)
+    fuser._use(Checkpoint(model.eval(), config, 0.01), None)
+    fuser._fitted = True
+    return fuser

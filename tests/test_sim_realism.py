@@ -375,13 +375,9 @@ def test_the_report_sets_the_sensors_beside_their_cited_figures(realistic_small)
 def test_deep_streaming_equals_batch_across_new_maps(realistic_small) -> None:
     """The networks see EVO's new maps chained into the first map's frame
     (fusionlab.types.chain_evo_maps), in the batch features and the stream alike."""
-    import torch
-
     from deep.bench import stream_measurements
     from deep.config import ANCHORED_CONFIG
-    from deep.data import PreparedRecording, fit_normalization
-    from deep.fuser import EndoVMFuseNet
-    from deep.model import EndoVMFuseNetModel
+    from deep.testing import untrained_fuser
     from fusionlab.types import EvoMapChain, chain_evo_maps
 
     train, test = realistic_small
@@ -394,17 +390,7 @@ def test_deep_streaming_equals_batch_across_new_maps(realistic_small) -> None:
         prev = np.flatnonzero(ok[:s])[-1]
         np.testing.assert_allclose(chained[s], chained[prev], atol=1e-12)
     cfg = replace(ANCHORED_CONFIG, hidden_size=12)
-    torch.manual_seed(0)
-    model = EndoVMFuseNetModel(cfg, cameras=[test.meta.camera])
-    fit_normalization(model, [PreparedRecording.from_recording(r) for r in train], cfg)
-    with torch.no_grad():
-        for p in model.head.parameters():
-            p.normal_(0.0, 0.1)
-    from deep.checkpoint import Checkpoint
-
-    fuser = EndoVMFuseNet(cfg, checkpoint=None)
-    fuser._use(Checkpoint(model.eval(), cfg, 0.01), None)
-    fuser._fitted = True
+    fuser = untrained_fuser(cfg, train, cameras=[test.meta.camera])
     # a part as the harness cuts it (the stream and the batch differ on a recording's first
     # frames when a magnetic sample precedes the first frame, with or without new maps)
     part = test.slice_time(8.0, float(test.frame_times[-1]) + 1.0)
