@@ -35,7 +35,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
 from fusionlab.errors import ConfigError
 from fusionlab.progress import ProgressFn, noop_progress
@@ -46,7 +46,7 @@ from .stats import Interval
 from .units import FRAME_SETS, UnitTable, concat, length_interval, paired, pooled_interval
 
 __all__ = ["DEVELOPMENT_SEEDS", "FINAL_SEEDS", "STUDY_FORMAT", "StudyCell", "StudyResult",
-           "CellStore",
+           "CellStore", "StoredCell", "run_stored",
            "parse_seeds", "run_cell", "run_grid", "summarise", "write_study_report",
            "check_study_target", "BACKENDS"]
 
@@ -179,26 +179,43 @@ def _entries(cell: StudyCell) -> list[Any]:
     return out
 
 
+class StoredCell(Protocol):
+    """What :class:`CellStore` and :func:`run_stored` need of a cell: its stored identity (a
+    JSON-ready mapping; a ``preset`` and ``seed`` in it name the file) and a label."""
+
+    @property
+    def label(self) -> str: ...
+
+    def key_fields(self) -> dict[str, Any]: ...
+
+
 class CellStore:
-    """Finished cells on disk, so that a study that stops (interrupted, out of time) resumes
+    """Finished cells on disk, so that a grid that stops (interrupted, out of time) resumes
     where it was: running the same command again reuses every stored cell and runs the rest.
 
-    One JSON file per cell, named by a hash of the cell (preset, seed, split, methods, deep
-    policy, training seed), written atomically when the cell finishes. A stored cell is a
-    result of the code that ran it: after changing a method, remove the folder (or pass
-    another) so that nothing stale is reused.
+    One JSON file per cell, named by a hash of the cell's :meth:`~StoredCell.key_fields` (a
+    study's: preset, seed, split, methods, deep policy, training seed; a regime map's, its two
+    factors' values too), written atomically when the cell finishes. Any cell with
+    ``key_fields()`` is stored (:class:`StoredCell`); its result is a JSON-ready mapping whose
+    ``"cell"`` is those fields. A stored cell is a result of the code that ran it: after
+    changing a method, remove the folder (or pass another) so that nothing stale is reused.
     """
 
     def __init__(self, directory: str | os.PathLike[str]) -> None:
         self.directory = Path(directory)
 
-    def path(self, cell: StudyCell) -> Path:
+    def _path(self, key: Mapping[str, Any]) -> Path:
         import hashlib
 
-        key = hashlib.sha256(json.dumps(cell.key_fields(), sort_keys=True).encode()).hexdigest()
-        return self.directory / f"{cell.preset}-seed{cell.seed}-{key[:16]}.json"
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
+        stem = f"{key['preset']}-seed{key['seed']}" if "preset" in key and "seed" in key \
+            else "cell"
+        return self.directory / f"{stem}-{digest[:16]}.json"
 
-    def load(self, cell: StudyCell) -> dict[str, Any] | None:
+    def path(self, cell: StoredCell) -> Path:
+        return self._path(cell.key_fields())
+
+    def load(self, cell: StoredCell) -> dict[str, Any] | None:
         p = self.path(cell)
         try:
             d = json.loads(p.read_text())
@@ -210,20 +227,25 @@ class CellStore:
     def save(self, result: Mapping[str, Any]) -> None:
         from fusionlab.io.atomic import atomic_write
 
-        cell = StudyCell.from_fields(result["cell"])
         self.directory.mkdir(parents=True, exist_ok=True)
-        with atomic_write(self.path(cell)) as tmp:
+        with atomic_write(self._path(result["cell"])) as tmp:
             tmp.write_text(json.dumps(result, allow_nan=False))
 
 
-def run_grid(cells: Sequence[StudyCell], *, backend: str = "ray", address: str | None = None,
-             workers: int | None = None, progress: ProgressFn = noop_progress,
-             store: CellStore | None = None) -> list[dict[str, Any]]:
-    """Run every cell; results in the order of ``cells`` whatever the backend. With ``store``,
-    cells it holds are reused and every finished cell is stored as soon as it finishes."""
+C = TypeVar("C", bound=StoredCell)
+
+
+def run_stored(fn: Callable[..., dict[str, Any]], cells: Sequence[C], *, backend: str = "ray",
+               address: str | None = None, workers: int | None = None,
+               progress: ProgressFn = noop_progress, store: CellStore | None = None,
+               noun: str = "cells", task_progress: bool = False) -> list[dict[str, Any]]:
+    """``fn`` on every cell through :func:`evaluation.engine.run_tasks`; results in the order
+    of ``cells`` whatever the backend. With ``store``, cells it holds are reused (marked
+    ``"reused"``) and every finished cell is stored as soon as it finishes. ``fn`` returns the
+    cell's JSON-ready result with ``"cell": cell.key_fields()``."""
     check_backend(backend, address=address, workers=workers)
     if not cells:
-        raise ConfigError("the study has no cells")
+        raise ConfigError(f"there are no {noun} to run")
     done: dict[int, dict[str, Any]] = {}
     if store is not None:
         for i, c in enumerate(cells):
@@ -231,7 +253,7 @@ def run_grid(cells: Sequence[StudyCell], *, backend: str = "ray", address: str |
             if r is not None:
                 done[i] = {**r, "reused": True}
         if done:
-            progress(0, len(cells), f"{len(done)} of {len(cells)} cells reused from "
+            progress(0, len(cells), f"{len(done)} of {len(cells)} {noun} reused from "
                                     f"{store.directory}")
     todo = [c for i, c in enumerate(cells) if i not in done]
 
@@ -240,14 +262,27 @@ def run_grid(cells: Sequence[StudyCell], *, backend: str = "ray", address: str |
             store.save(r)
 
     if todo:
-        ran = run_tasks(run_cell, todo, backend=backend, address=address, workers=workers,
-                        progress=progress, label=lambda c: c.label, noun="cells",
-                        on_done=on_done)
+        ran = run_tasks(fn, todo, backend=backend, address=address, workers=workers,
+                        progress=progress, label=lambda c: c.label, noun=noun,
+                        on_done=on_done, task_progress=task_progress)
         it = iter(ran)
         for i in range(len(cells)):
             if i not in done:
                 done[i] = next(it)
     return [done[i] for i in range(len(cells))]
+
+
+def run_grid(cells: Sequence[StudyCell], *, backend: str = "ray", address: str | None = None,
+             workers: int | None = None, progress: ProgressFn = noop_progress,
+             store: CellStore | None = None) -> list[dict[str, Any]]:
+    """Run every cell (:func:`run_cell`); results in the order of ``cells`` whatever the
+    backend. With ``store``, cells it holds are reused and every finished cell is stored as soon
+    as it finishes (:func:`run_stored`)."""
+    check_backend(backend, address=address, workers=workers)
+    if not cells:
+        raise ConfigError("the study has no cells")
+    return run_stored(run_cell, cells, backend=backend, address=address, workers=workers,
+                      progress=progress, store=store)
 
 
 # ----------------------------------------------------------------------------------------------
