@@ -74,6 +74,7 @@ __all__ = [
     "check_values",
     "check_seed",
     "sweep_config",
+    "check_factor_acts",
     "misaligned_lab",
 ]
 
@@ -217,6 +218,25 @@ def sweep_config(kind: SweepKind | str, value: float, base: SimConfig | None = N
     if kind in realism:
         return realism[kind](base, value)
     return base
+
+
+def check_factor_acts(kind: SweepKind | str, values: Sequence[float], base: SimConfig,
+                      preset: str, *, noise_target: NoiseTarget | str = NoiseTarget.BOTH) -> None:
+    """ConfigError when ``values`` of ``kind`` all simulate the same data on ``base`` (the
+    configuration of the preset named ``preset``): a factor that scales error sources the preset
+    does not have (``mag-axis`` on the benchmark, whose magnet has no image, hysteresis or
+    magnetization deviation) would give one result many times over. The calibration level acts
+    on the lab set-up, never on ``base``, and is not checked; neither is a single value."""
+    kind = parse_enum(SweepKind, kind, "sweep kind")
+    if kind is SweepKind.CALIBRATION or len(values) < 2:
+        return
+    configs = [sweep_config(kind, v, base, noise_target=noise_target) for v in values]
+    if all(c == configs[0] for c in configs[1:]):
+        spec = FACTORS[kind]
+        shown = ", ".join(f"{spec.display(v):g}" for v in values)
+        raise ConfigError(f"{kind.value} at {shown} {spec.display_unit} simulates the same data "
+                          f"on the preset '{preset}' (it has none of what the factor scales: "
+                          f"{spec.description}); use a preset that has it (e.g. realistic)")
 
 
 def misaligned_lab(lab: LabSetup, level: float, seed: int) -> LabSetup:
