@@ -15,6 +15,7 @@ of a sweep.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -36,7 +37,7 @@ from fusionlab.types import Dataset
 from .factors import FACTORS, NoiseTarget, SweepKind, check_seed, misaligned_lab, sweep_config
 
 __all__ = ["SPLIT", "SWEEP_PRESETS", "resolve_preset", "recording_seed", "simulate_sweep_dataset",
-           "truth_summary"]
+           "simulate_factors_dataset", "truth_summary"]
 
 SPLIT = "paper"
 #: Tag of the random stream of a sweep's recordings (an arbitrary, fixed constant).
@@ -90,25 +91,55 @@ def simulate_sweep_dataset(kind: SweepKind | str, value: float | None, *,
     """
     kind = parse_enum(SweepKind, kind, "sweep kind")
     p = resolve_preset(preset)
+    tag = "nominal" if value is None else f"{FACTORS[kind].display(value):g}"
+    attrs: dict[str, Any] = {
+        "preset": p.name, "sweep": kind.value, "sweep_value": value,
+        "description": f"{kind.value} sweep at {tag} ({FACTORS[kind].display_unit}) on "
+                       f"{p.name}: {p.description}"}
+    if kind is SweepKind.NOISE:
+        attrs["noise_target"] = parse_enum(NoiseTarget, noise_target, "noise target").value
+    return simulate_factors_dataset(() if value is None else ((kind, value),), preset=p,
+                                    seed=seed, noise_target=noise_target, progress=progress,
+                                    name=f"{p.name}-{kind.value}-{tag}", attrs=attrs)
+
+
+def simulate_factors_dataset(factors: Sequence[tuple[SweepKind | str, float]], *,
+                             preset: str | Preset = "sweep-small", seed: int = 0,
+                             noise_target: NoiseTarget | str = NoiseTarget.BOTH,
+                             progress: ProgressFn = noop_progress, name: str | None = None,
+                             attrs: Mapping[str, Any] | None = None) -> Dataset:
+    """The dataset with every factor of ``factors`` set (each a ``(kind, value)``, composed in
+    that order with :func:`~evaluation.sweeps.factors.sweep_config`; a calibration level
+    misaligns the lab): one sweep value, or one cell of a regime map.
+
+    Lab from ``seed`` (as :func:`fusionlab.sim.simulate_preset` draws it), recordings from
+    :func:`recording_seed`: the same motions whatever the factors; splits like the preset's
+    (``paper`` split only). ``name`` and ``attrs`` default to the factors' values.
+    """
+    p = resolve_preset(preset)
     seed = check_seed(seed)
-    config = p.config if value is None else sweep_config(kind, value, p.config,
-                                                        noise_target=noise_target)
+    set_ = [(parse_enum(SweepKind, k, "sweep kind"), v) for k, v in factors]
+    config = p.config
+    for kind, value in set_:
+        config = sweep_config(kind, value, config, noise_target=noise_target)
     lab = draw_lab(config, seed)
-    if kind is SweepKind.CALIBRATION and value is not None:
-        lab = misaligned_lab(lab, value, seed)
+    for kind, value in set_:
+        if kind is SweepKind.CALIBRATION:
+            lab = misaligned_lab(lab, value, seed)
     rec_seed = recording_seed(seed)
     recordings = simulate_recordings(config, lab, seed=rec_seed, stomachs=p.stomachs,
                                      cameras=p.cameras, n_frames=p.n_frames, progress=progress)
     splits = make_splits(recordings, test_fraction=p.test_fraction,
                          validation_fraction=p.validation_fraction, unseen_test_stomachs=())
-    tag = "nominal" if value is None else f"{FACTORS[kind].display(value):g}"
-    attrs = {"seed": seed, "recording_seed": rec_seed, "generator": "fusionlab.sim",
-             "preset": p.name, "sweep": kind.value, "sweep_value": value,
-             "description": f"{kind.value} sweep at {tag} ({FACTORS[kind].display_unit}) on "
-                            f"{p.name}: {p.description}"}
-    if kind is SweepKind.NOISE:
-        attrs["noise_target"] = parse_enum(NoiseTarget, noise_target, "noise target").value
-    return Dataset(f"{p.name}-{kind.value}-{tag}", {r.name: r for r in recordings}, splits, attrs)
+    tags = [f"{k.value}-{FACTORS[k].display(v):g}" for k, v in set_]
+    if attrs is None:
+        shown = ", ".join(f"{k.value} {FACTORS[k].display(v):g} {FACTORS[k].display_unit}"
+                          for k, v in set_) or "nominal"
+        attrs = {"preset": p.name, "factors": {k.value: v for k, v in set_},
+                 "description": f"{shown} on {p.name}: {p.description}"}
+    out = {"seed": seed, "recording_seed": rec_seed, "generator": "fusionlab.sim", **attrs}
+    return Dataset(name or "-".join([p.name, *tags] if tags else [p.name, "nominal"]),
+                   {r.name: r for r in recordings}, splits, out)
 
 
 def _angle_deg(r: Rotation) -> float:

@@ -30,7 +30,14 @@ from .deep_plan import (
     _plan_facts,
     _prepare_model,
 )
-from .factors import FACTORS, NoiseTarget, SweepKind, check_seed, check_values
+from .factors import (
+    FACTORS,
+    NoiseTarget,
+    SweepKind,
+    check_factor_acts,
+    check_seed,
+    check_values,
+)
 from .io import write_sweep
 from .model import SweepPoint, SweepResult
 from .options import DEEP_METHOD, DeepTraining, SweepOptions, _deep_names, default_methods
@@ -140,22 +147,19 @@ class _ValueTask:
     label: str
 
 
-def _run_value(task: _ValueTask, progress: ProgressFn = noop_progress
-               ) -> tuple[SweepPoint, list[str]]:
-    """One value: simulate its data, run the methods on them (a deep method trained per value
-    trains here), score and judge. Returns the point and its notes."""
+def _run_methods(ds: Dataset, entries: Sequence[MethodEntry], plans: Mapping[str, _DeepPlan],
+                 checkpoints: Mapping[str, bytes], workers: int | None, label: str,
+                 progress: ProgressFn = noop_progress
+                 ) -> tuple[ComparisonResult | None, list[str]]:
+    """The methods on one simulated dataset, as a sweep value or a regime cell runs them
+    (compare on the ``paper`` split; a deep method trained per value trains here, one trained
+    once arrives as its checkpoint's bytes). None when there is nothing to run."""
     from ..harness import CompareOptions, DeepPolicy, compare
 
-    t0 = time.perf_counter()
-    progress(0, 1, "simulate")
-    ds = simulate_sweep_dataset(task.kind, task.value, preset=task.preset, seed=task.seed,
-                                noise_target=task.noise_target)
-    notes: list[str] = []
-    result = None
     with tempfile.TemporaryDirectory(prefix="fusionlab-sweep-value-") as tmp:
         deep_entries = []
-        for name, plan in task.plans.items():
-            data = task.checkpoints.get(name)
+        for name, plan in plans.items():
+            data = checkpoints.get(name)
             if data is not None:
                 path = Path(tmp) / f"{name}.pt"
                 path.write_bytes(data)
@@ -164,11 +168,24 @@ def _run_value(task: _ValueTask, progress: ProgressFn = noop_progress
             if entry is not None:
                 deep_entries.append(entry)
         # the deep methods first: the longest tasks start first in the pool
-        run = deep_entries + list(task.entries)
-        if run:
-            result = compare(ds, run, SPLIT, workers=task.workers, progress=progress,
-                             options=CompareOptions(deep=DeepPolicy.RETRAIN))
-            notes += [f"{task.label}: {n}" for n in result.notes]
+        run = deep_entries + list(entries)
+        if not run:
+            return None, []
+        result = compare(ds, run, SPLIT, workers=workers, progress=progress,
+                         options=CompareOptions(deep=DeepPolicy.RETRAIN))
+    return result, [f"{label}: {n}" for n in result.notes]
+
+
+def _run_value(task: _ValueTask, progress: ProgressFn = noop_progress
+               ) -> tuple[SweepPoint, list[str]]:
+    """One value: simulate its data, run the methods on them (a deep method trained per value
+    trains here), score and judge. Returns the point and its notes."""
+    t0 = time.perf_counter()
+    progress(0, 1, "simulate")
+    ds = simulate_sweep_dataset(task.kind, task.value, preset=task.preset, seed=task.seed,
+                                noise_target=task.noise_target)
+    result, notes = _run_methods(ds, task.entries, task.plans, task.checkpoints, task.workers,
+                                 task.label, progress)
     point = _point(task.value, ds, result, task.names, task.plans, time.perf_counter() - t0)
     return point, notes
 
@@ -213,6 +230,7 @@ def run_sweep(
     spec = resolve_preset(preset)
     seed = check_seed(seed)
     options = options or SweepOptions()
+    check_factor_acts(kind, vals, spec.config, spec.name, noise_target=options.noise_target)
     backend, fallback = resolve_backend(backend, address)
     check_backend(backend, address=address, workers=workers)
     if backend == "ray":
