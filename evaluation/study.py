@@ -46,7 +46,7 @@ from .stats import Interval
 from .units import FRAME_SETS, UnitTable, concat, length_interval, paired, pooled_interval
 
 __all__ = ["DEVELOPMENT_SEEDS", "FINAL_SEEDS", "STUDY_FORMAT", "StudyCell", "StudyResult",
-           "CellStore", "StoredCell", "run_stored",
+           "CellStore", "StoredCell", "run_stored", "interval_dict", "format_interval",
            "parse_seeds", "run_cell", "run_grid", "summarise", "write_study_report",
            "check_study_target", "BACKENDS"]
 
@@ -322,7 +322,8 @@ class StudyResult:
         })
 
 
-def _interval(iv: Interval | None) -> dict[str, Any] | None:
+def interval_dict(iv: Interval | None) -> dict[str, Any] | None:
+    """An interval as JSON (None stays None)."""
     return None if iv is None else iv.to_dict()
 
 
@@ -335,9 +336,9 @@ def _method_summary(tables: Mapping[str, UnitTable], name: str, n_frames: float
                          "common_frames": int(common.methods[name].n.sum())
                          if name in common.methods else 0}
     for view, table in (("common", common), ("own", own)):
-        d[view] = {m: _interval(pooled_interval(table, name, m)) for m in _METRICS}
+        d[view] = {m: interval_dict(pooled_interval(table, name, m)) for m in _METRICS}
         d[view]["at_length"] = {
-            m: [_interval(length_interval(table, name, m, j))
+            m: [interval_dict(length_interval(table, name, m, j))
                 for j in range(len(table.lengths_m))] for m in ("translation_mm", "rotation_deg")}
     return d
 
@@ -412,7 +413,7 @@ def _training_seeds(cells: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                     continue
                 row = out.setdefault(name, {}).setdefault(str(seed), {"train_seeds": {}})
                 row["train_seeds"][str(ts)] = {
-                    k: _interval(pooled_interval(table, name, k))
+                    k: interval_dict(pooled_interval(table, name, k))
                     for k in ("translation_mm", "rotation_deg")}
     for rows in out.values():
         for row in rows.values():
@@ -427,7 +428,8 @@ def _training_seeds(cells: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 # ----------------------------------------------------------------------------------------------
 # report
 # ----------------------------------------------------------------------------------------------
-def _fmt_iv(d: Mapping[str, Any] | None, spec: str = ".3g") -> str:
+def format_interval(d: Mapping[str, Any] | None, spec: str = ".3g") -> str:
+    """An interval's dict (:func:`interval_dict`) as ``value [low, high]``; a dash for none."""
     if not d or d.get("value") is None:
         return "–"
     return f"{d['value']:{spec}} [{d['low']:{spec}}, {d['high']:{spec}}]"
@@ -456,21 +458,21 @@ def render_markdown(d: Mapping[str, Any], figure: str | None, command: str) -> s
     for name, m in d["methods"].items():
         c = m["common"]
         cov = "–" if m["coverage"] is None else f"{100 * m['coverage']:.1f} %"
-        lines.append(f"| {name} | {_fmt_iv(c['translation_mm'])} | {_fmt_iv(c['rotation_deg'])} "
-                     f"| {_fmt_iv(c['direction_deg'])} | {_fmt_iv(c['roll_deg'])} | {cov} |")
+        cols = [format_interval(c[k]) for k in _METRICS]
+        lines.append(f"| {name} | " + " | ".join(cols) + f" | {cov} |")
     lines += ["", "## Own valid frames", "", "| method | T mm | R deg | D deg |",
               "|---|---|---|---|"]
     for name, m in d["methods"].items():
         o = m["own"]
-        lines.append(f"| {name} | {_fmt_iv(o['translation_mm'])} | {_fmt_iv(o['rotation_deg'])} "
-                     f"| {_fmt_iv(o['direction_deg'])} |")
+        cols = [format_interval(o[k]) for k in _METRICS[:3]]
+        lines.append(f"| {name} | " + " | ".join(cols) + " |")
     lengths = d["units"]["common"]["lengths_m"]
     lines += ["", "## Error against path length (common frames; mean sub-trajectory RMSE)", "",
               "| method | " + " | ".join(f"T@{100 * L:g}cm mm" for L in lengths) + " |",
               "|---|" + "---|" * len(lengths)]
     for name, m in d["methods"].items():
         row = m["common"]["at_length"]["translation_mm"]
-        lines.append(f"| {name} | " + " | ".join(_fmt_iv(x) for x in row) + " |")
+        lines.append(f"| {name} | " + " | ".join(format_interval(x) for x in row) + " |")
     lines += ["", "## Paired comparisons (common frames)", "",
               "Per unit (recording x seed): RMSE of A / RMSE of B. *ratio*: geometric mean with "
               "its 95 % paired-bootstrap interval; *wins*: units where A is lower; *p*: two-sided "
@@ -480,7 +482,8 @@ def render_markdown(d: Mapping[str, Any], figure: str | None, command: str) -> s
               "|---|---|---|---|---|---|---|---|"]
     for c in d["comparisons"]:
         verdict = {"A": f"{c['a']} better", "B": f"{c['b']} better", "tie": "no difference"}
-        lines.append(f"| {c['a']} | {c['b']} | {c['metric']} | {_fmt_iv(c['ratio'], '.2f')} | "
+        ratio = format_interval(c["ratio"], ".2f")
+        lines.append(f"| {c['a']} | {c['b']} | {c['metric']} | {ratio} | "
                      f"{c['wins_a']}/{c['n_units']} | {c['p_value']:.2g} | {c['effect']:+.2f} | "
                      f"{verdict[c['verdict']]} |")
     lines += ["", "## Claims", "", RULES_TEXT, "", "| claim | verdict | checks |", "|---|---|---|"]
@@ -496,8 +499,8 @@ def render_markdown(d: Mapping[str, Any], figure: str | None, command: str) -> s
                   "|---|---|---|---|"]
         for name, rows in d["training_seeds"].items():
             for seed, row in rows.items():
-                per = "; ".join(f"{ts}: {_fmt_iv(v.get('translation_mm'))} / "
-                                f"{_fmt_iv(v.get('rotation_deg'))}"
+                per = "; ".join(f"{ts}: {format_interval(v.get('translation_mm'))} / "
+                                f"{format_interval(v.get('rotation_deg'))}"
                                 for ts, v in row["train_seeds"].items())
                 t = row.get("translation_mm")
                 spread = "–" if not t else f"{t['min']:.3g}-{t['max']:.3g} (n = {t['n']})"
