@@ -180,6 +180,7 @@ def _register_package_commands() -> None:
         ("fusionlab_cli.compare", {"compare": "compare_command"}),
         ("fusionlab_cli.evaluate", {"evaluate": "evaluate_command"}),
         ("fusionlab_cli.sweep", {"sweep": "sweep_command"}),
+        ("fusionlab_cli.regime", {"regime": "regime_command"}),
         ("fusionlab_cli.faults", {"faults": "faults_command"}),
         ("fusionlab_cli.study", {"study": "study_command"}),
         ("fusionlab_cli.scaling", {"scaling": "scaling_command"}),

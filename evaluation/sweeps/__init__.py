@@ -21,7 +21,10 @@ One trade per module; every public name is importable from this package:
 - :mod:`~evaluation.sweeps.model`: the result types :class:`SweepPoint`, :class:`SweepResult`;
 - :mod:`~evaluation.sweeps.run`: :func:`run_sweep`;
 - :mod:`~evaluation.sweeps.plots`, :mod:`~evaluation.sweeps.markdown`,
-  :mod:`~evaluation.sweeps.io`: the figure, ``report.md``, writing and reading the folder.
+  :mod:`~evaluation.sweeps.io`: the figure, ``report.md``, writing and reading the folder;
+- :mod:`~evaluation.sweeps.regime`: the regime map, two factors varied together
+  (``fusionlab regime``): which method wins in each cell and by how much, the cells stored as
+  they finish (:class:`evaluation.study.CellStore`).
 
 **Engine**: every value is one task of :func:`evaluation.engine.run_tasks` (``backend``,
 ``address``, ``workers`` of :func:`run_sweep`): one Ray task per value by default when Ray is
@@ -37,13 +40,20 @@ at most ``deep_budget_s`` (300 s), and a first run adds the benchmark's simulati
 
 from __future__ import annotations
 
-from .data import SWEEP_PRESETS, recording_seed, resolve_preset, simulate_sweep_dataset
+from .data import (
+    SWEEP_PRESETS,
+    recording_seed,
+    resolve_preset,
+    simulate_factors_dataset,
+    simulate_sweep_dataset,
+)
 from .deep_plan import PretrainedDeep
 from .factors import (
     FACTORS,
     FactorSpec,
     NoiseTarget,
     SweepKind,
+    check_factor_acts,
     check_values,
     misaligned_lab,
     sweep_config,
@@ -61,6 +71,17 @@ from .options import (
     default_methods,
 )
 from .plots import plot_sweep
+from .regime import (
+    DEFAULT_REGIME_METHODS,
+    REGIME_DEEP,
+    RegimeCell,
+    RegimePlan,
+    cell_decision,
+    regime_cells,
+    run_regime,
+    summarise_regime,
+    write_regime_report,
+)
 from .run import run_sweep
 
 __all__ = [
@@ -81,11 +102,13 @@ __all__ = [
     "PretrainedDeep",
     "run_sweep",
     "check_values",
+    "check_factor_acts",
     "resolve_preset",
     "recording_seed",
     "sweep_config",
     "misaligned_lab",
     "simulate_sweep_dataset",
+    "simulate_factors_dataset",
     "plot_sweep",
     "render_markdown",
     "write_sweep",
@@ -94,4 +117,13 @@ __all__ = [
     "SWEEP_FORMAT",
     "SWEEP_VERSION",
     "METRICS",
+    "RegimeCell",
+    "RegimePlan",
+    "REGIME_DEEP",
+    "DEFAULT_REGIME_METHODS",
+    "regime_cells",
+    "run_regime",
+    "cell_decision",
+    "summarise_regime",
+    "write_regime_report",
 ]
