@@ -466,7 +466,8 @@ def render_regime(d: Mapping[str, Any], figure: str | None, command: str) -> str
     lines = [f"# Regime map: {x['label']} x {y['label']}", "",
              f"Written by `{command}`" + (f" in {wall:.0f} s" if wall else "")
              + f" ({run.get('backend', '?')} backend; {run.get('cells_reused', 0)} of "
-             f"{len(d['cells'])} cells reused from the cell store).", "",
+             f"{len(d['cells'])} cells reused from the cell store; the cells took "
+             f"{sum(c['wall_time_s'] for c in d['cells']):.0f} s when they ran).", "",
              f"Preset `{pr['preset']['name']}` ({pr['preset']['description']}), seed "
              f"{pr['seed']} (the lab), recordings from seed {pr['recording_seed']}: the same "
              f"motions in every cell; split `{pr['split']}`. Each cell re-simulates the preset "
@@ -493,7 +494,8 @@ def render_regime(d: Mapping[str, Any], figure: str | None, command: str) -> str
                   f"| {y['kind']} \\ {x['kind']} | "
                   + " | ".join(f"{v:g}" for v in x["values_display"]) + " |",
                   "|---|" + "---|" * len(x["values"])]
-        for yv, ys in zip(y["values"], y["values_display"], strict=True):
+        # the largest y on top, as in the figure
+        for yv, ys in reversed(list(zip(y["values"], y["values_display"], strict=True))):
             row = [_margin_text(grid[(xv, yv)]["decisions"].get(metric), unit)
                    if (xv, yv) in grid else "not run" for xv in x["values"]]
             lines.append(f"| {ys:g} | " + " | ".join(row) + " |")
