@@ -478,8 +478,10 @@ def render_regime(d: Mapping[str, Any], figure: str | None, command: str) -> str
              f"{', '.join(f'{v:g}' for v in y['values_display'])}: {y['description']}.", "",
              f"Classical methods: {pr['classical']}."]
     for name, facts in (d.get("deep_methods") or {}).items():
-        lines += ["", f"Deep method `{name}` ({pr['deep_training']}; budget "
-                      f"{pr['deep_budget_s']:g} s): {facts['note']}."]
+        budget = (f"; budget {pr['deep_budget_s']:g} s"
+                  if pr["deep_training"] == "per-value" or facts.get("source") == "trained now"
+                  else "")
+        lines += ["", f"Deep method `{name}` ({pr['deep_training']}{budget}): {facts['note']}."]
     lines += ["", "Per cell, on the common frames (those every method covering >= 90 % of the "
                   "test frames marks valid): the **winner** has the lowest pooled RMSE among "
                   "the methods covering >= 90 % of the test frames; the **margin** is the "
@@ -518,9 +520,11 @@ def render_regime(d: Mapping[str, Any], figure: str | None, command: str) -> str
     deep = [(c, n, m) for c in d["cells"] for n, m in c["methods"].items()
             if m.get("group") == "deep"]
     if deep:
-        lines += ["", "## Deep training per cell", "",
-                  f"Mode `{pr['deep_training']}`, budget {pr['deep_budget_s']:g} s of training "
-                  "per cell.", "",
+        mode = (f"Mode `per-value`, budget {pr['deep_budget_s']:g} s of training per cell."
+                if pr["deep_training"] == "per-value" else
+                "Mode `pretrained`: the network was trained in no cell (its lab: whether the "
+                "cell's data are simulated in the lab it was trained in).")
+        lines += ["", "## Deep training per cell", "", mode, "",
                   f"| {x['kind']} | {y['kind']} | method | epochs run | best epoch | training s "
                   "| s / epoch | stopped by | in its training lab |",
                   "|---|---|---|---|---|---|---|---|---|"]
