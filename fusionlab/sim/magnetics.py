@@ -618,12 +618,18 @@ def _bz_core(
     moment: np.ndarray | float,
     sensors: np.ndarray,
     directions: tuple[np.ndarray, ...] = (),
+    normals: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """B_z (n, K) of dipoles M u at p, and its derivatives stacked as (n, 3 + D, K):
     dB_z/dp (3 rows), then dB_z/du . d for each (n, 3) direction d in ``directions``.
 
     f = 3 r_z (r.u) / r^5 - u_z / r^3, B_z = C M f, r = s - p. Component form with in-place
     operations: this is the solver's inner loop.
+
+    ``normals`` (K, 3): each sensor reads the field along its own vector ``n_k`` instead of
+    ``e_z`` (a tilted sensor; its length a gain): ``n . B = C M (3 (r.n)(r.u) / r^5 - (u.n) /
+    r^3)``, every ``z`` component above replaced by the one along ``n_k`` (and ``e_z`` in the
+    gradient by ``n_k``). None: the solver's ``e_z``, computed exactly as without the option.
     """
     n, k = len(p), sensors.shape[0]
     rx = sensors[None, :, 0] - p[:, 0:1]
@@ -637,6 +643,12 @@ def _bz_core(
     inv_r3 *= inv_r2
     inv_r5 = inv_r3 * inv_r2
     ux, uy, uz = u[:, 0:1], u[:, 1:2], u[:, 2:3]
+    if normals is None:
+        rn, un = rz, uz
+    else:  # the components along each sensor's vector
+        nx, ny, nz = normals[None, :, 0], normals[None, :, 1], normals[None, :, 2]
+        rn = rx * nx + ry * ny + rz * nz
+        un = ux * nx + uy * ny + uz * nz
     ru = rx * ux
     ru += ry * uy
     ru += rz * uz
@@ -644,17 +656,17 @@ def _bz_core(
         cm = _C_DIPOLE * float(moment)  # C M, a scalar
     else:
         cm = _C_DIPOLE * np.broadcast_to(np.asarray(moment, dtype=float), (n,))[:, None]
-    a = rz * inv_r5
+    a = rn * inv_r5
     a *= 3.0 * cm  # C M 3 r_z / r^5
     cm_r3 = cm * inv_r3  # C M / r^3
     bz = a * ru
-    bz -= uz * cm_r3
+    bz -= un * cm_r3
     out = np.empty((n, 3 + len(directions), k))
     # dB/dp = -dB/dr; df/dr = (3 u_z - 15 r_z (r.u)/r^2) r/r^5 + 3 r_z u/r^5 + 3 (r.u) e_z/r^5
-    coef = rz * ru
+    coef = rn * ru
     coef *= inv_r2
     coef *= 15.0
-    coef -= 3.0 * uz
+    coef -= 3.0 * un
     coef *= inv_r5
     coef *= cm
     np.multiply(coef, rx, out=out[:, 0])
@@ -665,7 +677,12 @@ def _bz_core(
     out[:, 2] -= a * uz
     ru *= inv_r5
     ru *= 3.0 * cm
-    out[:, 2] -= ru
+    if normals is None:
+        out[:, 2] -= ru
+    else:
+        out[:, 0] -= ru * nx
+        out[:, 1] -= ru * ny
+        out[:, 2] -= ru * nz
     # dB/du . d = C M (3 r_z (r.d) / r^5 - d_z / r^3)
     for i, d in enumerate(directions):
         o = out[:, 3 + i]
@@ -673,7 +690,10 @@ def _bz_core(
         o += ry * d[:, 1:2]
         o += rz * d[:, 2:3]
         o *= a
-        o -= d[:, 2:3] * cm_r3
+        if normals is None:
+            o -= d[:, 2:3] * cm_r3
+        else:
+            o -= (d[:, 0:1] * nx + d[:, 1:2] * ny + d[:, 2:3] * nz) * cm_r3
     return bz, out
 
 
