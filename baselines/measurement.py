@@ -73,22 +73,36 @@ class MagSample:
 
 
 # --- association of samples to frames ---------------------------------------------------------
+def _mag_order(mm: MagMeasurements) -> np.ndarray:
+    """Indices of the valid, finite magnetic samples of ``prepare``, in time order."""
+    keep = mm.valid & np.isfinite(mm.p_WM).all(axis=1) & np.isfinite(mm.m_W).all(axis=1)
+    idx = np.flatnonzero(keep)
+    return idx[np.argsort(mm.t_cam[idx], kind="stable")]
+
+
 def mag_arrays(mm: MagMeasurements) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Valid magnetic samples (W, camera clock) of ``prepare``, time-sorted: (t, p_WM, m_W)."""
-    keep = mm.valid & np.isfinite(mm.p_WM).all(axis=1) & np.isfinite(mm.m_W).all(axis=1)
-    order = np.argsort(mm.t_cam[keep], kind="stable")
-    return mm.t_cam[keep][order], mm.p_WM[keep][order], mm.m_W[keep][order]
+    o = _mag_order(mm)
+    return mm.t_cam[o], mm.p_WM[o], mm.m_W[o]
 
 
-def frame_batches(mm: MagMeasurements, t_frames: np.ndarray) -> list[list[RawMag]]:
+def frame_batches(mm: MagMeasurements, t_frames: np.ndarray,
+                  extra: np.ndarray | None = None) -> list[list[RawMag]]:
     """The valid samples released at each frame, in time order: frame i gets those with
-    ``t_{i-1} < t_cam <= t_i`` (the first frame every sample up to it)."""
-    t_m, p_m, m_m = mag_arrays(mm)
+    ``t_{i-1} < t_cam <= t_i`` (the first frame every sample up to it). ``extra`` (M, ...):
+    each sample's row of it is appended to its tuple (the raw readings of
+    :mod:`baselines.tight`)."""
+    o = _mag_order(mm)
+    t_m, p_m, m_m = mm.t_cam[o], mm.p_WM[o], mm.m_W[o]
+    x_m = None if extra is None else extra[o]
     release = np.searchsorted(t_m, t_frames, side="right")  # samples t_cam <= t_i
     out: list[list[RawMag]] = []
     j = 0
     for k in release.tolist():
-        out.append([(float(t_m[q]), p_m[q], m_m[q]) for q in range(j, k)])
+        if x_m is None:
+            out.append([(float(t_m[q]), p_m[q], m_m[q]) for q in range(j, k)])
+        else:
+            out.append([(float(t_m[q]), p_m[q], m_m[q], x_m[q]) for q in range(j, k)])
         j = k
     return out
 

@@ -229,7 +229,8 @@ class _Engine:
         lever ``t_Dinv + R_Dinv p_BM``, axis ``R_Dinv m_B``, and the process noise accumulated
         since then added to the sample's noise."""
         past = self.past
-        for t_s, z_p, z_m in mags:
+        for item in mags:
+            t_s = item[0]
             if t - t_s > self.cfg.max_delay_s or not past or t_s < past[0][0]:
                 self.counters.mag_dropped_late += 1
                 continue
@@ -245,17 +246,22 @@ class _Engine:
             R_D = self._dr_R.T @ R_s
             t_D = self._dr_R.T @ (p_s - self._dr_p)
             dq = np.maximum(self._qsum - q_s, 0.0)
-            s = self._delayed_sample(fs, z_p, z_m, R_D, t_D, (float(dq[3]), float(dq[0])))
+            s = self._delayed_sample(fs, item, R_D, t_D, (float(dq[3]), float(dq[0])))
             self.counters.mag_delayed += 1
             fs = self._measure(fs, s)
         return fs
 
-    def _delayed_sample(self, fs: FilterState, z_p: np.ndarray, z_m: np.ndarray,
-                        R_D: np.ndarray, t_D: np.ndarray, extra: tuple[float, float]
-                        ) -> MagSample:
+    def _delayed_sample(self, fs: FilterState, item: RawMag, R_D: np.ndarray,
+                        t_D: np.ndarray, extra: tuple[float, float]) -> MagSample:
         """A delayed sample seen from the current frame through the motion ``D = (R_D, t_D)``
         from its time: lever ``t_D + R_D p_BM``, axis ``R_D m_B``."""
-        return MagSample(z_p, z_m, t_D + R_D @ self.p_BM, R_D @ self.m_B, extra)
+        return self._make_sample(item, t_D + R_D @ self.p_BM, R_D @ self.m_B, extra)
+
+    def _make_sample(self, item: RawMag, lever: np.ndarray, axis: np.ndarray,
+                     extra: tuple[float, float]) -> MagSample:
+        """The sample ``item = (t_cam, p_W, m_W, ...)`` with its compensated lever arm and axis
+        (a raw-reading engine keeps what follows ``m_W``, :mod:`baselines.tight`)."""
+        return MagSample(item[1], item[2], lever, axis, extra)
 
     def _causal(self, motion: Motion, t: float, t_prev: float | None,
                 mags: Sequence[RawMag]) -> FilterState | None:
@@ -272,15 +278,15 @@ class _Engine:
         return self._update(fs, samples) if samples else fs
 
     def _timely(self, t: float, dt: float, mags: Sequence[RawMag]
-                ) -> Iterator[tuple[float, np.ndarray, np.ndarray, float]]:
+                ) -> Iterator[tuple[RawMag, float]]:
         """The frame's samples still usable at ``t`` (a later one is counted and dropped), each
         with ``beta``, how far back from ``t`` it lies as a fraction of the frame interval."""
-        for t_s, z_p, z_m in mags:
-            lag = t - t_s
+        for item in mags:
+            lag = t - item[0]
             if lag > self.cfg.max_mag_lag_s:
                 self.counters.mag_dropped_late += 1
                 continue
-            yield t_s, z_p, z_m, (lag / dt if dt > 0 else 0.0)
+            yield item, (lag / dt if dt > 0 else 0.0)
 
     def _samples(self, motion: Motion, t: float, dt: float,
                  mags: Sequence[RawMag],
@@ -292,11 +298,11 @@ class _Engine:
         ``fs``: the state they will update (a self-calibrating engine reads its calibration).
         """
         out: list[MagSample] = []
-        for t_s, z_p, z_m, beta in self._timely(t, dt, mags):
+        for item, beta in self._timely(t, dt, mags):
             lever, axis = compensate(None if motion.kind is MotionKind.NONE else motion, beta,
                                      self.p_BM, self.m_B)
-            out.append(MagSample(z_p, z_m, lever, axis,
-                                 self._extra_var(motion, t_s, beta, dt, bridge)))
+            out.append(self._make_sample(item, lever, axis,
+                                         self._extra_var(motion, item[0], beta, dt, bridge)))
         return out
 
     def _extra_var(self, motion: Motion, t_s: float, beta: float, dt: float,
@@ -410,7 +416,7 @@ class _Engine:
     def _measure(self, fs: FilterState, s: MagSample) -> FilterState:
         """One sample, chi-square gated; recovery after agreeing consecutive rejections."""
         c = self.counters
-        if self.cfg.use_mag_axis and float(s.z_m @ (fs.R @ s.axis)) < self._cos_axis:
+        if self._flipped(fs, s):
             c.mag_axis_flips += 1  # a flipped axis: rejected, and no evidence for a recovery
             c.mag_rejected += 1
             return fs
@@ -419,7 +425,7 @@ class _Engine:
         if not _finite(step):
             c.mag_numerical += 1
             return fs
-        if step.nis <= self.gate:
+        if step.nis <= self._gate(step):
             c.mag_accepted += 1
             c.nis_sum += step.nis
             self._rej_t0 = None
@@ -427,7 +433,7 @@ class _Engine:
                                     step.P)
         c.mag_rejected += 1
         K = self.cfg.recovery_count
-        rejected = (fs.rejected + (step.y,))[-K:]
+        rejected = (fs.rejected + (self._evidence(fs, s, step),))[-K:]
         n_rej = fs.n_rejected + 1
         if fs.n_rejected == 0 or self._rej_t0 is None:
             self._rej_t0 = self._t_now
@@ -448,6 +454,19 @@ class _Engine:
                 return self.core.inject(inflated, step.dx, step.P)
             c.mag_numerical += 1
         return FilterState(fs.R, fs.p, fs.P, n_rej, rejected, fs.cal)
+
+    def _flipped(self, fs: FilterState, s: MagSample) -> bool:
+        """The sample's axis is farther than ``max_axis_residual_rad`` from the predicted one."""
+        return self.cfg.use_mag_axis and float(s.z_m @ (fs.R @ s.axis)) < self._cos_axis
+
+    def _gate(self, step: GaussianStep) -> float:
+        """The NIS a sample's step must not exceed (the chi-square gate of its dof)."""
+        return self.gate
+
+    def _evidence(self, fs: FilterState, s: MagSample, step: GaussianStep) -> np.ndarray:
+        """What a rejected sample says against the filter, in the 5-DoF innovation's layout
+        (position, then axis chart): :meth:`_agree` and the recovery's inflation read it."""
+        return step.y
 
     def _agree(self, ys: tuple[np.ndarray, ...], r: np.ndarray) -> bool:
         """Consecutive rejected innovations agree: each within the gate of their mean under R."""

@@ -424,7 +424,7 @@ class _SelfCalEngine(_Engine):
             rate_p0 = vel + Om @ c.p_BM
             rate_a0 = Om @ c.m_B
         out: list[MagSample] = []
-        for t_s, z_p, z_m, beta in self._timely(t, dt, mags):
+        for (t_s, z_p, z_m), beta in self._timely(t, dt, mags):
             if beta == 0.0 or bm is None:
                 R_D, lever, axis = _I3, c.p_BM, c.m_B
             else:
@@ -436,14 +436,13 @@ class _SelfCalEngine(_Engine):
                                  self._extra_var(motion, t_s, beta, dt, bridge), R_D, rp, ra))
         return out
 
-    def _delayed_sample(self, fs: FilterState, z_p: np.ndarray, z_m: np.ndarray,
-                        R_D: np.ndarray, t_D: np.ndarray, extra: tuple[float, float]
-                        ) -> MagSample:
+    def _delayed_sample(self, fs: FilterState, item: RawMag, R_D: np.ndarray,
+                        t_D: np.ndarray, extra: tuple[float, float]) -> MagSample:
         # the front-end's chain (of B0) through the calibration; no rate: a delayed sample's
         # time is the guard's, not the offset state's
         c = fs.cal
         bm = self.core.convert(c, R_D, t_D, _Z3)
-        return MagSample(z_p, z_m, bm.dp + bm.dR @ c.p_BM, bm.dR @ c.m_B, extra, bm.dR)
+        return MagSample(item[1], item[2], bm.dp + bm.dR @ c.p_BM, bm.dR @ c.m_B, extra, bm.dR)
 
 
 # --- the fuser -----------------------------------------------------------------------------------
