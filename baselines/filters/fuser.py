@@ -24,8 +24,15 @@ from fusionlab.types import Recording, Trajectory, is_evo_map_origin
 
 from ..calibration import clock_for
 from ..calibration.types import Calibration, ClockModel
-from ..common import CalibratedFuser, RepeatFilter, prepare, screened_frame, screened_mag
-from ..measurement import MagQueue, frame_batches
+from ..common import (
+    CalibratedFuser,
+    Prepared,
+    RepeatFilter,
+    prepare,
+    screened_frame,
+    screened_mag,
+)
+from ..measurement import MagQueue, RawMag, frame_batches
 from .config import FilterConfig
 from .cores import FilterState, _Core, _EkfCore, _UkfCore
 from .engine import _Engine
@@ -76,7 +83,7 @@ class KalmanFuser(CalibratedFuser):
         R_V = prep.evo.poses_V.rotation.as_matrix()
         p_V = np.asarray(prep.evo.poses_V.translation)
         tracked = prep.evo.frame_valid
-        batches = frame_batches(prep.mag, t_f)
+        batches = self._frame_batches(recording, prep)
         eng = self._engine(initial_pose)
         max_var = self.config.max_valid_pos_sigma_m ** 2
         Rs, ps = np.tile(_I3, (n, 1, 1)), np.zeros((n, 3))
@@ -93,6 +100,11 @@ class KalmanFuser(CalibratedFuser):
         info = self._info(eng, prep.clock)
         info["skipped"] = skipped
         return _estimate_from(self.name, recording.name, t_f, Rs, ps, covs, valid, info)
+
+    def _frame_batches(self, recording: Recording, prep: Prepared) -> list[list[RawMag]]:
+        """The magnetic samples released at each camera frame (a raw-reading filter appends
+        each sample's readings)."""
+        return frame_batches(prep.mag, recording.frame_times)
 
     def _info(self, eng: _Engine, clock: ClockModel) -> dict[str, Any]:
         assert self.calibration is not None

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Iterator
 
 import gtsam
 import numpy as np
@@ -20,6 +21,35 @@ from .consistency import consistent_frames
 from .factors import _Factors, _pose3, _poses_from_values
 from .fuser import _GraphFuser, _trajectory
 from .inputs import GraphInputs, _first, _Frame, _mag_factors
+
+
+def _odometry_factors(f: _Factors, inp: GraphInputs
+                      ) -> Iterator[tuple[_Frame, gtsam.NonlinearFactor, gtsam.Pose3]]:
+    """Per frame i >= 1: its record, the factor into it from the frame before (EVO's increment,
+    or the bridge of a loss) or from the last trusted frame (the span across a loss or a wrong
+    match), and the motion an initial guess follows into it (across a loss, the span's at a
+    constant body twist)."""
+    n = len(inp)
+    last: _Frame | None = None
+    dt = np.concatenate([[0.0], np.diff(inp.t)])
+    spans = inp.spans or (None,) * n
+    # the initial guess across a loss follows its span at a constant body twist (the
+    # factors are iSAM2's: bridges inside, the span alone into the loss's last frame)
+    along: dict[int, gtsam.Pose3] = {}
+    for b, sp in enumerate(spans):
+        if sp is not None:
+            a = sp[0]
+            step = gtsam.Pose3.Expmap(gtsam.Pose3.Logmap(_pose3(sp[1], sp[2])) / (b - a))
+            along.update({j: step for j in range(a + 1, b + 1)})
+    for i in range(1, n):
+        fr = _Frame(i, float(dt[i]), inp.inc_rotvec[i], inp.inc_trans_m[i],
+                    bool(inp.inc_valid[i]), (), spans[i])
+        factor, dT = f.odometry(fr, last)
+        if fr.span is not None:  # no bridge into it: the bridges' free roll would leak in
+            factor = f.span(fr)
+        if fr.inc_valid:
+            last = fr
+        yield fr, factor, along.get(i, dT)
 
 
 class GraphBatch(_GraphFuser):
@@ -55,30 +85,12 @@ class GraphBatch(_GraphFuser):
                 by_frame[fr_j].append(j)
         poses: list[gtsam.Pose3] = [self._pull(pose, inp, by_frame[0], cfg.init_gain_lost)
                                     if cfg.causal_init else pose]
-        last: _Frame | None = None
-        dt = np.concatenate([[0.0], np.diff(inp.t)])
-        spans = inp.spans or (None,) * n
-        # the initial guess across a loss follows its span at a constant body twist (the
-        # factors are iSAM2's: bridges inside, the span alone into the loss's last frame)
-        along: dict[int, gtsam.Pose3] = {}
-        for b, sp in enumerate(spans):
-            if sp is not None:
-                a = sp[0]
-                step = gtsam.Pose3.Expmap(gtsam.Pose3.Logmap(_pose3(sp[1], sp[2])) / (b - a))
-                along.update({j: step for j in range(a + 1, b + 1)})
-        for i in range(1, n):
-            fr = _Frame(i, float(dt[i]), inp.inc_rotvec[i], inp.inc_trans_m[i],
-                        bool(inp.inc_valid[i]), (), spans[i])
-            factor, dT = f.odometry(fr, last)
-            if fr.span is not None:  # no bridge into it: the bridges' free roll would leak in
-                factor = f.span(fr)
-            if fr.inc_valid:
-                last = fr
+        for fr, factor, step in _odometry_factors(f, inp):
             graph.add(factor)
-            pose = poses[-1].compose(along.get(i, dT))
-            if cfg.causal_init and by_frame[i]:
+            pose = poses[-1].compose(step)
+            if cfg.causal_init and by_frame[fr.i]:
                 tracked = fr.inc_valid or fr.span is not None
-                pose = self._pull(pose, inp, by_frame[i],
+                pose = self._pull(pose, inp, by_frame[fr.i],
                                   cfg.init_gain_tracked if tracked else cfg.init_gain_lost,
                                   tracked)
             poses.append(pose)

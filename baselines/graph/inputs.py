@@ -54,6 +54,9 @@ class GraphInputs:
     #: (frame, onset) of each stuck run the guard found: at that frame's update the magnetic
     #: factors of samples since the onset are taken back (removed from the iSAM2 problem)
     takebacks: tuple[tuple[int, float], ...] = ()
+    #: (K,) each factor's sample: its index in the prepared magnetic samples (the raw
+    #: readings' row, :mod:`baselines.tight`); empty: unknown
+    mag_index: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
 
     def __len__(self) -> int:
         return len(self.t)
@@ -142,6 +145,7 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
         weight=a["weight"][order], n_dropped=int(mag.valid.sum()) - n_used,
         spans=tuple(spans), n_jumps=track.n_jumps, guard=guard_counts,
         mag_t=t_used[a["sample"]][order], takebacks=() if hindsight else tuple(takebacks),
+        mag_index=s[order],
     )
 
 
