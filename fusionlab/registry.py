@@ -9,7 +9,10 @@ mode) runs a method without the initial pose the protocol grants every method
 ``classical-unanchored``, which the claims never pick as "the best classical fuser". The
 self-calibrating fusers (``ekf-selfcal``, ``graph-batch-selfcal``, group ``classical-selfcal``)
 have no modes: they fit no calibration and estimate it with the pose from the design values
-(docs/conventions.md, "Self-calibration").
+(docs/conventions.md, "Self-calibration"). The tightly coupled fusers (``ekf-tight``,
+``graph-batch-tight``, group ``classical-tight``) update on the 64 raw Hall readings
+(docs/conventions.md, "Tightly coupled fusion"); they are *opt-in*: named with ``--methods``,
+never in the default method list (:func:`method_names`).
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ from .errors import ConfigError
 from .fuser import Fuser
 
 __all__ = ["MethodSpec", "METHODS", "method_names", "make_method", "resolve",
-           "UNCALIBRATED_SUFFIX", "UNANCHORED_SUFFIX", "UNANCHORED_GROUP", "SELFCAL_GROUP"]
+           "UNCALIBRATED_SUFFIX", "UNANCHORED_SUFFIX", "UNANCHORED_GROUP", "SELFCAL_GROUP",
+           "TIGHT_GROUP"]
 
 UNCALIBRATED_SUFFIX = "-uncalibrated"
 UNANCHORED_SUFFIX = "-unanchored"
@@ -30,6 +34,8 @@ UNANCHORED_GROUP = "classical-unanchored"
 #: The self-calibrating classical fusers (``-selfcal``): no calibration step, no ground truth;
 #: the classical side of the claims' "no calibration" comparison
 SELFCAL_GROUP = "classical-selfcal"
+#: The tightly coupled classical fusers: their magnetic update is on the raw Hall readings
+TIGHT_GROUP = "classical-tight"
 
 
 @dataclass(frozen=True)
@@ -43,6 +49,8 @@ class MethodSpec:
     group: str = "classical"
     #: whether the registry offers ``<name>-unanchored`` (run without the initial pose)
     has_unanchored: bool = False
+    #: run only when named: left out of the default method list (:func:`method_names`)
+    opt_in: bool = False
 
 
 METHODS: dict[str, MethodSpec] = {
@@ -70,6 +78,14 @@ METHODS: dict[str, MethodSpec] = {
                    "GTSAM factor graph with the calibration as variables shared by every factor "
                    "of a recording, from the ekf-selfcal estimate (no calibration, no ground "
                    "truth)", group=SELFCAL_GROUP),
+        MethodSpec("ekf-tight", "baselines.tight:EKFTight",
+                   "error-state EKF updating on the 64 raw Hall readings (dipole plus octupole, "
+                   "array calibration fitted on training data)", True, group=TIGHT_GROUP,
+                   opt_in=True),
+        MethodSpec("graph-batch-tight", "baselines.tight:GraphBatchTight",
+                   "GTSAM batch smoother with one custom factor per magnetic sample on its 64 raw "
+                   "readings, from the ekf-tight estimate", True, group=TIGHT_GROUP,
+                   opt_in=True),
         MethodSpec("endo-vmfusenet", "deep.fuser:EndoVMFuseNet",
                    "the paper's multi-rate LSTM network (PyTorch), given the initial pose every "
                    "method gets", group="deep"),
@@ -83,14 +99,16 @@ METHODS: dict[str, MethodSpec] = {
 }
 
 
-def method_names(*, include_uncalibrated: bool = True, include_unanchored: bool = True
-                 ) -> list[str]:
-    """Every registry name, calibrated modes first, then uncalibrated, then unanchored."""
-    names = list(METHODS)
+def method_names(*, include_uncalibrated: bool = True, include_unanchored: bool = True,
+                 include_opt_in: bool = False) -> list[str]:
+    """Every registry name, calibrated modes first, then uncalibrated, then unanchored; the
+    opt-in methods (:attr:`MethodSpec.opt_in`) only with ``include_opt_in``."""
+    specs = {n: s for n, s in METHODS.items() if include_opt_in or not s.opt_in}
+    names = list(specs)
     if include_uncalibrated:
-        names += [n + UNCALIBRATED_SUFFIX for n, s in METHODS.items() if s.has_uncalibrated]
+        names += [n + UNCALIBRATED_SUFFIX for n, s in specs.items() if s.has_uncalibrated]
     if include_unanchored:
-        names += [n + UNANCHORED_SUFFIX for n, s in METHODS.items() if s.has_unanchored]
+        names += [n + UNANCHORED_SUFFIX for n, s in specs.items() if s.has_unanchored]
     return names
 
 
@@ -112,7 +130,8 @@ def resolve_mode(name: str) -> tuple[MethodSpec, bool, bool]:
     spec = METHODS.get(base)
     if spec is None or (not calibrated and not spec.has_uncalibrated) or \
             (not anchored and not spec.has_unanchored):
-        raise ConfigError(f"unknown method '{name}'; known: {', '.join(method_names())}")
+        raise ConfigError(f"unknown method '{name}'; known: "
+                          f"{', '.join(method_names(include_opt_in=True))}")
     return spec, calibrated, anchored
 
 

@@ -152,7 +152,8 @@ def methods() -> None:
         also = [name + suffix for suffix, has in ((UNCALIBRATED_SUFFIX, spec.has_uncalibrated),
                                                   (UNANCHORED_SUFFIX, spec.has_unanchored)) if has]
         modes = f" (also {', '.join(also)})" if also else ""
-        typer.echo(f"{name:<{width}}  {spec.description}{modes}")
+        opt = " [opt-in: only with --methods]" if spec.opt_in else ""
+        typer.echo(f"{name:<{width}}  {spec.description}{modes}{opt}")
 
 
 @app.command()

@@ -68,7 +68,8 @@ def compare_command(
     methods: Annotated[
         str | None,
         typer.Option("--methods", help="Registry names separated by commas (default: every "
-                                       "method, classical ones in both modes)."),
+                                       "method, classical ones in both modes, but the opt-in "
+                                       "tightly coupled ones)."),
     ] = None,
     split: Annotated[str, typer.Option(
         help="Protocol: paper, unseen-stomach or unseen-lab (the simulated preset with its "

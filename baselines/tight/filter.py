@@ -1,0 +1,470 @@
+"""``ekf-tight``: the error-state EKF updating on the 64 raw Hall readings.
+
+The filter is ``ekf``'s (:mod:`baselines.filters`: the EVO front-end and motion, the engine's
+gating with recovery, replays and bridges across tracking losses, delayed samples, Joseph-form
+updates through filterpy); only the magnetic update differs. A sample is the 64 readings
+(``hall``) with their 5-DoF solution (``mag``, the same instant): the solution feeds what screens
+the sample (:class:`baselines.common.MagGuard`: a stuck output, a clock jump) and the start
+without an initial pose; the update is on the readings, through the raw-reading model
+(:mod:`baselines.tight.model`). A sample is used when both its readings and its solution are
+valid.
+
+The update of one sample at the nominal pose (error state ``[dtheta_B, dp_W]``):
+
+1. ``h``, ``H`` of the readings at the compensated lever arm and axis (as ``ekf``'s samples).
+2. **Bad sensors**: a reading that is not finite or beyond ``max_abs_reading_T`` (saturated,
+   garbage) is dropped; so is one farther from its prediction than ``sensor_gate_sigma`` times
+   its predicted sigma (``sqrt(R_kk + (H P H^T)_kk)``: a dead, stuck or spiking sensor), unless
+   more than ``max_bad_sensor_fraction`` of them are (then the filter, not the sensors, is off
+   and the sample is judged whole by its NIS gate and the recovery). A sample left with fewer
+   than ``min_sensors`` readings is not used (counted).
+3. **Whitening**: ``L^-1`` of the used sensors' noise ``R_z`` (white per sensor plus the
+   nuisance subspace, :class:`~baselines.tight.model.ArrayCalibration`, times
+   ``hall_noise_scale^2``) plus the sample's extra pose variance of its compensation mapped
+   through the field (``vp G_p G_p^T + va G_u G_u^T``).
+4. **Compression**: ``L^-1 H = Q R6`` (QR): the whitened readings carry the same information on
+   the state as the 6 numbers ``y6 = Q^T L^-1 y`` with ``H6 = R6`` and unit noise (the rest is
+   orthogonal to every state direction); the Kalman step is filterpy's Joseph update on them
+   (:func:`baselines._filterpy_adapter.kf_update`), and the NIS is that of all the used readings,
+   ``y6^T S6^-1 y6 + |L^-1 y|^2 - |y6|^2``, gated at ``chi2.ppf(gate_probability, used)``.
+5. **Recovery**: a rejected sample's evidence is the pose error it implies alone
+   (``R6 dx = y6``), as the magnet's position and axis moved (the 5-DoF innovation's layout), so
+   the engine's agreement test and inflation are the plain filter's.
+
+The samples of one frame are linearized together and applied jointly when each surely passes
+its gate (``|L^-1 y|^2`` bounds its NIS), else one by one (as ``ekf``'s).
+
+Modes: calibrated (``calibrate`` on the training part, then :func:`baselines.tight.fit.fit_array`
+with its clocks; the lever arm and axis are the raw-reading fit's) and uncalibrated (the design
+array at the nominal ``T_WS``, no nuisance, ``nominal_sigma_T`` per reading, raw clocks).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.stats import chi2
+
+from fusionlab.errors import ConfigError, MethodError
+from fusionlab.fuser import Measurement, sample_time
+from fusionlab.geometry import Pose
+from fusionlab.lie import tangent_basis
+from fusionlab.options import config_from
+from fusionlab.types import Recording
+
+from .._filterpy_adapter import GaussianStep, kf_update
+from ..calibration.types import Calibration, ClockModel
+from ..common import Prepared
+from ..filters.config import FilterConfig
+from ..filters.cores import FilterState, _EkfCore
+from ..filters.engine import _Engine
+from ..filters.fuser import EKF, FilterStream
+from ..measurement import RawMag, frame_batches
+from .field import RingModel
+from .fit import ArrayFitConfig, fit_array
+from .model import NOMINAL_HALL_SIGMA_T, ArrayCalibration, HallModel
+
+__all__ = ["TightConfig", "HallSample", "EKFTight", "TightStream", "hall_usable",
+           "tight_measurements"]
+
+
+@dataclass(frozen=True)
+class TightConfig(FilterConfig):
+    """Options of ``ekf-tight``: the filter's (:class:`FilterConfig`) and the raw update's.
+
+    ``hall_noise_scale``: multiplier on the array calibration's reading noise (the plain
+    filter's ``mag_*_noise_scale`` are for the 5-DoF solution and serve here only the start, the
+    recovery's agreement test and the bridge check). ``sensor_gate_sigma``,
+    ``max_bad_sensor_fraction``, ``min_sensors``, ``max_abs_reading_T``: the bad-sensor screen
+    (module docstring). ``nominal_sigma_T``: the uncalibrated mode's noise per reading.
+    ``array_fit``: options of the array calibration (:class:`ArrayFitConfig`). ``octupole``: the
+    ring's octupole in the model (False: the solver's pure dipole)."""
+
+    hall_noise_scale: float = 1.0
+    sensor_gate_sigma: float = 5.0
+    max_bad_sensor_fraction: float = 0.25
+    min_sensors: int = 16
+    max_abs_reading_T: float = 0.02
+    nominal_sigma_T: float = NOMINAL_HALL_SIGMA_T
+    array_fit: Any = None
+    octupole: bool = True
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        object.__setattr__(self, "array_fit", ArrayFitConfig.from_any(self.array_fit))
+        for name in ("hall_noise_scale", "sensor_gate_sigma", "max_abs_reading_T",
+                     "nominal_sigma_T"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"TightConfig.{name} must be finite and > 0, got {v!r}")
+        if not 0.0 <= self.max_bad_sensor_fraction < 1.0 or self.min_sensors < 7:
+            raise ConfigError("TightConfig: max_bad_sensor_fraction in [0, 1), min_sensors >= 7")
+
+    @classmethod
+    def from_any(cls, config: Any) -> TightConfig:  # noqa: D102
+        return config_from(cls, config, "TightConfig")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = super().to_dict()
+        d["array_fit"] = self.array_fit.to_dict()
+        return d
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class HallSample:
+    """A sample ready for the raw update: its 5-DoF solution ``z_p``, ``z_m`` (W; the guard's
+    and the start's), the compensated lever arm and axis, the extra variances (position, axis)
+    of the compensation, and the 64 readings ``z`` (T)."""
+
+    z_p: np.ndarray
+    z_m: np.ndarray
+    lever: np.ndarray
+    axis: np.ndarray
+    extra_var: tuple[float, float]
+    z: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class _Block:
+    """One sample's compressed update at a state: ``y6``, ``H6`` (unit noise), the whitened
+    residual's norm outside the state's directions, how many readings were used and dropped."""
+
+    y6: np.ndarray
+    H6: np.ndarray
+    perp: float
+    used: int
+    dropped: int
+
+    @property
+    def bound(self) -> float:
+        """``|L^-1 y|^2``: an upper bound of the sample's NIS."""
+        return float(self.y6 @ self.y6) + self.perp
+
+
+@dataclass(frozen=True, eq=False)
+class _HallStep(GaussianStep):
+    """A raw update's step: the readings used (its chi-square dof) and the blocks."""
+
+    dof: int = 0
+    blocks: tuple[_Block, ...] = ()
+
+
+def _compress(A: np.ndarray, b: np.ndarray, c: float, used: int, dropped: int) -> _Block:
+    """The 6-dim measurement ``(y6, H6)`` with unit noise that carries the information
+    ``(A = H^T W H, b = H^T W y)`` of the readings: ``A = V diag(w) V^T``, ``H6 = diag(sqrt w)
+    V^T``, ``y6 = diag(1 / sqrt w) V^T b`` (directions with no information, such as the roll
+    about the magnet's axis, get a zero row); ``|y|_W^2 - |y6|^2`` is what lies outside."""
+    w, V = np.linalg.eigh(0.5 * (A + A.T))
+    keep = w > 1e-12 * max(float(w[-1]), 1e-300)
+    sw = np.sqrt(np.where(keep, w, 0.0))
+    H6 = sw[:, None] * V.T
+    y6 = np.where(keep, (V.T @ b) / np.where(keep, sw, 1.0), 0.0)
+    return _Block(y6, H6, max(c - float(y6 @ y6), 0.0), used, dropped)
+
+
+class _TightCore(_EkfCore):
+    """``ekf``'s core (its predict) with the raw-reading update."""
+
+    def __init__(self, cfg: TightConfig, model: HallModel) -> None:
+        super().__init__(cfg)
+        self.tcfg = cfg
+        self.hall = model
+        self.k = model.array.n_sensors
+        self._last: tuple[FilterState, Any, _HallStep] | None = None
+
+    def blocks(self, fs: FilterState, samples: Sequence[HallSample]) -> list[_Block | None]:
+        """Each sample's compressed update at ``fs`` (None: too few usable readings)."""
+        cfg = self.tcfg
+        levers = np.array([s.lever for s in samples])
+        axes = np.array([s.axis for s in samples])
+        h, H, G = self.hall.linearize(fs.R, fs.p, levers, axes)
+        P = fs.P[:6, :6]
+        var_z = self.hall.sd ** 2
+        out: list[_Block | None] = []
+        for j, s in enumerate(samples):
+            z = s.z
+            with np.errstate(invalid="ignore"):
+                ok = np.isfinite(z) & (np.abs(z) <= cfg.max_abs_reading_T)
+            y = np.where(ok, z - h[j], 0.0)
+            Hj = H[j]
+            pred = var_z + np.einsum("kj,jl,kl->k", Hj, P, Hj)
+            far = ok & (y * y > cfg.sensor_gate_sigma ** 2 * pred)
+            used = ok & ~far if far.sum() <= cfg.max_bad_sensor_fraction * self.k else ok
+            n_used = int(used.sum())
+            if n_used < cfg.min_sensors:
+                out.append(None)
+                continue
+            vp, va = s.extra_var
+            dropped = None if n_used == self.k else ~used
+            if dropped is not None:
+                y = np.where(used, y, 0.0)
+                Hj = np.where(used[:, None], Hj, 0.0)
+            A, bvec, c = self.hall.information(y, Hj, G[j], dropped, vp, va)
+            out.append(_compress(A, bvec, c, n_used, self.k - n_used))
+        return out
+
+    def step(self, fs: FilterState, blocks: Sequence[_Block]) -> _HallStep:
+        """The joint Joseph update of ``fs`` by the (compressed) blocks."""
+        y = np.concatenate([b.y6 for b in blocks])
+        H = np.vstack([b.H6 for b in blocks])
+        st = kf_update(fs.P, y, H, np.ones(len(y)))
+        return _HallStep(st.dx, st.P, st.y, st.S, st.nis + sum(b.perp for b in blocks),
+                         sum(b.used for b in blocks), tuple(blocks))
+
+    def propose(self, fs: FilterState, samples: Sequence[Any], r: np.ndarray) -> GaussianStep:
+        """The joint step (``r`` unused: the noise is the array's); the last single-sample
+        step is kept, since the engine's gate asks for it again at the same state."""
+        if len(samples) == 1 and self._last is not None and self._last[0] is fs \
+                and self._last[1] is samples[0]:
+            return self._last[2]
+        blocks = self.blocks(fs, samples)
+        if any(b is None for b in blocks):
+            step = _HallStep(np.zeros(6), fs.P, np.zeros(0), None, math.inf, 0, ())
+        else:
+            step = self.step(fs, blocks)  # type: ignore[arg-type]
+        if len(samples) == 1:
+            self._last = (fs, samples[0], step)
+        return step
+
+
+class _TightEngine(_Engine):
+    """The plain engine with raw-reading samples (:class:`HallSample`) and their update."""
+
+    core: _TightCore
+
+    def __init__(self, core: _TightCore, cfg: TightConfig, calib: Calibration,
+                 initial_pose: Pose | None) -> None:
+        super().__init__(core, cfg, calib, initial_pose)
+        self._gates: dict[int, float] = {}
+        #: readings dropped by the bad-sensor screen; samples with too few usable readings
+        self.hall_counters = {"hall_sensors_dropped": 0, "hall_unusable": 0}
+
+    def _make_sample(self, item: RawMag, lever: np.ndarray, axis: np.ndarray,
+                     extra: tuple[float, float]) -> HallSample:
+        return HallSample(item[1], item[2], lever, axis, extra, item[3])
+
+    def _flipped(self, fs: FilterState, s: Any) -> bool:
+        return False  # the readings are judged by their own NIS, whatever the solver said
+
+    def _gate(self, step: GaussianStep) -> float:
+        return self._gate_dof(getattr(step, "dof", 0))
+
+    def _gate_dof(self, dof: int) -> float:
+        """``chi2.ppf(gate_probability, dof)`` (inf without gating)."""
+        if self.cfg.gate_probability is None:
+            return math.inf
+        if dof not in self._gates:
+            self._gates[dof] = float(chi2.ppf(self.cfg.gate_probability, max(dof, 1)))
+        return self._gates[dof]
+
+    def _noise(self, s: Any) -> list[float]:
+        """The 5-DoF noise the recovery's agreement test reads the evidence against."""
+        vp, va = self.var_pos + s.extra_var[0], self.var_axis + s.extra_var[1]
+        return [vp, vp, vp, va, va]
+
+    def _evidence(self, fs: FilterState, s: Any, step: GaussianStep) -> np.ndarray:
+        """The pose error the sample implies alone (``R6 dx = y6``), as the magnet's position
+        and its axis in the chart of the predicted axis moved."""
+        blocks = getattr(step, "blocks", ())
+        if not blocks:
+            return np.full(5, np.inf)
+        b = blocks[0]
+        dx = np.linalg.lstsq(b.H6, b.y6, rcond=1e-9)[0]  # minimum norm: no roll
+        R = fs.R
+        th = R @ dx[:3]
+        a = R @ s.axis
+        out = np.empty(5)
+        out[:3] = dx[3:] + np.cross(th, R @ s.lever)
+        out[3:] = tangent_basis(a) @ np.cross(th, a)
+        return out
+
+    def _measure(self, fs: FilterState, s: Any) -> FilterState:
+        step = self.core.propose(fs, (s,), np.zeros(0))
+        if not getattr(step, "blocks", ()):
+            self.hall_counters["hall_unusable"] += 1
+            return fs
+        self.hall_counters["hall_sensors_dropped"] += sum(b.dropped for b in step.blocks)
+        return super()._measure(fs, s)  # the gate and recovery, on the same (kept) step
+
+    def _update(self, fs: FilterState, samples: list[Any]) -> FilterState:
+        if len(samples) == 1:
+            return self._measure(fs, samples[0])
+        blocks = self.core.blocks(fs, samples)
+        if all(b is not None and b.bound <= self._gate_dof(b.used) for b in blocks):
+            step = self.core.step(fs, blocks)  # type: ignore[arg-type]
+            if math.isfinite(step.nis + float(step.dx.sum()) + float(step.P.sum())):
+                c = self.counters
+                c.mag_accepted += len(samples)
+                c.nis_sum += step.nis
+                self.hall_counters["hall_sensors_dropped"] += sum(b.dropped for b in step.blocks)
+                self._rej_t0 = None
+                return self.core.inject(FilterState(fs.R, fs.p, fs.P, cal=fs.cal), step.dx,
+                                        step.P)
+        for s in samples:
+            fs = self._measure(fs, s)
+        return fs
+
+
+# --- the readings as data ------------------------------------------------------------------
+def hall_usable(recording: Recording) -> tuple[np.ndarray, np.ndarray]:
+    """``(values, usable)`` of a recording's ``hall`` stream aligned with its ``mag`` samples:
+    usable where the reading row is valid, finite and not a bit-identical repeat of the row
+    before it (a frozen output). A :class:`MethodError` without the stream, or when its clock
+    is not ``mag``'s (docs/conventions.md, "Streams of a recording")."""
+    hall = recording.streams.get("hall")
+    if hall is None:
+        raise MethodError("the tightly coupled fusers need the raw Hall readings ('hall')",
+                          recording=recording.name, stream="hall")
+    mag = recording.mag
+    if len(hall) != len(mag) or not np.array_equal(hall.t, mag.t):
+        raise MethodError("the 'hall' timestamps are not the 'mag' stream's",
+                          recording=recording.name, stream="hall")
+    v = np.asarray(hall.values)
+    ok = hall.valid & np.isfinite(v).all(axis=1)
+    if len(v) > 1:
+        ok[1:] &= ~np.all(v[1:] == v[:-1], axis=1)
+    return v, ok
+
+
+def tight_measurements(recording: Recording, clock: ClockModel | None = None
+                       ) -> list[Measurement]:
+    """The recording replayed as measurements (``baselines.common.recording_measurements``)
+    with each ``hall`` reading row right after the ``mag`` sample of its instant."""
+    from ..common import recording_measurements
+
+    hall = recording.streams.get("hall")
+    out: list[Measurement] = []
+    by_t = {} if hall is None else {float(t): i for i, t in enumerate(hall.t)}
+    for m in recording_measurements(recording, clock):
+        out.append(m)
+        if m.stream == "mag" and hall is not None:
+            i = by_t.get(float(m.t))
+            if i is not None:
+                out.append(Measurement("hall", float(hall.t[i]), hall.values[i],
+                                       bool(hall.valid[i])))
+    return out
+
+
+# --- the fuser -----------------------------------------------------------------------------
+class EKFTight(EKF):
+    """``ekf-tight`` (module docstring): ``EKFTight(config, calibrated=True).fit(train)
+    .estimate(rec.stripped(), initial_pose=T0)``; ``calibration=`` and ``array=`` inject both
+    calibrations (no fitting)."""
+
+    name = "ekf-tight"
+    raw_streams = ("hall",)
+
+    def __init__(self, config: TightConfig | Mapping[str, Any] | None = None, *,
+                 calibrated: bool = True, calibration: Calibration | None = None,
+                 array: ArrayCalibration | None = None) -> None:
+        super().__init__(TightConfig.from_any(config), calibrated=calibrated,
+                         calibration=calibration)
+        self.array = array
+        if array is None and self.calibration is not None and not self.calibrated:
+            self.array = _nominal_array(self.config, self.calibration)
+        if self._injected and array is None:
+            raise ConfigError("an injected calibration needs its array calibration (array=)")
+
+    def _fit(self, train: list[Recording]) -> None:
+        super()._fit(train)
+        if self._injected or not self.calibrated:
+            return
+        assert self.calibration is not None
+        self.array = fit_array(train, self.calibration, self.config.array_fit,
+                               _magnet(self.config))
+
+    def _engine(self, initial_pose: Pose | None) -> _TightEngine:
+        assert self.calibration is not None and self.array is not None
+        model = HallModel(self.array.with_(magnet=_magnet(self.config)),
+                          self.config.hall_noise_scale)
+        calib = self.calibration.with_(p_BM_m=self.array.p_BM_m, m_B=self.array.m_B)
+        return _TightEngine(_TightCore(self.config, model), self.config, calib, initial_pose)
+
+    def _frame_batches(self, recording: Recording, prep: Prepared) -> list[list[RawMag]]:
+        values, usable = hall_usable(recording)
+        mm = dataclasses.replace(prep.mag, valid=prep.mag.valid & usable)
+        return frame_batches(mm, recording.frame_times, values)
+
+    def _info(self, eng: _Engine, clock: ClockModel) -> dict[str, Any]:
+        info = super()._info(eng, clock)
+        info.update(getattr(eng, "hall_counters", {}))
+        return info
+
+    def stream(self, *, initial_pose: Pose | None = None, recording: Recording | None = None,
+               camera: str | None = None, clock: ClockModel | None = None) -> TightStream:
+        s = super().stream(initial_pose=initial_pose, recording=recording, camera=camera,
+                           clock=clock)
+        assert self.calibration is not None
+        return TightStream(s._engine, self.calibration, camera=camera or (
+            recording.meta.camera if recording is not None else ""), clock=s.clock)
+
+
+def _magnet(cfg: TightConfig) -> RingModel:
+    m = RingModel.design()
+    return m if cfg.octupole else m.dipole()
+
+
+def _nominal_array(cfg: TightConfig, calib: Calibration) -> ArrayCalibration:
+    return ArrayCalibration.nominal(calib.T_WS, calib.p_BM_m, calib.m_B,
+                                    sigma_T=cfg.nominal_sigma_T)
+
+
+class TightStream(FilterStream):
+    """``ekf-tight`` one measurement at a time: ``evo`` frames, ``mag`` solutions and ``hall``
+    reading rows (64 values, the magnetic clock); a sample is queued once both of its instant
+    have arrived, in either order (:func:`tight_measurements` replays a recording so)."""
+
+    def __init__(self, engine: _Engine, calib: Calibration, *, camera: str,
+                 clock: ClockModel) -> None:
+        super().__init__(engine, calib, camera=camera, clock=clock)
+        self._pending: dict[float, list[Any]] = {}  # t_mag -> [mag (p_W, m_W) | None, z | None]
+        self._last_z: np.ndarray | None = None
+
+    def push(self, m: Measurement) -> Pose | None:
+        if m.stream == "hall":
+            self._push_hall(m)
+            return None
+        return super().push(m)
+
+    def _push_mag(self, m: Measurement) -> None:
+        from ..common import screened_mag
+
+        skipped, t_mag, v = screened_mag(self._repeats, m)
+        self.skipped += skipped
+        if v is None:
+            return
+        p_W = self._R_WS @ v[:3] + self._t_WS
+        m_W = self._R_WS @ v[3:6]
+        self._pair(t_mag, 0, (p_W, m_W / math.sqrt(float(m_W @ m_W))))
+
+    def _push_hall(self, m: Measurement) -> None:
+        t_mag = sample_time(m)
+        if not m.valid:
+            return
+        try:
+            z = np.array(m.values, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            z = np.zeros(0)
+        repeat = self._last_z is not None and np.array_equal(z, self._last_z)
+        self._last_z = z
+        if (not math.isfinite(t_mag) or repeat or not np.isfinite(z).all()
+                or len(z) != self._engine.core.k):
+            self.skipped += 1
+            return
+        self._pair(t_mag, 1, z)
+
+    def _pair(self, t_mag: float, slot: int, value: Any) -> None:
+        entry = self._pending.setdefault(t_mag, [None, None])
+        entry[slot] = value
+        if entry[0] is not None and entry[1] is not None:
+            del self._pending[t_mag]
+            (p_W, m_W), z = entry
+            self._queue.push((float(self.clock.mag_to_cam(t_mag)), p_W, m_W, z))
+        # a half that never finds its other half (its sample invalid) is forgotten after 1 s
+        for t in [t for t in self._pending if t < t_mag - 1.0]:
+            del self._pending[t]

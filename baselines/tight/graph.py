@@ -1,0 +1,330 @@
+"""``graph-batch-tight``: the batch factor graph with one factor per magnetic sample on its raw
+readings.
+
+The graph is ``graph-batch``'s (:mod:`baselines.graph`: the prior, EVO's between-factors, the
+bridges and spans across tracking losses, the magnetic samples attached to their next frame with
+EVO's motion compensated, the guard's take-backs with hindsight) with its magnetic position and
+axis factors replaced: sample ``j`` on frame ``k`` is one ``gtsam.CustomFactor`` on ``X(k)``
+whose error is its whitened readings' residual ``e_j = L^-1 (h(X(k)) - z_j)``
+(:mod:`baselines.tight.model`; ``L L^T`` its readings' noise without the sensors the filter's
+screen drops at the start, ``L`` one shared factor for every sample that keeps all of them),
+Huber-robust on ``|e_j|`` at ``sqrt(chi2.ppf(0.999, 64))``. It starts from the ``ekf-tight``
+estimate (as ``graph-batch-selfcal`` starts from ``ekf-selfcal``'s) and Levenberg-Marquardt
+solves it.
+
+**Cost.** A custom factor is a Python callback per factor per linearization, and the model of
+one sample (two field kernels over 64 sensors) costs as much as a thousand built-in factors.
+So no factor evaluates its own model: the first callback at a new set of poses evaluates the
+model of *every* sample at once (:class:`_Batch`: one vectorised call over all samples, their
+Jacobians included, then one batched whitening) and each callback only looks its factor up,
+valid while its own frame's pose is the one it was computed at (a factor depends on nothing
+else). The Jacobian is the analytic one of the filter, in gtsam's tangent of ``Pose3``
+(``T Exp(xi)``, translation in the body frame: ``d/d xi_t = d/dp R``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X
+from scipy.stats import chi2
+
+from fusionlab.errors import MethodError
+from fusionlab.fuser import Estimate, Fuser
+from fusionlab.geometry import Pose
+from fusionlab.options import config_from
+from fusionlab.types import Recording
+
+from ..calibration.types import Calibration
+from ..common import prepare
+from ..graph.batch import _odometry_factors
+from ..graph.config import GraphConfig, MagAssociation
+from ..graph.consistency import consistent_frames
+from ..graph.factors import _Factors, _poses_from_values
+from ..graph.fuser import _trajectory
+from ..graph.inputs import _first, graph_inputs
+from .filter import EKFTight, TightConfig, _magnet, hall_usable
+from .model import ArrayCalibration, HallModel
+
+__all__ = ["GraphTightConfig", "GraphBatchTight"]
+
+#: Levenberg-Marquardt's damping: start, and the largest before giving up on a step
+_LAMBDA0, _LAMBDA_MAX = 1e-5, 1e5
+
+
+@dataclass(frozen=True)
+class GraphTightConfig(GraphConfig):
+    """Options of ``graph-batch-tight``: the graph's (:class:`GraphConfig`; its magnetic
+    sigma multipliers are unused: the readings' noise is the array calibration's),
+    ``hall_noise_scale`` on that noise, ``robust_probability`` (the Huber threshold on a
+    sample's whitened residual norm: ``sqrt(chi2.ppf(p, 64))``), and ``filter``, the options of
+    the ``ekf-tight`` start (:class:`~baselines.tight.filter.TightConfig`, a mapping of its
+    fields or an instance), whose array calibration, bad-sensor screen and reading noise the
+    graph shares."""
+
+    hall_noise_scale: float | None = None  #: None: the filter's
+    robust_probability: float = 0.999
+    filter: Any = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        object.__setattr__(self, "filter", TightConfig.from_any(self.filter))
+        if self.association is not MagAssociation.NEXT_FRAME:
+            from fusionlab.errors import ConfigError
+
+            raise ConfigError("graph-batch-tight attaches each sample to its next frame "
+                              "(association next-frame)")
+
+    @classmethod
+    def from_any(cls, config: Any) -> GraphTightConfig:  # noqa: D102
+        return config_from(cls, config, "GraphTightConfig")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = super().to_dict()
+        d["filter"] = self.filter.to_dict()
+        return d
+
+
+class _Batch:
+    """Every magnetic factor's whitened residual and Jacobian, evaluated all at once at the
+    poses of the last :class:`gtsam.Values` seen, and looked up by each factor."""
+
+    def __init__(self, model: HallModel, frames: np.ndarray, levers: np.ndarray,
+                 axes: np.ndarray, z: np.ndarray, used: np.ndarray, weight: np.ndarray
+                 ) -> None:
+        self.model = model
+        self.frames, self.levers, self.axes = frames, levers, axes
+        self.k = model.array.n_sensors
+        self.z = np.where(used, z, 0.0)
+        self.used = used
+        self.sqrt_w = np.sqrt(weight)
+        self.L_full = _inverse_factor(model.R_z)
+        # one whitening for every sample that keeps all its sensors, its own for the others
+        self.special = np.flatnonzero(~used.all(axis=1))
+        self.L_special = np.zeros((len(self.special), self.k, self.k))
+        for i, j in enumerate(self.special.tolist()):
+            u = used[j]
+            self.L_special[i][np.ix_(u, u)] = _inverse_factor(model.R_z[np.ix_(u, u)])
+        self.R: np.ndarray | None = None  # (K, 3, 3) the poses the cache was computed at
+        self.p: np.ndarray | None = None
+        self.e: np.ndarray | None = None  # (K, 64) whitened residuals
+        self.J: np.ndarray | None = None  # (K, 64, 6) in gtsam's Pose3 tangent
+        self.evaluations = 0
+        self.seconds = 0.0
+
+    def at(self, j: int, pose: gtsam.Pose3, values: gtsam.Values, jacobian: bool
+           ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Factor ``j``'s whitened residual (and Jacobian) at ``pose``, evaluating every
+        factor at ``values`` first when its cache was computed elsewhere."""
+        t = pose.translation()
+        p = self.p
+        # the pose it was computed at: its translation, bit for bit (a Levenberg-Marquardt
+        # step that left a pose's translation exactly as it was and turned it is not a case
+        # a dense linear solve produces; the rotation's conversion would double the cost)
+        if (p is None or (jacobian and self.J is None) or t[0] != p[j, 0] or t[1] != p[j, 1]
+                or t[2] != p[j, 2]):
+            self._evaluate(values, jacobian)
+        assert self.e is not None
+        return self.e[j], (self.J[j] if jacobian and self.J is not None else None)
+
+    def _evaluate(self, values: gtsam.Values, jacobian: bool) -> None:
+        t0 = time.perf_counter()
+        a = gtsam.utilities.extractPose3(values)  # (N, 12): R row-major, t, in key order
+        R = a[self.frames, :9].reshape(-1, 3, 3)
+        p = a[self.frames, 9:12]
+        m = self.model
+        if jacobian:
+            h, H, _ = m.linearize(R, p, self.levers, self.axes)
+        else:
+            h, H = m.predict(R, p, self.levers, self.axes), None
+        r = np.where(self.used, h - self.z, 0.0)
+        e = r @ self.L_full.T
+        sp = self.special
+        if len(sp):
+            e[sp] = (self.L_special @ r[sp][:, :, None])[:, :, 0]
+        self.e = e * self.sqrt_w[:, None]
+        self.J = None
+        if H is not None:
+            H = np.where(self.used[:, :, None], H, 0.0)
+            # gtsam's Pose3 tangent (omega, v): T Exp(xi), dp_W = R v
+            Hg = np.concatenate([H[:, :, :3], H[:, :, 3:] @ R], axis=2)
+            J = self.L_full @ Hg
+            if len(sp):
+                J[sp] = self.L_special @ Hg[sp]
+            self.J = J * self.sqrt_w[:, None, None]
+        self.R, self.p = R, p
+        self.evaluations += 1
+        self.seconds += time.perf_counter() - t0
+
+
+def _inverse_factor(R: np.ndarray) -> np.ndarray:
+    """``L^-1`` with ``L L^T = R`` (Cholesky): ``L^-1 r`` is white."""
+    return np.linalg.inv(np.linalg.cholesky(R))
+
+
+class GraphBatchTight(Fuser):
+    """``graph-batch-tight`` (module docstring). ``GraphBatchTight(config, calibrated=True)
+    .fit(train).estimate(rec.stripped(), initial_pose=T0)``; ``calibration=`` and ``array=``
+    inject both calibrations (no fitting)."""
+
+    name = "graph-batch-tight"
+    causal = False
+    raw_streams = ("hall",)
+
+    def __init__(self, config: GraphTightConfig | Mapping[str, Any] | None = None, *,
+                 calibrated: bool = True, calibration: Calibration | None = None,
+                 array: ArrayCalibration | None = None) -> None:
+        super().__init__(GraphTightConfig.from_any(config))
+        self._filter = EKFTight(self.config.filter, calibrated=calibrated,
+                                calibration=calibration, array=array)
+        self.calibrated = self._filter.calibrated
+        self._fitted = self._filter._fitted
+
+    @property
+    def calibration(self) -> Calibration | None:
+        return self._filter.calibration
+
+    @property
+    def array(self) -> ArrayCalibration | None:
+        return self._filter.array
+
+    def _fit(self, train: list[Recording]) -> None:
+        self._filter.fit(train)
+
+    def _estimate(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
+        t0 = time.perf_counter()
+        start = self._filter._estimate(recording, initial_pose)
+        t_filter = time.perf_counter() - t0
+        calib = self.calibration
+        array = self.array
+        assert calib is not None and array is not None
+        cfg = self.config
+        if cfg.smoother_bridge_speed_m_s is not None:
+            cfg = dataclasses.replace(cfg, bridge_speed_m_s=cfg.smoother_bridge_speed_m_s)
+        calib = calib.with_(p_BM_m=array.p_BM_m, m_B=array.m_B)
+        prep = prepare(recording, calib)
+        values_z, usable = hall_usable(recording)
+        prep = dataclasses.replace(prep, mag=dataclasses.replace(
+            prep.mag, valid=prep.mag.valid & usable))
+        inp = graph_inputs(prep, cfg, hindsight=True)
+        f = _Factors(cfg, calib)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        graph.add(f.prior(initial_pose, _first(inp))[0])
+        n = len(inp)
+        R0 = start.trajectory.rotations.as_matrix()
+        p0 = np.asarray(start.trajectory.positions_m)
+        for i in range(n):
+            values.insert(X(i), gtsam.Pose3(gtsam.Rot3(R0[i]), p0[i]))
+        for _, factor, _ in _odometry_factors(f, inp):
+            graph.add(factor)
+        fcfg = self.config.filter
+        scale = fcfg.hall_noise_scale if cfg.hall_noise_scale is None else cfg.hall_noise_scale
+        model = HallModel(array.with_(magnet=_magnet(fcfg)), scale)
+        z = values_z[inp.mag_index] if len(inp.mag_index) else np.zeros((0, array.n_sensors))
+        used = _screen(model, fcfg, R0[inp.mag_frame], p0[inp.mag_frame], inp.lever_B,
+                       inp.axis_B, z)
+        keep = used.sum(axis=1) >= fcfg.min_sensors
+        batch = _Batch(model, inp.mag_frame[keep], inp.lever_B[keep], inp.axis_B[keep],
+                       z[keep], used[keep], inp.weight[keep])
+        k = array.n_sensors
+        huber = math.sqrt(float(chi2.ppf(cfg.robust_probability, k)))
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber),
+                                               gtsam.noiseModel.Unit.Create(k))
+        for j, frame in enumerate(batch.frames.tolist()):
+            graph.add(_factor(noise, batch, j, int(frame)))
+        t1 = time.perf_counter()
+        result, iterations, initial_error, final_error = _levenberg_marquardt(
+            graph, values, n, int(cfg.lm_max_iterations), float(cfg.lm_relative_tol))
+        t_lm = time.perf_counter() - t1
+        R, p = _poses_from_values(result, n)
+        traj = _trajectory(inp.t, R, p, self.name, recording.name)
+        valid = start.valid & consistent_frames(inp, R, p, cfg, calib)
+        info = {k_: v for k_, v in start.info.items() if k_ != "config"}
+        info.update({
+            "calibrated": self.calibrated, "n_frames": n, "n_mag_factors": int(keep.sum()),
+            "n_mag_unusable": int((~keep).sum()),
+            "hall_sensors_dropped": int((~used[keep]).sum()),
+            "lm_iterations": iterations, "initial_error": initial_error,
+            "final_error": final_error, "n_inconsistent": int((~valid).sum()),
+            "seconds_filter": t_filter, "seconds_lm": t_lm,
+            "seconds_model": batch.seconds, "model_evaluations": batch.evaluations,
+            "config": self.config.to_dict()})
+        return Estimate(self.name, recording.name, traj, valid, 0.0, 6, info=info)
+
+
+def _levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int,
+                         max_iterations: int, relative_tol: float
+                         ) -> tuple[gtsam.Values, int, float, float]:
+    """gtsam's Levenberg-Marquardt (damping ``lambda I`` on every pose, lambda from 1e-5, down
+    10x after a step that lowers the error, up 10x after one that does not), driven from
+    Python: ``(values, iterations, initial error, final error)``.
+
+    Why not ``gtsam.LevenbergMarquardtOptimizer``: inside gtsam's C++ optimizers every Python
+    callback of a custom factor is handed a *copy* of the whole ``Values`` (the optimizer's own
+    state is not a Python object), 3000 poses per callback, so three iterations over 6000
+    custom factors take 11 s of CPU where ``graph.linearize`` of a Python-held ``Values`` takes
+    0.07 s (tests/test_tight_graph.py measures both). Here every linearization and error is of
+    a ``Values`` Python holds."""
+    err0 = err = float(graph.error(values))
+    lam = _LAMBDA0
+    it = 0
+    unit6 = gtsam.noiseModel.Unit.Create(6)
+    zeros6 = np.zeros(6)
+    for it in range(1, max_iterations + 1):
+        lin = graph.linearize(values)
+        while True:
+            damped = lin.clone()
+            d = math.sqrt(lam) * np.eye(6)
+            for i in range(n):
+                damped.add(gtsam.JacobianFactor(X(i), d, zeros6, unit6))
+            cand = values.retract(damped.optimize())
+            e = float(graph.error(cand))
+            if e < err:
+                break
+            lam *= 10.0
+            if lam > _LAMBDA_MAX:
+                return values, it, err0, err
+        decrease = (err - e) / max(err, 1e-300)
+        values, err, lam = cand, e, max(lam / 10.0, 1e-12)
+        if decrease < relative_tol:
+            break
+    return values, it, err0, err
+
+
+def _factor(noise: gtsam.noiseModel.Base, batch: _Batch, j: int, frame: int
+            ) -> gtsam.CustomFactor:
+    key = X(frame)
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None
+              ) -> np.ndarray:
+        e, J = batch.at(j, v.atPose3(key), v, H is not None)
+        if H is not None:
+            H[0] = J
+        return e
+
+    return gtsam.CustomFactor(noise, [key], error)
+
+
+def _screen(model: HallModel, cfg: TightConfig, R: np.ndarray, p: np.ndarray,
+            levers: np.ndarray, axes: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(K, 64) the readings each factor keeps: the filter's bad-sensor screen at the start
+    (finite, not saturated, within ``sensor_gate_sigma`` of the prediction unless more than
+    ``max_bad_sensor_fraction`` are not), all at once."""
+    if not len(z):
+        return np.zeros(z.shape, bool)
+    h = model.predict(R, p, levers, axes)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(z) & (np.abs(z) <= cfg.max_abs_reading_T)
+        y = np.where(ok, z - h, 0.0)
+    # the start's own uncertainty is small next to a fault: the readings' noise alone
+    far = ok & (y * y > cfg.sensor_gate_sigma ** 2 * model.sd ** 2)
+    many = far.sum(axis=1) > cfg.max_bad_sensor_fraction * z.shape[1]
+    return np.where(many[:, None], ok, ok & ~far)
