@@ -48,12 +48,12 @@ from scipy.spatial.transform import Rotation
 
 from fusionlab.errors import ConfigError
 from fusionlab.lie import so3_exp, tangent_basis
+from fusionlab.options import config_from
 from fusionlab.sim.magnetics import (
     DEFAULT_MAGNETIC_PARAMS,
     HallArrayParams,
     nominal_sensor_positions,
 )
-from fusionlab.options import config_from
 from fusionlab.types import Recording
 
 from ..calibration import CalibrationError
@@ -130,7 +130,7 @@ def training_samples(train: Sequence[Recording], calib: Calibration,
     """Every valid reading of the training recordings inside their ground truth's span, at the
     calibrated clock's camera time, then every k-th so that at most ``max_samples`` remain."""
     zs, Rs, ps, idx, names = [], [], [], [], []
-    for i, r in enumerate(train):
+    for r in train:
         hall = r.streams.get("hall")
         if hall is None:
             raise CalibrationError("the array calibration needs the raw Hall readings ('hall')",

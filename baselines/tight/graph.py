@@ -36,7 +36,6 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 from scipy.stats import chi2
 
-from fusionlab.errors import MethodError
 from fusionlab.fuser import Estimate, Fuser
 from fusionlab.geometry import Pose
 from fusionlab.options import config_from

@@ -31,7 +31,6 @@ extra variance.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -46,12 +45,14 @@ from .field import RingModel, field_along
 
 __all__ = ["ArrayCalibration", "HallModel", "NOMINAL_HALL_SIGMA_T"]
 
-#: The uncalibrated mode's noise per reading (T): what a bench-calibrated array leaves of its
-#: sensors' systematic errors, per reading, against the nominal model (gain 1 %, offset 1.5 uT,
-#: 0.3 mm placement and 2 deg tilt against 30-150 uT fields and 1-5 mT/m gradients: several uT),
-#: and the actuation residual of a few uT (``fusionlab.sim.magnetics.CoilParams``); chosen on
-#: the benchmark's validation parts (docs/conventions.md, "Tightly coupled fusion").
-NOMINAL_HALL_SIGMA_T = 5.0e-6
+#: The uncalibrated mode's noise per reading (T): the weight the uncalibrated 5-DoF filter gives
+#: a sample (its nominal 2 mm times 3, 6 mm) in readings, at the 0.3-0.35 mm per uT of a
+#: 60-70 mm deep sample's Cramer-Rao bound (docs/conventions.md, "Design figures"). The
+#: uncalibrated error is the array pose's (3-4 mm, common to every sample): on the benchmark's
+#: training frames 800-1799 (the uncalibrated mode fits nothing there) the translation RMSE falls
+#: monotonically as this grows, 6.29 / 6.13 / 5.95 / 5.69 / 4.53 mm at 5 / 10 / 20 / 40 / 160 uT,
+#: toward EVO alone from the anchor; 20 uT is the uncalibrated ``ekf``'s weight (5.88 mm there).
+NOMINAL_HALL_SIGMA_T = 20.0e-6
 
 _Z = np.array([0.0, 0.0, 1.0])
 _D3 = np.arange(3)
@@ -119,8 +120,9 @@ class ArrayCalibration:
         along z_S, unit gains, zero offsets, no nuisance, ``sigma_T`` per reading."""
         grid = nominal_sensor_positions(DEFAULT_MAGNETIC_PARAMS.array)
         k = len(grid)
-        return cls.from_array(Pose.identity() if T_WS is None else T_WS, grid, np.tile(_Z, (k, 1)), np.ones(k),
-                              np.zeros(k), sigma_T, calibrated=False,
+        return cls.from_array(Pose.identity() if T_WS is None else T_WS, grid,
+                              np.tile(_Z, (k, 1)), np.ones(k), np.zeros(k), sigma_T,
+                              calibrated=False,
                               p_BM_m=DESIGN_P_BM_M.copy() if p_BM_m is None else p_BM_m,
                               m_B=_Z.copy() if m_B is None else m_B)
 

@@ -1,0 +1,293 @@
+"""``ekf-tight`` (baselines/tight/filter.py): the raw update against the loose one where the raw
+model reduces to the 5-DoF solution, streaming against batch, sensor faults, and its accuracy
+on the smoke preset."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from baselines._filterpy_adapter import kf_update
+from baselines.calibration.streams import _GtInterp
+from baselines.calibration.types import Calibration
+from baselines.filters import EKF
+from baselines.filters.cores import FilterState, _EkfCore
+from baselines.measurement import MagSample
+from baselines.tight import (
+    ArrayCalibration,
+    ArrayFitConfig,
+    EKFTight,
+    HallModel,
+    RingModel,
+    field_along,
+    tight_measurements,
+)
+from baselines.tight.filter import HallSample, TightConfig, _TightCore
+from evaluation import faults as F
+from fusionlab.geometry import Pose
+from fusionlab.lie import so3_exp, tangent_basis
+from fusionlab.registry import TIGHT_GROUP, make_method, method_names, resolve
+from fusionlab.sim.magnetics import DEFAULT_MAGNETIC_PARAMS, nominal_sensor_positions, ring_moment
+from fusionlab.types import Dataset, Recording
+
+GRID = nominal_sensor_positions(DEFAULT_MAGNETIC_PARAMS.array)
+SIGMA = 1e-6
+
+
+# --- the case where the raw model reduces to the 5-DoF output ---------------------------------
+# An ideal array (the design grid at the true array pose, unit gains, axes along z_S, no
+# offsets, no nuisance), the pure dipole the solver assumes, white noise sigma per reading, and
+# readings without noise, so that the 5-DoF solution is exactly the magnet's pose. Then the
+# readings say, to first order, what the solution with its Fisher covariance says: with
+# J = d readings / d (p_W, tangent coordinates of the axis) at the solution,
+# |z - h(x)|^2 / sigma^2 = (theta(x) - theta_hat)^T (J^T J / sigma^2) (theta(x) - theta_hat) +
+# O(|theta - theta_hat|^3), and the chart of the loose update is the tangent coordinates at the
+# measured axis. So the tight update equals the loose update whose noise is sigma^2 (J^T J)^-1
+# (plus the same extra compensation variance), exactly at the solution and to second order in
+# the prior's error elsewhere.
+def _ideal(T_WS: Pose, p_BM: np.ndarray, m_B: np.ndarray) -> ArrayCalibration:
+    k = len(GRID)
+    return ArrayCalibration.from_array(T_WS, GRID, np.tile([0.0, 0.0, 1.0], (k, 1)), np.ones(k),
+                                       np.zeros(k), SIGMA, p_BM_m=p_BM, m_B=m_B,
+                                       magnet=RingModel(ring_moment(DEFAULT_MAGNETIC_PARAMS), 0.0))
+
+
+class _FisherCore(_EkfCore):
+    """The loose EKF's core with each sample's noise the solver's Fisher covariance
+    ``sigma^2 (J^T J)^-1`` at the solution, plus its extra compensation variance."""
+
+    def __init__(self, cfg, array: ArrayCalibration) -> None:
+        super().__init__(cfg)
+        self.array = array
+
+    def propose(self, fs, samples, r):
+        y, H = self.model.linearize(fs.R, fs.p, samples)
+        ys, Hs = [], []
+        for j, s in enumerate(samples):
+            B = tangent_basis(s.z_m)
+            _, der = field_along(s.z_p[None], s.z_m[None], self.array.positions_W,
+                                 self.array.vectors_W, self.array.magnet,
+                                 (B[0][None], B[1][None]))
+            J = der[0].T  # (K, 5): d/dp_W, d/d along the chart's basis
+            C = SIGMA ** 2 * np.linalg.inv(J.T @ J)
+            C += np.diag([s.extra_var[0]] * 3 + [s.extra_var[1]] * 2)
+            L = np.linalg.cholesky(C)
+            ys.append(np.linalg.solve(L, y[5 * j:5 * j + 5]))
+            Hs.append(np.linalg.solve(L, H[5 * j:5 * j + 5]))
+        return kf_update(fs.P, np.concatenate(ys), np.vstack(Hs), np.ones(5 * len(samples)))
+
+
+def _with_ideal_readings(rec: Recording, array: ArrayCalibration) -> Recording:
+    """``rec`` with noise-free readings of the ideal array at the true magnet poses, and the
+    5-DoF stream that exactly (the solution of noise-free readings is the pose)."""
+    tr = rec.truth
+    assert tr is not None
+    t_mag = np.asarray(rec.mag.t)
+    t_cam = (t_mag - tr.clock_offset_s) / (1.0 + tr.clock_drift)
+    gt = _GtInterp(rec)
+    P, rot = gt(t_cam)
+    R = rot.as_matrix()
+    n = len(t_mag)
+    p_W = P + R @ tr.p_BM_m
+    m_W = R @ tr.m_B
+    z = HallModel(array).predict(R, P, np.tile(tr.p_BM_m, (n, 1)), np.tile(tr.m_B, (n, 1)))
+    R_SW = tr.T_WS.rotation.inv()
+    p_S = R_SW.apply(p_W - np.asarray(tr.T_WS.translation))
+    m_S = R_SW.apply(m_W)
+    inside = (t_cam > gt.t0) & (t_cam < gt.t1)
+    mag = rec.mag.with_(values=np.c_[p_S, m_S / np.linalg.norm(m_S, axis=1, keepdims=True)],
+                        valid=inside)
+    hall = rec.streams["hall"].with_(values=z, valid=inside)
+    return dataclasses.replace(rec, streams={**rec.streams, "mag": mag, "hall": hall})
+
+
+@pytest.fixture(scope="module")
+def ideal_case(smoke: Dataset) -> tuple[Recording, Calibration, ArrayCalibration]:
+    rec = smoke[smoke.parts("paper", "test")[0].name].slice_frames(0, 300)
+    calib = Calibration.from_truth([rec])
+    tr = rec.truth
+    array = _ideal(tr.T_WS, tr.p_BM_m, tr.m_B)
+    return _with_ideal_readings(rec, array), calib, array
+
+
+_DIPOLE_WHITE = {"octupole": False, "hall_noise_scale": 1.0}
+
+
+def test_one_update_equals_the_loose_update_with_the_solvers_information(ideal_case) -> None:
+    rec, calib, array = ideal_case
+    tr = rec.truth
+    cfg = TightConfig.from_any(_DIPOLE_WHITE)
+    tight = _TightCore(cfg, HallModel(array))
+    loose = _FisherCore(cfg, array)
+    pose = rec.gt.poses[50]
+    R0, p0 = pose.rotation.as_matrix(), np.asarray(pose.translation)
+    z = HallModel(array).predict(R0, p0, tr.p_BM_m[None], tr.m_B[None])[0]
+    z_p, z_m = p0 + R0 @ tr.p_BM_m, R0 @ tr.m_B
+    P = np.diag([np.deg2rad(0.5) ** 2] * 3 + [(0.5e-3) ** 2] * 3)
+    hs = HallSample(z_p, z_m, tr.p_BM_m, tr.m_B, (0.0, 0.0), z)
+    ms = MagSample(z_p, z_m, tr.p_BM_m, tr.m_B)
+
+    def both(dx: np.ndarray):
+        fs = FilterState(R0 @ so3_exp(dx[:3]), p0 + dx[3:], P)
+        return tight.propose(fs, (hs,), np.zeros(0)), loose.propose(fs, (ms,), np.zeros(5))
+
+    # at the solution: the same posterior covariance, no correction
+    a, b = both(np.zeros(6))
+    np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-22)
+    assert np.abs(a.dx).max() < 1e-12 and np.abs(b.dx).max() < 1e-12
+    # away from it: the corrections agree to second order in the prior's error
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=6) * np.r_[[np.deg2rad(0.3)] * 3, [0.3e-3] * 3]
+    gaps = []
+    for scale in (1.0, 0.1):
+        a, b = both(scale * d)
+        np.testing.assert_allclose(a.dx, b.dx, rtol=0, atol=0.05 * scale * np.abs(d).max())
+        gaps.append(float(np.abs(a.dx - b.dx).max()))
+    assert gaps[1] < gaps[0] / 30  # quadratic: 100x for a 10x smaller error (measured 100x)
+
+
+def test_the_tight_filter_equals_the_loose_one_where_the_model_reduces(ideal_case) -> None:
+    """The whole recording (EVO motion, compensation, gating, joint updates, losses) with noise-free
+    ideal readings: ``ekf-tight`` on the readings and the loose EKF on the 5-DoF solution with
+    the solver's Fisher covariance give the same trajectory; the plain ``ekf`` (fixed noise) does
+    not."""
+    rec, calib, array = ideal_case
+    t0 = rec.gt.poses[0]
+    test = rec.stripped()
+    tight = EKFTight(_DIPOLE_WHITE, calibration=calib, array=array).estimate(test,
+                                                                             initial_pose=t0)
+
+    class FisherEKF(EKF):
+        def _engine(self, initial_pose):
+            eng = super()._engine(initial_pose)
+            eng.core = _FisherCore(self.config, array)
+            return eng
+
+    fisher = FisherEKF(calibration=calib).estimate(test, initial_pose=t0)
+    plain = EKF(calibration=calib).estimate(test, initial_pose=t0)
+    v = tight.valid & fisher.valid
+    assert v.mean() > 0.95
+    gap = np.abs(tight.trajectory.positions_m - fisher.trajectory.positions_m)[v].max()
+    gap_plain = np.abs(tight.trajectory.positions_m - plain.trajectory.positions_m)[v].max()
+    assert gap < 1e-7  # 0.1 um (measured 9 nm): second-order differences only
+    assert gap_plain > 100 * gap  # measured 54 um
+    err = np.linalg.norm(tight.trajectory.positions_m - rec.gt.positions_m, axis=1)[v]
+    assert err.max() < 1e-4  # exact readings: the filter sits on the truth
+
+
+# --- streaming, faults, accuracy -----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def smoke_tight(smoke: Dataset) -> EKFTight:
+    cfg = {"array_fit": ArrayFitConfig(max_samples=1500, rounds=2).to_dict()}
+    return EKFTight(cfg).fit(smoke.parts("paper", "train"))
+
+
+def _rmse(est, rec: Recording) -> float:
+    e = est.trajectory.positions_m - rec.gt.positions_m
+    return float(np.sqrt(np.mean(np.sum(e[est.valid] ** 2, axis=1))))
+
+
+def test_streaming_equals_batch(smoke: Dataset, smoke_tight: EKFTight) -> None:
+    part = smoke.parts("paper", "test")[1]
+    rec = part.stripped()
+    t0 = part.gt.poses[0]
+    batch = smoke_tight.estimate(rec, initial_pose=t0)
+    stream = smoke_tight.stream(initial_pose=t0, recording=rec)
+    clock = stream.clock
+    poses = []
+    for m in tight_measurements(rec, clock):
+        out = stream.push(m)
+        if m.stream == "evo" and out is not None:
+            poses.append(np.asarray(out.translation))
+    np.testing.assert_allclose(np.array(poses), batch.trajectory.positions_m[batch.valid],
+                               rtol=0, atol=1e-9)
+
+
+def _hall_faults(rec: Recording, rng: np.random.Generator) -> Recording:
+    """Sensor faults of the readings: 3 dead sensors (stuck at 0 T), 2 stuck at a rail (+30 mT),
+    spikes of 200 uT on 5 % of the readings of 4 others, a 1 s run of samples saturated
+    everywhere, and 10 % of the rows flagged invalid holding NaN."""
+    hall = rec.streams["hall"]
+    z = np.array(hall.values)
+    valid = hall.valid.copy()
+    k = z.shape[1]
+    ids = rng.choice(k, 9, replace=False)
+    z[:, ids[:3]] = 0.0
+    z[:, ids[3:5]] = 0.03
+    spikes = rng.random((len(z), 4)) < 0.05
+    z[:, ids[5:9]] += np.where(spikes, 2e-4, 0.0)
+    t = np.asarray(hall.t)
+    burst = (t > t[len(t) // 2]) & (t < t[len(t) // 2] + 1.0)
+    z[burst] = 0.05
+    bad = rng.random(len(z)) < 0.10
+    z[bad] = np.nan
+    valid &= ~bad
+    return dataclasses.replace(rec, streams={**rec.streams, "hall": hall.with_(values=z,
+                                                                              valid=valid)})
+
+
+@pytest.mark.parametrize("fault", ["hall"] + [n for n, f in F.FAULTS.items()
+                                             if f.inject is not None])
+def test_sensor_faults_never_yield_nan(smoke: Dataset, smoke_tight: EKFTight, fault: str
+                                       ) -> None:
+    part = smoke.parts("paper", "test")[0]
+    rng = np.random.default_rng(7)
+    if fault == "hall":
+        bad = _hall_faults(part, rng)
+    else:
+        bad = F.FAULTS[fault].inject(part, rng).recording
+    t0 = part.gt.poses[0]
+    est = smoke_tight.estimate(bad.stripped(), initial_pose=t0)
+    traj = est.trajectory
+    assert np.isfinite(traj.positions_m[est.valid]).all()
+    assert np.isfinite(traj.quats_xyzw[est.valid]).all()
+    assert est.valid.mean() > 0.8
+    clean = _rmse(smoke_tight.estimate(part.stripped(), initial_pose=t0), part)
+    assert _rmse(est, part) < 2.0 * clean + 1.5e-3
+    if fault == "hall":  # the screen dropped the bad sensors, the rest carried the filter
+        assert est.info["hall_sensors_dropped"] > 0
+        assert _rmse(est, part) < 1.5 * clean + 0.2e-3
+    # the streaming form: NaN readings in valid measurements are skipped, never raised
+    stream = smoke_tight.stream(initial_pose=t0, recording=bad.stripped())
+    from fusionlab.fuser import Measurement
+
+    for m in tight_measurements(bad.stripped(), stream.clock)[:400]:
+        if m.stream == "hall" and m.valid is False:
+            m = Measurement("hall", m.t, m.values, True)  # NaN flagged valid: corrupt
+        out = stream.push(m)
+        if out is not None:
+            assert np.isfinite(np.asarray(out.translation)).all()
+
+
+def test_smoke_accuracy_and_registry(smoke: Dataset, smoke_tight: EKFTight) -> None:
+    loose = EKF().fit(smoke.parts("paper", "train"))
+    e_t, e_l = [], []
+    for part in smoke.parts("paper", "test"):
+        t0 = part.gt.poses[0]
+        e_t.append(_rmse(smoke_tight.estimate(part.stripped(), initial_pose=t0), part))
+        e_l.append(_rmse(loose.estimate(part.stripped(), initial_pose=t0), part))
+    rms_t, rms_l = math.sqrt(np.mean(np.square(e_t))), math.sqrt(np.mean(np.square(e_l)))
+    assert rms_t < 0.6e-3  # regression threshold
+    assert rms_t < 0.6 * rms_l
+    # the registry: opt-in, both modes, the raw readings declared
+    assert "ekf-tight" not in method_names() and "graph-batch-tight" not in method_names()
+    assert {"ekf-tight", "ekf-tight-uncalibrated", "graph-batch-tight",
+            "graph-batch-tight-uncalibrated"} <= set(method_names(include_opt_in=True))
+    spec, cal = resolve("ekf-tight-uncalibrated")
+    assert spec.group == TIGHT_GROUP and not cal
+    unc = make_method("ekf-tight-uncalibrated")
+    assert unc.raw_streams == ("hall",) and not unc.calibrated and unc.array is not None
+    assert not unc.array.calibrated
+
+
+def test_a_recording_without_readings_is_refused(smoke: Dataset, smoke_tight: EKFTight) -> None:
+    from fusionlab.errors import MethodError
+
+    part = smoke.parts("paper", "test")[0].stripped()
+    bare = dataclasses.replace(part, streams={k: v for k, v in part.streams.items()
+                                              if k != "hall"})
+    with pytest.raises(MethodError, match="hall"):
+        smoke_tight.estimate(bare, initial_pose=smoke.parts("paper", "test")[0].gt.poses[0])
