@@ -21,6 +21,12 @@ errors along that history (with the filter's 1-sigma, :func:`selfcal_sigmas`), a
 :func:`check_selfcal` the final ones per test recording, their rms and worst over recordings, and
 the design values' errors beside them.
 
+The raw-reading fusers' array calibration (``baselines.tight.fit_array``: per-sensor position,
+tilt, gain, offset and the nuisance subspace) against the array the dataset was simulated with
+(:func:`lab_array_truth`, re-drawn from the preset and seed): :func:`array_errors`,
+:func:`nuisance_cosines`, :func:`model_error_T`, all together for a preset's training part in
+:func:`benchmark_array_calibration` (``python -m evaluation.calibration_check array``).
+
 The same errors of a calibration's own fit: :func:`calibration_report` gives its estimated values
 and, with the recordings it was fitted on, their errors (its clocks are theirs). How well a clock
 can be known is set by the data: the simulator's magnetic errors vary in time (0.05-1 Hz), which
@@ -54,7 +60,8 @@ from fusionlab.types import Recording, Truth
 __all__ = ["CalibrationCheck", "check_calibration", "check_learnt_extrinsics", "hand_eye_errors",
            "hand_eye_worst", "pose_errors", "CalibrationReport", "calibration_report",
            "clock_oracle_error", "benchmark_calibration", "SELFCAL_ERRORS", "selfcal_errors",
-           "selfcal_sigmas", "check_selfcal"]
+           "selfcal_sigmas", "check_selfcal", "lab_array_truth", "array_errors",
+           "nuisance_cosines", "model_error_T", "benchmark_array_calibration"]
 
 
 def pose_errors(est: Pose, true: Pose) -> dict[str, float]:
@@ -413,11 +420,124 @@ def benchmark_calibration(split: str = "paper", seed: int = 0, preset: str = "be
     return rep, clocks
 
 
+# --- the raw-reading array calibration (baselines/tight) ----------------------------------------
+def lab_array_truth(preset: str = "benchmark", seed: int = 0, lab: int = 0) -> tuple[Any, Any]:
+    """``(ArrayCalibration, LabSetup)`` of the array a preset's dataset was simulated with: the
+    as-built sensors (positions, axes, gains, offsets) at the true array pose, the true lever
+    arm and axis (``fusionlab.sim.simulate.draw_lab``, which the dataset's seed and preset
+    determine; the recordings' ``truth`` does not carry the sensors)."""
+    from baselines.tight import ArrayCalibration
+    from fusionlab.sim import PRESETS
+    from fusionlab.sim.simulate import draw_lab
+
+    setup = draw_lab(PRESETS[preset].config, seed, lab)
+    a = setup.array
+    truth = ArrayCalibration.from_array(setup.T_WS, a.true_positions_S, a.true_axes_S, a.gains,
+                                        a.offsets_T, PRESETS[preset].config.magnetic.array.noise_T,
+                                        p_BM_m=setup.p_BM_m, m_B=setup.m_B)
+    return truth, setup
+
+
+def array_errors(fit: Any, truth: Any) -> dict[str, float]:
+    """Errors of an array calibration (``baselines.tight.ArrayCalibration``) against the true
+    array: per sensor in each array's own frame (its rigid fit to the design grid; gains
+    relative to their mean): position (mm, rms over sensors of the 3-D error), tilt (deg, rms
+    angle of the sensitive axis), gain (%, rms), offset (uT, rms); the same positions in W
+    (mm, no frame fitted); and the common parts: mean gain (%), array pose (mm, deg), lever arm
+    (mm), axis (deg)."""
+    f, t = fit.in_array_frame(), truth.in_array_frame()
+    gf, gt = f["gains"], t["gains"]
+    cos = np.clip(np.sum(f["axes_S"] * t["axes_S"], axis=1), -1.0, 1.0)
+    Tf, Tt = fit.T_WS, truth.T_WS
+    return {
+        "position_mm": 1e3 * float(np.sqrt(np.mean(np.sum(
+            (f["positions_S"] - t["positions_S"]) ** 2, axis=1)))),
+        "position_W_mm": 1e3 * float(np.sqrt(np.mean(np.sum(
+            (fit.positions_W - truth.positions_W) ** 2, axis=1)))),
+        "tilt_deg": float(np.degrees(np.sqrt(np.mean(np.arccos(cos) ** 2)))),
+        "gain_pct": 100.0 * float(np.sqrt(np.mean((gf / gf.mean() - gt / gt.mean()) ** 2))),
+        "offset_uT": 1e6 * float(np.sqrt(np.mean((fit.offsets_T - truth.offsets_T) ** 2))),
+        "mean_gain_pct": 100.0 * float(gf.mean() / gt.mean() - 1.0),
+        **{"T_WS_" + k: v for k, v in pose_errors(Tf, Tt).items()},
+        "p_BM_mm": 1e3 * float(np.linalg.norm(fit.p_BM_m - truth.p_BM_m)),
+        "m_B_deg": float(np.degrees(angle_between(fit.m_B, truth.m_B))),
+    }
+
+
+def nuisance_cosines(fit: Any, setup: Any) -> np.ndarray:
+    """Principal cosines between the fitted nuisance subspace and the column space of the coil
+    residual ``G_true - G_model`` (1: contained)."""
+    a = setup.array
+    Q = np.linalg.qr(a.coil_gain_true_T_per_A - a.coil_gain_model_T_per_A)[0]
+    if fit.nuisance.shape[1] == 0:
+        return np.zeros(Q.shape[1])
+    return np.linalg.svd(Q.T @ fit.nuisance, compute_uv=False)
+
+
+def model_error_T(arr: Any, truth: Any, recordings: Iterable[Recording]) -> float:
+    """rms (T) of ``arr``'s predicted readings against the true array's (same ring model; noise
+    and nuisance left out) at the magnet poses of ``recordings`` (their ground truth at the
+    true clock, with each array's own lever arm and axis)."""
+    from baselines.calibration.streams import _GtInterp
+    from baselines.tight import HallModel
+
+    sq, n_all = 0.0, 0
+    for rec in recordings:
+        tr = rec.truth
+        assert tr is not None and rec.gt is not None
+        t_cam = (np.asarray(rec.mag.t) - tr.clock_offset_s) / (1.0 + tr.clock_drift)
+        gt = _GtInterp(rec)
+        P, rot = gt(t_cam[(t_cam > gt.t0) & (t_cam < gt.t1)])
+        R = rot.as_matrix()
+        n = len(P)
+
+        def h(a: Any, R: np.ndarray = R, P: np.ndarray = P, n: int = n) -> np.ndarray:
+            return HallModel(a).predict(R, P, np.tile(a.p_BM_m, (n, 1)), np.tile(a.m_B, (n, 1)))
+
+        sq += float(np.sum((h(arr) - h(truth)) ** 2))
+        n_all += h(truth).size
+    return math.sqrt(sq / max(n_all, 1))
+
+
+def benchmark_array_calibration(split: str = "paper", seed: int = 0, preset: str = "benchmark",
+                                dataset: Any = None) -> dict[str, Any]:
+    """The array calibration of ``ekf-tight`` fitted on a preset's training part against the
+    simulated array: :func:`array_errors` of the fit and of the design array (what it starts
+    from, at the 5-DoF calibration's array pose), the nuisance subspace against the coil
+    residual's, the fit's residual, and the model error of each on the test parts' poses."""
+    from baselines.tight import ArrayCalibration, fit_array
+    from fusionlab.sim.presets import simulate_preset
+
+    ds = dataset if dataset is not None else simulate_preset(preset, seed=seed)
+    train = ds.parts(split, "train")
+    test = ds.parts(split, "test")
+    calib = calibrate(train)
+    fit = fit_array(train, calib)
+    truth, setup = lab_array_truth(preset, seed)
+    design = ArrayCalibration.nominal(calib.T_WS, calib.p_BM_m, calib.m_B)
+    loose = {"p_BM_mm": 1e3 * float(np.linalg.norm(calib.p_BM_m - truth.p_BM_m)),
+             "m_B_deg": float(np.degrees(angle_between(calib.m_B, truth.m_B))),
+             **{"T_WS_" + k: v for k, v in pose_errors(calib.T_WS, truth.T_WS).items()}}
+    return {"fit": array_errors(fit, truth), "design": array_errors(design, truth),
+            "loose": loose, "nuisance_dim": int(fit.nuisance.shape[1]),
+            "nuisance_cosines": nuisance_cosines(fit, setup).tolist(),
+            "white_rms_uT": fit.report["white_rms_uT"], "samples": fit.report["samples"],
+            "model_error_uT": {"fit": 1e6 * model_error_T(fit, truth, test),
+                               "design": 1e6 * model_error_T(design, truth, test)},
+            "build_tolerance": {"position_mm_per_axis": 0.3, "tilt_deg_per_axis": 2.0,
+                                "gain_pct": 1.0, "offset_uT": 1.5}}
+
+
 if __name__ == "__main__":  # pragma: no cover - a thin script
     import sys
     import time
 
     t_start = time.perf_counter()
+    if sys.argv[1:2] == ["array"]:  # the raw-reading array calibration
+        import json
+
+        print(json.dumps(benchmark_array_calibration(*(sys.argv[2:3] or ["paper"])), indent=1))
+        raise SystemExit(0)
     rep, clocks = benchmark_calibration(*(sys.argv[1:2] or ["paper"]))
     print(rep.to_text())
     print("clock errors (ms) against the truth and what the data allow (oracle), by kind:")

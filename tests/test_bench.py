@@ -13,7 +13,8 @@ from fusionlab.errors import ConfigError
 
 
 def test_the_components_and_their_order() -> None:
-    assert list(COMPONENTS) == ["simulation", "magnetic solver", "filters", "graph", "deep"]
+    assert list(COMPONENTS) == ["simulation", "magnetic solver", "filters", "graph", "tight",
+                               "deep"]
 
 
 def test_table_has_one_line_per_row_its_notes_and_failures() -> None:

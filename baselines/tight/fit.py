@@ -12,10 +12,12 @@ interpolated at each magnetic sample's camera time (the training clocks of
 by alternating two steps, each lowering the same sum of squares:
 
 1. **Spatial**: ``scipy.optimize.least_squares`` (trust region, sparse analytic Jacobian, LSMR) of
-   every sensor's position ``s_k`` (3), sensitivity vector ``v_k = g_k n_k`` (3: gain and tilt)
-   and offset ``o_k``, and the lever arm ``p_BM`` (3) and axis ``m_B`` (2, tangent), 455
-   parameters, with the nuisance ``U c_t`` of the last step held fixed. Each residual depends on
-   its sensor's 7 and the magnet's 5 parameters: 12 non-zeros per row. The magnet moment is the
+   the array pose ``T_WS`` (6), every sensor's position in S (3), sensitivity vector in S
+   ``v_k = g_k n_k`` (3: gain and tilt) and offset (1), and the lever arm ``p_BM`` (3) and axis
+   ``m_B`` (2, tangent), 459 parameters, with the nuisance ``U c_t`` of the last step held
+   fixed, and a Gaussian prior on each sensor's deviation from the design at the array's build
+   tolerance (:class:`ArrayFitConfig`). Each reading's residual depends on the array pose, its
+   sensor's 7 and the magnet's 5 parameters: 18 non-zeros per row. The magnet moment is the
    design's (a common gain would absorb an error in it) and the octupole its closed form.
 2. **Nuisance**: the principal components of the residuals over the samples, ``U`` (K, q) and
    ``c_t = U^T r_t``. The actuation coils' residual ``(G_true - G_model) I(t)`` lies in the
@@ -26,12 +28,16 @@ by alternating two steps, each lowering the same sum of squares:
    array joins it. ``q`` counts the eigenvalues of the residual covariance above
    ``ArrayFitConfig.nuisance_threshold`` times their median (the white-noise floor).
 
-The gauge: positions and sensitivity vectors are fitted in W, so the array pose is not a separate
-parameter (a common motion of all sensors *is* the array pose; ``ArrayCalibration.T_WS`` recovers
-it by the rigid fit of the sensors to the design grid), and nothing is degenerate but the moment
-against a common gain. Memory: the fit sees at most ``ArrayFitConfig.max_samples`` samples (every
-k-th of the training part, as ``baselines.calibration.magnetic`` caps its spatial fit with
-``MAX_SPATIAL_FIT_SAMPLES``): 8 000 samples make 512 000 residuals and a 74 MB Jacobian.
+Identifiability: a common motion of all sensors is the array pose (the prior on each sensor's
+deviation puts it there); the moment is degenerate with a common gain (fixed at the design);
+and to a magnet 40-100 mm away a sensor's gain and its distance to the magnet are nearly one
+combination (the field falls as ``rho^-3``), which the readings fix and the prior splits.
+Without the prior the fit reaches the true array's residual (0.951 uT against 0.951 uT on the
+benchmark) with positions 0.9 mm and gains 1.5 % off; with it, 0.36 mm and 0.6 %. Memory: the
+fit sees at most ``ArrayFitConfig.max_samples`` samples (every k-th of the training part, as
+``baselines.calibration.magnetic`` caps its spatial fit with ``MAX_SPATIAL_FIT_SAMPLES``):
+8 000 samples make 512 000 residuals, a 111 MB sparse Jacobian (18 non-zeros per row, 32-bit
+indices) and about as much again for the field's derivatives.
 """
 
 from __future__ import annotations
@@ -178,13 +184,15 @@ class _Spatial:
         n, k = target.shape
         self.n, self.k = n, k
         self.nx = 6 + 7 * k + 5
-        cols = np.empty((k, _NNZ), dtype=np.int64)
+        cols = np.empty((k, _NNZ), dtype=np.int32)
         cols[:, :6] = np.arange(6)
         cols[:, 6:13] = 6 + 7 * np.arange(k)[:, None] + np.arange(7)
         cols[:, 13:] = 6 + 7 * k + np.arange(5)
-        self.indices = np.concatenate([np.tile(cols.ravel(), n), 6 + np.arange(7 * k)])
-        self.indptr = np.concatenate([np.arange(0, n * k * _NNZ, _NNZ),
-                                      n * k * _NNZ + np.arange(7 * k + 1)])
+        self.indices = np.concatenate([np.tile(cols.ravel(), n),
+                                       6 + np.arange(7 * k, dtype=np.int32)])
+        rows = n * k * _NNZ  # the readings' non-zeros, then one per prior row
+        self.indptr = np.concatenate([np.arange(0, rows, _NNZ, dtype=np.int32),
+                                      np.arange(rows, rows + 7 * k + 1, dtype=np.int32)])
         #: the prior's inverse sigmas on (position, vector, offset) deviations, per sensor
         self.w_prior = np.tile(1.0 / prior, k)
         self.x_design = np.concatenate([np.c_[grid / _MM, np.tile(_Z, (k, 1)),

@@ -52,7 +52,7 @@ from ..graph.inputs import _first, graph_inputs
 from .filter import EKFTight, TightConfig, _magnet, hall_usable
 from .model import ArrayCalibration, HallModel
 
-__all__ = ["GraphTightConfig", "GraphBatchTight"]
+__all__ = ["GraphTightConfig", "GraphBatchTight", "TightGraph"]
 
 #: Levenberg-Marquardt's damping: start, and the largest before giving up on a step
 _LAMBDA0, _LAMBDA_MAX = 1e-5, 1e5
@@ -197,7 +197,9 @@ class GraphBatchTight(Fuser):
     def _fit(self, train: list[Recording]) -> None:
         self._filter.fit(train)
 
-    def _estimate(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
+    def build(self, recording: Recording, initial_pose: Pose | None) -> TightGraph:
+        """The graph of a (stripped) recording and its start: the ``ekf-tight`` estimate, the
+        odometry factors of ``graph-batch``, one custom factor per magnetic sample."""
         t0 = time.perf_counter()
         start = self._filter._estimate(recording, initial_pose)
         t_filter = time.perf_counter() - t0
@@ -237,26 +239,54 @@ class GraphBatchTight(Fuser):
         huber = math.sqrt(float(chi2.ppf(cfg.robust_probability, k)))
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber),
                                                gtsam.noiseModel.Unit.Create(k))
-        for j, frame in enumerate(batch.frames.tolist()):
-            graph.add(_factor(noise, batch, j, int(frame)))
+        factors = [_factor(noise, batch, j, int(frame))
+                   for j, frame in enumerate(batch.frames.tolist())]
+        for fac in factors:
+            graph.add(fac)
+        return TightGraph(graph, values, batch, factors, inp, calib, start, keep, used,
+                          t_filter)
+
+    def _estimate(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
+        tg = self.build(recording, initial_pose)
+        cfg = self.config
+        n = len(tg.inputs)
         t1 = time.perf_counter()
         result, iterations, initial_error, final_error = _levenberg_marquardt(
-            graph, values, n, int(cfg.lm_max_iterations), float(cfg.lm_relative_tol))
+            tg.graph, tg.values, n, int(cfg.lm_max_iterations), float(cfg.lm_relative_tol))
         t_lm = time.perf_counter() - t1
         R, p = _poses_from_values(result, n)
-        traj = _trajectory(inp.t, R, p, self.name, recording.name)
-        valid = start.valid & consistent_frames(inp, R, p, cfg, calib)
-        info = {k_: v for k_, v in start.info.items() if k_ != "config"}
+        traj = _trajectory(tg.inputs.t, R, p, self.name, recording.name)
+        valid = tg.start.valid & consistent_frames(tg.inputs, R, p, cfg, tg.calibration)
+        info = {k_: v for k_, v in tg.start.info.items() if k_ != "config"}
         info.update({
-            "calibrated": self.calibrated, "n_frames": n, "n_mag_factors": int(keep.sum()),
-            "n_mag_unusable": int((~keep).sum()),
-            "hall_sensors_dropped": int((~used[keep]).sum()),
+            "calibrated": self.calibrated, "n_frames": n, "n_mag_factors": int(tg.keep.sum()),
+            "n_mag_unusable": int((~tg.keep).sum()),
+            "hall_sensors_dropped": int((~tg.used[tg.keep]).sum()),
             "lm_iterations": iterations, "initial_error": initial_error,
             "final_error": final_error, "n_inconsistent": int((~valid).sum()),
-            "seconds_filter": t_filter, "seconds_lm": t_lm,
-            "seconds_model": batch.seconds, "model_evaluations": batch.evaluations,
+            "seconds_filter": tg.seconds_filter, "seconds_lm": t_lm,
+            "seconds_model": tg.batch.seconds, "model_evaluations": tg.batch.evaluations,
             "config": self.config.to_dict()})
         return Estimate(self.name, recording.name, traj, valid, 0.0, 6, info=info)
+
+
+@dataclass(frozen=True, eq=False)
+class TightGraph:
+    """What :meth:`GraphBatchTight.build` makes: the graph, its start, the batched magnetic
+    factors (``batch``, ``factors``), the inputs and calibration it was built from, the start's
+    estimate, which samples got a factor (``keep``) and which readings each kept (``used``),
+    and how long the start took (s)."""
+
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    batch: _Batch
+    factors: list[gtsam.CustomFactor]
+    inputs: Any
+    calibration: Calibration
+    start: Estimate
+    keep: np.ndarray
+    used: np.ndarray
+    seconds_filter: float
 
 
 def _levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int,

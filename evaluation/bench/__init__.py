@@ -9,7 +9,8 @@ One module per component, each with ``bench_rows(quick) -> list[BenchRow]``:
 :mod:`~evaluation.bench.simulation` (and the recording the methods are timed on),
 :mod:`~evaluation.bench.solver` (``python -m evaluation.bench.solver``),
 :mod:`~evaluation.bench.filters` (``python -m evaluation.bench.filters``),
-:mod:`~evaluation.bench.graph`; the network's benchmark is its own package's
+:mod:`~evaluation.bench.graph`, :mod:`~evaluation.bench.tight` (``python -m
+evaluation.bench.tight``); the network's benchmark is its own package's
 (``deep.bench.bench_rows``). :mod:`~evaluation.bench.run` runs them (:data:`COMPONENTS`,
 :func:`run_bench`), :mod:`~evaluation.bench.table` holds :class:`BenchRow` and the table.
 """

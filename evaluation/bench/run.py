@@ -13,7 +13,7 @@ from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
-from . import filters, graph, solver
+from . import filters, graph, solver, tight
 from .simulation import bench_simulation
 from .table import BenchRow, format_table
 
@@ -38,6 +38,7 @@ COMPONENTS: dict[str, Callable[[bool], list[BenchRow]]] = {
     "magnetic solver": solver.bench_rows,
     "filters": filters.bench_rows,
     "graph": graph.bench_rows,
+    "tight": tight.bench_rows,
     # the network's own benchmark, in its package (deep/bench.py)
     "deep": _component("deep.bench", "bench_rows"),
 }

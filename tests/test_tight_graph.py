@@ -1,0 +1,113 @@
+"""``graph-batch-tight`` (baselines/tight/graph.py): the batched custom factor's Jacobian in
+gtsam's tangent, the Python-driven Levenberg-Marquardt against gtsam's, accuracy on smoke, and
+its benchmark rows."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+gtsam = pytest.importorskip("gtsam")
+
+from baselines.calibration.types import Calibration  # noqa: E402
+from baselines.graph import GraphBatch  # noqa: E402
+from baselines.tight import ArrayFitConfig, EKFTight, GraphBatchTight  # noqa: E402
+from baselines.tight.graph import _levenberg_marquardt  # noqa: E402
+from evaluation.bench.tight import truth_array  # noqa: E402
+from fusionlab.types import Dataset  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def truth_graph(smoke: Dataset):
+    """A smoke recording's graph under the simulator's calibration and as-built array."""
+    from fusionlab.sim import PRESETS
+
+    rec = smoke["s1-cam1"].slice_frames(0, 300)
+    fuser = GraphBatchTight(calibration=Calibration.from_truth([rec]),
+                            array=truth_array(PRESETS["smoke"].config))
+    return rec, fuser, fuser.build(rec.stripped(), rec.gt.poses[0])
+
+
+def test_the_custom_factor_jacobian_is_gtsams_tangent(truth_graph) -> None:
+    """d e / d xi for ``X Exp(xi)`` (gtsam's Pose3 retraction), the analytic one against
+    central differences of the factor's own error."""
+    _, _, tg = truth_graph
+    values = tg.values
+    for j in (0, len(tg.factors) // 2, len(tg.factors) - 1):
+        key = tg.factors[j].keys()[0]
+        pose = values.atPose3(key)
+        tg.batch.p = None
+        e0, J = tg.batch.at(j, pose, values, True)
+        num = np.empty_like(J)
+        eps = 1e-6
+        for i in range(6):
+            d = np.zeros(6)
+            d[i] = eps
+            out = []
+            for s in (1.0, -1.0):
+                v = gtsam.Values(values)
+                v.update(key, pose.retract(s * d))
+                tg.batch.p = None
+                out.append(tg.batch.at(j, v.atPose3(key), v, False)[0])
+            num[:, i] = (out[0] - out[1]) / (2 * eps)
+        np.testing.assert_allclose(J, num, rtol=0, atol=1e-5 * np.abs(J).max())
+        # and gtsam sees the same: the factor's linearization (unit noise, Huber weight 1)
+        tg.batch.p = None
+        A = tg.factors[j].linearize(values).jacobian()[0]
+        np.testing.assert_allclose(A, J, rtol=1e-9, atol=1e-12 * np.abs(J).max())
+
+
+def test_the_python_driven_lm_is_gtsams_lm(truth_graph) -> None:
+    """The same iterations as ``gtsam.LevenbergMarquardtOptimizer`` (the same damping), to the
+    same poses; gtsam's optimizer pays a copy of every pose per custom-factor callback."""
+    _, _, tg = truth_graph
+    n = tg.values.size()
+    c0 = time.process_time()
+    ours, it, e0, e1 = _levenberg_marquardt(tg.graph, tg.values, n, 3, 0.0)
+    t_ours = time.process_time() - c0
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(3)
+    params.setRelativeErrorTol(0.0)
+    params.setAbsoluteErrorTol(0.0)
+    c0 = time.process_time()
+    theirs = gtsam.LevenbergMarquardtOptimizer(tg.graph, tg.values, params).optimize()
+    t_gtsam = time.process_time() - c0
+    assert it == 3 and e1 < e0
+    assert tg.graph.error(ours) == pytest.approx(tg.graph.error(theirs), rel=1e-6)
+    for i in range(0, n, 37):
+        a, b = ours.atPose3(gtsam.symbol("x", i)), theirs.atPose3(gtsam.symbol("x", i))
+        assert np.abs(np.asarray(a.translation()) - np.asarray(b.translation())).max() < 1e-7
+    assert t_gtsam > 2 * t_ours
+
+
+def test_smoke_accuracy(smoke: Dataset) -> None:
+    train = smoke.parts("paper", "train")
+    cfg = {"array_fit": ArrayFitConfig(max_samples=1500, rounds=2).to_dict()}
+    tight = GraphBatchTight({"filter": cfg}).fit(train)
+    loose = GraphBatch().fit(train)
+    filt = EKFTight(cfg, calibration=tight.calibration, array=tight.array)
+    sq = {"tight": [], "loose": [], "filter": []}
+    for part in smoke.parts("paper", "test"):
+        t0 = part.gt.poses[0]
+        for name, f in (("tight", tight), ("loose", loose), ("filter", filt)):
+            est = f.estimate(part.stripped(), initial_pose=t0)
+            assert np.isfinite(est.trajectory.positions_m[est.valid]).all()
+            e = est.trajectory.positions_m - part.gt.positions_m
+            sq[name].append(np.sum(e[est.valid] ** 2, axis=1))
+    rms = {k: float(np.sqrt(np.concatenate(v).mean())) for k, v in sq.items()}
+    assert rms["tight"] < 0.5e-3  # regression threshold
+    assert rms["tight"] < 0.8 * rms["loose"]  # measured 0.32 against 0.49 mm
+    assert rms["tight"] < 1.1 * rms["filter"]
+
+
+def test_bench_rows_on_the_quick_recording() -> None:
+    from evaluation.bench.tight import bench_rows
+
+    rows = bench_rows(quick=True)
+    assert [r.figure.split(" (")[0].split(" on ")[0] for r in rows] == [
+        "ekf-tight", "graph-batch-tight per recording",
+        "custom magnetic factor, linearization per sample"]
+    assert rows[0].reference == "ekf, this run" and rows[1].reference == "graph-batch, this run"
+    assert all(r.value > 0 and r.ratio > 0 for r in rows)
