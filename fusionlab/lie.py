@@ -24,6 +24,7 @@ from scipy.spatial.transform import Rotation
 
 __all__ = [
     "hat",
+    "hat_batch",
     "so3_exp",
     "so3_log",
     "so3_exp_batch",
@@ -51,6 +52,15 @@ def hat(v: np.ndarray) -> np.ndarray:
     """Skew matrix ``[v]x`` with ``[v]x u = v x u``."""
     x, y, z = v.tolist()
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def hat_batch(v: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) skew matrices ``[v_i]x`` of the rows of v (n, 3)."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
+    return out
 
 
 def so3_exp(phi: np.ndarray) -> np.ndarray:

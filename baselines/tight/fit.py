@@ -53,7 +53,7 @@ from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
 
 from fusionlab.errors import ConfigError
-from fusionlab.lie import so3_exp, tangent_basis
+from fusionlab.lie import hat_batch, so3_exp, tangent_basis
 from fusionlab.options import config_from
 from fusionlab.sim.magnetics import (
     DEFAULT_MAGNETIC_PARAMS,
@@ -230,8 +230,8 @@ class _Spatial:
         bR = B @ R_ws
         data = np.empty((self.n, self.k, _NNZ))
         # R_WS Exp(theta): d s_W / d theta = -R_WS [s_S]x, d v_W / d theta = -R_WS [v_S]x
-        data[:, :, 0:3] = (np.einsum("nki,kij->nkj", gR, _hat_rows(u["s_S"]))
-                           - np.einsum("nki,kij->nkj", bR, _hat_rows(u["v_S"]))) / _UT
+        data[:, :, 0:3] = (np.einsum("nki,kij->nkj", gR, hat_batch(u["s_S"]))
+                           - np.einsum("nki,kij->nkj", bR, hat_batch(u["v_S"]))) / _UT
         data[:, :, 3:6] = -dhdp * (_MM / _UT)
         data[:, :, 6:9] = -gR * (_MM / _UT)
         data[:, :, 9:12] = bR / _UT
@@ -313,13 +313,6 @@ def fit_array(train: Sequence[Recording], calib: Calibration,
                             report=report)
 
 
-def _hat_rows(v: np.ndarray) -> np.ndarray:
-    """(k, 3, 3) skew matrices of the rows of v."""
-    out = np.zeros((len(v), 3, 3))
-    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
-    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
-    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
-    return out
 
 
 def _predict(s: TrainingSamples, pos: np.ndarray, vec: np.ndarray, off: np.ndarray,

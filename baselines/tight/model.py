@@ -39,6 +39,7 @@ import numpy as np
 
 from fusionlab.design import DESIGN_P_BM_M
 from fusionlab.geometry import Pose, align_kabsch
+from fusionlab.lie import hat_batch
 from fusionlab.sim.magnetics import DEFAULT_MAGNETIC_PARAMS, nominal_sensor_positions
 
 from .field import RingModel, field_along
@@ -196,7 +197,7 @@ class HallModel:
         Rn = np.broadcast_to(R, (len(levers), 3, 3))
         p_W, m_W = self._magnet(Rn, p, levers, axes)
         # the directions -R [b]x e_j = R (e_j x b): the axis turned by dtheta_j
-        eb = _hat_batch(np.asarray(axes))  # row j: e_j x b (the hat is antisymmetric)
+        eb = hat_batch(np.asarray(axes))  # row j: e_j x b (the hat is antisymmetric)
         dirs = eb @ Rn.transpose(0, 2, 1)  # (n, j, 3): R (e_j x b)
         h, der = field_along(p_W, m_W, self.sensors, self.vectors, self.array.magnet,
                              (dirs[:, 0], dirs[:, 1], dirs[:, 2]))
@@ -207,7 +208,7 @@ class HallModel:
         H = np.empty((n, k, 6))
         Rl = np.einsum("nij,nj->ni", Rn, levers)
         # dp_WM/d dtheta = -R [l]x = -[R l]x R
-        H[:, :, :3] = Gu - (Gp @ _hat_batch(Rl)) @ Rn
+        H[:, :, :3] = Gu - (Gp @ hat_batch(Rl)) @ Rn
         H[:, :, 3:] = Gp
         return h, H, np.concatenate([Gp, Gu], axis=2)
 
@@ -259,12 +260,3 @@ class HallModel:
             T = X.T @ WG  # (7, 6)
             info = info - T @ np.linalg.solve(S, T.T)
         return info[1:, 1:], info[1:, 0], float(info[0, 0])
-
-
-def _hat_batch(v: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) skew matrices of the rows of v."""
-    out = np.zeros((len(v), 3, 3))
-    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
-    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
-    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
-    return out
