@@ -300,8 +300,8 @@ def _levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
     callback of a custom factor is handed a *copy* of the whole ``Values`` (the optimizer's own
     state is not a Python object), 3000 poses per callback, so three iterations over 6000
     custom factors take 11 s of CPU where ``graph.linearize`` of a Python-held ``Values`` takes
-    0.07 s (tests/test_tight_graph.py: the same poses, gtsam slower). Here every linearization and error is of
-    a ``Values`` Python holds."""
+    0.07 s (tests/test_tight_graph.py: the same poses, gtsam slower). Here every linearization
+    and error is of a ``Values`` Python holds."""
     err0 = err = float(graph.error(values))
     lam = _LAMBDA0
     it = 0
