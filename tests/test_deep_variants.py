@@ -50,7 +50,10 @@ def test_the_raw_reading_variant_runs_only_when_named() -> None:
 
     assert variant("hall") is HALL and METHODS[HALL.name].group == "deep"
     assert HALL.name in method_names() and HALL.name not in method_names(default_only=True)
-    assert method_names(default_only=True) == [n for n in method_names() if n != HALL.name]
+    from fusionlab.registry import resolve_mode
+
+    by_name = [n for n in method_names() if resolve_mode(n)[0].in_default]
+    assert method_names(default_only=True) == by_name
 
 
 def test_variants_are_found_by_registry_name_or_train_key() -> None:

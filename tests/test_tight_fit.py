@@ -1,0 +1,85 @@
+"""The array calibration (baselines/tight/fit.py) on the smoke preset's training part, against the
+simulator's as-built array (fusionlab.sim.simulate.draw_lab: the errors the readings carry)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from baselines.calibration import calibrate
+from baselines.tight import ArrayCalibration, ArrayFitConfig, fit_array, training_samples
+from evaluation.calibration_check import (
+    array_errors,
+    lab_array_truth,
+    model_error_T,
+    nuisance_cosines,
+)
+from fusionlab.errors import FusionlabError
+from fusionlab.types import Dataset
+
+
+@pytest.fixture(scope="module")
+def smoke_fit(smoke: Dataset):
+    train = smoke.parts("paper", "train")
+    calib = calibrate(train)
+    return calib, fit_array(train, calib)
+
+
+@pytest.fixture(scope="module")
+def smoke_truth():
+    return lab_array_truth("smoke", 0)
+
+
+def test_array_calibration_recovers_the_simulators_sensor_errors(smoke: Dataset, smoke_fit,
+                                                                 smoke_truth) -> None:
+    calib, fit = smoke_fit
+    truth, lab = smoke_truth
+    got = array_errors(fit, truth)
+    # the design array at the 5-DoF calibration's array pose: what a fit starts from
+    design = ArrayCalibration.nominal(calib.T_WS, calib.p_BM_m, calib.m_B)
+    base = array_errors(design, truth)
+    assert got["offset_uT"] < 0.2 * base["offset_uT"]
+    assert got["tilt_deg"] < 0.7 * base["tilt_deg"]
+    assert abs(got["mean_gain_pct"]) < 0.5
+    assert got["T_WS_trans_mm"] < 0.6 and got["T_WS_rot_deg"] < 0.6
+    # a sensor's gain and its distance to the magnet are one combination to a magnet 40-100 mm
+    # below (the field falls as rho^-3): the readings fix the combination, each part only as
+    # far as the build tolerance's prior (docs/conventions.md, "Tightly coupled fusion");
+    # what counts is the model's readings at poses it was not fitted on
+    test = smoke.parts("paper", "test")
+    # (measured 0.25-0.30 uT against the design's 1.73 uT; the flat combinations move with the
+    # BLAS threads' rounding, the fit's readings hardly)
+    assert model_error_T(fit, truth, test) < 0.25 * model_error_T(design, truth, test)
+    assert model_error_T(fit, truth, test) < 0.4e-6
+    # the lever arm and axis from the readings beat the 5-DoF fit's
+    assert np.linalg.norm(fit.p_BM_m - lab.p_BM_m) < np.linalg.norm(calib.p_BM_m - lab.p_BM_m)
+    ang = np.arccos(np.clip([fit.m_B @ lab.m_B, calib.m_B @ lab.m_B], -1, 1))
+    assert ang[0] < ang[1]
+    # what is left is the readings' 1 uT white noise (on the 64 - q readings outside the nuisance)
+    q = fit.nuisance.shape[1]
+    assert fit.report["white_rms_uT"] == pytest.approx(np.sqrt((64 - q) / 64), rel=0.1)
+
+
+def test_the_coil_residual_is_identified_as_a_subspace(smoke_fit, smoke_truth) -> None:
+    """(G_true - G_model) I(t): the currents are not in the data, its column space is: the
+    fitted nuisance basis contains it (principal cosines near 1)."""
+    _, fit = smoke_fit
+    _, lab = smoke_truth
+    assert 5 <= fit.nuisance.shape[1] <= 8
+    assert nuisance_cosines(fit, lab).min() > 0.98
+
+
+def test_the_fit_caps_its_samples_and_refuses_recordings_without_readings(smoke: Dataset
+                                                                          ) -> None:
+    train = smoke.parts("paper", "train")
+    calib = calibrate(train)
+    all_ = training_samples(train, calib)
+    capped = training_samples(train, calib, max_samples=500)
+    assert len(capped.z) <= 500 < len(all_.z)
+    assert ArrayFitConfig().max_samples * 64 * 18 * (8 + 4) < 120e6  # the Jacobian's bytes
+    bare = [dataclasses.replace(r, streams={k: v for k, v in r.streams.items() if k != "hall"})
+            for r in train]
+    with pytest.raises(FusionlabError, match="hall"):
+        fit_array(bare, calib)
