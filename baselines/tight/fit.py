@@ -37,7 +37,9 @@ benchmark) with positions 0.9 mm and gains 1.5 % off; with it, 0.36 mm and 0.6 %
 fit sees at most ``ArrayFitConfig.max_samples`` samples (every k-th of the training part, as
 ``baselines.calibration.magnetic`` caps its spatial fit with ``MAX_SPATIAL_FIT_SAMPLES``):
 8 000 samples make 512 000 residuals, a 111 MB sparse Jacobian (18 non-zeros per row, 32-bit
-indices) and about as much again for the field's derivatives.
+indices) and as much again for the field's derivatives; measured with ``tools/peak-memory`` on the
+benchmark's training part, ``calibrate`` then this fit peak at 0.95 GiB, ``calibrate`` alone at
+0.48 GiB.
 """
 
 from __future__ import annotations
