@@ -48,10 +48,11 @@ def test_validation_error_equals_the_harness_on_the_same_frames() -> None:
 
 
 def test_search_runs_resumes_and_refuses_final_seeds(tmp_path) -> None:
+    from evaluation.study import FINAL_SEEDS
     from evaluation.tuning import TunePlan, run_tuning, write_tuning_report
 
-    with pytest.raises(ConfigError, match="final seed"):
-        TunePlan(seed=1000)
+    with pytest.raises(ConfigError, match="final seed"):  # refused before any data is read
+        TunePlan(seed=FINAL_SEEDS[0])
     plan = TunePlan(methods=("endo-vmfusenet", "ekf"), trials=3, preset="smoke", epochs=1,
                     patience=1)
     d = run_tuning(plan, tmp_path / "journal")
