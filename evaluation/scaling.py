@@ -441,14 +441,8 @@ def check_scaling_target(out: str | os.PathLike[str], *, force: bool) -> None:
 def write_scaling_report(d: Mapping[str, Any], out_dir: str | os.PathLike[str], *,
                          force: bool = False, command: str = "fusionlab scaling") -> Path:
     """``results.json``, ``report.md`` and ``learning_curves.png``, published atomically."""
-    from fusionlab.io.atomic import publish_directory
+    from .publish import publish_report
 
-    from .scoring import json_clean
-
-    out = Path(out_dir)
-    with publish_directory(out, kind="scaling", force=force) as tmp:
-        (tmp / "results.json").write_text(json.dumps(json_clean(dict(d)), indent=1,
-                                                     allow_nan=False) + "\n")
-        plot_scaling(d, tmp / "learning_curves.png")
-        (tmp / "report.md").write_text(render_scaling(d, "learning_curves.png", command))
-    return out / "report.md"
+    return publish_report(out_dir, d, kind="scaling", force=force, clean=True,
+                          plot=plot_scaling, figure="learning_curves.png",
+                          render=lambda fig: render_scaling(d, fig, command))

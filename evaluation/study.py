@@ -544,17 +544,12 @@ def write_study_report(result: StudyResult, out_dir: str | os.PathLike[str], *,
     """``results.json``, ``report.md`` and ``study.png``, published atomically
     (:func:`fusionlab.io.atomic.publish_directory`: an existing folder must be a previous study
     report, replaced only with ``force``)."""
-    from fusionlab.io.atomic import publish_directory
+    from .publish import publish_report
 
-    out = Path(out_dir)
     d = result.to_dict()
-    with publish_directory(out, kind="study", force=force) as tmp:
-        (tmp / "results.json").write_text(json.dumps(d, indent=1, allow_nan=False) + "\n")
-        if figure:
-            plot_study(d, tmp / "study.png")
-        (tmp / "report.md").write_text(render_markdown(d, "study.png" if figure else None,
-                                                       command))
-    return out / "report.md"
+    return publish_report(out_dir, d, kind="study", force=force, plot=plot_study,
+                          figure="study.png" if figure else None,
+                          render=lambda fig: render_markdown(d, fig, command))
 
 
 def run_study(cells: Sequence[StudyCell], *, backend: str = "ray", address: str | None = None,

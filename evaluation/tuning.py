@@ -399,14 +399,7 @@ def check_tuning_target(out: str | os.PathLike[str], *, force: bool) -> None:
 def write_tuning_report(d: Mapping[str, Any], out_dir: str | os.PathLike[str], *,
                         force: bool = False, command: str = "fusionlab tune") -> Path:
     """``results.json``, ``report.md`` and ``trials.png``, published atomically."""
-    from fusionlab.io.atomic import publish_directory
+    from .publish import publish_report
 
-    from .scoring import json_clean
-
-    out = Path(out_dir)
-    with publish_directory(out, kind="tuning", force=force) as tmp:
-        (tmp / "results.json").write_text(json.dumps(json_clean(dict(d)), indent=1,
-                                                     allow_nan=False) + "\n")
-        plot_tuning(d, tmp / "trials.png")
-        (tmp / "report.md").write_text(render_tuning(d, "trials.png", command))
-    return out / "report.md"
+    return publish_report(out_dir, d, kind="tuning", force=force, clean=True, plot=plot_tuning,
+                          figure="trials.png", render=lambda fig: render_tuning(d, fig, command))

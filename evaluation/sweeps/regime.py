@@ -660,14 +660,9 @@ def write_regime_report(d: Mapping[str, Any], out_dir: str | os.PathLike[str], *
     """``results.json``, ``regime.png`` and ``report.md``, published atomically
     (:func:`fusionlab.io.atomic.publish_directory`: an existing folder must be a previous regime
     report, replaced only with ``force``). Returns the report's path."""
-    from fusionlab.io.atomic import publish_directory
+    from ..publish import publish_report
 
-    out = Path(out_dir)
     d = {**d, "command": command}
-    with publish_directory(out, kind="regime", force=force) as tmp:
-        (tmp / "results.json").write_text(json.dumps(d, indent=1, allow_nan=False) + "\n")
-        if figure:
-            plot_regime(d, tmp / "regime.png")
-        (tmp / "report.md").write_text(render_regime(d, "regime.png" if figure else None,
-                                                     command))
-    return out / "report.md"
+    return publish_report(out_dir, d, kind="regime", force=force, plot=plot_regime,
+                          figure="regime.png" if figure else None,
+                          render=lambda fig: render_regime(d, fig, command))
