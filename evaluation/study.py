@@ -1,7 +1,9 @@
 """The multi-seed study: every method on several dataset seeds, claims decided with statistics.
 
 One **cell** is (preset, dataset seed, split): it simulates the preset at that seed (or loads it
-from the cache, :func:`evaluation.datasets.cached_preset`), runs :func:`evaluation.harness.compare`
+from the cache, :func:`evaluation.datasets.cached_preset`; for the ``unseen-lab`` split the
+preset with its recordings once more in another lab, whose training part is the preset's own,
+so the deep methods' cached checkpoints are the paper split's), runs :func:`evaluation.harness.compare`
 on the methods in its own process, and returns the comparison reduced to its unit tables
 (:mod:`evaluation.units`: per-recording sums on the common frames and on each method's own
 frames, a few kB). :func:`run_cell` is a pure function of the cell, so the two ways of running the
@@ -48,7 +50,7 @@ from .units import FRAME_SETS, UnitTable, concat, length_interval, paired, poole
 __all__ = ["DEVELOPMENT_SEEDS", "FINAL_SEEDS", "STUDY_FORMAT", "StudyCell", "StudyResult",
            "CellStore", "StoredCell", "run_stored", "interval_dict", "format_interval",
            "parse_seeds", "run_cell", "run_grid", "summarise", "write_study_report",
-           "check_study_target", "BACKENDS"]
+           "check_study_target", "BACKENDS", "STUDY_SPLITS"]
 
 STUDY_FORMAT = "fusionlab-study"
 STUDY_VERSION = 1
@@ -82,6 +84,11 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     if not out or any(s < 0 for s in out) or len(set(out)) != len(out):
         raise ConfigError(f"--seeds must name distinct seeds >= 0, got '{text}'")
     return tuple(out)
+
+
+#: The protocols a study runs (docs/conventions.md, "Splits"); ``unseen-lab`` tests on the same
+#: recordings simulated in another lab.
+STUDY_SPLITS = ("paper", "unseen-stomach", "unseen-lab")
 
 
 @dataclass(frozen=True)
@@ -137,7 +144,8 @@ def run_cell(cell: StudyCell) -> dict[str, Any]:
     from .results import CompareOptions, DeepPolicy
 
     t0 = time.perf_counter()
-    cached = cached_preset(cell.preset, cell.seed, takes=cell.takes, scaling=cell.scaling)
+    cached = cached_preset(cell.preset, cell.seed, takes=cell.takes, scaling=cell.scaling,
+                           unseen_lab=cell.split == "unseen-lab")
     result = compare(cached.path, _entries(cell), cell.split, workers=1,
                      options=CompareOptions(deep=DeepPolicy(cell.deep)))
     tables = result.unit_tables()

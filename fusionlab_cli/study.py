@@ -32,7 +32,9 @@ def study_command(
     ] = "development",
     preset: Annotated[str, typer.Option(help="Simulated preset of every cell.")] = "benchmark",
     splits: Annotated[
-        str, typer.Option(help="Protocols separated by commas (paper, unseen-stomach).")
+        str, typer.Option(help="Protocols separated by commas (paper, unseen-stomach, "
+                               "unseen-lab: the same recordings in another lab, no retraining "
+                               "or recalibration).")
     ] = "paper",
     methods: Annotated[
         str | None,
@@ -87,8 +89,8 @@ def study_command(
     if not split_list:
         raise ConfigError("--splits is empty; give protocol names separated by commas")
     for s in split_list:
-        if s not in ("paper", "unseen-stomach"):
-            raise ConfigError(f"unknown split '{s}'; known: paper, unseen-stomach")
+        if s not in S.STUDY_SPLITS:
+            raise ConfigError(f"unknown split '{s}'; known: {', '.join(S.STUDY_SPLITS)}")
     names = parse_methods(methods) or list(DEFAULT_METHODS)
     try:
         policy = DeepPolicy(deep)

@@ -270,3 +270,19 @@ def test_a_study_resumes_from_its_stored_cells(tmp_path: Path) -> None:
     assert both[0]["units"] == first[0]["units"]
     assert any("1 of 2 cells reused" in w for w in seen)
     assert store.load(StudyCell("smoke", 0, "paper", ("ekf",))) is None  # another cell
+
+
+def test_an_unseen_lab_cell_tests_on_the_other_labs_recordings() -> None:
+    """A study cell on the ``unseen-lab`` split runs on the preset simulated with its second lab
+    and scores the second lab's recordings (``<name>-lab1``), fitted on the first lab's training
+    part; a paper cell of the same seed scores the first lab's."""
+    from evaluation.study import STUDY_SPLITS, StudyCell, run_cell
+
+    assert "unseen-lab" in STUDY_SPLITS
+    lab = run_cell(StudyCell("smoke", 0, "unseen-lab", ("evo-only", "ekf")))
+    paper = run_cell(StudyCell("smoke", 0, "paper", ("evo-only", "ekf")))
+    assert lab["n_frames"] and all(name.endswith("-lab1") for name in lab["n_frames"])
+    assert not any(name.endswith("-lab1") for name in paper["n_frames"])
+    assert {n.removesuffix("-lab1") for n in lab["n_frames"]} == set(paper["n_frames"])
+    assert lab["fingerprint"] != paper["fingerprint"]
+    assert lab["methods"]["ekf"]["status"] == "ok"
