@@ -24,10 +24,12 @@ from scipy.spatial.transform import Rotation
 
 __all__ = [
     "hat",
+    "hat_batch",
     "so3_exp",
     "so3_log",
     "so3_exp_batch",
     "so3_log_batch",
+    "so3_right_jacobian_inv_batch",
     "rotate_batch",
     "rotate_many",
     "rotation_about",
@@ -37,8 +39,10 @@ __all__ = [
     "axis_to_rotation",
     "tangent_basis",
     "tangent_bases",
+    "tangent_basis_batch",
     "sphere_chart",
     "sphere_chart_jacobian",
+    "sphere_chart_jacobian_batch",
 ]
 
 _I3 = np.eye(3)
@@ -51,6 +55,15 @@ def hat(v: np.ndarray) -> np.ndarray:
     """Skew matrix ``[v]x`` with ``[v]x u = v x u``."""
     x, y, z = v.tolist()
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def hat_batch(v: np.ndarray) -> np.ndarray:
+    """Skew matrices ``[v_k]x`` of vectors (k, 3) -> (k, 3, 3)."""
+    H = np.zeros((len(v), 3, 3))
+    H[:, 0, 1], H[:, 0, 2] = -v[:, 2], v[:, 1]
+    H[:, 1, 0], H[:, 1, 2] = v[:, 2], -v[:, 0]
+    H[:, 2, 0], H[:, 2, 1] = -v[:, 1], v[:, 0]
+    return H
 
 
 def so3_exp(phi: np.ndarray) -> np.ndarray:
@@ -134,6 +147,20 @@ def so3_log_batch(R: np.ndarray) -> np.ndarray:
     if far.any():
         out[far] = Rotation.from_matrix(R[far]).as_rotvec()
     return out
+
+
+def so3_right_jacobian_inv_batch(phi: np.ndarray) -> np.ndarray:
+    """Inverse right Jacobians of rotation vectors (k, 3) -> (k, 3, 3), so that
+    ``Log(Exp(phi) Exp(d)) = phi + Jr^-1(phi) d`` to first order in d:
+    ``Jr^-1 = I + [phi]x / 2 + (1 / t^2 - (1 + cos t) / (2 t sin t)) [phi]x^2`` (the coefficient's
+    series ``1/12 + t^2/720`` below 1e-3 rad)."""
+    t2 = np.einsum("ij,ij->i", phi, phi)
+    small = t2 < 1e-6
+    t = np.sqrt(np.where(small, 1.0, t2))
+    c = np.where(small, 1.0 / 12.0 + t2 / 720.0,
+                 1.0 / np.where(small, 1.0, t2) - (1.0 + np.cos(t)) / (2.0 * t * np.sin(t)))
+    H = hat_batch(phi)
+    return np.eye(3) + 0.5 * H + c[:, None, None] * (H @ H)
 
 
 def rotate_batch(phi: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -260,6 +287,22 @@ def tangent_bases(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, cross_rows(u, e1)
 
 
+def tangent_basis_batch(Z: np.ndarray) -> np.ndarray:
+    """:func:`tangent_basis` of unit vectors (k, 3) -> (k, 2, 3), row by row the same rule
+    (the least aligned coordinate axis, ties to x then y)."""
+    Z = np.asarray(Z, dtype=np.float64)
+    a = np.abs(Z)
+    ex = (a[:, 0] <= a[:, 1]) & (a[:, 0] <= a[:, 2])
+    ey = ~ex & (a[:, 1] <= a[:, 2])
+    ez = ~ex & ~ey
+    b1 = np.zeros_like(Z)
+    b1[ex, 1], b1[ex, 2] = Z[ex, 2], -Z[ex, 1]
+    b1[ey, 0], b1[ey, 2] = -Z[ey, 2], Z[ey, 0]
+    b1[ez, 0], b1[ez, 1] = Z[ez, 1], -Z[ez, 0]
+    b1 /= np.sqrt(np.einsum("ij,ij->i", b1, b1))[:, None]
+    return np.stack([b1, cross_rows(Z, b1)], axis=1)
+
+
 def sphere_chart(a: np.ndarray, B: np.ndarray, Z: np.ndarray) -> np.ndarray:
     """Chart (log map) of S2 at each of k unit vectors ``Z`` (k, 3), with tangent bases ``B``
     (k, 2, 3) (rows as :func:`tangent_basis`), of vectors ``a`` (s, k, 3): (s, k, 2),
@@ -299,3 +342,21 @@ def sphere_chart_jacobian(z: np.ndarray, a: np.ndarray
         J = ((r * ux + w0 * dx_, r * uy + w0 * dy_, r * uz + w0 * dz_),
              (r * vx + w1 * dx_, r * vy + w1 * dy_, r * vz + w1 * dz_))
     return r * w0, r * w1, J
+
+
+def sphere_chart_jacobian_batch(Z: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sphere_chart_jacobian` of k pairs: the chart at unit vectors ``Z`` (k, 3) of unit
+    vectors ``A`` (k, 3) -> ``(c (k, 2), J (k, 2, 3))``, the same formula (the limit ``J = B``
+    below ``s = 1e-8``)."""
+    B = tangent_basis_batch(Z)
+    w = np.einsum("kjd,kd->kj", B, A)
+    c = np.einsum("kd,kd->k", Z, A)
+    s = np.sqrt(np.einsum("kj,kj->k", w, w))
+    theta = np.arctan2(s, c)
+    tiny = s < 1e-8
+    ss = np.where(tiny, 1.0, s)
+    r = np.where(tiny, 1.0, theta / ss)
+    k = np.where(tiny, 0.0, (ss * c - theta) / (ss * ss * ss))
+    d = k[:, None] * np.einsum("kj,kjd->kd", w, B) - Z  # (k, 3)
+    J = r[:, None, None] * B + np.where(tiny[:, None, None], 0.0, w[:, :, None] * d[:, None, :])
+    return r[:, None] * w, J

@@ -230,3 +230,30 @@ def test_sphere_chart_jacobian_matches_the_chart_and_central_differences() -> No
         c0, c1, J = lie.sphere_chart_jacobian(z, z)
         np.testing.assert_allclose([c0, c1], 0.0, atol=1e-15)
         np.testing.assert_array_equal(np.array(J), B)
+
+
+def test_the_batch_kernels_of_the_bulk_graph_equal_the_single_forms() -> None:
+    """``hat_batch``, ``tangent_basis_batch`` and ``sphere_chart_jacobian_batch`` row by row
+    equal the single forms (every least-aligned-axis case and the chart's origin), and
+    ``so3_right_jacobian_inv_batch`` is the first-order map of ``Log(Exp(phi) Exp(d))``."""
+    rng = np.random.default_rng(21)
+    Z = np.concatenate([_special_axes(rng), _unit(rng, 40)])
+    A = np.array([lie.so3_exp(rng.normal(size=3) * 0.4) @ z for z in Z])
+    A[:3] = Z[:3]  # the chart's origin: the limit J = B
+    np.testing.assert_array_equal(lie.hat_batch(A), np.array([lie.hat(a) for a in A]))
+    np.testing.assert_array_equal(lie.tangent_basis_batch(Z),
+                                  np.array([lie.tangent_basis(z) for z in Z]))
+    c, J = lie.sphere_chart_jacobian_batch(Z, A)
+    for k, (z, a) in enumerate(zip(Z, A, strict=True)):
+        c0, c1, Jk = lie.sphere_chart_jacobian(z, a)
+        np.testing.assert_allclose(c[k], [c0, c1], atol=1e-15)
+        np.testing.assert_allclose(J[k], np.array(Jk), atol=1e-14)
+    phi = np.concatenate([rng.normal(size=(20, 3)) * 0.8, rng.normal(size=(5, 3)) * 1e-5])
+    Jr = lie.so3_right_jacobian_inv_batch(phi)
+    eps = 1e-6
+    for k, p in enumerate(phi):
+        num = np.column_stack([
+            (lie.so3_log(lie.so3_exp(p) @ lie.so3_exp(eps * e))
+             - lie.so3_log(lie.so3_exp(p) @ lie.so3_exp(-eps * e))) / (2 * eps)
+            for e in np.eye(3)])
+        np.testing.assert_allclose(Jr[k], num, atol=1e-7)
