@@ -76,8 +76,9 @@ from .engine import _Engine
 from .fuser import FilterStream, KalmanFuser, _check_camera, _estimate_from
 from .motion import Motion, MotionKind
 
-__all__ = ["SelfCalConfig", "CalState", "EKFSelfCal", "SelfCalRun", "SelfCalStream", "N_STATES",
-           "STATE_SLICES", "OFFSET_PRIOR_S", "selfcal_calibration"]
+__all__ = ["SelfCalConfig", "CalState", "CalPriorState", "EKFSelfCal", "SelfCalRun",
+           "SelfCalStream", "N_STATES", "STATE_SLICES", "OFFSET_PRIOR_S", "selfcal_calibration",
+           "reference_history"]
 
 _I3 = np.eye(3)
 _Z3 = np.zeros(3)
@@ -208,6 +209,17 @@ class CalState:
         return CalState(_rotated(self.R_X, dx[_XR]), self.t_X + dx[_XT], self.f + float(dx[_F]),
                         _rotated(self.W, dx[_WR]), self.w + dx[_WT], self.p_BM + dx[_PBM], u, m,
                         J, self.offset + float(dx[_OFF]))
+
+
+@dataclass(frozen=True, eq=False)
+class CalPriorState:
+    """Where the calibration starts and how sure it is: the ``state`` (corrections of the
+    reference) and the covariance ``cov`` (19, 19; the error state's order from ``T_BC_rot``) of
+    its error. Default (None where taken): the reference with the design priors of
+    :class:`SelfCalConfig`; ``graph-batch-selfcal`` passes what the lab's streams gave."""
+
+    state: CalState
+    cov: np.ndarray
 
 
 def _rotated(R: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -373,10 +385,17 @@ class _SelfCalEngine(_Engine):
     core: _SelfCalCore
 
     def __init__(self, core: _SelfCalCore, cfg: SelfCalConfig, reference: Calibration,
-                 initial_pose: Pose | None) -> None:
+                 initial_pose: Pose | None, start: CalPriorState | None = None) -> None:
         super().__init__(core, cfg, reference, initial_pose)
-        self.cal0 = CalState.reference(reference.p_BM_m, reference.m_B)
-        self.prior = cfg.prior_variances()
+        if start is None:
+            self.cal0 = CalState.reference(reference.p_BM_m, reference.m_B)
+            self.prior_cov = np.diag(cfg.prior_variances())
+        else:
+            self.cal0, self.prior_cov = start.state, np.array(start.cov, dtype=np.float64)
+            if self.prior_cov.shape != (N_STATES - 6, N_STATES - 6):
+                raise ConfigError(f"a start prior's covariance is {N_STATES - 6} x "
+                                  f"{N_STATES - 6}, got {self.prior_cov.shape}")
+        self.prior = np.diag(self.prior_cov).copy()
         active = np.r_[np.ones(6, bool), self.prior > 0]
         self._pd_ix = None if active.all() else np.ix_(np.flatnonzero(active),
                                                        np.flatnonzero(active))
@@ -389,7 +408,7 @@ class _SelfCalEngine(_Engine):
     def _augment(self, fs: FilterState) -> FilterState:
         P = np.zeros((N_STATES, N_STATES))
         P[:6, :6] = fs.P
-        P[6:, 6:] = np.diag(self.prior)
+        P[6:, 6:] = self.prior_cov
         return FilterState(fs.R, fs.p, P, cal=self.cal0)
 
     def _init_pose(self, pose: Pose) -> FilterState:
@@ -483,16 +502,18 @@ class EKFSelfCal(KalmanFuser):
         assert self.noise is not None
         return self.reference.with_(noise=self.noise, estimate_unseen_clock=False)
 
-    def _selfcal_engine(self, ref: Calibration, camera: str, initial_pose: Pose | None
-                        ) -> _SelfCalEngine:
+    def _selfcal_engine(self, ref: Calibration, camera: str, initial_pose: Pose | None,
+                        start: CalPriorState | None = None) -> _SelfCalEngine:
         t0 = np.asarray(ref.hand_eye(camera).translation, dtype=np.float64)
         core = _SelfCalCore(self.config, t0, ref.m_B)
-        return _SelfCalEngine(core, self.config, ref, initial_pose)
+        return _SelfCalEngine(core, self.config, ref, initial_pose, start)
 
-    def run(self, recording: Recording, initial_pose: Pose | None) -> SelfCalRun:
+    def run(self, recording: Recording, initial_pose: Pose | None,
+            start: CalPriorState | None = None) -> SelfCalRun:
         """The filter over one recording (``gt``-free): poses, covariances, validity, the
         calibration's history and the final state (what :meth:`estimate` reports, and where
-        ``graph-batch-selfcal`` starts from)."""
+        ``graph-batch-selfcal`` starts from). ``start``: the calibration's initial estimate and
+        covariance (default: the reference and the design priors)."""
         if not self._fitted or self.noise is None:
             raise MethodError(f"method '{self.name}' is not fitted: call fit() first",
                               recording=recording.name)
@@ -507,7 +528,7 @@ class EKFSelfCal(KalmanFuser):
         p_V = np.asarray(prep.evo.poses_V.translation)
         tracked = prep.evo.frame_valid
         t_m, p_m, m_m = mag_arrays(prep.mag)
-        eng = self._selfcal_engine(ref, cam, initial_pose)
+        eng = self._selfcal_engine(ref, cam, initial_pose, start)
         hist = _History(n, self.config.history_every)
         max_var = self.config.max_valid_pos_sigma_m ** 2
         Rs, ps = np.tile(_I3, (n, 1, 1)), np.zeros((n, 3))
@@ -692,14 +713,26 @@ class _History:
             "offset_s": clock.offset_s + (1.0 + clock.drift) * np.array([c.offset for c in cs]),
             "drift": clock.drift,
             "sigma": np.array(self.sigma),
-            "prior_sigma": np.sqrt(eng.prior),
-            "reference": {  # the prior mean, in the same form (one row each)
-                "T_BC_rotvec": T0.rotation.as_rotvec()[None], "T_BC_t": t0[None],
-                "scale": np.array([ref.scale(camera)]),
-                "T_WS_rotvec": S0.rotation.as_rotvec()[None], "T_WS_t": tS0[None],
-                "p_BM": ref.p_BM_m[None], "m_B": ref.m_B[None],
-                "offset_s": np.array([clock.offset_s])},
-            "state_slices": {k: [v.start - 6, v.stop - 6] for k, v in STATE_SLICES.items()
-                             if v.start >= 6},
+            **reference_history(ref, camera, clock, np.sqrt(eng.prior)),
         }
         return out
+
+
+def reference_history(ref: Calibration, camera: str, clock: ClockModel,
+                      prior_sigma: np.ndarray) -> dict[str, Any]:
+    """The parts of a self-calibration history that are not estimates: the ``reference`` (the
+    design values the corrections start from, one row each, in the history's form), the
+    prior's 1-sigma and the ``state_slices`` of the calibration block."""
+    T0 = ref.hand_eye(camera)
+    S0 = ref.T_WS
+    return {
+        "prior_sigma": prior_sigma,
+        "reference": {
+            "T_BC_rotvec": T0.rotation.as_rotvec()[None],
+            "T_BC_t": np.asarray(T0.translation)[None], "scale": np.array([ref.scale(camera)]),
+            "T_WS_rotvec": S0.rotation.as_rotvec()[None],
+            "T_WS_t": np.asarray(S0.translation)[None], "p_BM": ref.p_BM_m[None],
+            "m_B": ref.m_B[None], "offset_s": np.array([clock.offset_s])},
+        "state_slices": {k: [v.start - 6, v.stop - 6] for k, v in STATE_SLICES.items()
+                         if v.start >= 6},
+    }

@@ -73,12 +73,33 @@ class _Factors:
                    ) -> gtsam.noiseModel.Base:
         """Noise of a span over k frames (EVO's per-frame noise times sqrt(k), plus the
         relocalization error across a loss), Huber-robust."""
+        s_rot, s_tr = self.span_sigmas(span, k)
+        return _robust(self.span_kernel, self.config.robust_k, _diag6(s_rot, s_tr))
+
+    @property
+    def span_kernel(self) -> RobustKernel:
+        """A span's robust kernel: the configured one, Huber when none is (a wrong
+        relocalization)."""
+        c = self.config
+        return RobustKernel.HUBER if c.robust is RobustKernel.NONE else c.robust
+
+    def span_sigmas(self, span: tuple[int, np.ndarray, np.ndarray, bool], k: int
+                    ) -> tuple[float, float]:
+        """1-sigma (rotation, translation) of a span over k frames (:meth:`span_model`)."""
         c = self.config
         lost = span[3]
-        s_rot = math.hypot(self._evo_sig[0] * math.sqrt(k), c.reloc_rot_sigma_rad * lost)
-        s_tr = math.hypot(self._evo_sig[1] * math.sqrt(k), c.reloc_trans_sigma_m * lost)
-        return _robust(RobustKernel.HUBER if c.robust is RobustKernel.NONE else c.robust,
-                       c.robust_k, _diag6(s_rot, s_tr))
+        return (math.hypot(self._evo_sig[0] * math.sqrt(k), c.reloc_rot_sigma_rad * lost),
+                math.hypot(self._evo_sig[1] * math.sqrt(k), c.reloc_trans_sigma_m * lost))
+
+    @property
+    def evo_sigmas(self) -> tuple[float, float]:
+        """1-sigma (rotation, translation) of one EVO increment."""
+        return self._evo_sig
+
+    def bridge_sigmas(self, dt: float) -> tuple[float, float]:
+        """1-sigma (rotation, translation) of a bridge over ``dt`` s: a random walk."""
+        c = self.config
+        return c.bridge_rate_rad_s * dt, c.bridge_speed_m_s * dt
 
     def _mag_models(self, w: float) -> tuple[gtsam.noiseModel.Base, gtsam.noiseModel.Base]:
         if w not in self._mag:
@@ -102,7 +123,7 @@ class _Factors:
         c = self.config
         key = round(fr.dt, 9)
         if key not in self._bridge:  # sigma = rate * dt: a random walk across the loss
-            self._bridge[key] = _diag6(c.bridge_rate_rad_s * fr.dt, c.bridge_speed_m_s * fr.dt)
+            self._bridge[key] = _diag6(*self.bridge_sigmas(fr.dt))
         if bridge is not None:
             dT = bridge
         elif c.bridge is LossBridge.LAST_INCREMENT and last is not None:
