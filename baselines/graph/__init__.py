@@ -58,8 +58,10 @@ EVO's track and spans, the magnetic guard; the per-frame records), ``factors`` (
 their noise models, gtsam pose conversions), ``consistency`` (frames the magnetic samples
 contradict), ``fuser`` (what both fusers share), ``batch`` (:class:`GraphBatch`), ``engine``
 (the incremental iSAM2 engine), ``isam2`` (:class:`GraphISAM2`), ``stream``
-(:class:`GraphISAM2Stream`), ``oracle`` (:func:`oracle_noise`), ``bench`` (:func:`bench_graph`),
-``selfcal`` (:class:`GraphBatchSelfCal`: the calibration as variables, custom factors).
+(:class:`GraphISAM2Stream`), ``oracle`` (:func:`oracle_noise`), ``bench`` (:func:`bench_graph`,
+:func:`bench_graph_selfcal`), ``selfcal`` (:class:`GraphBatchSelfCal`: the calibration as
+variables, the lab's from the training streams first; :func:`fit_lab`), ``calgraph`` (its factors
+evaluated in bulk and its Levenberg-Marquardt solver).
 """
 
 from __future__ import annotations
@@ -67,12 +69,12 @@ from __future__ import annotations
 from ..common import recording_measurements
 from .association import associate_magnetic
 from .batch import GraphBatch
-from .bench import bench_graph
+from .bench import bench_graph, bench_graph_selfcal
 from .config import GraphConfig, LossBridge, MagAssociation, RobustKernel
 from .inputs import GraphInputs, graph_inputs
 from .isam2 import GraphISAM2
 from .oracle import oracle_noise
-from .selfcal import GraphBatchSelfCal, GraphSelfCalConfig
+from .selfcal import GraphBatchSelfCal, GraphSelfCalConfig, LabCalibration, fit_lab
 from .stream import GraphISAM2Stream
 
 __all__ = [
@@ -86,9 +88,12 @@ __all__ = [
     "GraphBatch",
     "GraphBatchSelfCal",
     "GraphSelfCalConfig",
+    "LabCalibration",
+    "fit_lab",
     "GraphISAM2",
     "GraphISAM2Stream",
     "recording_measurements",
     "oracle_noise",
     "bench_graph",
+    "bench_graph_selfcal",
 ]
