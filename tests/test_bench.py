@@ -61,7 +61,8 @@ def test_graph_rows_on_the_quick_recording() -> None:
     rows = bench_rows(quick=True)
     assert [r.figure.split(" (")[0] for r in rows] == [
         "graph-batch per recording", "graph-isam2 update per frame",
-        "graph-isam2 streaming per frame"]
+        "graph-isam2 streaming per frame", "graph-batch-selfcal on 240 frames",
+        "graph-batch-selfcal lab fit on 360 frames"]
     assert rows[0].figure.startswith("graph-batch per recording (600 frames, ")
     # references: the recording's span and its camera frame period (25 Hz camera 0)
     assert rows[1].reference_value == pytest.approx(40.0, rel=1e-6)

@@ -81,3 +81,40 @@ def bench_graph(recording: Recording, *, calibration: Calibration | None = None,
     out["isam2_ms_per_frame"] = 1e3 * out["isam2_total_s"] / n
     out["stream_ms_per_frame"] = 1e3 * out["stream_total_s"] / n
     return out
+
+
+def bench_graph_selfcal(recording: Recording, *, train_fraction: float = 0.6,
+                        repeats: int = 3) -> dict[str, Any]:
+    """Time ``graph-batch-selfcal`` on one recording: its lab fit on the first
+    ``train_fraction`` of the frames (the training streams; nothing of the ground truth is
+    used) and its estimate on the rest (best of ``repeats``), beside ``graph-batch`` with the
+    simulator's truth as its calibration (:func:`oracle_noise`) on the same frames, in the
+    same run. Both get the same noise levels. Returns frames, seconds and frames/s under
+    self-describing keys."""
+    from .selfcal import GraphBatchSelfCal
+
+    if recording.truth is None or recording.gt is None:
+        raise ValueError("bench_graph_selfcal needs a simulated recording (truth, gt)")
+    n = len(recording)
+    k = max(2, min(n - 2, int(round(train_fraction * n))))
+    train, test = recording.slice_frames(0, k), recording.slice_frames(k)
+    assert test.gt is not None
+    calibration = Calibration.from_truth([recording])
+    calibration = calibration.with_(noise=oracle_noise([recording], calibration))
+    initial = test.gt.poses[0]
+    bare = test.stripped()
+    selfcal = GraphBatchSelfCal(noise=calibration.noise)
+    t0 = time.perf_counter()
+    selfcal.fit([train])
+    fit_s = time.perf_counter() - t0
+    batch = GraphBatch(calibration=calibration)
+    best = {"selfcal": math.inf, "batch": math.inf}
+    for _ in range(max(1, int(repeats))):
+        best["selfcal"] = min(best["selfcal"],
+                              selfcal.estimate(bare, initial_pose=initial).runtime_s)
+        best["batch"] = min(best["batch"], batch.estimate(bare, initial_pose=initial).runtime_s)
+    m = len(test)
+    return {"recording": recording.name, "train_frames": k, "test_frames": m,
+            "lab_fit_s": fit_s, "lab_fit_frames_per_s": k / fit_s,
+            "selfcal_s": best["selfcal"], "selfcal_frames_per_s": m / best["selfcal"],
+            "batch_s": best["batch"], "batch_frames_per_s": m / best["batch"]}
