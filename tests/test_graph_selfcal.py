@@ -164,22 +164,22 @@ def _gtsam_solution(rg: CG.RecordingGraph, cal0: CG.CalValues, prior: CG.CalPrio
         dRm, dpm = g.dR[j], g.dp[j]
         t0 = rg.t0
 
-        def fn(Ta, Tb, *c):
+        def fn(Ta, Tb, Cp, *f):
             Ra, Rb = Ta.rotation().matrix(), Tb.rotation().matrix()
+            RX, tX = Cp.rotation().matrix(), Cp.translation()
             dRe = Ra.T @ Rb
             dpe = Ra.T @ (Tb.translation() - Ta.translation())
+            dR0e = RX.T @ dRe @ RX  # the increment seen from B0
+            dp0e = RX.T @ (dpe + dRe @ tX - tX)
             if g.calibrated:
-                Cp, f = c[0], float(c[1][0])
-                RX, tX = Cp.rotation().matrix(), Cp.translation()
-                lever0 = (np.eye(3) - dRm) @ t0
-                dR = RX @ dRm @ RX.T
-                dp = RX @ (f * dpm + (1 - f) * lever0) + tX - dR @ tX
+                s = float(f[0][0])
+                dps = s * dpm + (1 - s) * (np.eye(3) - dRm) @ t0
             else:
-                dR, dp = dRm, dpm
-            return np.concatenate([lie.so3_log(dR.T @ dRe), dR.T @ (dpe - dp)])
+                dps = dpm
+            return np.concatenate([lie.so3_log(dRm.T @ dR0e), dRm.T @ (dp0e - dps)])
 
-        keys = [X(int(g.a[j])), X(int(g.b[j]))] + ([C, F] if g.calibrated else [])
-        kinds = ["pose", "pose"] + (["pose", "vec"] if g.calibrated else [])
+        keys = [X(int(g.a[j])), X(int(g.b[j])), C] + ([F] if g.calibrated else [])
+        kinds = ["pose", "pose", "pose"] + (["vec"] if g.calibrated else [])
         return _numerical_factor(gtsam, robust(g.kernel, g.k, g.sigma[j]), keys, kinds, fn)
 
     for grp in (rg.evo, rg.spans, rg.bridges):

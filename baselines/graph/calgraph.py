@@ -23,10 +23,11 @@ p_BM, u_m]``, then one offset per recording.
 Factors (residuals whitened; Jacobians exact to first order, ``Jr^-1`` of the rotation logs
 included):
 
-- :class:`Between` through the calibration (EVO increments and spans, of B0): the body
-  increment ``dR = R_X dR0 R_X^T``, ``dp = R_X dp0s + (I - dR) t_X`` with ``dp0s = f dp0 +
-  (1 - f)(I - dR0) t_B0C``; residual ``[Log(dR^T dRe), dR^T (dpe - dp)]``, ``dRe = Ra^T Rb``,
-  ``dpe = Ra^T (pb - pa)``. Plain (bridges): the same with the given ``(dR, dp)``.
+- :class:`Between` (EVO's increments and spans; the bridges across a loss), compared in B0,
+  the front-end's frame, where EVO's noise is measured: the poses' increment ``dTe = (Ra^T Rb,
+  Ra^T (pb - pa))`` seen from B0, ``X^-1 dTe X`` with ``X = (R_X, t_X)`` (B0 in B), against
+  ``(dR0, dp0s)``, ``dp0s = f dp0 + (1 - f)(I - dR0) t_B0C`` for EVO (the bridges' guess
+  unscaled); residual ``[Log(dR0^T dR0e), dR0^T (dp0e - dp0s)]``.
 - :class:`Magnetic`: ``hp = W^T (p + R (t_D + R_D p_BM - r_p (delta - delta_0)) - w)`` against
   the measured position, and the chart at the measured axis of ``W^T R (R_D m - r_a (delta -
   delta_0))`` normalised (``m`` from ``u_m``), ``delta_0`` the offset the samples were
@@ -69,9 +70,10 @@ _LAMBDA0, _LAMBDA_FACTOR, _LAMBDA_MAX, _ABS_TOL = 1e-5, 10.0, 1e5, 1e-5
 # --- the factors' data -----------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class Between:
-    """Increments from frame ``a`` to ``b`` (K,): rotation ``dR`` (K, 3, 3), translation ``dp``
-    (K, 3), 1-sigma ``sigma`` (K, 6; rotation then translation), robust ``kernel``. With
-    ``calibrated`` they are of B0 (EVO's front-end) and go through the hand-eye and scale."""
+    """Increments of B0 (EVO's front-end frame) from frame ``a`` to ``b`` (K,): rotation ``dR``
+    (K, 3, 3), translation ``dp`` (K, 3), 1-sigma ``sigma`` (K, 6; rotation then translation),
+    robust ``kernel``; compared through the hand-eye (:func:`_between`), and through the scale
+    when ``calibrated`` (EVO's increments and spans; a bridge's guess is not EVO's)."""
 
     a: np.ndarray
     b: np.ndarray
@@ -272,25 +274,32 @@ class _Lin:
 
 def _between(g: Between, R: np.ndarray, p: np.ndarray, cal: CalValues, camera: int,
              t0: np.ndarray, jac: bool) -> tuple[float, _Lin | None]:
+    """Increments compared in B0 (the front-end's frame: the camera under the reference
+    hand-eye, where EVO's noise is measured): the poses' increment ``dTe`` seen from B0,
+    ``X^-1 dTe X`` with ``X = (R_X, t_X)``, against the measured one (rescaled when
+    ``scaled``: ``dp0s = f dp0 + (1 - f)(I - dR0) t_B0C``). Compared in B, the rotation noise
+    times the lever from B0 to the body origin would enter the translation, and the body
+    origin, which the streams cannot place (docs/conventions.md), would be pulled to B0."""
     if not len(g):
         return 0.0, None
     Ra, Rb = R[g.a], R[g.b]
     RaT = np.swapaxes(Ra, 1, 2)
     dRe = RaT @ Rb
     dpe = np.einsum("kji,kj->ki", Ra, p[g.b] - p[g.a])
-    if g.calibrated:
-        RX, tX, f = cal.R_X[camera], cal.t_X[camera], float(cal.f[camera])
+    RX, tX, f = cal.R_X[camera], cal.t_X[camera], float(cal.f[camera])
+    if g.calibrated:  # dp0s: the measured translation rescaled about the camera
         lever0 = t0 - np.einsum("kij,j->ki", g.dR, t0)  # (I - dR0) t0
         dp0c = g.dp - lever0
         dp0s = f * g.dp + (1.0 - f) * lever0
-        dR = RX @ g.dR @ RX.T
-        dp = dp0s @ RX.T + tX - np.einsum("kij,j->ki", dR, tX)
     else:
-        dR, dp = g.dR, g.dp
-    dRT = np.swapaxes(dR, 1, 2)
-    E = dRT @ dRe
+        dp0c, dp0s = g.dp, g.dp
+    M = RX.T @ dRe @ RX  # the increment's rotation seen from B0
+    Rt = dRe @ tX  # (K, 3)
+    dp0e = (dpe + Rt - tX) @ RX  # R_X^T (dpe + dRe t_X - t_X)
+    dR0T = np.swapaxes(g.dR, 1, 2)
+    E = dR0T @ M
     er = so3_log_batch(E)
-    et = np.einsum("kij,kj->ki", dRT, dpe - dp)
+    et = np.einsum("kij,kj->ki", dR0T, dp0e - dp0s)
     inv = 1.0 / g.sigma
     e = np.concatenate([er, et], axis=1) * inv
     cost, sw = _robust(g.kernel, g.k, e)
@@ -298,23 +307,22 @@ def _between(g: Between, R: np.ndarray, p: np.ndarray, cal: CalValues, camera: i
         return cost, None
     Jr = so3_right_jacobian_inv_batch(er)
     K = len(g)
+    dR0TRXT = dR0T @ RX.T
     Ja, Jb = np.zeros((K, 6, 6)), np.zeros((K, 6, 6))
-    Ja[:, :3, :3] = -Jr @ np.swapaxes(dRe, 1, 2)
-    Ja[:, 3:, :3] = dRT @ hat_batch(dpe)
-    Ja[:, 3:, 3:] = -dRT @ RaT
-    Jb[:, :3, :3] = Jr
-    Jb[:, 3:, 3:] = dRT @ RaT
+    Ja[:, :3, :3] = -Jr @ RX.T @ np.swapaxes(dRe, 1, 2)
+    Ja[:, 3:, :3] = dR0TRXT @ hat_batch(dpe + Rt)
+    Ja[:, 3:, 3:] = -dR0TRXT @ RaT
+    Jb[:, :3, :3] = Jr @ RX.T
+    Jb[:, 3:, :3] = -dR0TRXT @ dRe @ hat_batch(np.broadcast_to(tX, (K, 3)))
+    Jb[:, 3:, 3:] = dR0TRXT @ RaT
     scale = (inv * sw[:, None])[:, :, None]
-    Jc = None
+    Jc = np.zeros((K, 6, N_LOCAL))
+    Jc[:, :3, 0:3] = Jr @ (_I3 - np.swapaxes(M, 1, 2))
+    Jc[:, 3:, 0:3] = dR0T @ hat_batch(dp0e)
+    Jc[:, 3:, 3:6] = dR0TRXT @ (dRe - _I3)
     if g.calibrated:
-        A = (dRT - _I3) @ RX  # the body increment's rotation error per theta_X
-        Jc = np.zeros((K, 6, N_LOCAL))
-        Jc[:, :3, 0:3] = -Jr @ np.swapaxes(E, 1, 2) @ A
-        Jc[:, 3:, 0:3] = (hat_batch(et) @ A + dRT @ RX @ hat_batch(dp0s)
-                          - hat_batch(np.broadcast_to(tX, (K, 3))) @ A)
-        Jc[:, 3:, 3:6] = _I3 - dRT
-        Jc[:, 3:, 6] = -np.einsum("kij,kj->ki", dRT, dp0c @ RX.T)
-        Jc *= scale
+        Jc[:, 3:, 6] = -np.einsum("kij,kj->ki", dR0T, dp0c)
+    Jc *= scale
     return cost, _Lin(e * sw[:, None], [(g.a, Ja * scale), (g.b, Jb * scale)], Jc)
 
 
