@@ -246,10 +246,12 @@ def _selfcal_table(methods: Sequence[Mapping[str, Any]]) -> list[str]:
             if (m.get("calibration_check") or {}).get("self_calibrated")]
     if not rows:
         return []
-    lines = ["Self-calibrated on each test recording (no calibration step, no ground truth: the "
-             "calibration is estimated with the pose, from the design values): final errors, rms "
-             "over the test recordings [worst]; the design values' errors (what the "
-             "uncalibrated mode assumes) and each method's own final 1-sigma (rms) beside them.",
+    lines = ["Self-calibrated, no calibration step and no ground truth (ekf-selfcal: on each "
+             "test recording with the pose, from the design values; graph-batch-selfcal: the "
+             "lab's calibration from the training recordings' streams first, then on each test "
+             "recording with the pose): final errors, rms over the test recordings [worst]; the "
+             "design values' errors (what the uncalibrated mode assumes) and each method's own "
+             "final 1-sigma (rms) beside them.",
              "", "| | " + " | ".join(label for _, label in _SELFCAL_COLUMNS) + " |",
              "|" + "---|" * (len(_SELFCAL_COLUMNS) + 1)]
 

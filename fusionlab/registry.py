@@ -67,8 +67,9 @@ METHODS: dict[str, MethodSpec] = {
                    "clock offset online from the design values (no calibration, no ground truth)",
                    group=SELFCAL_GROUP),
         MethodSpec("graph-batch-selfcal", "baselines.graph:GraphBatchSelfCal",
-                   "GTSAM factor graph with the calibration as variables shared by every factor "
-                   "of a recording, from the ekf-selfcal estimate (no calibration, no ground "
+                   "factor graph with the calibration as variables: the lab's hand-eye, scale, "
+                   "lever arm, axis and clocks from the training recordings' streams, then "
+                   "refined with the pose on each recording (no calibration step, no ground "
                    "truth)", group=SELFCAL_GROUP),
         MethodSpec("endo-vmfusenet", "deep.fuser:EndoVMFuseNet",
                    "the paper's multi-rate LSTM network (PyTorch), given the initial pose every "

@@ -44,8 +44,9 @@ from fusionlab.types import (
 CLAMPED = {name: 0.0 for name in SelfCalConfig._PRIORS}
 #: the plain filter's noise multipliers (FilterConfig's defaults)
 PLAIN_SCALES = {"evo_noise_scale": 1.0, "mag_pos_noise_scale": 3.0, "mag_axis_noise_scale": 2.5}
-#: the filter told the truth about white noise
-WHITE = {"evo_noise_scale": 1.0, "mag_pos_noise_scale": 1.0, "mag_axis_noise_scale": 1.0}
+#: the filter told the truth about white noise (and so no calibration walk for correlated errors)
+WHITE = {"evo_noise_scale": 1.0, "mag_pos_noise_scale": 1.0, "mag_axis_noise_scale": 1.0,
+         "calibration_walk_per_s": 0.0}
 
 
 # --- the priors are the simulator's spreads ----------------------------------------------------
@@ -338,7 +339,8 @@ def _ratio(h: dict, block: str) -> np.ndarray:
 def test_unexcited_states_stay_at_their_prior(smoke: Dataset, smoke_selfcal) -> None:
     """Held still, nothing excites the hand-eye, the scale or the clock offset: each ends at its
     prior, the estimate at the design value and the covariance at the prior's (within 5 %).
-    Moving without turning excites the hand-eye rotation, the scale and the offset but still
+    Moving without turning excites the hand-eye rotation, the scale and the offset (their sigma
+    below 0.75 of the prior: the calibration walk keeps them from falling further) but still
     not the hand-eye lever (it enters only through rotation)."""
     still = _run(smoke_selfcal, _lab_recording(smoke, "static"))
     for block in ("T_BC_rot", "T_BC_trans", "scale", "clock_offset"):
@@ -353,7 +355,7 @@ def test_unexcited_states_stay_at_their_prior(smoke: Dataset, smoke_selfcal) -> 
     for block in ("T_BC_rot", "scale", "clock_offset"):
         r = _ratio(moving, block)
         print(f"translation {block}: sigma / prior {np.round(r, 3)}")
-        assert np.all(r < 0.7), block
+        assert np.all(r < 0.75), block
     r = _ratio(moving, "T_BC_trans")
     print(f"translation T_BC_trans: sigma / prior {np.round(r, 3)}")
     assert np.all(r > 0.95)
@@ -378,12 +380,13 @@ def _errors(h: dict, truth) -> np.ndarray:
 def test_smoke_states_converge_on_exciting_motion(smoke: Dataset, smoke_selfcal) -> None:
     """The four smoke recordings, whole (600 frames), from the design values: pooled over them,
     every calibration state but the lever arm ends closer to the simulator's truth than it
-    started and with its sigma below 0.85 of the prior; the lever arm (0.7 mm from the design
-    here, inside its 0.8 mm prior) stays within 3 of its final sigma.
+    started and with its sigma below 0.9 of the prior (the calibration walk keeps the sigmas
+    from falling further); the lever arm (0.7 mm from the design here, inside its 0.8 mm prior)
+    stays within 3 of its final sigma.
 
-    Measured, rms over the recordings, start -> end: hand-eye 6.2 -> 3.3 deg, 1.5 -> 1.1 mm,
-    scale 5.4 -> 2.2 %, array 3.9 -> 2.9 deg, 3.8 -> 2.5 mm, axis 3.4 -> 1.3 deg, offset 80 ->
-    52 ms; lever arm 0.66 -> 0.89 mm."""
+    Measured, rms over the recordings, start -> end: hand-eye 6.2 -> 3.4 deg, 1.5 -> 1.1 mm,
+    scale 5.4 -> 2.2 %, array 3.9 -> 3.1 deg, 3.8 -> 2.4 mm, axis 3.6 -> 1.3 deg, offset 77 ->
+    59 ms; lever arm 0.67 -> 0.97 mm."""
     start, end, ratio, lever_sigma = [], [], [], []
     for rec in smoke.recordings.values():
         h = _run(smoke_selfcal, rec)
@@ -404,7 +407,7 @@ def test_smoke_states_converge_on_exciting_motion(smoke: Dataset, smoke_selfcal)
     for block in ("T_BC_rot", "T_BC_trans", "scale", "T_WS_rot", "T_WS_trans", "m_B",
                   "clock_offset"):
         a, b = h["state_slices"][block]
-        assert np.all(mean_ratio[a:b] < 0.85), block
+        assert np.all(mean_ratio[a:b] < 0.9), block
     assert s1[5] < 3 * float(np.sqrt(np.mean(np.square(lever_sigma))))
 
 
@@ -430,10 +433,13 @@ def _true_error(fs: FilterState, rec: Recording, t: float) -> np.ndarray:
 
 def test_nees_of_the_augmented_state_on_smoke(smoke: Dataset, smoke_selfcal) -> None:
     """Mean NEES of the whole 25-D error state (pose and calibration) at every frame of the four
-    smoke recordings: the covariance is honest within a factor of 2.5 of the state's dimension
-    (the simulator's errors are not white: time-correlated magnetic errors, EVO drift), and so
-    is each block's. Measured: 44.7 (1.8 x 25); per block 0.5 (lever arm) to 2.7 (offset) x
-    its dimension."""
+    smoke recordings: the covariance is honest, the mean inside the chi-square 95 % band of one
+    25-D sample ([13.1, 40.6]; the frames' errors are strongly correlated in time, so the band
+    of a mean over them would be too narrow a test), and each block within 0.2-2.5 times its
+    dimension. Measured: 27.1 (44.7 with constant calibration states, before the calibration
+    walk); per block 0.47 (lever arm) to 1.99 (position) times its dimension."""
+    from scipy.stats import chi2
+
     total, blocks = [], {k: [] for k in S.STATE_SLICES}
     for rec in smoke.recordings.values():
         test = rec.stripped()
@@ -450,9 +456,9 @@ def test_nees_of_the_augmented_state_on_smoke(smoke: Dataset, smoke_selfcal) -> 
     mean = float(np.mean(total))
     print(f"mean NEES {mean:.1f} (dim {S.N_STATES}); per block / dim: "
           + ", ".join(f"{k} {np.mean(v):.2f}" for k, v in blocks.items()))
-    assert S.N_STATES / 2.5 <= mean <= 2.5 * S.N_STATES
+    assert chi2.ppf(0.025, S.N_STATES) <= mean <= chi2.ppf(0.975, S.N_STATES)
     for k, v in blocks.items():
-        assert 0.2 <= np.mean(v) <= 4.0, k
+        assert 0.2 <= np.mean(v) <= 2.5, k
 
 
 # --- streaming, fitting, the smoke split ----------------------------------------------------------
@@ -536,7 +542,7 @@ def test_compare_reports_the_self_calibration(smoke: Dataset, tmp_path) -> None:
     assert chk["design_worst"]["T_WS_rot_deg"] == pytest.approx(
         float(np.degrees(tr.T_WS.rotation.magnitude())))
     text = (tmp_path / "r" / "report.md").read_text()
-    assert "Self-calibrated on each test recording" in text
+    assert "Self-calibrated, no calibration step and no ground truth" in text
     assert (tmp_path / "r" / "selfcal_convergence.png").stat().st_size > 10_000
     assert next(m for m in d["methods"] if m["name"] == "ekf")["calibration_check"]["worst"]
     plain = compare(smoke, ["ekf"], "paper", workers=1)

@@ -74,7 +74,7 @@ from .config import FilterConfig
 from .cores import FilterState, _Core
 from .engine import _Engine
 from .fuser import FilterStream, KalmanFuser, _check_camera, _estimate_from
-from .motion import Motion, MotionKind
+from .motion import EvoSpan, Motion, MotionKind
 
 __all__ = ["SelfCalConfig", "CalState", "CalPriorState", "EKFSelfCal", "SelfCalRun",
            "SelfCalStream", "N_STATES", "STATE_SLICES", "OFFSET_PRIOR_S", "selfcal_calibration",
@@ -95,6 +95,7 @@ _XR, _XT, _F = slice(6, 9), slice(9, 12), 12
 _WR, _WT = slice(13, 16), slice(16, 19)
 _PBM, _MB, _OFF = slice(19, 22), slice(22, 24), 24
 _POSE_DIAG = (np.arange(6), np.arange(6))
+_CAL_DIAG = (np.arange(6, N_STATES), np.arange(6, N_STATES))
 
 #: The clock offset's prior (s): the rms of the simulator's draw, |t0| uniform in [20, 120] ms
 #: with either sign (``fusionlab.sim.clock.ClockParams``): ``sqrt((a^2 + a b + b^2) / 3)``.
@@ -122,17 +123,20 @@ class SelfCalConfig(FilterConfig):
     The noise multipliers differ from the plain filter's (1, 3, 2.5): the stream-measured EVO
     noise is its white part (the increments' roughness), while EVO also drifts (a bias walking
     with the path), which a self-calibrating filter would otherwise read as hand-eye and scale;
-    and the magnetic samples' time-correlated errors would be read as array pose and lever arm.
-    Chosen on the benchmark's *training* parts (frames 800-1799 of every second recording, the
-    ground truth only scoring the choice), T / R RMSE: (1, 3, 2.5) 1.86 mm / 3.04 deg, (2, 3,
-    2.5) 1.64 / 3.06, (3, 3, 2.5) 1.62 / 3.23, (5, 3, 2.5) 1.73 / 3.68, (3, 4, 3.5) 1.58 / 3.01,
-    (3, 5, 4.5) 1.59 / 2.93, (2, 4, 3.5) 1.66 / 2.91 (the calibrated ``ekf`` there: 0.90 / 1.59,
-    fitted on those very frames).
+    and the magnetic samples' time-correlated errors would be read as array pose and lever arm
+    (the axis's most: about 2 deg per mm of position error). ``calibration_walk_per_s``: the
+    calibration states walk, their variance growing by this fraction of each one's prior
+    variance per second, up to the prior's (a state the motion does not excite stays at its
+    prior), so that those correlated errors do not make the filter overconfident in its
+    constants (docs/conventions.md, "Self-calibration": the NEES). The four were chosen
+    on the *validation* part of development seed 1 (``tools/tune-selfcal --method
+    ekf-selfcal``: 292 grid points in two rounds; the procedure and the neighbours of the choice in
+    docs/conventions.md).
     """
 
-    evo_noise_scale: float = 3.0
+    evo_noise_scale: float = 2.0
     mag_pos_noise_scale: float = 4.0
-    mag_axis_noise_scale: float = 3.5
+    mag_axis_noise_scale: float = 7.0
     prior_hand_eye_rot_rad: float = float(np.deg2rad(3.0))
     prior_hand_eye_trans_m: float = 1.0e-3
     prior_scale: float = 0.07
@@ -141,6 +145,7 @@ class SelfCalConfig(FilterConfig):
     prior_lever_m: float = 0.8e-3
     prior_axis_rad: float = float(np.deg2rad(2.0))
     prior_offset_s: float = OFFSET_PRIOR_S
+    calibration_walk_per_s: float = 0.01
     noise_from_streams: bool = True
     history_every: int = 1
 
@@ -152,6 +157,10 @@ class SelfCalConfig(FilterConfig):
                 raise ConfigError(f"SelfCalConfig.{name} must be finite and >= 0, got {v!r}")
         if self.history_every < 1:
             raise ConfigError("SelfCalConfig.history_every must be >= 1")
+        w = self.calibration_walk_per_s
+        if not (math.isfinite(w) and w >= 0):
+            raise ConfigError(f"SelfCalConfig.calibration_walk_per_s must be finite and >= 0, "
+                              f"got {w!r}")
 
     _PRIORS = ("prior_hand_eye_rot_rad", "prior_hand_eye_trans_m", "prior_scale",
                "prior_array_rot_rad", "prior_array_trans_m", "prior_lever_m", "prior_axis_rad",
@@ -269,6 +278,13 @@ class _SelfCalCore(_Core):
         self._I = np.eye(N_STATES)
         self._Q = np.zeros((N_STATES, N_STATES))
         self._memo: tuple[Any, Any, _BodyMotion] | None = None
+        #: the calibration's random walk, variance per second (zero: constants), and the
+        #: variances it stops at (the prior's: an unexcited state stays at its prior)
+        self.walk = np.zeros(N_STATES - 6)
+        self.walk_cap = np.zeros(N_STATES - 6)
+        #: the time of the step being filtered and of the last prediction (set by the engine)
+        self.t_now: float | None = None
+        self.t_last: float | None = None
 
     def convert(self, c: CalState, dR0: np.ndarray, dp0: np.ndarray, phi0: np.ndarray
                 ) -> _BodyMotion:
@@ -316,6 +332,11 @@ class _SelfCalCore(_Core):
         F[3:6, _F] = R @ (c.R_X @ bm.dp0c)
         Q = self._Q.copy()
         Q[_POSE_DIAG] = m.q
+        t_now, t_last = self.t_now, self.t_last
+        if t_now is not None and t_last is not None and t_now > t_last and self.walk.any():
+            room = np.maximum(self.walk_cap - np.diagonal(fs.P)[6:], 0.0)
+            Q[_CAL_DIAG] = np.minimum(self.walk * (t_now - t_last), room)
+        self.t_last = t_now
         P = kf_predict(fs.P, F, Q)
         return FilterState(R @ dR, fs.p + Rdp, P, fs.n_rejected, fs.rejected, c)
 
@@ -396,9 +417,25 @@ class _SelfCalEngine(_Engine):
                 raise ConfigError(f"a start prior's covariance is {N_STATES - 6} x "
                                   f"{N_STATES - 6}, got {self.prior_cov.shape}")
         self.prior = np.diag(self.prior_cov).copy()
+        core.walk = cfg.calibration_walk_per_s * self.prior
+        core.walk_cap = self.prior
         active = np.r_[np.ones(6, bool), self.prior > 0]
         self._pd_ix = None if active.all() else np.ix_(np.flatnonzero(active),
                                                        np.flatnonzero(active))
+
+    # the core's random walk integrates over the time between predictions: the engine's
+    # current time is the core's, and a replay predicts again from its reference frame
+    @property
+    def _t_now(self) -> float | None:
+        return self.core.t_now
+
+    @_t_now.setter
+    def _t_now(self, t: float | None) -> None:
+        self.core.t_now = t
+
+    def _replay(self, span: EvoSpan, t: float, mags: Sequence[RawMag]) -> FilterState:
+        self.core.t_last = span.t_ref
+        return super()._replay(span, t, mags)
 
     @property
     def offset(self) -> float:
@@ -406,6 +443,7 @@ class _SelfCalEngine(_Engine):
         return self.cal0.offset if self.fs is None else self.fs.cal.offset
 
     def _augment(self, fs: FilterState) -> FilterState:
+        self.core.t_last = self.core.t_now
         P = np.zeros((N_STATES, N_STATES))
         P[:6, :6] = fs.P
         P[6:, 6:] = self.prior_cov

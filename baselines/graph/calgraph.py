@@ -510,13 +510,30 @@ def _step(graphs: list[RecordingGraph], normals: list[_Normal], cal: CalValues,
     return dps, dc, Sf
 
 
+def _trust(graphs: list[RecordingGraph], cal: CalValues, prior: CalPrior,
+           tau: float | None) -> tuple[float, np.ndarray, np.ndarray]:
+    """The clock's trust region: ``((delta_r - delta_0r) / tau)^2 / 2`` per recording, about the
+    offset its samples are attached at (the linear clock model holds within about a frame).
+    Returns the cost, the whitened residuals and their Jacobian (free columns)."""
+    n_free = int(prior.free.sum())
+    if tau is None:
+        return 0.0, np.zeros(0), np.zeros((0, n_free))
+    r = np.array([(float(cal.offset[i]) - g.mag.offset0) / tau for i, g in enumerate(graphs)])
+    J = np.zeros((len(graphs), cal.size))
+    C = cal.n_cameras
+    J[np.arange(len(graphs)), 7 * C + 11 + np.arange(len(graphs))] = 1.0 / tau
+    return 0.5 * float(r @ r), r, J[:, prior.free]
+
+
 def solve(graphs: list[RecordingGraph], cal0: CalValues, prior: CalPrior, *,
-          max_iterations: int = 25, relative_tol: float = 1e-4, verbose: bool = False
-          ) -> Solution:
+          max_iterations: int = 25, relative_tol: float = 1e-4,
+          offset_trust_s: float | None = None, verbose: bool = False) -> Solution:
     """Levenberg-Marquardt over the poses of every recording and the shared calibration (GTSAM's
     schedule: lambda from 1e-5, over 10 after a success, times 10 after a failure, up to 1e5;
     stop on a relative decrease below ``relative_tol``, an absolute one below 1e-5, or
-    ``max_iterations``)."""
+    ``max_iterations``). ``offset_trust_s``: a trust region on each clock offset about the
+    offset its samples are attached at (:func:`_trust`; the caller attaches them again and
+    solves once more); the reported cost and covariance leave it out."""
     Rs = [np.array(rg.R, dtype=np.float64) for rg in graphs]
     ps = [np.array(rg.p, dtype=np.float64) for rg in graphs]
     cal = cal0
@@ -524,7 +541,8 @@ def solve(graphs: list[RecordingGraph], cal0: CalValues, prior: CalPrior, *,
     def cost_at(Rs: list[np.ndarray], ps: list[np.ndarray], cal: CalValues) -> float:
         c = sum(_linearize(rg, R, p, cal, r, False)[0]
                 for r, (rg, R, p) in enumerate(zip(graphs, Rs, ps, strict=True)))
-        return c + _prior_cost(prior, cal, False)[0]
+        return c + _prior_cost(prior, cal, False)[0] + _trust(graphs, cal, prior,
+                                                               offset_trust_s)[0]
 
     def linearize(Rs: list[np.ndarray], ps: list[np.ndarray], cal: CalValues
                   ) -> tuple[float, list[_Normal], tuple[np.ndarray, np.ndarray]]:
@@ -535,7 +553,8 @@ def solve(graphs: list[RecordingGraph], cal0: CalValues, prior: CalPrior, *,
             normals.append(_normal(len(rg), lins))
         c, ew, Jw = _prior_cost(prior, cal, True)
         assert ew is not None and Jw is not None
-        return total + c, normals, (ew, Jw)
+        ct, et, Jt = _trust(graphs, cal, prior, offset_trust_s)
+        return total + c + ct, normals, (np.concatenate([ew, et]), np.vstack([Jw, Jt]))
 
     cost, normals, plin = linearize(Rs, ps, cal)
     initial = cost
@@ -564,6 +583,11 @@ def solve(graphs: list[RecordingGraph], cal0: CalValues, prior: CalPrior, *,
         cost, normals, plin = linearize(Rs, ps, cal)
         if decrease < _ABS_TOL or decrease <= relative_tol * (cost + decrease):
             break
+    if offset_trust_s is not None:  # the cost and the covariance without the trust region
+        cost -= _trust(graphs, cal, prior, offset_trust_s)[0]
+        _, ew, Jw = _prior_cost(prior, cal, True)
+        assert ew is not None and Jw is not None
+        plin = (ew, Jw)
     _, _, Sf = _step(graphs, normals, cal, prior, plin, 0.0)
     cov = np.zeros((cal.size, cal.size))
     f = prior.free

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..common import EvoTrack, MagGuard, Prepared
+from ..common import EvoTrack, GuardConfig, MagGuard, Prepared
 from .association import _MagFactor, associate_magnetic
 from .config import GraphConfig
 
@@ -75,15 +75,17 @@ def _span_of(span: tuple[int, np.ndarray, np.ndarray, bool] | None, config: Grap
     return a, Rotation.from_matrix(dR).as_rotvec(), np.asarray(dp, dtype=np.float64), lost
 
 
-def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
-                 ) -> GraphInputs:
+def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False,
+                 guard: GuardConfig | None = None) -> GraphInputs:
     """The graph's inputs from a prepared recording (:func:`baselines.common.prepare`): EVO
     increments (jumps refused), spans across tracking losses, and the magnetic samples as the
     guard lets them through, attached to frames (the frame order of
     :class:`~baselines.graph.stream.GraphISAM2Stream`, sample by sample, so both see the same
     graph). ``hindsight`` (the batch smoother): the samples of a stuck run used before its
-    detection are dropped too."""
+    detection are dropped too. ``guard``: the magnetic guard's options (default
+    :class:`baselines.common.GuardConfig`'s)."""
     evo, mag, calib = prep.evo, prep.mag, prep.calibration
+    guard_config = guard
     n = len(evo.t)
     inc_rv = np.where(evo.inc_valid[:, None], evo.inc.rotation.as_rotvec(), 0.0)
     inc_t = np.where(evo.inc_valid[:, None], evo.inc.translation, 0.0)
@@ -108,7 +110,7 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
     guard_counts = None
     takebacks: list[tuple[int, float]] = []
     if config.mag_guard and len(valid):
-        guard = MagGuard(calib.p_BM_m, calib.noise.mag_pos_m)
+        guard = MagGuard(calib.p_BM_m, calib.noise.mag_pos_m, guard_config)
         keep = np.zeros(len(valid), bool)
         bounds = np.searchsorted(min_release, np.arange(n + 1), side="left")
         for i in range(n):

@@ -52,7 +52,7 @@ from fusionlab.options import config_from
 from fusionlab.types import Recording
 
 from ..calibration.types import Calibration, ClockModel, NoiseModel
-from ..common import prepare
+from ..common import GuardConfig, prepare
 from ..filters.selfcal import (
     CalPriorState,
     CalState,
@@ -97,18 +97,24 @@ class GraphSelfCalConfig(GraphConfig):
     the lab's calibration from the training streams first; module docstring) and
     ``reassociations`` (attach the samples again at most this many times).
 
-    The multipliers were chosen on the *validation* part of development seed 1 (docs/
-    conventions.md, "Self-calibration": the procedure, ``tools/tune-selfcal``)."""
+    The multipliers were chosen on the *validation* part of development seed 1
+    (docs/conventions.md, "Self-calibration": the procedure, ``tools/tune-selfcal``): 2 / 3 / 7,
+    the best of 48 grid points (the axis weighted less than the plain graph's: its errors are
+    systematic, about 2 deg per mm of position error, and would be read as calibration)."""
 
-    evo_sigma_scale: float = 3.0
-    mag_pos_sigma_scale: float = 4.0
-    mag_axis_sigma_scale: float = 3.5
+    evo_sigma_scale: float = 2.0
+    mag_pos_sigma_scale: float = 3.0
+    mag_axis_sigma_scale: float = 7.0
     #: tighter than ``graph-batch``'s 1e-4: what only the priors fix (the B frame's gauge,
     #: docs/conventions.md) moves the cost by less than 1e-4 of it
     lm_relative_tol: float = 1.0e-6
     filter: Any = None
     lab: bool = True
     reassociations: int = 1
+    #: the magnetic guard's clock-jump test (off: it compares the samples with EVO's magnet
+    #: through the calibration, and under the design values and an unknown clock offset it
+    #: takes a dropout for a jump and shifts every later sample; the offset is a variable here)
+    mag_clock_test: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -549,7 +555,8 @@ class GraphBatchSelfCal(Fuser):
         clock0 = start.clock
         clock = ClockModel(clock0.offset_s + (1.0 + clock0.drift) * offset, clock0.drift)
         calib = ref.with_(clocks={**ref.clocks, recording.name: clock})
-        inp = graph_inputs(prepare(recording, calib), cfg, hindsight=True)
+        guard = None if cfg.mag_clock_test else GuardConfig(clock_gap_s=math.inf)
+        inp = graph_inputs(prepare(recording, calib), cfg, hindsight=True, guard=guard)
         t0 = np.asarray(ref.hand_eye(start.camera).translation, dtype=np.float64)
         f = _Factors(cfg, calib)
         if (start.R is None or start.p is None) and initial_pose is None:
