@@ -56,7 +56,7 @@ import time
 import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -181,6 +181,8 @@ class _Outcome:
     calibration: Any = None  #: the fitted method's Calibration, if it exposes one
     #: a deep method's learnt extrinsics (``learnt_extrinsics()``), if it has any
     learnt_extrinsics: dict[str, Any] | None = None
+    #: how a trained method's weights were trained (``training_info()``), if it says
+    training: dict[str, Any] | None = None
     test_clocks: dict[str, Any] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
@@ -304,6 +306,12 @@ def _fit_and_estimate(dataset: Dataset, fingerprint: str, task: _Task,
     elif out.recording_errors:
         out.status = MethodStatus.PARTIAL
         out.error = f"failed on {len(out.recording_errors)} of {n_test} test recordings"
+    info = getattr(fuser, "training_info", None)
+    if callable(info):
+        try:
+            out.training = info() or None
+        except Exception as e:  # a report detail must not sink the run
+            out.notes.append(f"training info: {one_line(e)}")
     learnt = getattr(fuser, "learnt_extrinsics", None)
     if callable(learnt) and out.estimates:
         try:
@@ -441,7 +449,7 @@ def _score(entry: MethodEntry, outcome: _Outcome, test: Mapping[str, Recording],
         pooled=pooled, calibration=calib_dict, calibration_check=check,
         extrinsics_check=(None if outcome.learnt_extrinsics is None
                           else check_learnt_extrinsics(outcome.learnt_extrinsics, test)),
-        notes=tuple(outcome.notes))
+        training=outcome.training, notes=tuple(outcome.notes))
 
 
 def _dataset_info(dataset: Dataset, path: Path | None, s: Mapping[str, Any]) -> dict[str, Any]:
@@ -484,7 +492,8 @@ def compare(
     ``dataset`` is a :class:`Dataset` or the path of its HDF5 file (workers load the file; an
     in-memory dataset is written to a temporary file first when ``workers > 1``). ``methods``
     are registry names, unfitted :class:`Fuser` instances or :class:`MethodEntry` objects
-    (default: every registry method, both modes). ``workers`` defaults to
+    (default: every registry method in compare's default list, both modes:
+    :func:`fusionlab.registry.method_names` ``default_only``). ``workers`` defaults to
     :func:`default_workers`. With ``out_dir``, the report folder is written there atomically
     (:func:`evaluation.report.write_report`). Bad arguments (unknown split, method, duplicate
     name) raise :class:`~fusionlab.errors.ConfigError` before anything runs.
@@ -506,7 +515,8 @@ def compare(
         # is bounded by what is held, the test parts (without raw readings) and the estimates
         dataset = open_dataset(path)
     dataset.split(split)  # unknown split: ConfigError now
-    entries = [MethodEntry.coerce(m) for m in (method_names() if methods is None else methods)]
+    names = method_names(default_only=True) if methods is None else methods
+    entries = [MethodEntry.coerce(m) for m in names]
     if not entries:
         raise ConfigError("no methods to compare")
     seen: set[str] = set()
@@ -568,7 +578,7 @@ def compare(
                         on_done(_run_method(dataset, fingerprint, task,
                                             functools.partial(on_event, task.index)))
 
-    summary = dataset.summary()  # one more read of every recording, one at a time
+    summary = dataset.summary()  # kept from the verifying read when the file was opened
     result = ComparisonResult(
         dataset=_dataset_info(dataset, path, summary),
         protocol=_protocol(dataset, split, test, summary),
@@ -580,6 +590,8 @@ def compare(
         notes=tuple(run_notes),
         diagnostics=sensor_diagnostics(test.values(), cited=dataset.attrs.get("cited_figures")),
     )
+    result = replace(result, bound=_bound(dataset, split, test, result, options, progress,
+                                          total))
     result = _with_wall_time(result, time.perf_counter() - t_start)
     if out_dir is not None:
         from .report import write_report
@@ -590,7 +602,23 @@ def compare(
     return result
 
 
-def _with_wall_time(result: ComparisonResult, wall_time_s: float) -> ComparisonResult:
-    from dataclasses import replace
+def _bound(dataset: Dataset, split: str, test: Mapping[str, Recording],
+           result: ComparisonResult, options: CompareOptions, progress: ProgressFn,
+           total: int) -> dict[str, Any]:
+    """The Cramér-Rao bound on the same test frames (:mod:`evaluation.bound`), its common
+    frames those of the methods' common set; a failure of it is reported, never raised."""
+    if not options.bound:
+        return {"status": "off", "reason": "not computed (compare --no-bound)"}
+    from .bound import comparison_bound
+    from .units import common_masks
 
+    progress(total, total, "the Cramér-Rao bound")
+    t0 = time.perf_counter()
+    try:
+        return comparison_bound(dataset, split, test, common_masks(result))
+    except Exception as e:  # a report detail must not sink the run
+        return {"status": "failed", "reason": one_line(e), "time_s": time.perf_counter() - t0}
+
+
+def _with_wall_time(result: ComparisonResult, wall_time_s: float) -> ComparisonResult:
     return replace(result, wall_time_s=float(wall_time_s))

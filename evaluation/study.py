@@ -35,7 +35,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
 from fusionlab.errors import ConfigError
 from fusionlab.progress import ProgressFn, noop_progress
@@ -46,7 +46,7 @@ from .stats import Interval
 from .units import FRAME_SETS, UnitTable, concat, length_interval, paired, pooled_interval
 
 __all__ = ["DEVELOPMENT_SEEDS", "FINAL_SEEDS", "STUDY_FORMAT", "StudyCell", "StudyResult",
-           "CellStore",
+           "CellStore", "StoredCell", "run_stored", "interval_dict", "format_interval",
            "parse_seeds", "run_cell", "run_grid", "summarise", "write_study_report",
            "check_study_target", "BACKENDS"]
 
@@ -96,33 +96,65 @@ class StudyCell:
     #: the deep methods' training seed (:attr:`deep.config.DeepConfig.seed`); a cell with a
     #: seed other than 0 runs the deep methods only and enters the training-seed table
     train_seed: int = 0
+    #: the preset scaled by recording each pair this many times (``cached_preset(takes=)``)
+    takes: int = 1
+    #: the learning curves' sizes whose splits the dataset carries (``cached_preset(scaling=)``)
+    scaling: tuple[float, ...] = ()
+    #: options of the deep methods' configs for this cell (run-only ones such as the epoch
+    #: budget: :mod:`evaluation.scaling`), as (name, value) pairs
+    deep_options: tuple[tuple[str, Any], ...] = ()
 
     @property
     def label(self) -> str:
         extra = f" (training seed {self.train_seed})" if self.train_seed else ""
         return f"{self.preset} seed {self.seed} {self.split}{extra}"
 
+    def key_fields(self) -> dict[str, Any]:
+        """The cell as stored: the fields added later are left out at their defaults, so a
+        store written before they existed is still found."""
+        d = asdict(self)
+        for name, default in (("takes", 1), ("scaling", ()), ("deep_options", ())):
+            if d[name] == default:
+                del d[name]
+        return json.loads(json.dumps(d))  # tuples as lists
+
+    @classmethod
+    def from_fields(cls, d: Mapping[str, Any]) -> StudyCell:
+        """The cell of :meth:`key_fields` (or of ``asdict``) again."""
+        d = dict(d)
+        d["methods"] = tuple(d["methods"])
+        d["scaling"] = tuple(float(x) for x in d.get("scaling", ()))
+        d["deep_options"] = tuple((str(k), v) for k, v in d.get("deep_options", ()))
+        return cls(**d)
+
 
 def run_cell(cell: StudyCell) -> dict[str, Any]:
     """Run one cell (in this process) and return its JSON-ready summary."""
+    import resource
+
     from .datasets import cached_preset
     from .harness import compare
     from .results import CompareOptions, DeepPolicy
 
     t0 = time.perf_counter()
-    cached = cached_preset(cell.preset, cell.seed)
+    cached = cached_preset(cell.preset, cell.seed, takes=cell.takes, scaling=cell.scaling)
     result = compare(cached.path, _entries(cell), cell.split, workers=1,
                      options=CompareOptions(deep=DeepPolicy(cell.deep)))
     tables = result.unit_tables()
     n_frames = {rec: len(r.frame_times) for rec, r in result.recordings.items()}
     return {
-        "cell": asdict(cell),
+        "cell": cell.key_fields(),
         "fingerprint": result.dataset.get("fingerprint"),
         "methods": {m.name: {"status": m.status.value, "error": m.error, "group": m.group,
-                             "calibrated": m.calibrated} for m in result.methods},
+                             "calibrated": m.calibrated, "fit_time_s": m.fit_time_s,
+                             **({"training": dict(m.training)} if m.training else {})}
+                    for m in result.methods},
         "n_frames": n_frames,
         "units": {k: tables[k].to_dict() for k in FRAME_SETS},
         "wall_time_s": time.perf_counter() - t0,
+        # the largest resident size of the process that ran it, this cell or one before it
+        # (Linux reports KiB)
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
 
 
@@ -132,63 +164,88 @@ def _entries(cell: StudyCell) -> list[Any]:
 
     from .harness import MethodEntry
 
-    if not cell.train_seed:
+    if not cell.train_seed and not cell.deep_options:
         return list(cell.methods)
-    out = []
+    options = {**dict(cell.deep_options), **({"seed": cell.train_seed} if cell.train_seed else {})}
+    out: list[Any] = []
     for name in cell.methods:
         if group_of(name) == "deep":
-            fuser = make_method(name, {"seed": cell.train_seed})
+            fuser = make_method(name, options)
             out.append(MethodEntry.from_fuser(fuser, name, group="deep"))
-    if not out:
+        elif not cell.train_seed:
+            out.append(name)
+    if not any(isinstance(e, MethodEntry) for e in out):
         raise ConfigError("a training-seed cell needs a deep method")
     return out
 
 
+class StoredCell(Protocol):
+    """What :class:`CellStore` and :func:`run_stored` need of a cell: its stored identity (a
+    JSON-ready mapping; a ``preset`` and ``seed`` in it name the file) and a label."""
+
+    @property
+    def label(self) -> str: ...
+
+    def key_fields(self) -> dict[str, Any]: ...
+
+
 class CellStore:
-    """Finished cells on disk, so that a study that stops (interrupted, out of time) resumes
+    """Finished cells on disk, so that a grid that stops (interrupted, out of time) resumes
     where it was: running the same command again reuses every stored cell and runs the rest.
 
-    One JSON file per cell, named by a hash of the cell (preset, seed, split, methods, deep
-    policy, training seed), written atomically when the cell finishes. A stored cell is a
-    result of the code that ran it: after changing a method, remove the folder (or pass
-    another) so that nothing stale is reused.
+    One JSON file per cell, named by a hash of the cell's :meth:`~StoredCell.key_fields` (a
+    study's: preset, seed, split, methods, deep policy, training seed; a regime map's, its two
+    factors' values too), written atomically when the cell finishes. Any cell with
+    ``key_fields()`` is stored (:class:`StoredCell`); its result is a JSON-ready mapping whose
+    ``"cell"`` is those fields. A stored cell is a result of the code that ran it: after
+    changing a method, remove the folder (or pass another) so that nothing stale is reused.
     """
 
     def __init__(self, directory: str | os.PathLike[str]) -> None:
         self.directory = Path(directory)
 
-    def path(self, cell: StudyCell) -> Path:
+    def _path(self, key: Mapping[str, Any]) -> Path:
         import hashlib
 
-        key = hashlib.sha256(json.dumps(asdict(cell), sort_keys=True).encode()).hexdigest()
-        return self.directory / f"{cell.preset}-seed{cell.seed}-{key[:16]}.json"
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
+        stem = f"{key['preset']}-seed{key['seed']}" if "preset" in key and "seed" in key \
+            else "cell"
+        return self.directory / f"{stem}-{digest[:16]}.json"
 
-    def load(self, cell: StudyCell) -> dict[str, Any] | None:
+    def path(self, cell: StoredCell) -> Path:
+        return self._path(cell.key_fields())
+
+    def load(self, cell: StoredCell) -> dict[str, Any] | None:
         p = self.path(cell)
         try:
             d = json.loads(p.read_text())
         except (OSError, ValueError):
             return None
-        same = d.get("cell") == json.loads(json.dumps(asdict(cell)))  # tuples as lists
+        same = d.get("cell") == cell.key_fields()
         return d if same else None
 
     def save(self, result: Mapping[str, Any]) -> None:
         from fusionlab.io.atomic import atomic_write
 
-        cell = StudyCell(**{**result["cell"], "methods": tuple(result["cell"]["methods"])})
         self.directory.mkdir(parents=True, exist_ok=True)
-        with atomic_write(self.path(cell)) as tmp:
+        with atomic_write(self._path(result["cell"])) as tmp:
             tmp.write_text(json.dumps(result, allow_nan=False))
 
 
-def run_grid(cells: Sequence[StudyCell], *, backend: str = "ray", address: str | None = None,
-             workers: int | None = None, progress: ProgressFn = noop_progress,
-             store: CellStore | None = None) -> list[dict[str, Any]]:
-    """Run every cell; results in the order of ``cells`` whatever the backend. With ``store``,
-    cells it holds are reused and every finished cell is stored as soon as it finishes."""
+C = TypeVar("C", bound=StoredCell)
+
+
+def run_stored(fn: Callable[..., dict[str, Any]], cells: Sequence[C], *, backend: str = "ray",
+               address: str | None = None, workers: int | None = None,
+               progress: ProgressFn = noop_progress, store: CellStore | None = None,
+               noun: str = "cells", task_progress: bool = False) -> list[dict[str, Any]]:
+    """``fn`` on every cell through :func:`evaluation.engine.run_tasks`; results in the order
+    of ``cells`` whatever the backend. With ``store``, cells it holds are reused (marked
+    ``"reused"``) and every finished cell is stored as soon as it finishes. ``fn`` returns the
+    cell's JSON-ready result with ``"cell": cell.key_fields()``."""
     check_backend(backend, address=address, workers=workers)
     if not cells:
-        raise ConfigError("the study has no cells")
+        raise ConfigError(f"there are no {noun} to run")
     done: dict[int, dict[str, Any]] = {}
     if store is not None:
         for i, c in enumerate(cells):
@@ -196,7 +253,7 @@ def run_grid(cells: Sequence[StudyCell], *, backend: str = "ray", address: str |
             if r is not None:
                 done[i] = {**r, "reused": True}
         if done:
-            progress(0, len(cells), f"{len(done)} of {len(cells)} cells reused from "
+            progress(0, len(cells), f"{len(done)} of {len(cells)} {noun} reused from "
                                     f"{store.directory}")
     todo = [c for i, c in enumerate(cells) if i not in done]
 
@@ -205,14 +262,27 @@ def run_grid(cells: Sequence[StudyCell], *, backend: str = "ray", address: str |
             store.save(r)
 
     if todo:
-        ran = run_tasks(run_cell, todo, backend=backend, address=address, workers=workers,
-                        progress=progress, label=lambda c: c.label, noun="cells",
-                        on_done=on_done)
+        ran = run_tasks(fn, todo, backend=backend, address=address, workers=workers,
+                        progress=progress, label=lambda c: c.label, noun=noun,
+                        on_done=on_done, task_progress=task_progress)
         it = iter(ran)
         for i in range(len(cells)):
             if i not in done:
                 done[i] = next(it)
     return [done[i] for i in range(len(cells))]
+
+
+def run_grid(cells: Sequence[StudyCell], *, backend: str = "ray", address: str | None = None,
+             workers: int | None = None, progress: ProgressFn = noop_progress,
+             store: CellStore | None = None) -> list[dict[str, Any]]:
+    """Run every cell (:func:`run_cell`); results in the order of ``cells`` whatever the
+    backend. With ``store``, cells it holds are reused and every finished cell is stored as soon
+    as it finishes (:func:`run_stored`)."""
+    check_backend(backend, address=address, workers=workers)
+    if not cells:
+        raise ConfigError("the study has no cells")
+    return run_stored(run_cell, cells, backend=backend, address=address, workers=workers,
+                      progress=progress, store=store)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -252,7 +322,8 @@ class StudyResult:
         })
 
 
-def _interval(iv: Interval | None) -> dict[str, Any] | None:
+def interval_dict(iv: Interval | None) -> dict[str, Any] | None:
+    """An interval as JSON (None stays None)."""
     return None if iv is None else iv.to_dict()
 
 
@@ -265,9 +336,9 @@ def _method_summary(tables: Mapping[str, UnitTable], name: str, n_frames: float
                          "common_frames": int(common.methods[name].n.sum())
                          if name in common.methods else 0}
     for view, table in (("common", common), ("own", own)):
-        d[view] = {m: _interval(pooled_interval(table, name, m)) for m in _METRICS}
+        d[view] = {m: interval_dict(pooled_interval(table, name, m)) for m in _METRICS}
         d[view]["at_length"] = {
-            m: [_interval(length_interval(table, name, m, j))
+            m: [interval_dict(length_interval(table, name, m, j))
                 for j in range(len(table.lengths_m))] for m in ("translation_mm", "rotation_deg")}
     return d
 
@@ -342,7 +413,7 @@ def _training_seeds(cells: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                     continue
                 row = out.setdefault(name, {}).setdefault(str(seed), {"train_seeds": {}})
                 row["train_seeds"][str(ts)] = {
-                    k: _interval(pooled_interval(table, name, k))
+                    k: interval_dict(pooled_interval(table, name, k))
                     for k in ("translation_mm", "rotation_deg")}
     for rows in out.values():
         for row in rows.values():
@@ -357,7 +428,8 @@ def _training_seeds(cells: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 # ----------------------------------------------------------------------------------------------
 # report
 # ----------------------------------------------------------------------------------------------
-def _fmt_iv(d: Mapping[str, Any] | None, spec: str = ".3g") -> str:
+def format_interval(d: Mapping[str, Any] | None, spec: str = ".3g") -> str:
+    """An interval's dict (:func:`interval_dict`) as ``value [low, high]``; a dash for none."""
     if not d or d.get("value") is None:
         return "–"
     return f"{d['value']:{spec}} [{d['low']:{spec}}, {d['high']:{spec}}]"
@@ -386,21 +458,21 @@ def render_markdown(d: Mapping[str, Any], figure: str | None, command: str) -> s
     for name, m in d["methods"].items():
         c = m["common"]
         cov = "–" if m["coverage"] is None else f"{100 * m['coverage']:.1f} %"
-        lines.append(f"| {name} | {_fmt_iv(c['translation_mm'])} | {_fmt_iv(c['rotation_deg'])} "
-                     f"| {_fmt_iv(c['direction_deg'])} | {_fmt_iv(c['roll_deg'])} | {cov} |")
+        cols = [format_interval(c[k]) for k in _METRICS]
+        lines.append(f"| {name} | " + " | ".join(cols) + f" | {cov} |")
     lines += ["", "## Own valid frames", "", "| method | T mm | R deg | D deg |",
               "|---|---|---|---|"]
     for name, m in d["methods"].items():
         o = m["own"]
-        lines.append(f"| {name} | {_fmt_iv(o['translation_mm'])} | {_fmt_iv(o['rotation_deg'])} "
-                     f"| {_fmt_iv(o['direction_deg'])} |")
+        cols = [format_interval(o[k]) for k in _METRICS[:3]]
+        lines.append(f"| {name} | " + " | ".join(cols) + " |")
     lengths = d["units"]["common"]["lengths_m"]
     lines += ["", "## Error against path length (common frames; mean sub-trajectory RMSE)", "",
               "| method | " + " | ".join(f"T@{100 * L:g}cm mm" for L in lengths) + " |",
               "|---|" + "---|" * len(lengths)]
     for name, m in d["methods"].items():
         row = m["common"]["at_length"]["translation_mm"]
-        lines.append(f"| {name} | " + " | ".join(_fmt_iv(x) for x in row) + " |")
+        lines.append(f"| {name} | " + " | ".join(format_interval(x) for x in row) + " |")
     lines += ["", "## Paired comparisons (common frames)", "",
               "Per unit (recording x seed): RMSE of A / RMSE of B. *ratio*: geometric mean with "
               "its 95 % paired-bootstrap interval; *wins*: units where A is lower; *p*: two-sided "
@@ -410,7 +482,8 @@ def render_markdown(d: Mapping[str, Any], figure: str | None, command: str) -> s
               "|---|---|---|---|---|---|---|---|"]
     for c in d["comparisons"]:
         verdict = {"A": f"{c['a']} better", "B": f"{c['b']} better", "tie": "no difference"}
-        lines.append(f"| {c['a']} | {c['b']} | {c['metric']} | {_fmt_iv(c['ratio'], '.2f')} | "
+        ratio = format_interval(c["ratio"], ".2f")
+        lines.append(f"| {c['a']} | {c['b']} | {c['metric']} | {ratio} | "
                      f"{c['wins_a']}/{c['n_units']} | {c['p_value']:.2g} | {c['effect']:+.2f} | "
                      f"{verdict[c['verdict']]} |")
     lines += ["", "## Claims", "", RULES_TEXT, "", "| claim | verdict | checks |", "|---|---|---|"]
@@ -426,8 +499,8 @@ def render_markdown(d: Mapping[str, Any], figure: str | None, command: str) -> s
                   "|---|---|---|---|"]
         for name, rows in d["training_seeds"].items():
             for seed, row in rows.items():
-                per = "; ".join(f"{ts}: {_fmt_iv(v.get('translation_mm'))} / "
-                                f"{_fmt_iv(v.get('rotation_deg'))}"
+                per = "; ".join(f"{ts}: {format_interval(v.get('translation_mm'))} / "
+                                f"{format_interval(v.get('rotation_deg'))}"
                                 for ts, v in row["train_seeds"].items())
                 t = row.get("translation_mm")
                 spread = "–" if not t else f"{t['min']:.3g}-{t['max']:.3g} (n = {t['n']})"

@@ -58,12 +58,12 @@ def hat(v: np.ndarray) -> np.ndarray:
 
 
 def hat_batch(v: np.ndarray) -> np.ndarray:
-    """Skew matrices ``[v_k]x`` of vectors (k, 3) -> (k, 3, 3)."""
-    H = np.zeros((len(v), 3, 3))
-    H[:, 0, 1], H[:, 0, 2] = -v[:, 2], v[:, 1]
-    H[:, 1, 0], H[:, 1, 2] = v[:, 2], -v[:, 0]
-    H[:, 2, 0], H[:, 2, 1] = -v[:, 1], v[:, 0]
-    return H
+    """(n, 3, 3) skew matrices ``[v_i]x`` of the rows of v (n, 3)."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
+    return out
 
 
 def so3_exp(phi: np.ndarray) -> np.ndarray:

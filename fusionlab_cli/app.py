@@ -152,7 +152,8 @@ def methods() -> None:
         also = [name + suffix for suffix, has in ((UNCALIBRATED_SUFFIX, spec.has_uncalibrated),
                                                   (UNANCHORED_SUFFIX, spec.has_unanchored)) if has]
         modes = f" (also {', '.join(also)})" if also else ""
-        typer.echo(f"{name:<{width}}  {spec.description}{modes}")
+        by_name = "" if spec.in_default else " [compare runs it only by name]"
+        typer.echo(f"{name:<{width}}  {spec.description}{modes}{by_name}")
 
 
 @app.command()
@@ -180,8 +181,11 @@ def _register_package_commands() -> None:
         ("fusionlab_cli.compare", {"compare": "compare_command"}),
         ("fusionlab_cli.evaluate", {"evaluate": "evaluate_command"}),
         ("fusionlab_cli.sweep", {"sweep": "sweep_command"}),
+        ("fusionlab_cli.regime", {"regime": "regime_command"}),
         ("fusionlab_cli.faults", {"faults": "faults_command"}),
         ("fusionlab_cli.study", {"study": "study_command"}),
+        ("fusionlab_cli.scaling", {"scaling": "scaling_command"}),
+        ("fusionlab_cli.tune", {"tune": "tune_command"}),
         ("fusionlab_cli.importer", {"import": "import_command"}),
     ):
         try:
