@@ -353,9 +353,10 @@ def test_the_lab_prior_lowers_the_test_error(smoke: Dataset, smoke_lab) -> None:
     """On the smoke test parts the graph started from the lab's calibration is lower in
     translation than the same graph from the design values on each recording alone, and than
     the causal ``ekf-selfcal`` it starts from, and it carries its calibration (one final
-    estimate, its marginal 1-sigma within the prior's). Measured: T 0.93 mm (lab), 1.18
-    (alone), 1.12 (ekf-selfcal): on these short parts the graph alone is not better than the
-    filter it starts from, so the test does not order those two."""
+    estimate, its marginal 1-sigma within the prior's). Measured: T 0.86 mm (lab), 1.10
+    (alone), 1.22 (ekf-selfcal); with other multipliers (2 / 3 / 7 and 2 / 4 / 7 / walk 0.01)
+    the graph alone was not better than the filter it starts from, so the test does not order
+    those two."""
     alone = G.GraphBatchSelfCal({"lab": False}).fit(smoke.parts("paper", "train"))
     ekf = EKFSelfCal(noise=alone.noise)
     err = {"lab": [], "alone": [], "ekf": []}

@@ -431,19 +431,12 @@ def _true_error(fs: FilterState, rec: Recording, t: float) -> np.ndarray:
     return e
 
 
-def test_nees_of_the_augmented_state_on_smoke(smoke: Dataset, smoke_selfcal) -> None:
-    """Mean NEES of the whole 25-D error state (pose and calibration) at every frame of the four
-    smoke recordings: the covariance is honest, the mean inside the chi-square 95 % band of one
-    25-D sample ([13.1, 40.6]; the frames' errors are strongly correlated in time, so the band
-    of a mean over them would be too narrow a test), and each block within 0.2-2.5 times its
-    dimension. Measured: 27.1 (44.7 with constant calibration states, before the calibration
-    walk); per block 0.47 (lever arm) to 1.99 (position) times its dimension."""
-    from scipy.stats import chi2
-
+def _nees(smoke: Dataset, method: EKFSelfCal) -> tuple[float, dict[str, list[float]]]:
+    """Mean NEES of the 25-D state at every frame of the smoke recordings, and per block / dim."""
     total, blocks = [], {k: [] for k in S.STATE_SLICES}
     for rec in smoke.recordings.values():
         test = rec.stripped()
-        stream = smoke_selfcal.stream(initial_pose=rec.gt.poses[0], recording=test)
+        stream = method.stream(initial_pose=rec.gt.poses[0], recording=test)
         for m in replay(test, ClockModel(0.2).mag_to_cam):
             if stream.push(m) is None:
                 continue
@@ -453,12 +446,30 @@ def test_nees_of_the_augmented_state_on_smoke(smoke: Dataset, smoke_selfcal) -> 
             for k, s in S.STATE_SLICES.items():
                 blocks[k].append(float(e[s] @ np.linalg.solve(fs.P[s, s], e[s]))
                                  / (s.stop - s.start))
-    mean = float(np.mean(total))
-    print(f"mean NEES {mean:.1f} (dim {S.N_STATES}); per block / dim: "
+    return float(np.mean(total)), blocks
+
+
+def test_nees_of_the_augmented_state_on_smoke(smoke: Dataset, smoke_selfcal) -> None:
+    """Mean NEES of the whole 25-D error state (pose and calibration) at every frame of the four
+    smoke recordings. With the calibration walk on (``calibration_walk_per_s`` 0.01) the
+    covariance is honest: the mean inside the chi-square 95 % band of one 25-D sample ([13.1,
+    40.6]; the frames' errors are strongly correlated in time, so the band of a mean over them
+    would be too narrow a test), each block within 0.2-2.5 times its dimension. The default
+    (no walk: the validation search's choice, more accurate) is more confident, its NEES above
+    the walking filter's. Measured: walk 24.6, per block 0.47 (lever arm) to 1.85 (array
+    rotation) times its dimension; default 39.1, at the band's top (docs/conventions.md,
+    "Self-calibration")."""
+    from scipy.stats import chi2
+
+    walking = EKFSelfCal({"calibration_walk_per_s": 0.01}).fit(smoke.parts("paper", "train"))
+    mean, blocks = _nees(smoke, walking)
+    default, _ = _nees(smoke, smoke_selfcal)
+    print(f"mean NEES {mean:.1f} (dim {S.N_STATES}), default {default:.1f}; per block / dim: "
           + ", ".join(f"{k} {np.mean(v):.2f}" for k, v in blocks.items()))
     assert chi2.ppf(0.025, S.N_STATES) <= mean <= chi2.ppf(0.975, S.N_STATES)
     for k, v in blocks.items():
         assert 0.2 <= np.mean(v) <= 2.5, k
+    assert default > mean
 
 
 # --- streaming, fitting, the smoke split ----------------------------------------------------------

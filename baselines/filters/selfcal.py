@@ -128,13 +128,14 @@ class SelfCalConfig(FilterConfig):
     calibration states walk, their variance growing by this fraction of each one's prior
     variance per second, up to the prior's (a state the motion does not excite stays at its
     prior), so that those correlated errors do not make the filter overconfident in its
-    constants (docs/conventions.md, "Self-calibration": the NEES). The four were chosen
-    on the *validation* part of development seed 1 (``tools/tune-selfcal --method
-    ekf-selfcal``: 292 grid points in two rounds; the procedure and the neighbours of the choice in
+    constants (docs/conventions.md, "Self-calibration": the NEES); it costs translation
+    accuracy, so it is off by default. The four were chosen on held-out 1000-frame windows of
+    development seed 1's training parts (``tools/tune-selfcal --method ekf-selfcal``, its long
+    window: 54 grid points; the procedure and the neighbours of the choice in
     docs/conventions.md).
     """
 
-    evo_noise_scale: float = 2.0
+    evo_noise_scale: float = 3.0
     mag_pos_noise_scale: float = 4.0
     mag_axis_noise_scale: float = 7.0
     prior_hand_eye_rot_rad: float = float(np.deg2rad(3.0))
@@ -145,7 +146,7 @@ class SelfCalConfig(FilterConfig):
     prior_lever_m: float = 0.8e-3
     prior_axis_rad: float = float(np.deg2rad(2.0))
     prior_offset_s: float = OFFSET_PRIOR_S
-    calibration_walk_per_s: float = 0.01
+    calibration_walk_per_s: float = 0.0
     noise_from_streams: bool = True
     history_every: int = 1
 

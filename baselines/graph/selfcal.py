@@ -97,14 +97,13 @@ class GraphSelfCalConfig(GraphConfig):
     the lab's calibration from the training streams first; module docstring) and
     ``reassociations`` (attach the samples again at most this many times).
 
-    The multipliers were chosen on the *validation* part of development seed 1
-    (docs/conventions.md, "Self-calibration": the procedure, ``tools/tune-selfcal``): 2 / 3 / 7,
-    the best of 48 grid points (the axis weighted less than the plain graph's: its errors are
-    systematic, about 2 deg per mm of position error, and would be read as calibration)."""
+    The multipliers were chosen on held-out 1000-frame windows of development seed 1's
+    training parts (docs/conventions.md, "Self-calibration": the procedure,
+    ``tools/tune-selfcal``, its long window): 1.5 / 3 / 3.5, the best of 12 grid points."""
 
-    evo_sigma_scale: float = 2.0
+    evo_sigma_scale: float = 1.5
     mag_pos_sigma_scale: float = 3.0
-    mag_axis_sigma_scale: float = 7.0
+    mag_axis_sigma_scale: float = 3.5
     #: tighter than ``graph-batch``'s 1e-4: what only the priors fix (the B frame's gauge,
     #: docs/conventions.md) moves the cost by less than 1e-4 of it
     lm_relative_tol: float = 1.0e-6
