@@ -75,8 +75,9 @@ METHODS: dict[str, MethodSpec] = {
                    "clock offset online from the design values (no calibration, no ground truth)",
                    group=SELFCAL_GROUP),
         MethodSpec("graph-batch-selfcal", "baselines.graph:GraphBatchSelfCal",
-                   "GTSAM factor graph with the calibration as variables shared by every factor "
-                   "of a recording, from the ekf-selfcal estimate (no calibration, no ground "
+                   "factor graph with the calibration as variables: the lab's hand-eye, scale, "
+                   "lever arm, axis and clocks from the training recordings' streams, then "
+                   "refined with the pose on each recording (no calibration step, no ground "
                    "truth)", group=SELFCAL_GROUP),
         MethodSpec("ekf-tight", "baselines.tight:EKFTight",
                    "error-state EKF updating on the 64 raw Hall readings (dipole plus octupole, "

@@ -74,10 +74,11 @@ from .config import FilterConfig
 from .cores import FilterState, _Core
 from .engine import _Engine
 from .fuser import FilterStream, KalmanFuser, _check_camera, _estimate_from
-from .motion import Motion, MotionKind
+from .motion import EvoSpan, Motion, MotionKind
 
-__all__ = ["SelfCalConfig", "CalState", "EKFSelfCal", "SelfCalRun", "SelfCalStream", "N_STATES",
-           "STATE_SLICES", "OFFSET_PRIOR_S", "selfcal_calibration"]
+__all__ = ["SelfCalConfig", "CalState", "CalPriorState", "EKFSelfCal", "SelfCalRun",
+           "SelfCalStream", "N_STATES", "STATE_SLICES", "OFFSET_PRIOR_S", "selfcal_calibration",
+           "reference_history"]
 
 _I3 = np.eye(3)
 _Z3 = np.zeros(3)
@@ -94,6 +95,7 @@ _XR, _XT, _F = slice(6, 9), slice(9, 12), 12
 _WR, _WT = slice(13, 16), slice(16, 19)
 _PBM, _MB, _OFF = slice(19, 22), slice(22, 24), 24
 _POSE_DIAG = (np.arange(6), np.arange(6))
+_CAL_DIAG = (np.arange(6, N_STATES), np.arange(6, N_STATES))
 
 #: The clock offset's prior (s): the rms of the simulator's draw, |t0| uniform in [20, 120] ms
 #: with either sign (``fusionlab.sim.clock.ClockParams``): ``sqrt((a^2 + a b + b^2) / 3)``.
@@ -121,17 +123,21 @@ class SelfCalConfig(FilterConfig):
     The noise multipliers differ from the plain filter's (1, 3, 2.5): the stream-measured EVO
     noise is its white part (the increments' roughness), while EVO also drifts (a bias walking
     with the path), which a self-calibrating filter would otherwise read as hand-eye and scale;
-    and the magnetic samples' time-correlated errors would be read as array pose and lever arm.
-    Chosen on the benchmark's *training* parts (frames 800-1799 of every second recording, the
-    ground truth only scoring the choice), T / R RMSE: (1, 3, 2.5) 1.86 mm / 3.04 deg, (2, 3,
-    2.5) 1.64 / 3.06, (3, 3, 2.5) 1.62 / 3.23, (5, 3, 2.5) 1.73 / 3.68, (3, 4, 3.5) 1.58 / 3.01,
-    (3, 5, 4.5) 1.59 / 2.93, (2, 4, 3.5) 1.66 / 2.91 (the calibrated ``ekf`` there: 0.90 / 1.59,
-    fitted on those very frames).
+    and the magnetic samples' time-correlated errors would be read as array pose and lever arm
+    (the axis's most: about 2 deg per mm of position error). ``calibration_walk_per_s``: the
+    calibration states walk, their variance growing by this fraction of each one's prior
+    variance per second, up to the prior's (a state the motion does not excite stays at its
+    prior), so that those correlated errors do not make the filter overconfident in its
+    constants (docs/conventions.md, "Self-calibration": the NEES); it costs translation
+    accuracy, so it is off by default. The four were chosen on held-out 1000-frame windows of
+    development seed 1's training parts (``tools/tune-selfcal --method ekf-selfcal``, its long
+    window: 54 grid points; the procedure and the neighbours of the choice in
+    docs/conventions.md).
     """
 
     evo_noise_scale: float = 3.0
     mag_pos_noise_scale: float = 4.0
-    mag_axis_noise_scale: float = 3.5
+    mag_axis_noise_scale: float = 7.0
     prior_hand_eye_rot_rad: float = float(np.deg2rad(3.0))
     prior_hand_eye_trans_m: float = 1.0e-3
     prior_scale: float = 0.07
@@ -140,6 +146,7 @@ class SelfCalConfig(FilterConfig):
     prior_lever_m: float = 0.8e-3
     prior_axis_rad: float = float(np.deg2rad(2.0))
     prior_offset_s: float = OFFSET_PRIOR_S
+    calibration_walk_per_s: float = 0.0
     noise_from_streams: bool = True
     history_every: int = 1
 
@@ -151,6 +158,10 @@ class SelfCalConfig(FilterConfig):
                 raise ConfigError(f"SelfCalConfig.{name} must be finite and >= 0, got {v!r}")
         if self.history_every < 1:
             raise ConfigError("SelfCalConfig.history_every must be >= 1")
+        w = self.calibration_walk_per_s
+        if not (math.isfinite(w) and w >= 0):
+            raise ConfigError(f"SelfCalConfig.calibration_walk_per_s must be finite and >= 0, "
+                              f"got {w!r}")
 
     _PRIORS = ("prior_hand_eye_rot_rad", "prior_hand_eye_trans_m", "prior_scale",
                "prior_array_rot_rad", "prior_array_trans_m", "prior_lever_m", "prior_axis_rad",
@@ -210,6 +221,17 @@ class CalState:
                         J, self.offset + float(dx[_OFF]))
 
 
+@dataclass(frozen=True, eq=False)
+class CalPriorState:
+    """Where the calibration starts and how sure it is: the ``state`` (corrections of the
+    reference) and the covariance ``cov`` (19, 19; the error state's order from ``T_BC_rot``) of
+    its error. Default (None where taken): the reference with the design priors of
+    :class:`SelfCalConfig`; ``graph-batch-selfcal`` passes what the lab's streams gave."""
+
+    state: CalState
+    cov: np.ndarray
+
+
 def _rotated(R: np.ndarray, d: np.ndarray) -> np.ndarray:
     return R @ so3_exp(d) if d.any() else R
 
@@ -257,6 +279,13 @@ class _SelfCalCore(_Core):
         self._I = np.eye(N_STATES)
         self._Q = np.zeros((N_STATES, N_STATES))
         self._memo: tuple[Any, Any, _BodyMotion] | None = None
+        #: the calibration's random walk, variance per second (zero: constants), and the
+        #: variances it stops at (the prior's: an unexcited state stays at its prior)
+        self.walk = np.zeros(N_STATES - 6)
+        self.walk_cap = np.zeros(N_STATES - 6)
+        #: the time of the step being filtered and of the last prediction (set by the engine)
+        self.t_now: float | None = None
+        self.t_last: float | None = None
 
     def convert(self, c: CalState, dR0: np.ndarray, dp0: np.ndarray, phi0: np.ndarray
                 ) -> _BodyMotion:
@@ -304,6 +333,11 @@ class _SelfCalCore(_Core):
         F[3:6, _F] = R @ (c.R_X @ bm.dp0c)
         Q = self._Q.copy()
         Q[_POSE_DIAG] = m.q
+        t_now, t_last = self.t_now, self.t_last
+        if t_now is not None and t_last is not None and t_now > t_last and self.walk.any():
+            room = np.maximum(self.walk_cap - np.diagonal(fs.P)[6:], 0.0)
+            Q[_CAL_DIAG] = np.minimum(self.walk * (t_now - t_last), room)
+        self.t_last = t_now
         P = kf_predict(fs.P, F, Q)
         return FilterState(R @ dR, fs.p + Rdp, P, fs.n_rejected, fs.rejected, c)
 
@@ -373,13 +407,36 @@ class _SelfCalEngine(_Engine):
     core: _SelfCalCore
 
     def __init__(self, core: _SelfCalCore, cfg: SelfCalConfig, reference: Calibration,
-                 initial_pose: Pose | None) -> None:
+                 initial_pose: Pose | None, start: CalPriorState | None = None) -> None:
         super().__init__(core, cfg, reference, initial_pose)
-        self.cal0 = CalState.reference(reference.p_BM_m, reference.m_B)
-        self.prior = cfg.prior_variances()
+        if start is None:
+            self.cal0 = CalState.reference(reference.p_BM_m, reference.m_B)
+            self.prior_cov = np.diag(cfg.prior_variances())
+        else:
+            self.cal0, self.prior_cov = start.state, np.array(start.cov, dtype=np.float64)
+            if self.prior_cov.shape != (N_STATES - 6, N_STATES - 6):
+                raise ConfigError(f"a start prior's covariance is {N_STATES - 6} x "
+                                  f"{N_STATES - 6}, got {self.prior_cov.shape}")
+        self.prior = np.diag(self.prior_cov).copy()
+        core.walk = cfg.calibration_walk_per_s * self.prior
+        core.walk_cap = self.prior
         active = np.r_[np.ones(6, bool), self.prior > 0]
         self._pd_ix = None if active.all() else np.ix_(np.flatnonzero(active),
                                                        np.flatnonzero(active))
+
+    # the core's random walk integrates over the time between predictions: the engine's
+    # current time is the core's, and a replay predicts again from its reference frame
+    @property
+    def _t_now(self) -> float | None:
+        return self.core.t_now
+
+    @_t_now.setter
+    def _t_now(self, t: float | None) -> None:
+        self.core.t_now = t
+
+    def _replay(self, span: EvoSpan, t: float, mags: Sequence[RawMag]) -> FilterState:
+        self.core.t_last = span.t_ref
+        return super()._replay(span, t, mags)
 
     @property
     def offset(self) -> float:
@@ -387,9 +444,10 @@ class _SelfCalEngine(_Engine):
         return self.cal0.offset if self.fs is None else self.fs.cal.offset
 
     def _augment(self, fs: FilterState) -> FilterState:
+        self.core.t_last = self.core.t_now
         P = np.zeros((N_STATES, N_STATES))
         P[:6, :6] = fs.P
-        P[6:, 6:] = np.diag(self.prior)
+        P[6:, 6:] = self.prior_cov
         return FilterState(fs.R, fs.p, P, cal=self.cal0)
 
     def _init_pose(self, pose: Pose) -> FilterState:
@@ -482,16 +540,18 @@ class EKFSelfCal(KalmanFuser):
         assert self.noise is not None
         return self.reference.with_(noise=self.noise, estimate_unseen_clock=False)
 
-    def _selfcal_engine(self, ref: Calibration, camera: str, initial_pose: Pose | None
-                        ) -> _SelfCalEngine:
+    def _selfcal_engine(self, ref: Calibration, camera: str, initial_pose: Pose | None,
+                        start: CalPriorState | None = None) -> _SelfCalEngine:
         t0 = np.asarray(ref.hand_eye(camera).translation, dtype=np.float64)
         core = _SelfCalCore(self.config, t0, ref.m_B)
-        return _SelfCalEngine(core, self.config, ref, initial_pose)
+        return _SelfCalEngine(core, self.config, ref, initial_pose, start)
 
-    def run(self, recording: Recording, initial_pose: Pose | None) -> SelfCalRun:
+    def run(self, recording: Recording, initial_pose: Pose | None,
+            start: CalPriorState | None = None) -> SelfCalRun:
         """The filter over one recording (``gt``-free): poses, covariances, validity, the
         calibration's history and the final state (what :meth:`estimate` reports, and where
-        ``graph-batch-selfcal`` starts from)."""
+        ``graph-batch-selfcal`` starts from). ``start``: the calibration's initial estimate and
+        covariance (default: the reference and the design priors)."""
         if not self._fitted or self.noise is None:
             raise MethodError(f"method '{self.name}' is not fitted: call fit() first",
                               recording=recording.name)
@@ -506,7 +566,7 @@ class EKFSelfCal(KalmanFuser):
         p_V = np.asarray(prep.evo.poses_V.translation)
         tracked = prep.evo.frame_valid
         t_m, p_m, m_m = mag_arrays(prep.mag)
-        eng = self._selfcal_engine(ref, cam, initial_pose)
+        eng = self._selfcal_engine(ref, cam, initial_pose, start)
         hist = _History(n, self.config.history_every)
         max_var = self.config.max_valid_pos_sigma_m ** 2
         Rs, ps = np.tile(_I3, (n, 1, 1)), np.zeros((n, 3))
@@ -691,14 +751,26 @@ class _History:
             "offset_s": clock.offset_s + (1.0 + clock.drift) * np.array([c.offset for c in cs]),
             "drift": clock.drift,
             "sigma": np.array(self.sigma),
-            "prior_sigma": np.sqrt(eng.prior),
-            "reference": {  # the prior mean, in the same form (one row each)
-                "T_BC_rotvec": T0.rotation.as_rotvec()[None], "T_BC_t": t0[None],
-                "scale": np.array([ref.scale(camera)]),
-                "T_WS_rotvec": S0.rotation.as_rotvec()[None], "T_WS_t": tS0[None],
-                "p_BM": ref.p_BM_m[None], "m_B": ref.m_B[None],
-                "offset_s": np.array([clock.offset_s])},
-            "state_slices": {k: [v.start - 6, v.stop - 6] for k, v in STATE_SLICES.items()
-                             if v.start >= 6},
+            **reference_history(ref, camera, clock, np.sqrt(eng.prior)),
         }
         return out
+
+
+def reference_history(ref: Calibration, camera: str, clock: ClockModel,
+                      prior_sigma: np.ndarray) -> dict[str, Any]:
+    """The parts of a self-calibration history that are not estimates: the ``reference`` (the
+    design values the corrections start from, one row each, in the history's form), the
+    prior's 1-sigma and the ``state_slices`` of the calibration block."""
+    T0 = ref.hand_eye(camera)
+    S0 = ref.T_WS
+    return {
+        "prior_sigma": prior_sigma,
+        "reference": {
+            "T_BC_rotvec": T0.rotation.as_rotvec()[None],
+            "T_BC_t": np.asarray(T0.translation)[None], "scale": np.array([ref.scale(camera)]),
+            "T_WS_rotvec": S0.rotation.as_rotvec()[None],
+            "T_WS_t": np.asarray(S0.translation)[None], "p_BM": ref.p_BM_m[None],
+            "m_B": ref.m_B[None], "offset_s": np.array([clock.offset_s])},
+        "state_slices": {k: [v.start - 6, v.stop - 6] for k, v in STATE_SLICES.items()
+                         if v.start >= 6},
+    }
