@@ -85,7 +85,7 @@ import math
 import re
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
@@ -102,11 +102,15 @@ if TYPE_CHECKING:
     from fusionlab.sim.simulate import LabSetup, SimConfig
 
 __all__ = ["APPROXIMATIONS", "ATTACH_MODES", "BOUND_METRICS", "WEAK_PRIOR_STD", "UNBOUNDED_VAR",
+           "CALIBRATION_MODES", "COIL_MODES", "CALIBRATED_ON_TRAINING", "CAL_SHARED", "CAL_SHARED_DIMS", "CAL_SENSOR",
            "BoundOptions", "BoundUnavailable", "HallModel", "SimulatorSource", "EvoFactors",
-           "BoundInputs", "RecordingBound", "LinearProblem", "reading_gradients",
-           "pose_jacobian", "sample_pose5_jacobian", "evo_step_jacobians",
-           "single_sample_covariance", "build_problem", "frame_covariances", "roll_seen",
-           "simulator_source", "simulated_inputs", "recording_bound", "comparison_bound"]
+           "BoundInputs", "RecordingBound", "LinearProblem", "CalibrationPrior",
+           "TrainingInformation", "reading_gradients", "pose_jacobian",
+           "sample_pose5_jacobian", "calibration_jacobian", "calibration_information",
+           "tolerance_information", "nuisance_dim", "nuisance_coupling", "evo_step_jacobians",
+           "single_sample_covariance", "build_problem", "frame_covariances",
+           "nuisance_frame_covariances", "roll_seen", "simulator_source", "simulated_inputs",
+           "training_poses", "approximations", "recording_bound", "comparison_bound"]
 
 #: The regularising prior on every pose (rad, m): far above any bound, it only keeps the system
 #: solvable where the data leave a pose undetermined.
@@ -138,6 +142,12 @@ _SCALE = {"translation_mm": 1e3, "rotation_deg": math.degrees(1.0),
 
 #: :attr:`BoundOptions.attach`'s values.
 ATTACH_MODES = ("interpolate", "nearest", "previous")
+#: :attr:`BoundOptions.calibration`'s values: the array calibration known exactly, or unknown
+#: and calibrated on the training part (its prior the training part's Fisher information).
+CALIBRATION_MODES = ("known", "trained")
+#: :attr:`BoundOptions.coil_residual`'s values: the actuation coils' subtraction residual a known
+#: term of each reading, or unknown per sample in its known subspace.
+COIL_MODES = ("known", "unknown")
 
 
 class BoundUnavailable(FusionlabError):
@@ -158,14 +168,38 @@ class BoundOptions:
     #: of it on the ``"nearest"`` or the ``"previous"`` frame, the motion from that frame to the
     #: sample taken as known
     attach: str = "interpolate"
+    #: the array calibration (array pose, each sensor's position, sensitivity vector and
+    #: offset, lever arm and axis): ``"known"`` exactly, or ``"trained"``: unknown, shared by
+    #: every sample of the recording, with the information of the training part's samples at
+    #: their true poses as its prior (:class:`CalibrationPrior`; module docstring)
+    calibration: str = "known"
+    #: the coil residual of each reading: ``"known"`` (a known term), or ``"unknown"``: free
+    #: coefficients per sample in its known subspace (the currents are not in the data)
+    coil_residual: str = "known"
 
     def __post_init__(self) -> None:
-        if self.attach not in ATTACH_MODES:
-            raise ValueError(f"attach must be one of {', '.join(ATTACH_MODES)}, got "
-                             f"{self.attach!r}")
+        for name, allowed in (("attach", ATTACH_MODES), ("calibration", CALIBRATION_MODES),
+                              ("coil_residual", COIL_MODES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(allowed)}, got "
+                                 f"{getattr(self, name)!r}")
+
+    @property
+    def is_default_calibration(self) -> bool:
+        """The calibration known and the coil residual with it: the bound of approximation 1."""
+        return self.calibration == "known" and self.coil_residual == "known"
 
     def to_dict(self) -> dict[str, Any]:
-        return {"anchored": self.anchored, "background": self.background, "attach": self.attach}
+        out: dict[str, Any] = {"anchored": self.anchored, "background": self.background,
+                               "attach": self.attach}
+        if not self.is_default_calibration:  # the known calibration's record as it always was
+            out.update(calibration=self.calibration, coil_residual=self.coil_residual)
+        return out
+
+
+#: The bound of the protocol the tight fusers face (``fusionlab compare --bound-calibration
+#: trained``): the array calibrated on the training part, the coil residual unknown per sample.
+CALIBRATED_ON_TRAINING = BoundOptions(calibration="trained", coil_residual="unknown")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -212,10 +246,44 @@ class HallModel:
     t_SW: np.ndarray  #: (3,)
     p_BM_m: np.ndarray  #: (3,) lever arm
     m_B: np.ndarray  #: (3,) unit magnet axis in B
+    #: (K, n_coils) the coil residual per ampere, ``G_true - G_model``: only its column space
+    #: enters (:attr:`BoundOptions.coil_residual`); None: no coils
+    coil_residual: np.ndarray | None = None
+    #: (7,) the array's build tolerance, the prior spread of each sensor's position (x, y, z in
+    #: S, m), sensitivity vector (x, y: its tilt; z: its gain) and offset (T); None: no prior
+    build_std: np.ndarray | None = None
 
     @property
     def n_sensors(self) -> int:
         return int(self.sensors_S.shape[0])
+
+    @cached_property
+    def coil_basis(self) -> np.ndarray:
+        """(K, q) orthonormal basis of the coil residual's column space (q = 0 without coils)."""
+        if self.coil_residual is None or not np.asarray(self.coil_residual).size:
+            return np.zeros((self.n_sensors, 0))
+        U, sv, _ = np.linalg.svd(np.asarray(self.coil_residual, dtype=np.float64),
+                                 full_matrices=False)
+        return U[:, sv > sv[0] * 1e-10]
+
+    def reading_weight(self, coil_unknown: bool) -> np.ndarray:
+        """(K, K) the readings' information weight ``W``: ``I / sigma^2``, or with the coil
+        residual unknown per sample its marginal, ``(I - U U^T) / sigma^2`` (free coefficients
+        in the span of ``U``, :attr:`coil_basis`)."""
+        eye = np.eye(self.n_sensors)
+        if coil_unknown:
+            U = self.coil_basis
+            eye = eye - U @ U.T
+        return eye / self.noise_T**2
+
+    def reading_whitener(self, coil_unknown: bool) -> np.ndarray | None:
+        """(r, K) ``L`` with ``L^T L`` = :meth:`reading_weight`: None for ``I / sigma`` (the
+        known coil residual), else the orthonormal complement of the coil basis over sigma."""
+        if not coil_unknown:
+            return None
+        U = self.coil_basis
+        Q, _ = np.linalg.qr(np.column_stack([U, np.eye(self.n_sensors)]))
+        return Q[:, U.shape[1]:self.n_sensors].T / self.noise_T
 
     @cached_property
     def _to_z(self) -> np.ndarray:
@@ -226,13 +294,18 @@ class HallModel:
     def from_lab(cls, lab: LabSetup, config: SimConfig) -> HallModel:
         """The true array and capsule of a simulated lab, with the simulator's noise level."""
         T_SW = lab.T_WS.inv()
+        ap = config.magnetic.array
         return cls(
             sensors_S=np.array(lab.array.true_positions_S), axes_S=np.array(lab.array.true_axes_S),
             gains=np.array(lab.array.gains), moment_Am2=float(lab.moment_Am2),
-            noise_T=float(config.magnetic.array.noise_T),
+            noise_T=float(ap.noise_T),
             background_std_T=float(config.magnetic.background_std_T),
             R_SW=T_SW.rotation.as_matrix(), t_SW=np.array(T_SW.translation),
-            p_BM_m=np.array(lab.p_BM_m), m_B=np.array(lab.m_B))
+            p_BM_m=np.array(lab.p_BM_m), m_B=np.array(lab.m_B),
+            coil_residual=(np.asarray(lab.array.coil_gain_true_T_per_A)
+                           - np.asarray(lab.array.coil_gain_model_T_per_A)),
+            build_std=np.r_[np.asarray(ap.placement_std_m, dtype=np.float64),
+                            [ap.tilt_std_rad] * 2, [ap.gain_std, ap.offset_std_T]])
 
     def magnet_S(self, R_WB: np.ndarray, p_WB: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Magnet centre (N, 3) and axis (N, 3) in S at body poses ``R_WB`` (N, 3, 3), ``p_WB``."""
@@ -328,6 +401,190 @@ def single_sample_covariance(model: HallModel, p_S: np.ndarray, u_S: np.ndarray,
 
 
 # ----------------------------------------------------------------------------------------------
+# the array calibration as a nuisance: its Jacobians and the information on it
+# ----------------------------------------------------------------------------------------------
+#: The shared columns of the calibration nuisance: the array pose (``R_WS Exp(theta)``, then
+#: ``t_WS + dt`` in W), the lever arm ``p_BM`` (B), the axis ``m_B`` (its tangent coordinates in
+#: the basis of :func:`fusionlab.lie.tangent_bases`: ``normalize(m_B + E d)``); with
+#: ``BoundOptions.background`` the recording's uniform background (S) follows them; then per
+#: sensor :data:`CAL_SENSOR`.
+CAL_SHARED = ("array_rotation", "array_translation", "lever_arm", "axis")
+CAL_SHARED_DIMS = (3, 3, 3, 2)
+#: Each sensor's calibration columns: its position in S (3), sensitivity vector ``g_k n_k`` in S
+#: (3: its x and y are the tilt, z the gain) and offset (1).
+CAL_SENSOR = 7
+_N_SHARED = sum(CAL_SHARED_DIMS)
+
+
+def nuisance_dim(model: HallModel, background: bool) -> int:
+    """Dimension of the calibration nuisance: :data:`CAL_SHARED`, the background (3) when
+    ``background``, :data:`CAL_SENSOR` per sensor."""
+    return _N_SHARED + 3 * bool(background) + CAL_SENSOR * model.n_sensors
+
+
+def calibration_jacobian(model: HallModel, R_WB: np.ndarray, p_WB: np.ndarray, *,
+                         background: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The readings' Jacobians w.r.t. the calibration at body poses ``R_WB`` (N, 3, 3),
+    ``p_WB`` (N, 3): the shared columns (N, K, 11, + 3 with the ``background``; layout of
+    :data:`CAL_SHARED`) and each reading's own sensor's (N, K, 7; :data:`CAL_SENSOR`).
+
+    Reading ``k`` is ``v_k . B(s_k; p_S, u_S)`` with ``v_k = g_k n_k``, the magnet at
+    ``p_S = R_SW (p_WB + R_WB p_BM - t_WS)``, ``u_S = R_SW R_WB m_B``, so with
+    ``G_p = d/dp_S``, ``G_u`` the tangent gradient (:func:`reading_gradients`): array rotation
+    ``G_p [p_S]x + G_u [u_S]x``; its translation ``-G_p R_SW``; lever arm ``G_p R_SB``; axis
+    ``G_u R_SB E``; the sensor's position ``-G_p``, its vector ``B(s_k)`` (the dipole's full
+    field there), its offset 1; the background ``v_k``."""
+    from fusionlab.sim.magnetics import dipole_field
+
+    p_S, u_S = model.magnet_S(R_WB, p_WB)
+    _, G_p, G_u = reading_gradients(model, p_S, u_S)
+    n, k = G_p.shape[:2]
+    R_SB = np.einsum("ij,njk->nik", model.R_SW, R_WB)
+    e1, e2 = tangent_bases(np.asarray(model.m_B)[None])
+    E = np.column_stack([e1[0], e2[0]])  # (3, 2)
+    shared = [G_p @ _skew(p_S) + G_u @ _skew(u_S), -G_p @ model.R_SW, G_p @ R_SB,
+              G_u @ (R_SB @ E)]
+    if background:
+        shared.append(np.broadcast_to(model.background_jacobian(), (n, k, 3)))
+    B = dipole_field(p_S, model.moment_Am2 * u_S, model.sensors_S)  # (N, K, 3)
+    own = np.concatenate([-G_p, B, np.ones((n, k, 1))], axis=2)
+    return np.concatenate(shared, axis=2), own
+
+
+def _weighted(W: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """``W L`` for a stack ``L`` (N, K, m) and the readings' weight ``W`` (K, K)."""
+    return np.tensordot(L, W, axes=([1], [1])).transpose(0, 2, 1)  # W symmetric
+
+
+def _cross_information(WL: np.ndarray, shared: np.ndarray, own: np.ndarray) -> np.ndarray:
+    """(N, m, d) per sample ``L^T W H_c`` from ``W L`` (N, K, m) and the calibration Jacobian
+    (``shared`` (N, K, s), ``own`` (N, K, 7)): the shared columns, then each sensor's 7."""
+    n, k, m = WL.shape
+    head = np.swapaxes(WL, 1, 2) @ shared  # (N, m, s)
+    tail = (WL[:, :, :, None] * own[:, :, None, :]).transpose(0, 2, 1, 3).reshape(n, m, -1)
+    return np.concatenate([head, tail], axis=2)
+
+
+def calibration_information(model: HallModel, R_WB: np.ndarray, p_WB: np.ndarray,
+                            W: np.ndarray, *, background: bool = False,
+                            chunk: int = 2000) -> np.ndarray:
+    """(d, d) ``sum_j H_c,j^T W H_c,j``: the information on the calibration nuisance
+    (:func:`nuisance_dim`) of magnetic samples at known body poses (``R_WB``, ``p_WB``), ``W``
+    the readings' weight (:meth:`HallModel.reading_weight`), one background shared by them all
+    when ``background``. The sensors' blocks come from ``W[k, l] sum_j h_jk^T h_jl`` (``h_jk``
+    reading k's own 7 columns): no dense (64 x d) Jacobian per sample."""
+    k = model.n_sensors
+    s = _N_SHARED + 3 * bool(background)
+    d = s + CAL_SENSOR * k
+    head = np.zeros((s, d))
+    own_sum = np.zeros((CAL_SENSOR * k, CAL_SENSOR * k))
+    for i0 in range(0, len(R_WB), chunk):
+        shared, own = calibration_jacobian(model, R_WB[i0:i0 + chunk], p_WB[i0:i0 + chunk],
+                                           background=background)
+        WS = _weighted(W, shared)
+        head[:, :s] += np.tensordot(WS, shared, axes=([0, 1], [0, 1]))
+        # sum_j (W S_j)[k]^T h_jk, batched over the sensors
+        head[:, s:] += np.matmul(WS.transpose(1, 2, 0), own.transpose(1, 0, 2)
+                                 ).transpose(1, 0, 2).reshape(s, -1)
+        flat = own.reshape(len(own), -1)
+        own_sum += flat.T @ flat
+    info = np.zeros((d, d))
+    info[:s] = head
+    info[s:, :s] = head[:, s:].T
+    info[s:, s:] = own_sum * np.kron(W, np.ones((CAL_SENSOR, CAL_SENSOR)))
+    return 0.5 * (info + info.T)
+
+
+def tolerance_information(model: HallModel, background: bool) -> np.ndarray:
+    """(d, d) the prior information a lab has before it calibrates: each sensor's build
+    tolerance (:attr:`HallModel.build_std`, as ``baselines/tight/fit.py``'s Gaussian prior)
+    and, with ``background``, the background's spread; none on the array pose, lever arm and
+    axis (the fit has none: the training readings fix them)."""
+    d = nuisance_dim(model, background)
+    diag = np.zeros(d)
+    s = _N_SHARED + 3 * bool(background)
+    if background:
+        diag[_N_SHARED:s] = 1.0 / model.background_std_T**2
+    if model.build_std is not None:
+        diag[s:] = np.tile(1.0 / np.asarray(model.build_std, dtype=np.float64) ** 2,
+                           model.n_sensors)
+    return np.diag(diag)
+
+
+def _schur_background(info: np.ndarray, prior_g: np.ndarray) -> np.ndarray:
+    """``info`` with its background block (rows 11:14) marginalised out, its prior ``prior_g``
+    (3, 3) added first; the background rows and columns then zero."""
+    g = slice(_N_SHARED, _N_SHARED + 3)
+    rest = np.r_[0:_N_SHARED, _N_SHARED + 3:len(info)]
+    out = np.zeros_like(info)
+    B = info[rest, g]
+    out[np.ix_(rest, rest)] = info[np.ix_(rest, rest)] - B @ np.linalg.solve(info[g, g] + prior_g,
+                                                                             B.T)
+    return 0.5 * (out + out.T)
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationPrior:
+    """What a lab knows of its array calibration before the test part of one recording: the
+    information (:func:`nuisance_dim` square, the layout of :func:`calibration_jacobian`) of
+    its training part's magnetic samples at their true poses, the build tolerance and the
+    background's prior (:meth:`TrainingInformation.prior`)."""
+
+    information: np.ndarray
+    samples: int  #: training samples that entered
+    parts: tuple[str, ...]  #: the training parts' recordings
+
+
+@dataclass(frozen=True, eq=False)
+class TrainingInformation:
+    """The training part of one lab, as information on its calibration: per recording
+    (training part) the information of its magnetic samples at their true poses, joint with
+    that recording's background (:func:`calibration_information`)."""
+
+    model: HallModel
+    options: BoundOptions
+    parts: Mapping[str, np.ndarray]  #: recording -> (d, d)
+    samples: Mapping[str, int]
+
+    @classmethod
+    def from_poses(cls, model: HallModel, poses: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                   options: BoundOptions) -> TrainingInformation:
+        """From each training part's body poses at its magnetic samples, ``(R_WB (N, 3, 3),
+        p_WB (N, 3))`` by recording."""
+        W = model.reading_weight(options.coil_residual == "unknown")
+        return cls(model, options,
+                   {name: calibration_information(model, R, p, W, background=options.background)
+                    for name, (R, p) in poses.items()},
+                   {name: len(R) for name, (R, _) in poses.items()})
+
+    @cached_property
+    def _marginal(self) -> dict[str, np.ndarray]:
+        if not self.options.background:
+            return dict(self.parts)
+        prior_g = np.eye(3) / self.model.background_std_T**2
+        return {name: _schur_background(info, prior_g) for name, info in self.parts.items()}
+
+    @cached_property
+    def _marginal_sum(self) -> np.ndarray:
+        total = tolerance_information(self.model, self.options.background)
+        for info in self._marginal.values():
+            total = total + info
+        return total
+
+    def prior(self, scale: float = 1.0) -> CalibrationPrior:
+        """The prior of a test part: every training part's information with its recording's
+        background marginalised out, the build tolerance and the test part's background prior
+        (:func:`tolerance_information`). The background is the test part's own, as in the
+        known calibration's bound (one field over a whole recording, its training part would
+        know a little of it: module docstring). ``scale`` multiplies the training parts'
+        information (a limit check: large, the calibration known)."""
+        tol = tolerance_information(self.model, self.options.background)
+        info = scale * (self._marginal_sum - tol) + tol
+        return CalibrationPrior(0.5 * (info + info.T), int(sum(self.samples.values())),
+                                tuple(self.parts))
+
+
+# ----------------------------------------------------------------------------------------------
 # EVO
 # ----------------------------------------------------------------------------------------------
 def evo_step_jacobians(R_BC: np.ndarray, t_BC: np.ndarray, R_a: np.ndarray, p_a: np.ndarray,
@@ -417,6 +674,33 @@ class LinearProblem:
             if int(k) in self.dims:
                 out[i] = marg.marginalCovariance(int(k))
         return out
+
+
+    def information(self) -> tuple[Any, dict[int, int]]:
+        """The information matrix ``A^T A`` (scipy CSC) of the factors and each key's first
+        column in it (keys in the order they first appeared)."""
+        from scipy.sparse import coo_matrix
+
+        offsets, total = {}, 0
+        for k, d in self.dims.items():
+            offsets[k] = total
+            total += d
+        rows, cols, vals = [], [], []
+        for keys, blocks in self.factors:
+            for ka, A in zip(keys, blocks, strict=True):
+                oa = offsets[ka]
+                for kb, B in zip(keys, blocks, strict=True):
+                    ob = offsets[kb]
+                    blk = A.T @ B
+                    r, c = np.indices(blk.shape)
+                    rows.append((r + oa).ravel())
+                    cols.append((c + ob).ravel())
+                    vals.append(blk.ravel())
+        if not rows:
+            return coo_matrix((total, total)).tocsc(), offsets
+        J = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                       shape=(total, total)).tocsc()
+        return J, offsets
 
 
 def _qr_r(M: np.ndarray) -> np.ndarray:
@@ -681,6 +965,15 @@ def _frame_key(i: int) -> int:
     return int(gtsam.symbol("x", i))
 
 
+def _sample_adjoints(inp: BoundInputs, frames: np.ndarray) -> np.ndarray:
+    """(N, 6, 6) ``Ad_{Delta_j^-1}``, ``Delta_j = X_f^-1 T(tau_j)`` from frame ``frames[j]`` to
+    sample j: a perturbation ``d`` of the frame is ``Ad d`` of the sample."""
+    R_f, p_f = inp.R[frames], inp.p[frames]
+    R_d = np.swapaxes(R_f, 1, 2) @ inp.sample_R
+    t_d = np.einsum("nji,nj->ni", R_f, inp.sample_p - p_f)
+    return _adjoint_of_inverse(R_d, t_d)
+
+
 def build_problem(inp: BoundInputs) -> LinearProblem:
     """The whitened linear factors of :class:`BoundInputs`: the bound is the inverse of their
     information (:meth:`LinearProblem.marginal_covariances` of the frame keys)."""
@@ -689,21 +982,27 @@ def build_problem(inp: BoundInputs) -> LinearProblem:
     opts, model = inp.options, inp.model
     n = len(inp.R)
     X = _frame_key
-    prob = LinearProblem(known=[X(0)] if opts.anchored else [])
     G = int(gtsam.symbol("g", 0))
+    known = [X(0)] if opts.anchored else []
+    if opts.calibration == "trained":  # the background joins the calibration's nuisance
+        known.append(G)
+    prob = LinearProblem(known=known)
 
     # ---- magnetic samples: 64 readings each, reduced to their informative rows (QR) --------
     # the sample's pose perturbation: (1 - alpha) of its frame's and alpha of the next's, each
     # carried to the sample (T(tau) = X_f Delta: X_f Exp(d) Delta = T Exp(Ad_{Delta^-1} d))
     f = np.asarray(inp.sample_frame, dtype=np.int64)
     alpha = np.zeros(len(f)) if inp.sample_alpha is None else np.asarray(inp.sample_alpha)
-    H = pose_jacobian(model, inp.sample_R, inp.sample_p) / model.noise_T
+    whiten = model.reading_whitener(opts.coil_residual == "unknown")
+    if whiten is None:
+        H = pose_jacobian(model, inp.sample_R, inp.sample_p) / model.noise_T
+        Hg = model.background_jacobian() / model.noise_T
+    else:  # the coil residual unknown: the rows orthogonal to its subspace
+        H = whiten @ pose_jacobian(model, inp.sample_R, inp.sample_p)
+        Hg = whiten @ model.background_jacobian()
 
     def carried(frames: np.ndarray) -> np.ndarray:
-        R_f, p_f = inp.R[frames], inp.p[frames]
-        R_d = np.swapaxes(R_f, 1, 2) @ inp.sample_R  # Delta_j = X_f^-1 T(tau_j)
-        t_d = np.einsum("nji,nj->ni", R_f, inp.sample_p - p_f)
-        return H @ _adjoint_of_inverse(R_d, t_d)
+        return H @ _sample_adjoints(inp, frames)
 
     between = alpha > 0
     groups = [(~between, [f], [(1.0 - alpha)[:, None, None] * carried(f)])]
@@ -712,7 +1011,6 @@ def build_problem(inp: BoundInputs) -> LinearProblem:
         groups = [(~between, [f], [carried(f)]),
                   (between, [f, g], [(1.0 - alpha)[:, None, None] * carried(f),
                                      alpha[:, None, None] * carried(g)])]
-    Hg = model.background_jacobian() / model.noise_T
     for rows, frames, blocks in groups:
         if not rows.any():
             continue
@@ -793,9 +1091,104 @@ def roll_seen(inp: BoundInputs) -> np.ndarray:
     return seen
 
 
-def frame_covariances(inp: BoundInputs) -> np.ndarray:
-    """(n, 6, 6) the bound: marginal covariance of each frame's ``[omega, v]`` (GTSAM)."""
+def frame_covariances(inp: BoundInputs, prior: CalibrationPrior | None = None) -> np.ndarray:
+    """(n, 6, 6) the bound: marginal covariance of each frame's ``[omega, v]`` (GTSAM), with the
+    calibration known, or with it a nuisance (``BoundOptions.calibration`` ``"trained"``: its
+    ``prior`` needed; :func:`nuisance_frame_covariances`)."""
+    if inp.options.calibration == "trained":
+        if prior is None:
+            raise ValueError("the calibration as a nuisance needs its prior (CalibrationPrior)")
+        return nuisance_frame_covariances(inp, prior)
     return build_problem(inp).marginal_covariances([_frame_key(i) for i in range(len(inp.R))])
+
+
+def nuisance_coupling(inp: BoundInputs, offsets: Mapping[int, int], n_vars: int
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The test part's information between its variables and the calibration nuisance,
+    ``J_xc`` (n_vars, d: rows at ``offsets``, the columns of :meth:`LinearProblem.information`),
+    and on the nuisance itself, ``J_cc`` (d, d): ``sum_j C_j^T H_j^T W H_c,j``, ``C_j`` the
+    sample's interpolation of its frames (as :func:`build_problem` carries it), ``H_j`` its
+    pose Jacobian, ``H_c,j`` the calibration's (:func:`calibration_jacobian`), ``W`` the
+    readings' weight."""
+    from scipy.sparse import coo_matrix
+
+    model, opts = inp.model, inp.options
+    bg = opts.background
+    W = model.reading_weight(opts.coil_residual == "unknown")
+    d = nuisance_dim(model, bg)
+    Jcc = calibration_information(model, inp.sample_R, inp.sample_p, W, background=bg)
+    Jxc = np.zeros((n_vars, d))
+    f = np.asarray(inp.sample_frame, dtype=np.int64)
+    n_s, n = len(f), len(inp.R)
+    if not n_s:
+        return Jxc, Jcc
+    alpha = np.zeros(n_s) if inp.sample_alpha is None else np.asarray(inp.sample_alpha)
+    for i0 in range(0, n_s, 1000):
+        sl = slice(i0, i0 + 1000)
+        sub = replace(inp, sample_R=inp.sample_R[sl], sample_p=inp.sample_p[sl])
+        shared, own = calibration_jacobian(model, sub.sample_R, sub.sample_p, background=bg)
+        M = _cross_information(_weighted(W, pose_jacobian(model, sub.sample_R, sub.sample_p)),
+                               shared, own)  # (m, 6, d): d sample pose, d calibration
+        fr, a = f[sl], alpha[sl]
+        for frames, w in ((fr, 1.0 - a), (np.minimum(fr + 1, n - 1), a)):
+            use = (w > 0) & np.array([_frame_key(int(i)) in offsets for i in frames], bool)
+            if not use.any():
+                continue
+            C = w[use, None, None] * np.swapaxes(_sample_adjoints(sub, frames)[use], 1, 2)
+            contrib = (C @ M[use]).reshape(-1, d)  # (6 m', d)
+            rows = (np.array([offsets[_frame_key(int(i))] for i in frames[use]])[:, None]
+                    + np.arange(6)).ravel()
+            scatter = coo_matrix((np.ones(len(rows)), (rows, np.arange(len(rows)))),
+                                 shape=(n_vars, len(rows))).tocsr()
+            Jxc += scatter @ contrib
+    return Jxc, Jcc
+
+
+def _scaled_inverse_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A^-1 B`` for a symmetric positive definite ``A`` (dense), by Cholesky of its Jacobi
+    scaling (its entries span many decades: angles, millimetres, microtesla)."""
+    from scipy.linalg import cho_factor, cho_solve
+
+    dsq = np.sqrt(np.diag(A))
+    c = cho_factor(A / np.outer(dsq, dsq))
+    return cho_solve(c, B / dsq[:, None]) / dsq[:, None]
+
+
+def nuisance_frame_covariances(inp: BoundInputs, prior: CalibrationPrior) -> np.ndarray:
+    """(n, 6, 6) the bound with the calibration a nuisance shared by every sample of the part,
+    its ``prior`` information what the training part gave (:class:`CalibrationPrior`).
+
+    Woodbury (the Schur complement of the nuisance): with ``J_xx`` the information of the
+    part's variables (:func:`build_problem`: frames, EVO's drift, outlier poses), ``J_xc`` and
+    ``J_cc`` their coupling to the nuisance and its own (:func:`nuisance_coupling`),
+    ``Sigma_xx = J_xx^-1 + Z S^-1 Z^T``, ``Z = J_xx^-1 J_xc``, ``S = J_cc + J_prior - J_xc^T
+    Z``. ``J_xx^-1``'s frame blocks are GTSAM's marginals; ``Z`` one sparse LU (SuperLU, of
+    ``J_xx``'s Jacobi scaling) solved for the d columns of the coupling; only the frames'
+    6 x 6 blocks of the correction are formed."""
+    from scipy.sparse import diags
+    from scipy.sparse.linalg import splu
+
+    prob = build_problem(inp)
+    n = len(inp.R)
+    keys = [_frame_key(i) for i in range(n)]
+    cov = prob.marginal_covariances(keys)
+    J, offsets = prob.information()
+    n_vars = J.shape[0]
+    Jxc, Jcc = nuisance_coupling(inp, offsets, n_vars)
+    dsq = np.sqrt(J.diagonal())
+    Ds = diags(1.0 / dsq)
+    lu = splu((Ds @ J @ Ds).tocsc())
+    Z = lu.solve(Jxc / dsq[:, None]) / dsq[:, None]
+    S = prior.information + Jcc - Jxc.T @ Z
+    S = 0.5 * (S + S.T)
+    rows = [i for i in range(n) if keys[i] in offsets]
+    if rows:
+        Zf = np.concatenate([Z[offsets[keys[i]]:offsets[keys[i]] + 6] for i in rows])  # (6r, d)
+        X = _scaled_inverse_solve(S, Zf.T).T  # (6r, d): S^-1 Z_i^T, frame by frame
+        d = Zf.shape[1]
+        corr = np.einsum("rid,rjd->rij", Zf.reshape(-1, 6, d), X.reshape(-1, 6, d))
+        cov[rows] = cov[rows] + 0.5 * (corr + np.swapaxes(corr, 1, 2))
+    return cov
 
 
 def _nearest(t_from: np.ndarray, t_to: np.ndarray) -> np.ndarray:
@@ -804,6 +1197,42 @@ def _nearest(t_from: np.ndarray, t_to: np.ndarray) -> np.ndarray:
         return np.zeros(len(t_from), dtype=np.int64)
     j = np.clip(np.searchsorted(t_to, t_from), 1, len(t_to) - 1)
     return np.where(np.abs(t_from - t_to[j - 1]) <= np.abs(t_to[j] - t_from), j - 1, j)
+
+
+def _sample_times(part: Recording, truth: Any) -> np.ndarray:
+    """The part's magnetic samples (the raw readings' valid ones, or the 5-DoF stream's) on
+    the camera clock by the true clock map."""
+    stream = part.streams["hall"] if "hall" in part.streams else part.streams["mag"]
+    use = np.asarray(stream.valid) if "hall" in part.streams else np.ones(len(stream.t), bool)
+    return (np.asarray(stream.t)[use] - truth.clock_offset_s) / (1.0 + truth.clock_drift)
+
+
+def training_poses(dataset: Dataset, split: str, source: SimulatorSource, lab: int
+                   ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The true body poses ``(R_WB, p_WB)`` at the magnetic samples of the split's training
+    parts recorded in lab ``lab`` (those inside their part's ground truth), by recording:
+    where a lab calibrating its array with known poses takes them from."""
+    from fusionlab.types import OPTIONAL_RAW_STREAMS
+
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for sp in dataset.split(split).train:
+        full = dataset.recording(sp.recording, skip_streams=OPTIONAL_RAW_STREAMS)
+        origin = source.origin(full)
+        if origin.lab != lab:
+            continue
+        _check_lab(source.lab(lab), origin.camera, full)
+        part = full.slice_time(sp.t_start, sp.t_end)
+        assert part.gt is not None and full.truth is not None
+        t_cam = _sample_times(part, full.truth)
+        t_gt = np.asarray(part.gt.t)
+        t_cam = t_cam[(t_cam >= t_gt[0]) & (t_cam <= t_gt[-1])]
+        if len(t_cam):
+            R, p = _interpolated_poses(full, t_cam)
+            if sp.recording in out:  # two parts of one recording: one background
+                R, p = np.concatenate([out[sp.recording][0], R]), np.concatenate(
+                    [out[sp.recording][1], p])
+            out[sp.recording] = (R, p)
+    return out
 
 
 def simulated_inputs(part: Recording, full: Recording, source: SimulatorSource,
@@ -831,10 +1260,7 @@ def simulated_inputs(part: Recording, full: Recording, source: SimulatorSource,
     R_full = full.gt.rotations.as_matrix()
     p_full = np.asarray(full.gt.positions_m)
 
-    # magnetic samples: the slice's, on the camera clock by the true clock map
-    stream = part.streams["hall"] if "hall" in part.streams else part.streams["mag"]
-    use = np.asarray(stream.valid) if "hall" in part.streams else np.ones(len(stream.t), bool)
-    t_cam = (np.asarray(stream.t)[use] - truth.clock_offset_s) / (1.0 + truth.clock_drift)
+    t_cam = _sample_times(part, truth)
     R_s, p_s = _interpolated_poses(full, t_cam)
     alpha = None
     if options.attach == "nearest":
@@ -894,12 +1320,21 @@ def simulated_inputs(part: Recording, full: Recording, source: SimulatorSource,
 
 
 def recording_bound(part: Recording, full: Recording, source: SimulatorSource,
-                    options: BoundOptions | None = None) -> RecordingBound:
+                    options: BoundOptions | None = None,
+                    training: TrainingInformation | None = None) -> RecordingBound:
     """The bound on a test ``part`` of the simulated recording ``full``
-    (:func:`simulated_inputs`), with the single-sample bound of the sample nearest each frame."""
+    (:func:`simulated_inputs`), with the single-sample bound of the sample nearest each frame.
+    With the calibration as a nuisance (``options.calibration`` ``"trained"``) its prior is
+    ``training``'s for this recording (:meth:`TrainingInformation.prior`)."""
     t_start = time.perf_counter()
     inp, t_cam, counts = simulated_inputs(part, full, source, options)
-    cov = frame_covariances(inp)
+    prior = None
+    if inp.options.calibration == "trained":
+        if training is None:
+            raise ValueError("the calibration as a nuisance needs the training information")
+        prior = training.prior()
+        counts = {**counts, "training_samples": prior.samples}
+    cov = frame_covariances(inp, prior)
     assert part.gt is not None
     t_part = np.asarray(part.gt.t)
     n = len(t_part)
@@ -919,11 +1354,11 @@ def recording_bound(part: Recording, full: Recording, source: SimulatorSource,
 # a comparison: every test part, pooled
 # ----------------------------------------------------------------------------------------------
 def _pooled(bounds: Sequence[RecordingBound], masks: Mapping[str, np.ndarray] | None,
-            seed: int) -> dict[str, Any]:
+            seed: int, labels: int = 2) -> dict[str, Any]:
     from .stats import bootstrap_rmse
 
     out: dict[str, Any] = {}
-    for label, which in (("fused", "variances"), ("single_sample", "single_variances")):
+    for label, which in (("fused", "variances"), ("single_sample", "single_variances"))[:labels]:
         rows: dict[str, Any] = {}
         keys = BOUND_METRICS if which == "variances" else _SINGLE_METRICS
         for metric in keys:
@@ -944,35 +1379,85 @@ def _pooled(bounds: Sequence[RecordingBound], masks: Mapping[str, np.ndarray] | 
     return out
 
 
+def approximations(options: BoundOptions) -> list[str]:
+    """The stated approximations of a bound with these options (:data:`APPROXIMATIONS`, the
+    first item the calibration's as ``options`` sets it)."""
+    if options.is_default_calibration:
+        return list(APPROXIMATIONS)
+    cal = ("array calibration (array pose, sensors' positions, sensitivity vectors and "
+           "offsets, lever arm, magnet axis) unknown, shared by the recording's samples, its "
+           "prior the information of the training part's samples at their true poses (with "
+           "the build tolerance) -- calibrated on the training part, then fused; the magnet's "
+           "moment, hand-eye, EVO scale and clock known (the ground-truth fit's)"
+           if options.calibration == "trained" else
+           "calibration known (array pose, sensors' positions, axes, gains and offsets, lever "
+           "arm, magnet axis and moment, hand-eye, EVO scale, clock)")
+    coil = ("; the coil residual unknown per sample in its known subspace (its currents are "
+            "not in the data)" if options.coil_residual == "unknown" else
+            "; the coil residual known")
+    return [cal + coil, *APPROXIMATIONS[1:]]
+
+
+def _training_informations(dataset: Dataset, split: str, source: SimulatorSource,
+                           labs: Sequence[int], options: BoundOptions
+                           ) -> dict[int, TrainingInformation]:
+    out = {}
+    for lab in sorted(set(labs)):
+        poses = training_poses(dataset, split, source, lab)
+        if not poses:
+            raise BoundUnavailable(f"no training part was recorded in lab {lab}: its array "
+                                   "is not calibrated on the training part")
+        model = HallModel.from_lab(source.lab(lab), source.config)
+        out[lab] = TrainingInformation.from_poses(model, poses, options)
+    return out
+
+
 def comparison_bound(dataset: Dataset, split: str, test: Mapping[str, Recording],
                      masks: Mapping[str, np.ndarray] | None = None,
                      options: BoundOptions | None = None) -> dict[str, Any]:
     """The bound beside a comparison (JSON-ready): ``status`` ok / not available (``reason``),
     the pooled RMSE equivalents with their cluster-bootstrap interval over the test recordings
     on all test frames (``all``) and on the comparison's common frames (``common``, ``masks``),
-    the single-sample bound beside it, per recording, the stated approximations and the time."""
+    the single-sample bound beside it (with the calibration known only), per recording, the
+    stated approximations and the time. With ``options.calibration`` ``"trained"`` the
+    calibration of each test recording's lab is a nuisance with the split's training parts
+    of that lab as its prior (``training``: their samples and recordings)."""
     from fusionlab.types import OPTIONAL_RAW_STREAMS
 
     options = options or BoundOptions()
     t0, c0 = time.perf_counter(), time.process_time()
-    head: dict[str, Any] = {"options": options.to_dict(), "approximations": list(APPROXIMATIONS)}
+    head: dict[str, Any] = {"options": options.to_dict(), "approximations": approximations(options)}
+    trained = options.calibration == "trained"
     try:
         source = simulator_source(dataset.attrs)
+        fulls = {name: dataset.recording(name, skip_streams=OPTIONAL_RAW_STREAMS)
+                 for name in test} if trained else {}
+        infos = _training_informations(dataset, split, source,
+                                       [source.origin(f).lab for f in fulls.values()],
+                                       options) if trained else {}
         bounds = []
         for name, part in test.items():
-            full = dataset.recording(name, skip_streams=OPTIONAL_RAW_STREAMS)
-            bounds.append(recording_bound(part, full, source, options))
+            full = fulls.pop(name, None) or dataset.recording(name,
+                                                              skip_streams=OPTIONAL_RAW_STREAMS)
+            info = infos.get(source.origin(full).lab) if trained else None
+            bounds.append(recording_bound(part, full, source, options, info))
     except BoundUnavailable as e:
         return {"status": "not available", "reason": str(e), **head,
                 "time_s": time.perf_counter() - t0}
     seed = int(dataset.attrs.get("seed") or 0)
+    labels = 1 if trained else 2
     per = {}
     for b in bounds:
         mask = None if masks is None else masks.get(b.name)
         per[b.name] = {"all": b.rms(), "common": b.rms(mask) if mask is not None else None,
                        **b.counts, "unbounded_frames": b.unbounded(), "time_s": b.time_s}
-    return {"status": "ok", "reason": None, **head, "preset": source.preset,
-            "all": _pooled(bounds, None, seed),
-            "common": _pooled(bounds, masks, seed) if masks is not None else None,
+    extra: dict[str, Any] = {}
+    if trained:
+        extra["training"] = {"labs": {str(lab): {"samples": int(sum(t.samples.values())),
+                                                 "recordings": list(t.parts)}
+                                      for lab, t in infos.items()}}
+    return {"status": "ok", "reason": None, **head, "preset": source.preset, **extra,
+            "all": _pooled(bounds, None, seed, labels),
+            "common": _pooled(bounds, masks, seed, labels) if masks is not None else None,
             "recordings": per, "time_s": time.perf_counter() - t0,
             "cpu_s": time.process_time() - c0}

@@ -609,15 +609,23 @@ def _bound(dataset: Dataset, split: str, test: Mapping[str, Recording],
     frames those of the methods' common set; a failure of it is reported, never raised."""
     if not options.bound:
         return {"status": "off", "reason": "not computed (compare --no-bound)"}
-    from .bound import comparison_bound
+    from .bound import CALIBRATED_ON_TRAINING, comparison_bound
     from .units import common_masks
 
+    def guarded(**kw: Any) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        try:
+            return comparison_bound(dataset, split, test, common_masks(result), **kw)
+        except Exception as e:  # a report detail must not sink the run
+            return {"status": "failed", "reason": one_line(e),
+                    "time_s": time.perf_counter() - t0}
+
     progress(total, total, "the Cramér-Rao bound")
-    t0 = time.perf_counter()
-    try:
-        return comparison_bound(dataset, split, test, common_masks(result))
-    except Exception as e:  # a report detail must not sink the run
-        return {"status": "failed", "reason": one_line(e), "time_s": time.perf_counter() - t0}
+    out = guarded()
+    if options.bound_calibration == "trained":
+        progress(total, total, "the Cramér-Rao bound, the array calibrated on the training part")
+        out["calibration_trained"] = guarded(options=CALIBRATED_ON_TRAINING)
+    return out
 
 
 def _with_wall_time(result: ComparisonResult, wall_time_s: float) -> ComparisonResult:

@@ -340,9 +340,26 @@ def _interval_table(d: Mapping[str, Any]) -> list[str]:
     return lines + _bound_rows(d.get("bound"), "common", intervals=True, width=6)
 
 
-#: The bound's rows: the whole trajectory's, and one sample's for contrast.
-_BOUND_LABELS = (("fused", "**bound: whole test part** (CRB, raw Hall + EVO)"),
-                 ("single_sample", "bound: one magnetic sample (5-DoF, magnet centre)"))
+#: The bound's rows: the whole trajectory's, and one sample's for contrast (both with the
+#: calibration known), then the whole trajectory's with the array calibrated on the training
+#: part when it was computed (``bound.calibration_trained``).
+_BOUND_LABELS = (("fused", "**bound: whole test part, calibration known** (CRB, raw Hall + EVO)"),
+                 ("single_sample", "bound: one magnetic sample (5-DoF, magnet centre, "
+                                   "calibration known)"))
+_TRAINED_LABEL = ("**bound: whole test part, array calibrated on the training part** (CRB, "
+                  "coil residual unknown)")
+
+
+def _bound_variants(bound: Mapping[str, Any], frames: str
+                    ) -> list[tuple[str, Mapping[str, Any] | None]]:
+    """(label, row) of each bound row on ``frames``: the known calibration's two, and the
+    trained calibration's when it was asked for (its row None when it failed)."""
+    out = [(label, bound[frames][key]) for key, label in _BOUND_LABELS]
+    tr = bound.get("calibration_trained")
+    if tr:
+        ok = tr.get("status") == "ok" and tr.get(frames)
+        out.insert(1, (_TRAINED_LABEL, tr[frames]["fused"] if ok else None))
+    return out
 _BOUND_METRICS = ("translation_mm", "rotation_deg", "direction_deg", "roll_deg")
 
 
@@ -365,9 +382,8 @@ def _bound_rows(bound: Mapping[str, Any] | None, frames: str, *, intervals: bool
         why = str(bound.get("reason") or bound.get("status")).replace("|", "/")
         return [f"| bound (CRB) | {bound.get('status')}: {why} |" + " – |" * (width - 1)]
     out = []
-    for key, label in _BOUND_LABELS:
-        row = bound[frames][key]
-        vals = [_bound_cell(row.get(m), intervals) if m else "–" for m in cells]
+    for label, row in _bound_variants(bound, frames):
+        vals = [_bound_cell(row.get(m), intervals) if m and row else "–" for m in cells]
         out.append(f"| {label} | " + " | ".join(vals) + " |" + " – |" * (width - len(cells)))
     return out
 
@@ -397,10 +413,9 @@ def _bound_section(d: Mapping[str, Any]) -> list[str]:
     for frames, what in (("all", "all test frames"), ("common", "the common frames")):
         if not b.get(frames):
             continue
-        for key, label in _BOUND_LABELS:
-            row = b[frames][key]
+        for label, row in _bound_variants(b, frames):
             lines.append(f"| {what} | {label} | " + " | ".join(
-                _bound_cell(row.get(m), True) for m in _BOUND_METRICS) + " |")
+                _bound_cell(row.get(m), True) if row else "–" for m in _BOUND_METRICS) + " |")
     t_n, d_n = (fused_all[k]["n_frames"] if fused_all.get(k) else 0
                 for k in ("translation_mm", "direction_deg"))
     lines += ["", f"- frames bounded: T {t_n}, D {d_n} of {n}" + (
@@ -411,8 +426,23 @@ def _bound_section(d: Mapping[str, Any]) -> list[str]:
               f"- options: {', '.join(f'{k} {v}' for k, v in b['options'].items())}; "
               f"computed in {_f(b.get('time_s'), 3)} s ({_f(b.get('cpu_s'), 3)} s of CPU) for "
               f"{len(recs)} test recordings",
-              "- assumes: " + "; ".join(b["approximations"]), ""]
-    return lines
+              "- assumes: " + "; ".join(b["approximations"])]
+    tr = b.get("calibration_trained")
+    if tr and tr.get("status") == "ok":
+        labs = tr.get("training", {}).get("labs", {})
+        lines += [
+            "- the array calibrated on the training part: the array calibration (array pose, "
+            "each sensor's position, sensitivity vector and offset, lever arm, axis) unknown and "
+            "shared by a recording's samples, its prior the Fisher information of the training "
+            "part's samples at their true poses ("
+            + ", ".join(f"lab {k}: {v['samples']} samples of {len(v['recordings'])} recordings"
+                        for k, v in labs.items())
+            + ") and the build tolerance, the coil residual unknown per sample in its subspace; "
+            f"computed in {_f(tr.get('time_s'), 3)} s ({_f(tr.get('cpu_s'), 3)} s of CPU)"]
+    elif tr:
+        lines.append(f"- the array calibrated on the training part: {tr.get('status')}: "
+                     f"{tr.get('reason')}")
+    return lines + [""]
 
 
 def render_markdown(d: Mapping[str, Any], claims: Sequence[ClaimResult],

@@ -59,6 +59,16 @@ class CompareOptions:
     #: the Cramér-Rao bound beside the methods (``evaluation/bound.py``); False: not computed
     #: (``results.json`` ``bound.status`` says "off")
     bound: bool = True
+    #: ``"known"``: the bound with the calibration known; ``"trained"``: also the bound with
+    #: the array calibrated on the training part (``results.json`` ``bound.
+    #: calibration_trained``; :data:`evaluation.bound.CALIBRATED_ON_TRAINING`), several times
+    #: the known one's cost
+    bound_calibration: str = "known"
+
+    def __post_init__(self) -> None:
+        if self.bound_calibration not in ("known", "trained"):
+            raise ConfigError(f"bound_calibration must be known or trained, got "
+                              f"{self.bound_calibration!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.scoring.to_dict(), "deep": self.deep.value}

@@ -122,6 +122,13 @@ def compare_command(
         help="The Cramér-Rao bound of each test part (raw Hall readings and EVO at the "
              "simulator's truth) beside the methods; simulated data only, a few seconds "
              "for the benchmark.")] = True,
+    bound_calibration: Annotated[str, typer.Option(
+        "--bound-calibration",
+        help="known: the bound with the calibration known (the default); trained: also the "
+             "bound of the protocol the tight fusers face, the array calibration unknown and "
+             "calibrated on the training part (its Fisher information at the true poses) and "
+             "the coil residual unknown per sample (results.json bound.calibration_trained; "
+             "about 6x the known bound's CPU time).")] = "known",
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Fit and run every method on a split, score them, write the report (Markdown, JSON, PNG)."""
@@ -139,6 +146,9 @@ def compare_command(
         raise ConfigError(f"--deep must be auto, checkpoint or retrain, got {deep!r}") from None
     if retrain and policy is DeepPolicy.CHECKPOINT:
         raise ConfigError("--retrain and --deep checkpoint exclude each other")
+    if bound_calibration not in ("known", "trained"):
+        raise ConfigError(f"--bound-calibration must be known or trained, got "
+                          f"{bound_calibration!r}")
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     if seed < 0:
@@ -190,7 +200,8 @@ def compare_command(
         from evaluation.sweeps import read_offset_sweep
 
         sweep = read_offset_sweep(sweep_path)
-    options = CompareOptions(deep=DeepPolicy.RETRAIN if retrain else policy, bound=bound)
+    options = CompareOptions(deep=DeepPolicy.RETRAIN if retrain else policy, bound=bound,
+                             bound_calibration=bound_calibration)
     with progress_bar("compare", disable=quiet) as bar:
         result = compare(data, names, split, workers=workers, progress=bar, options=options)
         bar(1, 1, "writing the report")
@@ -208,14 +219,18 @@ def compare_command(
                    f"{_fmt(p.direction_deg.rmse):>9}{_fmt(100 * p.coverage, '.1f'):>7}%"
                    f"{_fmt(p.frames_per_s, '.0f'):>11}")
     b = result.bound or {}
-    if b.get("status") == "ok":
-        fused = b["all"]["fused"]
-        typer.echo(f"{'bound (CRB, all test frames)':<41}"
-                   + "".join(f"{_fmt((fused.get(k) or {}).get('value')):>9}"
-                             for k in ("translation_mm", "rotation_deg", "direction_deg"))
-                   + f"   ({b['time_s']:.1f} s)")
-    elif b:
-        typer.echo(f"bound (CRB): {b.get('status')}: {b.get('reason')}")
+    for label, bb in (("bound (CRB, all test frames)", b),
+                      ("  calibrated on the training part", b.get("calibration_trained"))):
+        if not bb:
+            continue
+        if bb.get("status") == "ok":
+            fused = bb["all"]["fused"]
+            typer.echo(f"{label:<41}"
+                       + "".join(f"{_fmt((fused.get(k) or {}).get('value')):>9}"
+                                 for k in ("translation_mm", "rotation_deg", "direction_deg"))
+                       + f"   ({bb['time_s']:.1f} s)")
+        else:
+            typer.echo(f"{label.strip()}: {bb.get('status')}: {bb.get('reason')}")
     with open(out_dir / "results.json", encoding="utf-8") as f:
         claims = json.load(f)["claims"]
     for c in claims:

@@ -20,6 +20,7 @@ from evaluation.bound import (
     EvoFactors,
     HallModel,
     RecordingBound,
+    TrainingInformation,
     comparison_bound,
     evo_step_jacobians,
     frame_covariances,
@@ -253,29 +254,43 @@ def test_single_sample_bound_is_the_solvers_crb_for_an_ideal_array() -> None:
 # ----------------------------------------------------------------------------------------------
 # the graph's marginals against an independent dense computation
 # ----------------------------------------------------------------------------------------------
-def _dense_covariances(inp: BoundInputs) -> np.ndarray:
+def _dense_covariances(inp: BoundInputs, prior: np.ndarray | None = None) -> np.ndarray:
     """The bound by stacking every raw row (64 per sample, 6 per EVO measurement, the priors)
     of J and Sigma^-1, numpy's inverse of J^T Sigma^-1 J, the frame blocks read off. Independent
     of the factor graph: no QR reduction, no whitening per factor, the outlier as its own
-    6-vector (camera frame) instead of a second pose, adjoints from GTSAM's Pose3."""
-    from evaluation.bound import WEAK_PRIOR_STD
+    6-vector (camera frame) instead of a second pose, adjoints from GTSAM's Pose3.
+
+    With ``prior`` (the calibration's prior information, ``BoundOptions.calibration``
+    "trained"): the calibration (and the background) one more column block of every sample's
+    rows, ``prior`` added to its information; with the coil residual unknown, each sample's
+    coil currents its own columns (the model's raw ``G_true - G_model``, no projection)."""
+    from evaluation.bound import WEAK_PRIOR_STD, calibration_jacobian, nuisance_dim
 
     n = len(inp.R)
     opts, model, evo = inp.options, inp.model, inp.evo
     cols: dict[tuple[str, int], int] = {}
+    coil = opts.coil_residual == "unknown"
+    trained = prior is not None
+    d_c = nuisance_dim(model, opts.background)
+    n_coils = model.coil_residual.shape[1] if coil else 0
 
     def col(kind: str, i: int, d: int = 6) -> int:
         if (kind, i) not in cols:
             cols[(kind, i)] = sum(_DIMS[k] for k, _ in cols)
         return cols[(kind, i)]
 
-    _DIMS = {"x": 6, "b": 6, "z": 6, "g": 3}
+    _DIMS = {"x": 6, "b": 6, "z": 6, "g": 3, "c": d_c, "q": n_coils}
     rows: list[tuple[dict[tuple[str, int], np.ndarray], np.ndarray]] = []  # blocks, sigmas
     first = 1 if opts.anchored else 0
     for i in range(first, n):
         col("x", i)
-    if opts.background:
+    if trained:
+        col("c", 0)
+    elif opts.background:
         col("g", 0)
+    if trained:
+        shared, own = calibration_jacobian(model, inp.sample_R, inp.sample_p,
+                                           background=opts.background)
     # samples
     H = pose_jacobian(model, inp.sample_R, inp.sample_p)
     alpha = np.zeros(len(inp.sample_frame)) if inp.sample_alpha is None else inp.sample_alpha
@@ -286,10 +301,20 @@ def _dense_covariances(inp: BoundInputs) -> np.ndarray:
             if w > 0:
                 Delta = _pose(inp.R[i], inp.p[i]).between(T)
                 blocks[("x", i)] = w * H[j] @ Delta.inverse().AdjointMap()
-        if opts.background:
+        if trained:
+            k = model.n_sensors
+            Hc = np.zeros((k, d_c))
+            s0 = shared.shape[2]
+            Hc[:, :s0] = shared[j]
+            for kk in range(k):
+                Hc[kk, s0 + 7 * kk:s0 + 7 * kk + 7] = own[j, kk]
+            blocks[("c", 0)] = Hc
+        elif opts.background:
             blocks[("g", 0)] = model.background_jacobian()
+        if coil:
+            blocks[("q", j)] = model.coil_residual
         rows.append((blocks, np.full(model.n_sensors, model.noise_T)))
-    if opts.background:
+    if opts.background and not trained:
         rows.append(({("g", 0): np.eye(3)}, np.full(3, model.background_std_T)))
     if evo is not None:
         ad_bc = _pose(inp.R_BC, inp.t_BC).AdjointMap()  # camera tangent -> body tangent
@@ -333,6 +358,9 @@ def _dense_covariances(inp: BoundInputs) -> np.ndarray:
         sig.append(s)
     J = np.vstack(J)
     info = J.T @ (J / np.concatenate(sig)[:, None] ** 2)
+    if trained:
+        c = cols[("c", 0)]
+        info[c:c + d_c, c:c + d_c] += prior
     d = np.sqrt(np.diag(info))
     C = np.linalg.inv(info / np.outer(d, d)) / np.outer(d, d)
     out = np.zeros((n, 6, 6))
@@ -354,6 +382,145 @@ def test_graph_bound_equals_the_dense_inverse(kwargs: dict) -> None:
     scale = np.abs(ref).max(axis=(1, 2), keepdims=True) + 1e-300
     assert np.abs(got - ref).max() / scale.max() < 1e-9
     assert np.allclose(got, ref, rtol=1e-7, atol=1e-9 * scale.max())
+
+
+# ----------------------------------------------------------------------------------------------
+# the array calibration as a nuisance, its prior the training part's information
+# ----------------------------------------------------------------------------------------------
+def _with_coils(inp: BoundInputs, seed: int = 0, *, calibration: str = "trained",
+                coil: str = "unknown") -> BoundInputs:
+    """``inp`` with a coil residual (5 coils, a few uT per ampere), the array's build tolerance
+    and the calibration and coil options."""
+    rng = np.random.default_rng(seed + 100)
+    k = inp.model.n_sensors
+    model = replace(inp.model, coil_residual=rng.normal(scale=3e-6, size=(k, 5)),
+                    build_std=np.r_[[3e-4] * 3, [math.radians(2.0)] * 2, [0.01, 1.5e-6]])
+    return replace(inp, model=model, options=replace(inp.options, calibration=calibration,
+                                                     coil_residual=coil))
+
+
+def _training(inp: BoundInputs, seed: int = 0, n: int = 120, parts: int = 2
+              ) -> TrainingInformation:
+    """A training part of ``parts`` recordings (``n`` samples each at known poses below the
+    array) for ``inp``'s lab, with its options."""
+    rng = np.random.default_rng(seed + 200)
+    poses = {f"train{i}": _poses(rng, n, motion=0.3) for i in range(parts)}
+    return TrainingInformation.from_poses(inp.model, poses, inp.options)
+
+
+def _perturbed_readings(model: HallModel, R: np.ndarray, p: np.ndarray, c: np.ndarray
+                        ) -> np.ndarray:
+    """(K,) the readings of the body pose ``(R, p)`` with the calibration moved by ``c`` (the
+    layout of calibration_jacobian with the background), from the dipole's full field."""
+    from fusionlab.lie import tangent_bases
+
+    k = model.n_sensors
+    R_WS = model.R_SW.T @ Rotation.from_rotvec(c[:3]).as_matrix()
+    t_WS = -model.R_SW.T @ model.t_SW + c[3:6]
+    e1, e2 = tangent_bases(model.m_B[None])
+    m_B = model.m_B + c[9] * e1[0] + c[10] * e2[0]
+    per = c[14:].reshape(k, 7)
+    v = model.gains[:, None] * model.axes_S + per[:, 3:6]
+    g = np.linalg.norm(v, axis=1)
+    moved = replace(model, R_SW=R_WS.T, t_SW=-R_WS.T @ t_WS, p_BM_m=model.p_BM_m + c[6:9],
+                    m_B=m_B / np.linalg.norm(m_B), sensors_S=model.sensors_S + per[:, :3],
+                    axes_S=v / g[:, None], gains=g)
+    p_S, u_S = moved.magnet_S(R[None], p[None])
+    return _readings(moved, p_S[0], u_S[0]) + per[:, 6] + v @ c[11:14]
+
+
+def test_calibration_jacobian_matches_numerical() -> None:
+    from evaluation.bound import calibration_jacobian, nuisance_dim
+
+    rng = np.random.default_rng(21)
+    model = _model(rng, grid=4)
+    R, p = _poses(rng, 2)
+    shared, own = calibration_jacobian(model, R, p, background=True)
+    d = nuisance_dim(model, True)
+    assert shared.shape == (2, 16, 14) and own.shape == (2, 16, 7) and d == 14 + 7 * 16
+    scale = np.r_[[1e-3] * 3, [1e-3] * 3, [1e-3] * 3, [1e-3] * 2, [1e-6] * 3,
+                  np.tile([1e-3] * 3 + [1e-3] * 3 + [1e-6], 16)]
+    for i in range(2):
+        dense = np.zeros((16, d))
+        dense[:, :14] = shared[i]
+        for k in range(16):
+            dense[k, 14 + 7 * k:21 + 7 * k] = own[i, k]
+        h = 1e-5
+        num = np.column_stack([(_perturbed_readings(model, R[i], p[i], h * s * e)
+                                - _perturbed_readings(model, R[i], p[i], -h * s * e))
+                               / (2 * h * s) for s, e in zip(scale, np.eye(d), strict=True)])
+        col_scale = np.abs(num).max(axis=0) + 1e-30
+        assert np.abs(dense - num).max(axis=0).max() > 0  # not trivially equal
+        assert np.all(np.abs(dense - num) <= 1e-6 * col_scale + 1e-9 * np.abs(num).max()), i
+
+
+def test_calibration_information_is_the_stacked_jacobians() -> None:
+    from evaluation.bound import calibration_information, calibration_jacobian
+
+    inp = _with_coils(_case(22, grid=4))
+    model = inp.model
+    R, p = _poses(np.random.default_rng(3), 5)
+    for coil in (False, True):
+        W = model.reading_weight(coil)
+        shared, own = calibration_jacobian(model, R, p, background=True)
+        ref = 0.0
+        for j in range(len(R)):
+            Hc = np.zeros((16, 14 + 7 * 16))
+            Hc[:, :14] = shared[j]
+            for k in range(16):
+                Hc[k, 14 + 7 * k:21 + 7 * k] = own[j, k]
+            ref = ref + Hc.T @ W @ Hc
+        got = calibration_information(model, R, p, W, background=True, chunk=2)
+        assert np.allclose(got, ref, rtol=1e-10, atol=1e-10 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"coil": "known"}, {"background": False},
+                                    {"attach": "interpolate"},
+                                    {"attach": "interpolate", "anchored": False}])
+def test_nuisance_bound_equals_the_dense_inverse(kwargs: dict) -> None:
+    kwargs = dict(kwargs)
+    coil = kwargs.pop("coil", "unknown")
+    inp = _with_coils(_case(23, **kwargs), coil=coil)
+    prior = _training(inp).prior()
+    got = frame_covariances(inp, prior)
+    ref = _dense_covariances(inp, prior.information)
+    assert np.all(np.isfinite(got))
+    scale = np.abs(ref).max()
+    assert np.abs(got - ref).max() / scale < 1e-9
+    # and the nuisance mattered: not the known calibration's bound
+    known = frame_covariances(replace(inp, options=replace(inp.options, calibration="known")))
+    assert np.abs(got - known).max() / scale > 1e-4
+
+
+def test_the_calibration_as_a_nuisance_only_raises_the_bound() -> None:
+    inp = _with_coils(_case(24, attach="interpolate"))
+    training = _training(inp)
+    known_cal = frame_covariances(replace(inp, options=replace(inp.options,
+                                                               calibration="known")))
+    trained = frame_covariances(inp, training.prior())
+    assert _psd_at_least(trained, known_cal)  # frame by frame
+    assert np.all(np.einsum("nii->n", trained[1:]) > np.einsum("nii->n", known_cal[1:]))
+    # the coil residual unknown: above it known, with the calibration known or not
+    coil_known = replace(inp, options=replace(inp.options, coil_residual="known"))
+    training_k = _training(coil_known)
+    assert _psd_at_least(trained, frame_covariances(coil_known, training_k.prior()))
+    assert _psd_at_least(known_cal, frame_covariances(
+        replace(coil_known, options=replace(coil_known.options, calibration="known"))))
+    # more training information: a lower bound
+    more = _training(inp, n=400)
+    assert _psd_at_least(trained, frame_covariances(inp, more.prior()))
+
+
+@pytest.mark.parametrize("coil", ["known", "unknown"])
+def test_huge_training_information_gives_the_known_calibrations_bound(coil: str) -> None:
+    inp = _with_coils(_case(25, attach="interpolate"), coil=coil)
+    training = _training(inp)
+    known = frame_covariances(replace(inp, options=replace(inp.options, calibration="known")))
+    scale = np.abs(known).max()
+    gaps = [np.abs(frame_covariances(inp, training.prior(s)) - known).max() / scale
+            for s in (1e2, 1e4, 1e6)]
+    assert gaps[0] > 1e-5  # the training part's information mattered
+    assert gaps[1] < 0.1 * gaps[0] and gaps[2] < 0.1 * gaps[1] and gaps[2] < 1e-7
 
 
 # ----------------------------------------------------------------------------------------------
@@ -693,5 +860,10 @@ def test_bound_of_another_lab_and_of_whole_recordings() -> None:
         out = comparison_bound(ds, split, test)
         assert out["status"] == "ok", (split, out.get("reason"))
         assert 0 < out["all"]["fused"]["translation_mm"]["value"] < 0.2
+        if split == "unseen-lab":  # no training part in the test recordings' lab
+            from evaluation.bound import CALIBRATED_ON_TRAINING
+
+            tr = comparison_bound(ds, split, test, options=CALIBRATED_ON_TRAINING)
+            assert tr["status"] == "not available" and "lab 1" in tr["reason"]
     assert all(name.endswith("-lab1") for name in
                (p.recording for p in ds.split("unseen-lab").test))

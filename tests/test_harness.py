@@ -197,11 +197,40 @@ def test_the_bound_stands_beside_the_methods_on_the_same_frames(
     n_common = int(sum(m.sum() for m in common_masks(result).values()))
     assert b["common"]["fused"]["direction_deg"]["n_frames"] == n_common < 800
     text = (out / "report.md").read_text()
-    assert "| **bound: whole test part** (CRB, raw Hall + EVO) |" in text
+    assert "| **bound: whole test part, calibration known** (CRB, raw Hall + EVO) |" in text
     assert "## The physical limit" in text and "| bound (CRB) |" in text  # per recording
+    assert "calibration_trained" not in b and "calibrated on the training part" not in text
     off = compare(smoke, [DeadReckoning()], "paper", workers=1,
                   options=CompareOptions(bound=False))
     assert off.bound is not None and off.bound["status"] == "off"
+
+
+def test_the_bound_with_the_array_calibrated_on_the_training_part(
+        smoke: Dataset, tmp_path: Path) -> None:
+    """Asked for (``bound_calibration="trained"``): beside the known calibration's bound,
+    unchanged, the bound of the tight fusers' protocol, above it, in the report's rows."""
+    from evaluation.bound import comparison_bound
+    from evaluation.units import common_masks
+
+    result = compare(smoke, [DeadReckoning()], "paper", workers=1,
+                     options=CompareOptions(bound_calibration="trained"))
+    b = result.bound
+    assert b is not None and b["status"] == "ok"
+    tr = b["calibration_trained"]
+    assert tr["status"] == "ok", tr.get("reason")
+    assert tr["options"]["calibration"] == "trained" and "single_sample" not in tr["all"]
+    assert tr["training"]["labs"]["0"]["samples"] > 1000
+    ref = comparison_bound(smoke, "paper", result.recordings, common_masks(result))
+    assert b["all"]["fused"] == ref["all"]["fused"]  # the known calibration's, unchanged
+    for metric in ("translation_mm", "direction_deg"):
+        assert tr["all"]["fused"][metric]["value"] > ref["all"]["fused"][metric]["value"]
+    write_report(result, tmp_path / "report")
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "| **bound: whole test part, array calibrated on the training part** (CRB, coil " \
+           "residual unknown) |" in text
+    assert "- the array calibrated on the training part: the array calibration" in text
+    with pytest.raises(ConfigError, match="bound_calibration"):
+        CompareOptions(bound_calibration="online")
 
 
 def test_bad_arguments_raise_config_errors_before_running(smoke: Dataset) -> None:
