@@ -44,7 +44,9 @@ Every approximation, stated (also in each report, :data:`APPROXIMATIONS`):
    actuation-coil residual, lever arm, magnet axis and moment, hand-eye transform, EVO's scale,
    the clock): the bound of a lab that knows its set-up exactly. A fuser that calibrates from
    data, or estimates it online, can only do worse. Known terms of the readings (offsets, coil
-   residual) carry neither information nor uncertainty.
+   residual) carry neither information nor uncertainty. (With ``BoundOptions.calibration``
+   ``"trained"`` the array calibration is a nuisance instead, and with ``coil_residual``
+   ``"unknown"`` the coil residual: below, "The calibration as a nuisance".)
 2. **The dipole's Jacobian stands for the ring magnet's**: the readings are simulated with
    magpylib's exact ring, whose field departs from the dipole's by about 1 % at 60 mm
    (:func:`fusionlab.sim.magnetics.ring_dipole_error`); the information is that of the dipole.
@@ -67,6 +69,40 @@ Every approximation, stated (also in each report, :data:`APPROXIMATIONS`):
    model. A configuration whose EVO noise is heavy-tailed or time-correlated, whose scale walks or
    restarts with new maps, with in-vivo conditions (breathing, wall motion, texture stretches) or
    a soft-iron plane (the ``realistic`` preset) is refused: the Gaussian bound would not bound it.
+
+**The calibration as a nuisance** (``BoundOptions(calibration="trained")``; ``fusionlab compare
+--bound-calibration trained`` puts it beside the known one as ``bound.calibration_trained``,
+with :data:`CALIBRATED_ON_TRAINING`): the bound of the protocol the tight fusers
+(``baselines/tight/``) face, "calibrate the array on the training part, then fuse". The array
+calibration, 459 numbers (the array pose ``T_WS``, 6; each sensor's position in S, 3, its
+sensitivity vector ``g_k n_k`` in S, 3, its offset, 1; the lever arm ``p_BM``, 3, and the axis
+``m_B``, 2; :func:`calibration_jacobian`, analytic), and the recording's background (3), are
+unknowns shared by every sample of a test recording, whose prior information is what the lab
+has when it calibrates: each training part's samples (of the same lab) at their true poses,
+``sum_j H_c,j^T W H_c,j`` (:func:`calibration_information`; each training recording's own
+background marginalised out), plus the build tolerance on each sensor's deviation
+(``HallArrayParams``, the Gaussian prior of ``baselines/tight/fit.py``; none on the array pose,
+lever arm and axis, as there). That is what ``baselines/tight/fit.py`` fits from data. Kept
+known, as the tight fusers take them from the ground-truth fit too: the magnet's moment (a common
+gain absorbs it), the hand-eye transform, EVO's scale and the clock (EVO's calibration). The
+test part's own background is its own unknown with its prior, as in the known bound (it is one
+field over the whole recording, so the recording's training part would know a little of it:
+left out, so that the known bound is the limit of this one; on the benchmark it would lower the
+translation's from 0.1132 to 0.1126 mm). With ``coil_residual="unknown"``
+each sample's coil residual ``(G_true - G_model) I(t)`` is a free vector in the residual's
+known column space (5 coils: 5 numbers per sample; the currents are not in the data), in the
+training part as in the test part: the readings' information weight becomes ``(I - U U^T) /
+sigma^2`` (:meth:`HallModel.reading_weight`), the tight fusers' nuisance ``U Sigma_c U^T`` in
+the limit of its spread (tens of uT against 1 uT of noise). The subspace is taken as known (the
+fit finds it from the training residuals, within principal cosines 0.9992), and the currents'
+smoothness in time is not used (an estimator tracking the currents could do better).
+
+Computation: the nuisance couples to every sample, so it is never a variable of the factor
+graph; the Schur complement over it by Woodbury (:func:`nuisance_frame_covariances`):
+``Sigma_xx = J_xx^-1 + Z S^-1 Z^T``, ``Z = J_xx^-1 J_xc``, ``S = J_prior + J_cc - J_xc^T Z``,
+``J_xx`` the known bound's sparse problem (its frames' blocks of ``J_xx^-1`` GTSAM's marginals),
+``Z`` from one sparse LU of it for the coupling's 462 columns, and only the frames' 6 x 6 blocks
+of the correction formed.
 
 Only defined for data the simulator made and can make again: a dataset whose attributes name a
 preset whose configuration hashes to the dataset's ``config_hash``
