@@ -55,7 +55,10 @@ The claims:
 - **C4** no synchronization needed. With an offset sweep (source ``clock-offset sweep``): T and R of
   deep at the largest clock offset are within ``SYNC_TOLERANCE`` (20 %) of their values at the
   smallest, and no worse than a single sensor's at the largest (a method worse than EVO alone
-  everywhere is not "unaffected by the offset"). Without one (source ``fallback``): deep, on raw
+  everywhere is not "unaffected by the offset"); where the sweep holds self-calibrating
+  classical fusers (they estimate the clock offset online: the classical side without a
+  synchronization step), deep at the largest offset also matches the best of them there
+  (margin ``MATCH_MARGIN``, on the sweep's pooled values). Without one (source ``fallback``): deep, on raw
   clocks, matches the best self-calibrating classical fuser (which estimates the clock offset
   online, no synchronization step either) and the best calibrated one (whose clocks are
   calibrated) in T and R; this fallback confounds clocks with extrinsics, which the report says.
@@ -67,12 +70,13 @@ The claims:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import TYPE_CHECKING, Any
 
-from fusionlab.registry import SELFCAL_GROUP
+from fusionlab.registry import SELFCAL_GROUP, group_of
 
 if TYPE_CHECKING:
     from .stats import Interval, PairedComparison
@@ -402,7 +406,37 @@ def _sweep_checks(deep: _Pick, sweep: OffsetSweep) -> list[Check]:
                 numbers += f"; worse than {single} ({_fmt(float(srow[hi]), unit)}) there"
                 passed = False
         checks.append(Check(what, numbers, passed))
+        rival = _best_at(sweep_selfcal(sweep), table, hi)
+        if rival is not None and row is not None and row[hi] is not None:
+            r_name, r_hi = rival
+            checks.append(Check(
+                f"{sym}(deep) at offset {1e3 * sweep.offsets_s[hi]:g} ms matches the best "
+                "self-calibrating classical fuser there (clock offset estimated online: no "
+                "synchronization step either)",
+                f"{_fmt(float(row[hi]), unit)} vs {_fmt(r_hi, unit)} [{r_name}]",
+                float(row[hi]) <= (1 + MATCH_MARGIN) * r_hi * (1 + _REL_EPS)))
     return checks
+
+
+def sweep_selfcal(sweep: OffsetSweep) -> list[str]:
+    """The sweep's rows of self-calibrating classical fusers (registry group
+    ``classical-selfcal``): C4's classical side without a synchronization step."""
+    out = []
+    for name in sweep.translation_mm:
+        try:
+            if group_of(name) == SELFCAL_GROUP:
+                out.append(name)
+        except Exception:  # a row of a method this registry does not know
+            continue
+    return out
+
+
+def _best_at(names: Sequence[str], table: Mapping[str, Sequence[float | None]],
+             i: int) -> tuple[str, float] | None:
+    """The lowest of ``names``' values at offset index ``i`` (None: none has one)."""
+    vals = [(n, float(table[n][i])) for n in names
+            if n in table and table[n][i] is not None and math.isfinite(float(table[n][i]))]
+    return min(vals, key=lambda v: v[1]) if vals else None
 
 
 def _context(methods: Sequence[MethodScores], label: str,
@@ -558,7 +592,11 @@ def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
             notes=[other_deep(lambda f: _sweep_checks(f, sweep)),
                    f"left out of the sweep: {', '.join(sweep.stale)} (the sweep evaluated "
                    "another network under that name; run `fusionlab sweep offset` again)"
-                   if sweep.stale else None])
+                   if sweep.stale else None,
+                   None if sweep_selfcal(sweep) else
+                   "the sweep holds no self-calibrating classical fuser, so deep is not set "
+                   "against the classical side without a synchronization step; run "
+                   "`fusionlab sweep offset` with ekf-selfcal,graph-batch-selfcal"])
     else:
         add("C4", "No time synchronization needed", c4_fallback(deep),
             source="fallback: no offset sweep; deep on raw clocks vs the self-calibrating "

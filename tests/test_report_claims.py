@@ -167,6 +167,28 @@ def test_c4_from_an_offset_sweep() -> None:
     assert by_id(standard(), same)["C4"].verdict is Verdict.HOLDS
 
 
+def test_c4_sets_deep_against_the_self_calibrating_fusers_of_the_sweep() -> None:
+    """With self-calibrating rows in the sweep, deep at the largest offset must also match the
+    best of them there (T and R, each after its insensitivity check); without them the claim
+    says the classical side without synchronization is missing."""
+    sweep = OffsetSweep((0.0, 0.2),
+                        {"endo-vmfusenet": [1.0, 1.1], "ekf-selfcal": [0.9, 1.2],
+                         "graph-batch-selfcal": [0.8, 1.0], "ekf": [0.5, 9.0]},
+                        {"endo-vmfusenet": [1.0, 1.0], "ekf-selfcal": [0.5, 0.6]})
+    c4 = by_id(standard(), sweep)["C4"]
+    # T: 1.1 <= 1.2 passes; 1.1 vs graph-batch-selfcal's 1.0: 1.1 > 1.05 fails (ekf is not a
+    # rival: its clocks are calibrated); R: 1.0 <= 1.2 passes; 1.0 vs ekf-selfcal's 0.6 fails
+    assert [k.passed for k in c4.checks] == [True, False, True, False]
+    assert "graph-batch-selfcal" in c4.checks[1].numbers and "ekf-selfcal" in c4.checks[3].numbers
+    assert c4.verdict is Verdict.PARTLY
+    assert not any("holds no self-calibrating" in (n or "") for n in c4.notes)
+    close = OffsetSweep((0.0, 0.2), {"endo-vmfusenet": [1.0, 1.04], "ekf-selfcal": [0.9, 1.0]},
+                        {"endo-vmfusenet": [1.0, 1.0], "ekf-selfcal": [1.0, 1.0]})
+    assert by_id(standard(), close)["C4"].verdict is Verdict.HOLDS
+    bare = OffsetSweep((0.0, 0.2), {"endo-vmfusenet": [1.0, 1.1]}, {"endo-vmfusenet": [1.0, 1.0]})
+    assert any("holds no self-calibrating" in (n or "") for n in by_id(standard(), bare)["C4"].notes)
+
+
 def test_c4_by_an_offset_sweep_is_the_tables_row_at_the_smallest_offset_with_levels() -> None:
     sweep = OffsetSweep((0.1, 0.0, 0.2), {"endo-vmfusenet": [1.05, 1.0, 1.15]},
                         {"endo-vmfusenet": [1.1, 1.0, 1.3]})
