@@ -62,7 +62,8 @@ from scipy.spatial.transform import Rotation
 from fusionlab.errors import ConfigError
 from fusionlab.fuser import Fuser, Measurement
 from fusionlab.progress import ProgressFn, noop_progress
-from fusionlab.types import Dataset, Recording, Split, Stream, concat_streams
+from fusionlab.sim.magnetics import DEFAULT_MAGNETIC_PARAMS, nominal_sensor_positions
+from fusionlab.types import OPTIONAL_RAW_STREAMS, Dataset, Recording, Split, Stream, concat_streams
 
 __all__ = [
     "FAULTS_FORMAT",
@@ -93,6 +94,12 @@ __all__ = [
     "mag_axis_flips",
     "mag_outage",
     "mag_invalid_nan",
+    "resolve_mag",
+    "hall_dead_sensors",
+    "hall_noisy_sensor",
+    "hall_saturated_sensor",
+    "hall_nan_sensor",
+    "hall_gain_drift",
     "evo_tracking_loss",
     "evo_silent_jumps",
     "evo_frozen",
@@ -108,9 +115,17 @@ RATIO_AIM = 1.5
 REFERENCE_SLACK = 1.1
 _RATIO_CHECKS = ("ratio_ok", "attainable_ok")
 DEFAULT_METHODS = ("evo-only", "magnetic-only", "ekf", "ukf", "graph-batch", "graph-isam2")
-SINGLE_SENSOR = {"mag": "evo-only", "evo": "magnetic-only"}  #: faulty sensor -> healthy one
+#: faulty sensor -> healthy one (``hall``: the array's faults, which reach ``mag`` through the
+#: solver, :func:`resolve_mag`)
+SINGLE_SENSOR = {"mag": "evo-only", "evo": "magnetic-only", "hall": "evo-only"}
 #: Streams timestamped by the magnetic system's clock (a clock jump moves them all).
 MAG_CLOCK_STREAMS = ("mag", "mag_quality", "hall")
+#: The array's white noise per reading (T), the unit of the noisy-sensor fault.
+_READING_NOISE_T = DEFAULT_MAGNETIC_PARAMS.array.noise_T
+#: How far (m) the solver, re-run on a part's clean readings, may land from its recorded 5-DoF
+#: output for :func:`resolve_mag` to trust that it is the solver that made it (the re-run's
+#: chains start elsewhere: 8 um measured on the smoke preset).
+_RESOLVE_TOL_M = 1e-4
 
 
 # ----------------------------------------------------------------------------------------------
@@ -213,6 +228,27 @@ def _random_unit(rng: np.random.Generator, n: int | None = None) -> np.ndarray:
     return _unit(rng.normal(size=(3,) if n is None else (n, 3)))
 
 
+def _hall(rec: Recording) -> Stream | None:
+    """The recording's raw readings (``hall``) when it has them on the ``mag`` samples' clock
+    (the same timestamps, docs/conventions.md, "Streams of a recording"), else None: a
+    magnetic fault then has no raw counterpart to write."""
+    hall = rec.streams.get("hall")
+    if hall is None or rec.mag is None or not np.array_equal(hall.t, rec.mag.t):
+        return None
+    return hall
+
+
+def _with_hall(rec: Recording, streams: dict[str, Stream], corrupted: dict[str, np.ndarray],
+               values: np.ndarray, valid: np.ndarray, mask: np.ndarray) -> None:
+    """In place: ``streams`` and ``corrupted`` gain the ``hall`` stream with ``values`` and
+    ``valid`` and its corrupted samples ``mask`` (nothing when ``rec`` has no readings)."""
+    hall = _hall(rec)
+    if hall is None:
+        return
+    streams["hall"] = hall.with_(values=values, valid=valid)
+    corrupted["hall"] = mask
+
+
 def _last_valid_before(stream: Stream, i: int) -> int:
     idx = np.flatnonzero(stream.valid[:i])
     if len(idx):
@@ -226,45 +262,78 @@ def _last_valid_before(stream: Stream, i: int) -> int:
 # ----------------------------------------------------------------------------------------------
 def mag_stuck(rec: Recording, rng: np.random.Generator) -> Injected:
     """From a random time in the middle fifth of the part (40-60 %) on, the magnetic output is
-    constant (its last good sample), every sample flagged valid."""
+    constant (its last good sample), every sample flagged valid. The raw readings: the
+    acquisition is stuck, so ``hall`` repeats the readings of that last good sample (bit for
+    bit) on the same samples."""
     mag = rec.mag
     i0 = _onset(mag.t, rng.uniform(0.4, 0.6))
     values, valid = mag.values.copy(), mag.valid.copy()
-    values[i0:] = values[_last_valid_before(mag, i0)]
+    src = _last_valid_before(mag, i0)
+    values[i0:] = values[src]
     valid[i0:] = True
-    return Injected(_with_streams(rec, mag=mag.with_(values=values, valid=valid)),
-                    {"mag": _from(len(mag), i0)})
+    streams = {"mag": mag.with_(values=values, valid=valid)}
+    corrupted = {"mag": _from(len(mag), i0)}
+    hall = _hall(rec)
+    if hall is not None:
+        z, ok = hall.values.copy(), hall.valid.copy()
+        z[i0:] = z[src] if ok[src] else z[_last_valid_before(hall, i0)]
+        ok[i0:] = True
+        _with_hall(rec, streams, corrupted, z, ok, _from(len(mag), i0))
+    return Injected(_with_streams(rec, **streams), corrupted)
 
 
 def mag_stuck_noisy(rec: Recording, rng: np.random.Generator) -> Injected:
     """As :func:`mag_stuck`, with white noise on the constant (0.5 mm per axis, 1 deg on the
-    axis): a sensor stuck near one output, not bit-identical."""
+    axis): a sensor stuck near one output, not bit-identical. The raw readings: ``hall``
+    repeats the last good sample's readings plus fresh white noise of the array's reading noise
+    (1 uT per reading, ``fusionlab.sim.magnetics.HallArrayParams.noise_T``) on each sample: the
+    field held still, the sensors' noise alive (drawn after the 5-DoF noise, so ``mag`` is the
+    same as without readings)."""
     mag = rec.mag
     i0 = _onset(mag.t, rng.uniform(0.4, 0.6))
     values, valid = mag.values.copy(), mag.valid.copy()
     n = len(mag) - i0
-    base = values[_last_valid_before(mag, i0)]
+    src = _last_valid_before(mag, i0)
+    base = values[src]
     values[i0:, :3] = base[:3] + rng.normal(0.0, 0.5e-3, size=(n, 3))
     values[i0:, 3:6] = _unit(base[3:6] + rng.normal(0.0, np.deg2rad(1.0), size=(n, 3)))
     valid[i0:] = True
-    return Injected(_with_streams(rec, mag=mag.with_(values=values, valid=valid)),
-                    {"mag": _from(len(mag), i0)})
+    streams = {"mag": mag.with_(values=values, valid=valid)}
+    corrupted = {"mag": _from(len(mag), i0)}
+    hall = _hall(rec)
+    if hall is not None:
+        z, ok = hall.values.copy(), hall.valid.copy()
+        row = z[src] if ok[src] else z[_last_valid_before(hall, i0)]
+        z[i0:] = row + rng.normal(0.0, _READING_NOISE_T, size=(n, z.shape[1]))
+        ok[i0:] = True
+        _with_hall(rec, streams, corrupted, z, ok, _from(len(mag), i0))
+    return Injected(_with_streams(rec, **streams), corrupted)
 
 
 def mag_frozen(rec: Recording, rng: np.random.Generator) -> Injected:
     """Three windows (2 s each, at most 8 % of the part) in which the sensor repeats the sample
-    at the window's start exactly, flagged valid; then it recovers."""
+    at the window's start exactly, flagged valid; then it recovers. The raw readings: the
+    acquisition froze, so ``hall`` repeats its readings of the same sample in the same
+    windows."""
     mag = rec.mag
     length = min(2.0, 0.08 * _duration(rec))
-    values, valid, frozen = _freeze(mag, _windows(mag.t, rng, 3, length))
-    return Injected(_with_streams(rec, mag=mag.with_(values=values, valid=valid)),
-                    {"mag": frozen})
+    windows = _windows(mag.t, rng, 3, length)
+    values, valid, frozen = _freeze(mag, windows)
+    streams = {"mag": mag.with_(values=values, valid=valid)}
+    corrupted = {"mag": frozen}
+    hall = _hall(rec)
+    if hall is not None:
+        z, ok, frozen_z = _freeze(hall, windows)
+        _with_hall(rec, streams, corrupted, z, ok, frozen_z)
+    return Injected(_with_streams(rec, **streams), corrupted)
 
 
 def mag_clock_jump(rec: Recording, rng: np.random.Generator, jump_s: float = 0.5) -> Injected:
     """From a random time (30-50 % of the part) on, the magnetic clock reads ``jump_s`` (0.5 s)
     late: every magnetic-clock timestamp (``mag``, ``mag_quality``, ``hall``) from there on is
-    shifted by +0.5 s. No sample is lost; the timestamps show a gap."""
+    shifted by +0.5 s. No sample is lost; the timestamps show a gap. The raw readings: the same
+    late clock stamps them, so ``hall`` is shifted with ``mag`` (its first sample under the new
+    offset reported corrupted as ``mag``'s)."""
     mag = rec.mag
     i0 = _onset(mag.t, rng.uniform(0.3, 0.5))
     t = mag.t.copy()
@@ -278,7 +347,9 @@ def mag_clock_jump(rec: Recording, rng: np.random.Generator, jump_s: float = 0.5
 def mag_outlier_bursts(rec: Recording, rng: np.random.Generator) -> Injected:
     """Four bursts (0.4 s = 20 samples each) of consistent gross errors: within a burst the
     position is off by one 15-30 mm offset and the axis tilted by one 30-90 deg rotation (a
-    solver locked onto a wrong solution), plus 1 mm / 2 deg noise; flagged valid."""
+    solver locked onto a wrong solution), plus 1 mm / 2 deg noise; flagged valid. No raw
+    counterpart: the solver's error, not the sensors' (the readings are right), so ``hall``
+    stays clean and a fuser on the readings does not see it."""
     mag = rec.mag
     mask = _windows(mag.t, rng, 4, 0.4)
     values, valid = mag.values.copy(), mag.valid.copy()
@@ -300,7 +371,9 @@ def mag_outlier_bursts(rec: Recording, rng: np.random.Generator) -> Injected:
 
 def mag_axis_flips(rec: Recording, rng: np.random.Generator) -> Injected:
     """Three windows (1 s each, at most 4 % of the part) in which the solver reports the
-    magnet axis sign-flipped (``m -> -m``, position right), flagged valid."""
+    magnet axis sign-flipped (``m -> -m``, position right), flagged valid. No raw counterpart:
+    a sign error of the solver's output (the readings fix the axis' sign), so ``hall`` stays
+    clean."""
     mag = rec.mag
     mask = _windows(mag.t, rng, 3, min(1.0, 0.04 * _duration(rec))) & mag.valid
     values = mag.values.copy()
@@ -309,18 +382,28 @@ def mag_axis_flips(rec: Recording, rng: np.random.Generator) -> Injected:
 
 
 def mag_outage(rec: Recording, rng: np.random.Generator) -> Injected:
-    """A 5 s magnetic outage (at most 15 % of the part): samples invalid, values NaN."""
+    """A 5 s magnetic outage (at most 15 % of the part): samples invalid, values NaN. The raw
+    readings: the acquisition is out, so the ``hall`` samples of the same instants are invalid
+    and NaN too."""
     mag = rec.mag
     mask = _windows(mag.t, rng, 1, min(5.0, 0.15 * _duration(rec)), 0.2, 0.9)
     values = mag.values.copy()
     values[mask] = np.nan
-    return Injected(_with_streams(rec, mag=mag.with_(values=values, valid=mag.valid & ~mask)),
-                    {"mag": mask})
+    streams = {"mag": mag.with_(values=values, valid=mag.valid & ~mask)}
+    corrupted = {"mag": mask}
+    hall = _hall(rec)
+    if hall is not None:
+        z = hall.values.copy()
+        z[mask] = np.nan
+        _with_hall(rec, streams, corrupted, z, hall.valid & ~mask, mask)
+    return Injected(_with_streams(rec, **streams), corrupted)
 
 
 def mag_invalid_nan(rec: Recording, rng: np.random.Generator) -> Injected:
     """10 % of the samples flagged invalid, holding NaN, inf, zeros or 1e6 m garbage (invalid
-    samples may hold anything: a method must not read them)."""
+    samples may hold anything: a method must not read them). The raw readings: the acquisition
+    lost those samples, so the ``hall`` samples of the same instants are invalid and hold the
+    same kind of garbage (NaN, inf, zeros or 1e6 T)."""
     mag = rec.mag
     bad = rng.random(len(mag)) < 0.10
     values = mag.values.copy()
@@ -329,8 +412,165 @@ def mag_invalid_nan(rec: Recording, rng: np.random.Generator) -> Injected:
                         [np.full((len(kinds), 6), np.nan), np.full((len(kinds), 6), np.inf),
                          np.zeros((len(kinds), 6))], np.full((len(kinds), 6), 1e6))
     values[bad] = garbage
-    return Injected(_with_streams(rec, mag=mag.with_(values=values, valid=mag.valid & ~bad)),
-                    {"mag": bad})
+    streams = {"mag": mag.with_(values=values, valid=mag.valid & ~bad)}
+    corrupted = {"mag": bad}
+    hall = _hall(rec)
+    if hall is not None:
+        z = hall.values.copy()
+        z[bad] = np.select([kinds[:, None] == 0, kinds[:, None] == 1, kinds[:, None] == 2],
+                           [np.nan, np.inf, 0.0], 1e6) * np.ones((1, z.shape[1]))
+        _with_hall(rec, streams, corrupted, z, hall.valid & ~bad, bad)
+    return Injected(_with_streams(rec, **streams), corrupted)
+
+
+# ----------------------------------------------------------------------------------------------
+# the array faults (the raw readings, ``hall``: (M, 64) B_z in T)
+# ----------------------------------------------------------------------------------------------
+def resolve_mag(clean: Recording, rec: Recording, rows: np.ndarray
+                ) -> tuple[dict[str, Stream], np.ndarray]:
+    """The 5-DoF solver (``fusionlab.sim.mag_solver.solve_batch``, the simulator's: the design
+    grid, the capsule's moment ``truth.magnet_moment_Am2``) re-run on ``rec``'s faulty readings
+    at the samples ``rows``, so that a fault of the array reaches ``mag`` and ``mag_quality``
+    as the same physical fault would (the loose fusers read the solver's output). Returns the
+    changed streams and the samples re-solved (``rows``; none when the solver cannot be the
+    one that made ``mag``: no ``truth``, another array, or its re-run on the clean readings
+    of the part's first 16 valid samples more than 0.1 mm from the recorded output: an imported
+    recording's ``mag`` then stays as it is)."""
+    from fusionlab.sim.mag_solver import solve_batch
+
+    none: tuple[dict[str, Stream], np.ndarray] = ({}, np.zeros(len(clean.mag), bool))
+    hall, mag = _hall(rec), clean.mag
+    truth = clean.truth
+    grid = nominal_sensor_positions(DEFAULT_MAGNETIC_PARAMS.array)
+    if hall is None or truth is None or hall.values.shape[1] != len(grid) or not rows.any():
+        return none
+    chk = np.flatnonzero(mag.valid & clean.streams["hall"].valid)[:16]
+    if not len(chk):
+        return none
+    ref = solve_batch(clean.streams["hall"].values[chk], grid, truth.magnet_moment_Am2)
+    if not (ref.valid.all() and np.abs(ref.positions_S - mag.values[chk, :3]).max()
+            <= _RESOLVE_TOL_M):
+        return none
+    idx = np.flatnonzero(rows)
+    z = hall.values[idx]
+    ok = hall.valid[idx]
+    sol = solve_batch(np.where(ok[:, None], z, np.nan), grid, truth.magnet_moment_Am2)
+    values, valid = mag.values.copy(), mag.valid.copy()
+    values[idx] = np.c_[sol.positions_S, sol.axes_S]
+    valid[idx] = sol.valid & ok
+    out = {"mag": mag.with_(values=values, valid=valid)}
+    q = clean.streams.get("mag_quality")
+    if q is not None and np.array_equal(q.t, mag.t):
+        qv, qok = q.values.copy(), q.valid.copy()
+        qv[idx] = np.c_[sol.residual_rms_T, sol.iterations.astype(np.float64)]
+        qok[idx] = np.isfinite(sol.residual_rms_T)
+        out["mag_quality"] = q.with_(values=qv, valid=qok)
+    return out, rows.copy()
+
+
+def _array_fault(rec: Recording, z: np.ndarray, valid: np.ndarray) -> Injected:
+    """The recording with ``hall`` holding ``z`` (flagged ``valid``) and ``mag`` re-solved at
+    every sample whose readings changed (:func:`resolve_mag`); corrupted: those samples."""
+    hall = _hall(rec)
+    assert hall is not None
+    old = hall.values
+    changed = (valid != hall.valid) | ~np.all((z == old) | (np.isnan(z) & np.isnan(old)), axis=1)
+    faulted = _with_streams(rec, hall=hall.with_(values=z, valid=valid))
+    streams, solved = resolve_mag(rec, faulted, changed)
+    corrupted = {"hall": changed}
+    if solved.any():
+        corrupted["mag"] = solved
+        if "mag_quality" in streams:
+            corrupted["mag_quality"] = solved
+    return Injected(_with_streams(faulted, **streams), corrupted)
+
+
+def _needs_hall(rec: Recording) -> Stream:
+    hall = _hall(rec)
+    if hall is None:
+        raise ConfigError(f"an array fault needs the raw readings ('hall') on the magnetic "
+                          f"samples' clock; recording '{rec.name}' has none")
+    return hall
+
+
+def _sensors(rng: np.random.Generator, k: int, n: int = 1) -> np.ndarray:
+    return np.sort(rng.choice(k, size=n, replace=False))
+
+
+def hall_dead_sensors(rec: Recording, rng: np.random.Generator, n: int = 3) -> Injected:
+    """From a random time (40-60 % of the part) on, three random sensors of the array are dead:
+    they read a constant 0 T (no field), flagged valid. ``mag`` is re-solved from the faulty
+    readings (:func:`resolve_mag`)."""
+    hall = _needs_hall(rec)
+    i0 = _onset(hall.t, rng.uniform(0.4, 0.6))
+    cols = _sensors(rng, hall.values.shape[1], n)
+    z = hall.values.copy()
+    rows = hall.valid.copy()
+    rows[:i0] = False
+    z[np.ix_(rows, cols)] = 0.0
+    return _array_fault(rec, z, hall.valid.copy())
+
+
+def hall_noisy_sensor(rec: Recording, rng: np.random.Generator, factor: float = 20.0
+                      ) -> Injected:
+    """One random sensor 20x noisier than the array's 1 uT per reading over the whole part
+    (white noise of ``sqrt(20^2 - 1)`` uT added), flagged valid; ``mag`` re-solved."""
+    hall = _needs_hall(rec)
+    col = int(_sensors(rng, hall.values.shape[1])[0])
+    z = hall.values.copy()
+    rows = hall.valid
+    sd = _READING_NOISE_T * math.sqrt(factor * factor - 1.0)
+    z[rows, col] += rng.normal(0.0, sd, size=int(rows.sum()))
+    return _array_fault(rec, z, hall.valid.copy())
+
+
+def hall_saturated_sensor(rec: Recording, rng: np.random.Generator, rail: float = 0.7
+                          ) -> Injected:
+    """One sensor, drawn among the four that read the strongest field over the part, saturates:
+    its readings clipped at a rail of +-70 % of its largest absolute reading in the part,
+    flagged valid (a sensor set to too sensitive a range); ``mag`` re-solved at the clipped
+    samples."""
+    hall = _needs_hall(rec)
+    z = hall.values.copy()
+    ok = hall.valid
+    peak = np.where(ok[:, None], np.abs(z), 0.0).max(axis=0)
+    col = int(rng.choice(np.argsort(peak)[-4:]))
+    lim = rail * peak[col]
+    z[ok, col] = np.clip(z[ok, col], -lim, lim)
+    return _array_fault(rec, z, hall.valid.copy())
+
+
+def hall_nan_sensor(rec: Recording, rng: np.random.Generator, fraction: float = 0.25
+                    ) -> Injected:
+    """From a random time (40-60 % of the part) on, one random sensor returns NaN on a quarter
+    of the samples (failed reads). A recording cannot hold a valid sample with a non-finite
+    value (``fusionlab.types.Stream``: hall is valid where every reading is finite), so those
+    samples are flagged invalid, for every method: the 5-DoF solver cannot solve them either
+    (``mag`` invalid, NaN, at the same samples). A NaN reading *inside a valid* sample can only
+    reach a streaming form: ``stream-hall-nan-sensor``."""
+    hall = _needs_hall(rec)
+    i0 = _onset(hall.t, rng.uniform(0.4, 0.6))
+    col = int(_sensors(rng, hall.values.shape[1])[0])
+    bad = (rng.random(len(hall)) < fraction) & hall.valid
+    bad[:i0] = False
+    z = hall.values.copy()
+    z[bad, col] = np.nan
+    return _array_fault(rec, z, hall.valid & ~bad)
+
+
+def hall_gain_drift(rec: Recording, rng: np.random.Generator, drift: float = 0.2) -> Injected:
+    """One random sensor's gain drifts linearly over the part, from its calibrated value at the
+    first sample to +20 % at the last (a temperature drift), flagged valid; ``mag``
+    re-solved."""
+    hall = _needs_hall(rec)
+    col = int(_sensors(rng, hall.values.shape[1])[0])
+    t = hall.t
+    span = float(t[-1] - t[0]) if len(t) > 1 else 1.0
+    gain = 1.0 + drift * (t - t[0]) / span
+    z = hall.values.copy()
+    ok = hall.valid
+    z[ok, col] *= gain[ok]
+    return _array_fault(rec, z, hall.valid.copy())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -433,8 +673,8 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 class Fault:
     """One fault: ``inject(recording, rng)`` (an :class:`Injected`: the faulted recording and the
     samples it corrupted) for a recording fault, or ``stream_kind`` for a streaming fault (a bad
-    sample that a Recording cannot hold). ``sensor`` is the faulty sensor (``mag`` or ``evo``):
-    the other one is the healthy single sensor."""
+    sample that a Recording cannot hold). ``sensor`` is the faulty sensor (``mag``, ``evo`` or
+    ``hall``, the array): :data:`SINGLE_SENSOR` names the healthy single sensor."""
 
     name: str
     sensor: str
@@ -475,6 +715,11 @@ _RECORDING_FAULTS = (
     ("mag-axis-flips", "mag", mag_axis_flips),
     ("mag-outage", "mag", mag_outage),
     ("mag-invalid-nan", "mag", mag_invalid_nan),
+    ("hall-dead-sensors", "hall", hall_dead_sensors),
+    ("hall-noisy-sensor", "hall", hall_noisy_sensor),
+    ("hall-saturated-sensor", "hall", hall_saturated_sensor),
+    ("hall-nan-sensor", "hall", hall_nan_sensor),
+    ("hall-gain-drift", "hall", hall_gain_drift),
     ("evo-loss-30s", "evo", evo_tracking_loss),
     ("evo-silent-jumps", "evo", evo_silent_jumps),
     ("evo-frozen", "evo", evo_frozen),
@@ -717,7 +962,12 @@ def run_stream_fault(fuser: Any, fault: Fault, recordings: Sequence[Recording],
         calib = getattr(fuser, "calibration", None)
         test = rec.stripped()
         clock = clock_for(calib, test) if isinstance(calib, Calibration) else None
-        ms = recording_measurements(test, clock)
+        if "hall" in getattr(fuser, "raw_streams", ()):  # the tight fusers: the readings too
+            from baselines.tight import tight_measurements
+
+            ms = tight_measurements(test, clock)
+        else:
+            ms = recording_measurements(test, clock)
         bad, ref, t_bad = _bad_measurements(fault.stream_kind, ms, at)
         out_ref, err_ref, _ = _run_stream(fuser, rec, ref)
         out_bad, err_bad, skipped = _run_stream(fuser, rec, bad)
@@ -892,6 +1142,7 @@ class Prefitted(Fuser):
         self.inner = inner
         self.name = inner.name
         self.causal = bool(getattr(inner, "causal", False))
+        self.raw_streams = tuple(getattr(inner, "raw_streams", ()))
         self._fitted = True
 
     def _fit(self, train: list[Recording]) -> None:
@@ -922,10 +1173,28 @@ def fit_method(name: str, dataset: Dataset, split: str) -> Fuser:
     return fuser
 
 
+def raw_streams_read(fusers: Sequence[Any]) -> tuple[str, ...]:
+    """The optional raw streams (``fusionlab.types.OPTIONAL_RAW_STREAMS``) that one of
+    ``fusers`` reads (``Fuser.raw_streams``, as ``evaluation.harness`` reads it)."""
+    read = {s for f in fusers for s in getattr(f, "raw_streams", ())}
+    return tuple(s for s in OPTIONAL_RAW_STREAMS if s in read)
+
+
+def without_streams(dataset: Dataset, drop: Sequence[str]) -> Dataset:
+    """``dataset`` with the streams in ``drop`` removed from every recording."""
+    if not drop:
+        return dataset
+    recs = {n: dataclasses.replace(r, streams={k: v for k, v in r.streams.items()
+                                               if k not in drop})
+            for n, r in dataset.recordings.items()}
+    return Dataset(dataset.name, recs, dataset.splits, dataset.attrs)
+
+
 def trimmed_to_test(dataset: Dataset, split: str, *, drop: Sequence[str] = ("hall",)) -> Dataset:
     """The test parts of ``split`` as a dataset of their own (same recording names and time
     ranges, so a fitted method finds its per-recording clocks; no training part), without the
-    streams in ``drop`` (the raw Hall readings: no classical method reads them)."""
+    streams in ``drop`` (by default the raw Hall readings: :func:`run_faults` keeps them when a
+    method of the run reads them or an array fault needs them)."""
     sp = dataset.split(split)
     recs: dict[str, Recording] = {}
     for part in sp.test:
@@ -985,7 +1254,13 @@ def run_faults(
         except Exception as e:  # the harness reports it as failed below
             notes.append(f"{name} could not be fitted: {type(e).__name__}: {e}".splitlines()[0])
         step += 1
-    base = trimmed_to_test(dataset, split) if not deep else dataset
+    # the raw readings: kept where a method reads them (the tight fusers) or an array fault
+    # corrupts them (then dropped after the injection unless a method reads them: memory)
+    read = raw_streams_read(list(fitted.values()))
+    needed = {"hall"} if any(f.sensor == "hall" for f in rec_faults) else set()
+    drop = tuple(s for s in OPTIONAL_RAW_STREAMS if s not in read and s not in needed)
+    after = tuple(s for s in OPTIONAL_RAW_STREAMS if s not in read and s in needed)
+    base = trimmed_to_test(dataset, split, drop=drop) if not deep else dataset
 
     def entries() -> list[Any]:
         out: list[Any] = []
@@ -1005,15 +1280,18 @@ def run_faults(
         return {m.name: _method_scores(m) for m in res.methods}
 
     progress(step, total, "clean")
-    clean = run(base, "clean")
+    clean = run(without_streams(base, after) if not deep else base, "clean")
     step += 1
     cells: dict[str, dict[str, dict[str, Any]]] = {}
     for f in rec_faults:
         progress(step, total, f.name)
         faulted = inject_faults(base, split, f, seed)
+        reference = inject_faults(base, split, f, seed, flag=True)
+        if not deep:
+            faulted, reference = without_streams(faulted, after), without_streams(reference,
+                                                                                   after)
         scores = run(faulted, f.name)
         step += 1
-        reference = inject_faults(base, split, f, seed, flag=True)
         if flags_only(faulted, reference, split):
             ref_kind, ref_scores = "self", scores
         else:

@@ -171,7 +171,7 @@ def test_injection_touches_only_the_test_parts(smoke: Dataset) -> None:
 # --- the attainable reference (a perfect detector) ---------------------------------------------
 
 #: Faults that only flag samples invalid: the fault run is their own reference.
-FLAGGING = ("mag-outage", "mag-invalid-nan", "evo-invalid-nan")
+FLAGGING = ("mag-outage", "mag-invalid-nan", "hall-nan-sensor", "evo-invalid-nan")
 
 
 def test_every_fault_says_which_samples_it_corrupted(part: Recording) -> None:
@@ -199,7 +199,7 @@ def test_flagged_mag_stuck_has_exactly_the_stuck_samples_invalid(part: Recording
         ref = F.flagged(part, corrupted)
         np.testing.assert_array_equal(ref.mag.valid, part.mag.valid & ~stuck)
         assert not ref.mag.valid[i0:].any() and (ref.mag.valid[:i0] == part.mag.valid[:i0]).all()
-        assert ref.evo is part.evo and set(corrupted) == {"mag"}
+        assert ref.evo is part.evo and set(corrupted) == {"mag", "hall"}  # the raw counterpart
 
 
 def test_clock_jump_and_frame_changes_flag_their_first_sample_only(part: Recording) -> None:

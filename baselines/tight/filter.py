@@ -421,7 +421,10 @@ def _nominal_array(cfg: TightConfig, calib: Calibration) -> ArrayCalibration:
 class TightStream(FilterStream):
     """``ekf-tight`` one measurement at a time: ``evo`` frames, ``mag`` solutions and ``hall``
     reading rows (64 values, the magnetic clock); a sample is queued once both of its instant
-    have arrived, in either order (:func:`tight_measurements` replays a recording so)."""
+    have arrived, in either order (:func:`tight_measurements` replays a recording so). A valid
+    row may hold non-finite readings (a sensor's failed reads): the update masks them as the
+    bad-sensor screen masks a saturated one, unless more than ``max_bad_sensor_fraction`` of
+    the row is non-finite (then the row is skipped, counted)."""
 
     def __init__(self, engine: _Engine, calib: Calibration, *, camera: str,
                  clock: ClockModel) -> None:
@@ -456,8 +459,13 @@ class TightStream(FilterStream):
             z = np.zeros(0)
         repeat = self._last_z is not None and np.array_equal(z, self._last_z)
         self._last_z = z
-        if (not math.isfinite(t_mag) or repeat or not np.isfinite(z).all()
-                or len(z) != self._engine.core.k):
+        k = self._engine.core.k
+        # a non-finite reading in a valid row (a sensor's failed read: only a stream can hold
+        # one) is masked by the update's bad-sensor screen; a row with more of them than the
+        # screen may drop is skipped whole
+        bad = int(len(z) - np.isfinite(z).sum())
+        if (not math.isfinite(t_mag) or repeat or len(z) != k
+                or bad > self._engine.core.tcfg.max_bad_sensor_fraction * k):
             self.skipped += 1
             return
         self._pair(t_mag, 1, z)
