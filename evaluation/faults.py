@@ -23,8 +23,17 @@ and fault:
   invalid shows it here);
 - the number of non-finite values in its estimates, and the exceptions (failed recordings,
   ``failed`` / ``partial`` status);
-- the RMSE of the healthy single sensor under the same fault (``evo-only`` for a magnetic fault,
-  ``magnetic-only`` for an EVO fault), the bar a fused method must not fall below.
+- the RMSE of the healthy single sensor under the same fault (``evo-only`` for a magnetic or
+  an array fault, ``magnetic-only`` for an EVO fault), the bar a fused method must not fall
+  below.
+
+The raw Hall readings (``hall``) stay in the test parts when a method of the run reads them
+(``Fuser.raw_streams``: the tightly coupled fusers) and are dropped otherwise. Every magnetic
+fault writes its raw counterpart into ``hall`` where the same physical event has one (its
+docstring says what, or that it is the solver's alone), and the **array faults** (``hall-*``:
+dead, noisy, saturated, NaN and gain-drifting sensors) corrupt the readings and re-run the
+5-DoF solver on them (:func:`resolve_mag`), so the loose fusers, which read its output, see
+the same physical fault (docs/conventions.md, "Fault injection").
 
 Faults that a :class:`~fusionlab.types.Recording` cannot hold (a *valid* sample with a zero
 quaternion, a zero axis, an absurd position or the wrong number of values: the data model
@@ -737,6 +746,9 @@ STREAM_FAULTS = (
     ("stream-malformed", "mag", "malformed",
      "a valid magnetic sample and a valid EVO frame of 3 values, and a NaN magnetic sample "
      "flagged valid"),
+    ("stream-hall-nan-sensor", "hall", "hall-nan-sensor",
+     "from 40 % of the part on, one sensor's reading NaN in every valid raw reading row, the "
+     "row flagged valid (only the methods that read the readings)"),
 )
 
 FAULTS: dict[str, Fault] = {
@@ -834,6 +846,8 @@ def _bad_measurements(kind: str, measurements: list[Measurement], at: float
     A bad magnetic sample is *inserted* between two samples (the reference simply lacks it); a
     bad EVO frame *replaces* a frame's values (the reference pushes that frame as untracked,
     ``valid=False``: a frame without a sample)."""
+    if kind == "hall-nan-sensor":
+        return _hall_nan_rows(measurements, at)
     evo_idx = [i for i, m in enumerate(measurements) if m.stream == "evo" and m.valid]
     mag_idx = [i for i, m in enumerate(measurements) if m.stream == "mag" and m.valid]
     if not evo_idx or len(mag_idx) < 2:
@@ -879,6 +893,34 @@ def _bad_measurements(kind: str, measurements: list[Measurement], at: float
         bad.insert(pos, m)
     t_first = float(min(times))
     return bad, ref, t_first
+
+
+#: The sensor whose readings ``stream-hall-nan-sensor`` makes NaN (one in the array's middle).
+_STREAM_NAN_SENSOR = 27
+
+
+def _hall_nan_rows(measurements: list[Measurement], at: float
+                   ) -> tuple[list[Measurement], list[Measurement], float]:
+    """``stream-hall-nan-sensor``: from fraction ``at`` of the measurements on, every valid
+    ``hall`` row holds NaN at one sensor and stays flagged valid (what a recording cannot
+    hold); the reference is the measurements as they are."""
+    n = len(measurements)
+    bad = list(measurements)
+    t_first = math.inf
+    for i in range(int(at * n), n):
+        m = measurements[i]
+        if m.stream != "hall" or not m.valid:
+            continue
+        z = np.array(m.values, dtype=float).reshape(-1)
+        if len(z) <= _STREAM_NAN_SENSOR:
+            continue
+        z[_STREAM_NAN_SENSOR] = np.nan
+        bad[i] = Measurement("hall", m.t, z, True)
+        t_first = min(t_first, float(m.t))
+    if not math.isfinite(t_first):
+        raise ConfigError("stream-hall-nan-sensor needs the raw readings ('hall') in the "
+                          "measurements")
+    return bad, list(measurements), t_first
 
 
 def _skipped(stream: Any) -> int | None:
@@ -1333,6 +1375,8 @@ def run_faults(
                     row[name] = {"status": "unavailable"}
                 elif not getattr(fuser, "causal", False):
                     row[name] = {"status": "n/a", "note": "no streaming form"}
+                elif f.sensor == "hall" and "hall" not in fuser.raw_streams:
+                    row[name] = {"status": "n/a", "note": "does not read the raw readings"}
                 else:
                     progress(step, total, f"{f.name}: {name}")
                     row[name] = _verdict(run_stream_fault(fuser, f, test), None,

@@ -354,7 +354,7 @@ def causal_fusers(smoke: Dataset) -> dict[str, object]:
     return {name: F.fit_method(name, smoke, "paper") for name in ("ekf", "ukf", "graph-isam2")}
 
 
-@pytest.mark.parametrize("kind", [f[0] for f in F.STREAM_FAULTS])
+@pytest.mark.parametrize("kind", [f[0] for f in F.STREAM_FAULTS if f[1] != "hall"])
 @pytest.mark.parametrize("method", ["ekf", "ukf", "graph-isam2"])
 def test_streams_skip_bad_samples(smoke: Dataset, causal_fusers: dict[str, object],
                                   method: str, kind: str) -> None:

@@ -17,7 +17,7 @@ from fusionlab.fuser import Measurement
 from fusionlab.registry import make_method
 from fusionlab.types import Dataset, Recording
 
-ARRAY_FAULTS = [n for n, f in F.FAULTS.items() if f.sensor == "hall"]
+ARRAY_FAULTS = [n for n, f in F.FAULTS.items() if f.sensor == "hall" and not f.streaming]
 
 #: Translation RMSE ratio (fault / clean, the four smoke test parts pooled) of the tight fusers
 #: with the bad-sensor screen (the array fit of ``_FIT``), measured; a regression may add
@@ -256,3 +256,17 @@ def test_the_stream_masks_a_nan_reading_in_a_valid_row(smoke: Dataset, tight: EK
     assert np.isfinite(one).all() and np.isfinite(half).all()
     assert sk1 == sk0 and sk2 > sk0 + 50
     assert 0 < np.abs(one - ref).max() < 0.2e-3
+
+
+def test_stream_fault_of_a_nan_reading(smoke: Dataset, tight: EKFTight) -> None:
+    """``stream-hall-nan-sensor`` through ``run_stream_fault``: ``ekf-tight``'s stream masks the
+    reading, nothing skipped, nothing raised; the run stays within 5 % of the clean one."""
+    rec = smoke.parts("paper", "test")[1].slice_frames(0, 150)
+    c = F.run_stream_fault(tight, F.FAULTS["stream-hall-nan-sensor"], [rec])
+    assert c["n_exceptions"] == 0 and c["n_nan"] == 0, c["errors"]
+    assert c["skipped"] == F.run_stream_fault(tight, F.FAULTS["stream-mag-zero-axis"],
+                                              [rec])["skipped"] - 1
+    assert 0 < c["max_diff_after_mm"] < 0.2 and c["translation_ratio"] < 1.05, c
+    with pytest.raises(Exception, match="raw readings"):
+        F.run_stream_fault(make_method("ekf").fit(smoke.parts("paper", "train")),
+                           F.FAULTS["stream-hall-nan-sensor"], [rec])
