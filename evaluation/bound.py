@@ -138,7 +138,8 @@ if TYPE_CHECKING:
     from fusionlab.sim.simulate import LabSetup, SimConfig
 
 __all__ = ["APPROXIMATIONS", "ATTACH_MODES", "BOUND_METRICS", "WEAK_PRIOR_STD", "UNBOUNDED_VAR",
-           "CALIBRATION_MODES", "COIL_MODES", "CALIBRATED_ON_TRAINING", "CAL_SHARED", "CAL_SHARED_DIMS", "CAL_SENSOR",
+           "CALIBRATION_MODES", "COIL_MODES", "CALIBRATED_ON_TRAINING", "CAL_SHARED",
+           "CAL_SHARED_DIMS", "CAL_SENSOR",
            "BoundOptions", "BoundUnavailable", "HallModel", "SimulatorSource", "EvoFactors",
            "BoundInputs", "RecordingBound", "LinearProblem", "CalibrationPrior",
            "TrainingInformation", "reading_gradients", "pose_jacobian",

@@ -186,7 +186,8 @@ def test_c4_sets_deep_against_the_self_calibrating_fusers_of_the_sweep() -> None
                         {"endo-vmfusenet": [1.0, 1.0], "ekf-selfcal": [1.0, 1.0]})
     assert by_id(standard(), close)["C4"].verdict is Verdict.HOLDS
     bare = OffsetSweep((0.0, 0.2), {"endo-vmfusenet": [1.0, 1.1]}, {"endo-vmfusenet": [1.0, 1.0]})
-    assert any("holds no self-calibrating" in (n or "") for n in by_id(standard(), bare)["C4"].notes)
+    notes = by_id(standard(), bare)["C4"].notes
+    assert any("holds no self-calibrating" in (n or "") for n in notes)
 
 
 def test_c4_by_an_offset_sweep_is_the_tables_row_at_the_smallest_offset_with_levels() -> None:
