@@ -55,13 +55,13 @@ The claims:
 - **C4** no synchronization needed. With an offset sweep (source ``clock-offset sweep``): T and R of
   deep at the largest clock offset are within ``SYNC_TOLERANCE`` (20 %) of their values at the
   smallest, and no worse than a single sensor's at the largest (a method worse than EVO alone
-  everywhere is not "unaffected by the offset"); where the sweep holds self-calibrating
-  classical fusers (they estimate the clock offset online: the classical side without a
-  synchronization step), deep at the largest offset also matches the best of them there
-  (margin ``MATCH_MARGIN``, on the sweep's pooled values). Without one (source
-  ``fallback``): deep, on raw clocks, matches the best self-calibrating classical fuser
-  (which estimates the clock offset online, no synchronization step either) and the best calibrated one (whose clocks are
-  calibrated) in T and R; this fallback confounds clocks with extrinsics, which the report says.
+  everywhere is not "unaffected by the offset"); where the sweep holds self-calibrating classical
+  fusers (they estimate the clock offset online: the classical side without a synchronization step),
+  deep at the largest offset also matches the best of them there (margin ``MATCH_MARGIN``, on the
+  sweep's pooled values). Without one (source ``fallback``): deep, on raw clocks, matches the best
+  self-calibrating classical fuser (which estimates the clock offset online, no synchronization step
+  either) and the best calibrated one (whose clocks are calibrated) in T and R; this fallback
+  confounds clocks with extrinsics, which the report says.
 - **C5** asymmetric 5-DoF + 6-DoF handled: deep outputs 6-DoF; D(deep) beats D(magnetic-only)
   (the direction both report, like with like); roll(deep) matches roll(evo-only) (the roll the
   magnetic stream cannot see is not lost).

@@ -1,13 +1,13 @@
 """The multi-seed study: every method on several dataset seeds, claims decided with statistics.
 
 One **cell** is (preset, dataset seed, split): it simulates the preset at that seed (or loads it
-from the cache, :func:`evaluation.datasets.cached_preset`; for the ``unseen-lab`` split the
-preset with its recordings once more in another lab, whose training part is the preset's own,
-so the deep methods' cached checkpoints are the paper split's), runs
-:func:`evaluation.harness.compare` on the methods in its own process, and returns the
-comparison reduced to its unit tables (:mod:`evaluation.units`: per-recording sums on the common frames and on each method's own
-frames, a few kB). :func:`run_cell` is a pure function of the cell, so the two ways of running the
-grid give identical results (a test):
+from the cache, :func:`evaluation.datasets.cached_preset`; for the ``unseen-lab`` split the preset
+with its recordings once more in another lab, whose training part is the preset's own, so the deep
+methods' cached checkpoints are the paper split's), runs :func:`evaluation.harness.compare` on the
+methods in its own process, and returns the comparison reduced to its unit tables
+(:mod:`evaluation.units`: per-recording sums on the common frames and on each method's own frames, a
+few kB). :func:`run_cell` is a pure function of the cell, so the two ways of running the grid give
+identical results (a test):
 
 - ``backend="ray"``: one Ray task per cell (``ray.init()`` on this machine by default, or
   ``address`` for a running cluster whose nodes have fusionlab installed). Each task holds one
