@@ -76,6 +76,7 @@ from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import TYPE_CHECKING, Any
 
+from fusionlab.errors import ConfigError
 from fusionlab.registry import SELFCAL_GROUP, group_of
 
 if TYPE_CHECKING:
@@ -426,7 +427,7 @@ def sweep_selfcal(sweep: OffsetSweep) -> list[str]:
         try:
             if group_of(name) == SELFCAL_GROUP:
                 out.append(name)
-        except Exception:  # a row of a method this registry does not know
+        except ConfigError:  # a row of a method this registry does not know
             continue
     return out
 

@@ -1226,9 +1226,7 @@ def without_streams(dataset: Dataset, drop: Sequence[str]) -> Dataset:
     """``dataset`` with the streams in ``drop`` removed from every recording."""
     if not drop:
         return dataset
-    recs = {n: dataclasses.replace(r, streams={k: v for k, v in r.streams.items()
-                                               if k not in drop})
-            for n, r in dataset.recordings.items()}
+    recs = {n: r.without_streams(drop) for n, r in dataset.recordings.items()}
     return Dataset(dataset.name, recs, dataset.splits, dataset.attrs)
 
 
@@ -1243,8 +1241,7 @@ def trimmed_to_test(dataset: Dataset, split: str, *, drop: Sequence[str] = ("hal
         if part.recording in recs:
             raise ConfigError("a recording with two test parts cannot be trimmed")
         r = dataset[part.recording].slice_time(part.t_start, part.t_end)
-        recs[r.name] = dataclasses.replace(
-            r, streams={k: v for k, v in r.streams.items() if k not in drop})
+        recs[r.name] = r.without_streams(drop)
     return Dataset(dataset.name, recs, {split: Split(split, (), (), sp.test, sp.description)},
                    dataset.attrs)
 

@@ -29,6 +29,7 @@ __all__ = [
     "MethodStatus",
     "DeepPolicy",
     "CompareOptions",
+    "BOUND_CALIBRATIONS",
     "MethodResult",
     "ComparisonResult",
     "RESULTS_FORMAT",
@@ -50,6 +51,10 @@ class MethodStatus(Enum):
     UNAVAILABLE = "unavailable"  #: cannot be built here (module missing, no trained checkpoint)
 
 
+#: :attr:`CompareOptions.bound_calibration`'s values (``fusionlab compare --bound-calibration``)
+BOUND_CALIBRATIONS = ("known", "trained")
+
+
 @dataclass(frozen=True)
 class CompareOptions:
     """Options of :func:`compare` beyond the method list and split."""
@@ -66,9 +71,9 @@ class CompareOptions:
     bound_calibration: str = "known"
 
     def __post_init__(self) -> None:
-        if self.bound_calibration not in ("known", "trained"):
-            raise ConfigError(f"bound_calibration must be known or trained, got "
-                              f"{self.bound_calibration!r}")
+        if self.bound_calibration not in BOUND_CALIBRATIONS:
+            raise ConfigError(f"bound_calibration must be {' or '.join(BOUND_CALIBRATIONS)}, "
+                              f"got {self.bound_calibration!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.scoring.to_dict(), "deep": self.deep.value}

@@ -135,6 +135,7 @@ def compare_command(
     from evaluation.datasets import cached_preset
     from evaluation.harness import CompareOptions, DeepPolicy, compare
     from evaluation.report import LEGACY_FORMATS, write_report
+    from evaluation.results import BOUND_CALIBRATIONS
     from fusionlab.errors import ConfigError
     from fusionlab.io.atomic import check_publish_target
     from fusionlab.progress import progress_bar
@@ -146,9 +147,9 @@ def compare_command(
         raise ConfigError(f"--deep must be auto, checkpoint or retrain, got {deep!r}") from None
     if retrain and policy is DeepPolicy.CHECKPOINT:
         raise ConfigError("--retrain and --deep checkpoint exclude each other")
-    if bound_calibration not in ("known", "trained"):
-        raise ConfigError(f"--bound-calibration must be known or trained, got "
-                          f"{bound_calibration!r}")
+    if bound_calibration not in BOUND_CALIBRATIONS:  # before the run, not after it
+        raise ConfigError(f"--bound-calibration must be {' or '.join(BOUND_CALIBRATIONS)}, "
+                          f"got {bound_calibration!r}")
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     if seed < 0:
