@@ -126,6 +126,9 @@ class DeepConfig:
     # --- network (paper) ------------------------------------------------------------------------
     #: hidden units of each of the three LSTMs (paper: 200)
     hidden_size: int = option(200, "hidden units of each LSTM (paper: 200)", flag="hidden")
+    #: ours: the depth of the core LSTM (the paper draws one layer per LSTM); each extra layer
+    #: reads the one below, with the dropout rate between them (``torch.nn.LSTM``'s stacking)
+    core_layers: int = option(1, "layers of the core LSTM (paper: 1)")
     #: paper: Euler vector
     rotation: RotationRep = option(RotationRep.EULER_VECTOR,
                                    "euler-vector (paper), quaternion or 6d")
@@ -264,6 +267,7 @@ class DeepConfig:
                                                           "Hall scale"))
         checks = [
             (self.hidden_size >= 1, "hidden_size must be >= 1"),
+            (1 <= self.core_layers <= 4, "core_layers must be 1 to 4"),
             (0.0 <= self.dropout < 1.0, "dropout must be in [0, 1)"),
             (self.window_frames >= 2, "window_frames must be >= 2"),
             (self.chunks_per_sequence >= 1, "chunks_per_sequence must be >= 1"),

@@ -195,18 +195,39 @@ class NetState(NamedTuple):
 
 
 def _lstm(lstm: nn.LSTM, x: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """One-layer LSTM over (B, T, F) from state (B, H): (outputs, h, c).
+    """An LSTM of L layers over (B, T, F) from state (B, L*H), its layers' states side by side
+    (layer 0 first): (outputs of the top layer, h, c).
 
-    A single step goes through ``torch.lstm_cell`` with the module's weights (the same equations,
-    ~10x less overhead than ``nn.LSTM`` on one step at batch 1): the magnetic LSTM's masked tail
-    in training.
+    A single step goes through ``torch.lstm_cell`` with the module's weights, layer by layer
+    (the same equations, ~10x less overhead than ``nn.LSTM`` on one step at batch 1; the
+    dropout between layers as ``nn.LSTM`` applies it in training): the magnetic LSTM's masked
+    tail in training, a one-frame chunk of the core LSTM.
     """
+    layers, hs = lstm.num_layers, lstm.hidden_size
     if x.shape[1] == 1:
-        h1, c1 = torch.lstm_cell(x[:, 0], (h, c), lstm.weight_ih_l0, lstm.weight_hh_l0,
-                                 lstm.bias_ih_l0, lstm.bias_hh_l0)
-        return h1.unsqueeze(1), h1, c1
-    out, (h1, c1) = lstm(x, (h.unsqueeze(0).contiguous(), c.unsqueeze(0).contiguous()))
-    return out, h1[0], c1[0]
+        inp, h_out, c_out = x[:, 0], [], []
+        for k in range(layers):
+            if k and lstm.training and lstm.dropout > 0:
+                inp = nn.functional.dropout(inp, lstm.dropout, training=True)
+            h1, c1 = torch.lstm_cell(inp, (h[:, k * hs:(k + 1) * hs], c[:, k * hs:(k + 1) * hs]),
+                                     getattr(lstm, f"weight_ih_l{k}"),
+                                     getattr(lstm, f"weight_hh_l{k}"),
+                                     getattr(lstm, f"bias_ih_l{k}"), getattr(lstm, f"bias_hh_l{k}"))
+            h_out.append(h1)
+            c_out.append(c1)
+            inp = h1
+        if layers == 1:
+            return inp.unsqueeze(1), h_out[0], c_out[0]
+        return inp.unsqueeze(1), torch.cat(h_out, dim=1), torch.cat(c_out, dim=1)
+    b = x.shape[0]
+    if layers == 1:
+        out, (h1, c1) = lstm(x, (h.unsqueeze(0).contiguous(), c.unsqueeze(0).contiguous()))
+        return out, h1[0], c1[0]
+    h0 = h.view(b, layers, hs).transpose(0, 1).contiguous()
+    c0 = c.view(b, layers, hs).transpose(0, 1).contiguous()
+    out, (h1, c1) = lstm(x, (h0, c0))
+    return (out, h1.transpose(0, 1).reshape(b, layers * hs),
+            c1.transpose(0, 1).reshape(b, layers * hs))
 
 
 def _base_matrix(base: Tensor) -> Tensor:
@@ -297,7 +318,10 @@ class EndoVMFuseNetModel(nn.Module):
         self.base_input = bool(config.base_input)
         # extras read by the core LSTM and the head skip: the axis feature, the base position
         n_extra = (3 if self.body_rotation else 0) + (3 if self.base_input else 0)
-        self.core_lstm = nn.LSTM(2 * h + n_anchor + n_core_mag + n_extra, h, batch_first=True)
+        self.core_layers = int(config.core_layers)
+        self.core_lstm = nn.LSTM(2 * h + n_anchor + n_core_mag + n_extra, h, batch_first=True,
+                                 num_layers=self.core_layers,
+                                 dropout=config.dropout if self.core_layers > 1 else 0.0)
         self.drop_in = nn.Dropout(config.dropout)
         self.drop_out = nn.Dropout(config.dropout)
         self.head_skip = bool(config.head_skip)
@@ -377,7 +401,9 @@ class EndoVMFuseNetModel(nn.Module):
         dev = device if device is not None else self.target_shift.device
         z = torch.zeros(batch, self.hidden_size, device=dev)
         zx = torch.zeros(batch, self.n_mag, device=dev)
-        return NetState(z, z, z, zx, z, z, z, z)
+        zc = z if self.core_layers == 1 else torch.zeros(batch, self.core_layers * self.hidden_size,
+                                                         device=dev)
+        return NetState(z, z, z, zx, z, z, zc, zc)
 
     # --- sub-steps ------------------------------------------------------------------------------
     def run_mag(self, mag: Tensor, mag_len: Tensor | None, state: NetState, *,
@@ -549,15 +575,16 @@ class StepCell:
         self._mag_to_core, self._head_skip = model.mag_to_core, model.head_skip
         self._uses_anchor = model.anchor_norm is not None
 
-        def cell(lstm: nn.LSTM) -> tuple[Tensor, ...]:
-            return tuple(w.detach().cpu() for w in (lstm.weight_ih_l0, lstm.weight_hh_l0,
-                                                    lstm.bias_ih_l0, lstm.bias_hh_l0))
+        def cell(lstm: nn.LSTM, k: int = 0) -> tuple[Tensor, ...]:
+            return tuple(getattr(lstm, f"{w}_l{k}").detach().cpu()
+                         for w in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
 
         def f64(t: Tensor) -> np.ndarray:
             return t.detach().cpu().double().numpy()
 
-        self._w_mag, self._w_evo, self._w_core = (cell(model.mag_lstm), cell(model.evo_lstm),
-                                                  cell(model.core_lstm))
+        self._w_mag, self._w_evo = cell(model.mag_lstm), cell(model.evo_lstm)
+        #: the core LSTM's weights per layer (its state: the layers' states side by side)
+        self._w_core = [cell(model.core_lstm, k) for k in range(model.core_layers)]
         head_w = f64(model.head.weight)
         self._head_core, self._head_skip_w = (np.ascontiguousarray(head_w[:, :h]),
                                               np.ascontiguousarray(head_w[:, h:]))
@@ -576,7 +603,8 @@ class StepCell:
             torch.from_numpy(self._core_in))
         zero = torch.zeros(1, h)
         #: LSTM states (1, H); the magnetic output read by frames is ``mag_h``
-        self.mag_h, self.mag_c, self.evo_h, self.evo_c, self.core_h, self.core_c = (zero,) * 6
+        self.mag_h, self.mag_c, self.evo_h, self.evo_c = (zero,) * 4
+        self.core_h = self.core_c = torch.zeros(1, h * model.core_layers)
         #: the last normalised magnetic row (float64; zeros before the first sample)
         self.mag_x = np.zeros(n_mag)
 
@@ -605,9 +633,15 @@ class StepCell:
         for part in ([self.mag_x] if self._mag_to_core else []) + extras:
             core[k:k + len(part)] = part
             k += len(part)
-        ch, cc = torch.lstm_cell(self._core_in_t, (self.core_h, self.core_c), *self._w_core)
+        inp, hs_, cs_ = self._core_in_t, [], []
+        for k, w in enumerate(self._w_core):
+            sl = slice(k * h, (k + 1) * h)
+            inp, ck = torch.lstm_cell(inp, (self.core_h[:, sl], self.core_c[:, sl]), *w)
+            hs_.append(inp)
+            cs_.append(ck)
+        ch, cc = (hs_[0], cs_[0]) if len(hs_) == 1 else (torch.cat(hs_, 1), torch.cat(cs_, 1))
         self.evo_h, self.evo_c, self.core_h, self.core_c = eh, ec, ch, cc
-        y = self._head_core @ ch.numpy()[0] + self._head_b
+        y = self._head_core @ inp.numpy()[0] + self._head_b
         if self._head_skip:
             y = y + self._head_skip_w @ np.concatenate([self.mag_x, *extras])
         return self._outputs(y, base, r_base)

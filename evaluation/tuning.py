@@ -4,7 +4,8 @@ Every method gets the **same number of trials** on the **same validation parts**
 (the paper split of a development seed by default), and no trial ever sees a test part:
 
 - a **deep method**'s trial trains the network with the trial's hyperparameters (hidden size,
-  window length, learning rate, dropout, weight decay, beta: :data:`DEEP_SPACE`) on the
+  core LSTM layers, window length, learning rate, dropout, weight decay, beta:
+  :data:`DEEP_SPACE`) on the
   training part, early-stopped on the validation part as every training is; its value is the
   kept epoch's validation error. Optuna's median pruner stops a trial whose validation error
   at an epoch is worse than the median of the earlier trials at that epoch (after 4 complete
@@ -19,7 +20,9 @@ The value is one number: translation RMSE (mm) + ``rotation_weight`` (mm per deg
 default: a degree weighed as a millimetre, the scale of both errors here) x rotation RMSE (deg),
 over the validation frames. The sampler is Optuna's TPE, seeded. Trials are kept in an Optuna
 journal file (JSON lines, no pickle), so the same command resumes a search and runs only the
-trials still missing.
+trials still missing; several processes given the same journal share one search (each stops
+when the study holds ``trials`` finished trials, and the registered configuration's value is
+computed once, by whichever process takes its lock, and kept in the study).
 
 What this does not do: it does not change the registered configurations. Adopting a tuned one
 means changing the variant's config in code and retraining its shipped checkpoint; the report
@@ -56,6 +59,7 @@ Space = Mapping[str, tuple[Any, ...]]
 
 DEEP_SPACE: Space = {
     "hidden_size": ("choice", (64, 128, 200, 256)),
+    "core_layers": ("choice", (1, 2)),
     "window_frames": ("choice", (50, 100, 200)),
     "lr": ("log", 1e-4, 3e-3),
     "dropout": ("float", 0.0, 0.4),
@@ -243,7 +247,7 @@ def _classical_objective(method: str, plan: TunePlan, parts: _Parts, space: Spac
     return objective
 
 
-def _registered_value(method: str, plan: TunePlan, parts: _Parts) -> dict[str, Any]:
+def _registered_score(method: str, plan: TunePlan, parts: _Parts) -> dict[str, Any]:
     """The registered configuration scored the same way (a deep method: trained with the same
     budget as a trial)."""
     from fusionlab.registry import group_of, make_method
@@ -259,6 +263,40 @@ def _registered_value(method: str, plan: TunePlan, parts: _Parts) -> dict[str, A
         t, r = validation_error(make_method(method).fit(parts.train), parts.validation)
     return {"val_trans_rmse_mm": t, "val_rot_rmse_deg": r,
             "value": _value(t, r, plan.rotation_weight)}
+
+
+def _registered_value(study: Any, method: str, plan: TunePlan, parts: _Parts,
+                      lock: Path, progress: ProgressFn) -> dict[str, Any]:
+    """:func:`_registered_score`, computed once per study: kept in its user attributes, and
+    while one process computes it (holding ``lock``, its pid inside) the others wait for it."""
+    poll_s = 5.0
+    while True:
+        got = study.user_attrs.get("registered")
+        if got is not None:
+            return dict(got)
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                holder = int(lock.read_text() or "0")
+                os.kill(holder, 0)  # alive: wait for it
+            except (ValueError, ProcessLookupError, FileNotFoundError):
+                lock.unlink(missing_ok=True)  # its holder died: take it over
+                continue
+            except PermissionError:
+                pass
+            progress(0, 1, f"{method}: waiting for another process's registered value")
+            time.sleep(poll_s)
+            continue
+        try:
+            os.write(fd, str(os.getpid()).encode())
+            os.close(fd)
+            progress(0, 1, f"{method}: the registered configuration")
+            got = _registered_score(method, plan, parts)
+            study.set_user_attr("registered", got)
+            return got
+        finally:
+            lock.unlink(missing_ok=True)
 
 
 def run_tuning(plan: TunePlan, journal_dir: str | os.PathLike[str], *,
@@ -301,9 +339,13 @@ def run_tuning(plan: TunePlan, journal_dir: str | os.PathLike[str], *,
 
         progress(done, plan.trials, f"{method}: {done} trials done, {todo} to run")
         if todo:
-            study.optimize(objective, n_trials=todo, callbacks=[report], catch=(ValueError,))
+            # the cap counts every process's finished trials (a shared journal)
+            cap = optuna.study.MaxTrialsCallback(plan.trials, states=finished)
+            study.optimize(objective, n_trials=todo, callbacks=[report, cap],
+                           catch=(ValueError,))
         out["methods"][method] = _summary(study, optuna, space)
-        out["methods"][method]["registered"] = _registered_value(method, plan, parts)
+        out["methods"][method]["registered"] = _registered_value(
+            study, method, plan, parts, journal_dir / f"{name}.registered.lock", progress)
     out["wall_time_s"] = time.perf_counter() - t0
     return out
 

@@ -31,9 +31,12 @@ def data():
     return [r.slice_frames(0, 130) for r in recs], [r.slice_frames(130, 160) for r in recs], recs
 
 
-def test_round_trip_with_weights_only(tmp_path: Path, data) -> None:
+@pytest.mark.parametrize("layers", [1, 2], ids=["one-core-layer", "two-core-layers"])
+def test_round_trip_with_weights_only(tmp_path: Path, data, layers: int) -> None:
     train, val, recs = data
-    res = train_model(train, val, CFG, device="cpu")
+    cfg = CFG.with_(core_layers=layers)
+    res = train_model(train, val, cfg, device="cpu")
+    assert res.model.core_lstm.num_layers == layers
     path = tmp_path / "m.pt"
     from deep.checkpoint import save_checkpoint
 
@@ -42,7 +45,7 @@ def test_round_trip_with_weights_only(tmp_path: Path, data) -> None:
     assert raw["version"] == CHECKPOINT_VERSION and raw["beta"] == pytest.approx(res.beta)
     assert raw["dataset_fingerprint"] == "abc123" and "mag_norm.shift" in raw["state_dict"]
     ck = load_checkpoint(path, expected_fingerprint="abc123")
-    assert ck.config == CFG and ck.beta == pytest.approx(res.beta)
+    assert ck.config == cfg and ck.beta == pytest.approx(res.beta)
     assert len(ck.history) == len(res.history)
     for k, v in res.model.state_dict().items():
         torch.testing.assert_close(ck.model.state_dict()[k], v, rtol=0, atol=0)

@@ -51,9 +51,13 @@ def _fitted(config: DeepConfig) -> EndoVMFuseNet:
                base_input=True),
     DeepConfig(hidden_size=12, anchor=AnchorMode.RESIDUAL, rotation=RotationRep.SIX_D,
                head_skip=True, camera_extrinsics=True),
+    DeepConfig(hidden_size=12, core_layers=2, dropout=0.2),
+    DeepConfig(hidden_size=12, anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
+               head_skip=True, mag_to_core=True, body_rotation=True, camera_extrinsics=True,
+               base_input=True, core_layers=3),
 ], ids=["paper", "anchor-6d-skip", "quat-skip", "residual-euler", "residual-quat-skip",
         "mag-to-core-skip", "residual-rotation-6d", "body-rotation", "anchored-extrinsics",
-        "residual-extrinsics"])
+        "residual-extrinsics", "paper-2-core-layers", "anchored-3-core-layers"])
 def test_streaming_equals_batch(config: DeepConfig) -> None:
     rec = synthetic_recording(n_frames=90, rate_hz=30.0, seed=4, evo_loss=(30, 40),
                               mag_invalid_fraction=0.1).stripped()
@@ -79,6 +83,31 @@ def test_streaming_equals_batch(config: DeepConfig) -> None:
                zip(poses, batch.trajectory.rotations, strict=True)]
     assert max(rot_err) < 1e-4
     assert batch.valid.all() and np.isfinite(batch.trajectory.positions_m).all()
+
+
+@pytest.mark.parametrize("layers", [1, 2, 3])
+def test_one_step_lstm_path_equals_the_fused_module(layers: int) -> None:
+    """``_lstm``'s one-step path (``torch.lstm_cell`` per layer, states side by side) computes
+    what ``nn.LSTM`` computes from the same stacked state, step after step."""
+    from deep.model import _lstm
+
+    torch.manual_seed(layers)
+    lstm = torch.nn.LSTM(5, 7, num_layers=layers, batch_first=True).eval()
+    x = torch.randn(3, 6, 5)
+    h = torch.randn(3, 7 * layers)
+    c = torch.randn(3, 7 * layers)
+    out, h_all, c_all = _lstm(lstm, x, h, c)
+    h1, c1 = h, c
+    for t in range(x.shape[1]):
+        o, h1, c1 = _lstm(lstm, x[:, t:t + 1], h1, c1)
+        torch.testing.assert_close(o[:, 0], out[:, t], atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(h1, h_all, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(c1, c_all, atol=1e-6, rtol=1e-5)
+    # the state is the layers' states side by side: layer k's is nn.LSTM's h_n[k]
+    _, (hn, cn) = lstm(x, (h.view(3, layers, 7).transpose(0, 1).contiguous(),
+                           c.view(3, layers, 7).transpose(0, 1).contiguous()))
+    torch.testing.assert_close(h_all, hn.transpose(0, 1).reshape(3, 7 * layers))
+    assert h_all.shape == (3, 7 * layers)
 
 
 def test_stream_skips_out_of_order_and_ignores_hall() -> None:

@@ -68,5 +68,32 @@ def test_search_runs_resumes_and_refuses_final_seeds(tmp_path) -> None:
     assert more["methods"]["ekf"]["n_trials"] == 5  # 3 kept, 2 more run
     assert [t["params"] for t in more["methods"]["ekf"]["trials"][:3]] == \
         [t["params"] for t in d["methods"]["ekf"]["trials"]]
+    # the registered value is kept in the study: the resumed run read it, not recomputed it
+    assert more["methods"]["ekf"]["registered"] == d["methods"]["ekf"]["registered"]
     report = write_tuning_report(d, tmp_path / "out")
     assert "Matched tuning budget" in report.read_text()
+
+
+def test_parallel_processes_share_the_cap_and_the_registered_value(tmp_path, monkeypatch
+                                                                    ) -> None:
+    """A second process on the same journal runs only what the cap leaves, and reads the
+    registered value the first one computed; a stale lock of a dead process is taken over."""
+    import evaluation.tuning as tuning
+
+    calls = []
+    real = tuning._registered_score
+    monkeypatch.setattr(tuning, "_registered_score",
+                        lambda *a: calls.append(a[0]) or real(*a))
+    plan = tuning.TunePlan(methods=("ekf",), trials=2, preset="smoke")
+    journal = tmp_path / "journal"
+    journal.mkdir()
+    # a lock left by a process that no longer exists (pid 2**22 + 1 is above Linux's default
+    # pid_max, so never alive)
+    name = "ekf-smoke-seed0-paper-w1"
+    (journal / f"{name}.registered.lock").write_text(str(2 ** 22 + 1))
+    first = tuning.run_tuning(plan, journal)
+    again = tuning.run_tuning(plan, journal)
+    assert calls == ["ekf"]  # computed once, despite the stale lock and the second run
+    assert again["methods"]["ekf"]["n_trials"] == 2  # the cap: no trial beyond the budget
+    assert again["methods"]["ekf"]["registered"] == first["methods"]["ekf"]["registered"]
+    assert not (journal / f"{name}.registered.lock").exists()
