@@ -32,7 +32,12 @@ on the same frames of each recording, per recording and dataset seed):
 Without one (a ``results.json`` written before version 2): ``A beats B`` is
 ``A <= (1 - BEATS_MARGIN) * B`` and ``A matches B`` is ``A <= (1 + MATCH_MARGIN) * B`` on pooled
 values. In both, a method takes part only with scores and coverage >= ``MIN_COVERAGE`` (it
-estimated at least 90 % of the test frames); otherwise its numbers count as missing. Each claim is
+estimated at least 90 % of the test frames); otherwise its numbers count as missing, with one
+exception: a single-sensor reference (evo-only, magnetic-only) under that coverage is still set
+against, on the frames it tracks (the ``tracked:<sensor>`` table of :mod:`evaluation.units`:
+every method scored on the common frames where the sensor marks its estimate valid, the pairing
+and the tests as above). The sensor is then judged where it is at its best, so this favours the
+sensor: a fuser that beats it there beats it. Each claim is
 a list of checks. **Verdict**: every check passes: *holds*; none passes: *does not hold*; some
 pass: *partly*; a check lacks a number (method missing, failed, unavailable, 5-DoF where a
 rotation is needed, no sweep where one is needed): *not evaluated*.
@@ -262,12 +267,15 @@ class _Pick:
     "the best of a set" is chosen on them."""
 
     def __init__(self, label: str, members: Sequence[MethodScores], missing: str,
-                 units: UnitTable | None = None) -> None:
+                 units: UnitTable | None = None, *, tracked: bool = False) -> None:
         self.label = label
-        self.members = [m for m in members if m.usable]
+        self.members = [m for m in members if m.usable or tracked]
         self.missing = missing if not members else "; ".join(m.why_not() for m in members
                                                               if not m.usable) or missing
         self.units = units
+        #: a low-coverage single sensor on the frames it tracks: comparisons with it are paired
+        #: on its table (:data:`evaluation.units.TRACKED`), not on the other side's
+        self.tracked = tracked
 
     def _of(self, m: MethodScores, metric: str) -> float | None:
         if self.units is not None and m.name in self.units.methods:
@@ -340,7 +348,8 @@ def _compare(a: _Pick, a_metric: str, b: _Pick, b_metric: str, relation: str) ->
         missing = [p.missing if not p.members else f"no {s} for {p.label}"
                    for p, v, s in ((a, va, sym_a), (b, vb, sym_b)) if v is None]
         return Check(what, "missing: " + "; ".join(missing), None)
-    units = a.units if a.units is not None else b.units
+    units = (b.units if b.tracked else a.units if a.tracked
+             else a.units if a.units is not None else b.units)
     if units is not None and na in units.methods and nb in units.methods:
         ia, ib, pc = _unit_stats(units, na, a_metric, nb, b_metric)
         if pc is not None and ia is not None and ib is not None:
@@ -475,10 +484,29 @@ class _Picks:
     best_selfcal: _Pick
 
 
+def _sensor_pick(name: str, by_name: Mapping[str, MethodScores], units: UnitTable | None,
+                 tracked: Mapping[str, UnitTable]) -> _Pick:
+    """A single-sensor reference: itself where it takes part; under ``MIN_COVERAGE`` (and
+    otherwise fine), itself on the frames it tracks where that table is given."""
+    from .units import tracked_key
+
+    m = by_name.get(name)
+    if m is None:
+        return _Pick(name, [], f"{name} not in the comparison", units)
+    table = tracked.get(tracked_key(name))
+    low = m.status in ("ok", "partial") and m.coverage is not None and not m.usable
+    if low and table is not None and name in table.methods:
+        return _Pick(f"{name}, on the {100 * (m.coverage or 0.0):.0f} % of frames it tracks",
+                     [m], "", table, tracked=True)
+    return _Pick(name, [m], f"{name} not in the comparison", units)
+
+
 def _picks(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
-           units: UnitTable | None = None) -> _Picks:
+           units: UnitTable | None = None,
+           tracked: Mapping[str, UnitTable] | None = None) -> _Picks:
     ms = list(scores.values()) if isinstance(scores, Mapping) else list(scores)
     by_name = {m.name: m for m in ms}
+    tracked = tracked or {}
     deep_group = [m for m in ms if m.group == "deep"]
     cal = [m for m in ms if m.group == "classical" and m.calibrated is True]
     uncal = [m for m in ms if m.group == "classical" and m.calibrated is False]
@@ -490,11 +518,8 @@ def _picks(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
     return _Picks(
         deep=pick("deep", deep_group[:1], "no deep method in the comparison"),
         deep_rest=deep_group[1:],
-        evo=pick("evo-only", [by_name["evo-only"]] if "evo-only" in by_name else [],
-                 "evo-only not in the comparison"),
-        mag=pick("magnetic-only",
-                 [by_name["magnetic-only"]] if "magnetic-only" in by_name else [],
-                 "magnetic-only not in the comparison"),
+        evo=_sensor_pick("evo-only", by_name, units, tracked),
+        mag=_sensor_pick("magnetic-only", by_name, units, tracked),
         cal=cal, uncal=uncal, selfcal=selfcal,
         best_cal=pick("best calibrated classical", cal, "no calibrated classical fuser"),
         best_uncal=pick("best uncalibrated classical", uncal, "no uncalibrated classical fuser"),
@@ -504,12 +529,15 @@ def _picks(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
 
 def evaluate_claims(scores: Mapping[str, MethodScores] | Sequence[MethodScores],
                     offset_sweep: OffsetSweep | None = None, *,
-                    units: UnitTable | None = None) -> list[ClaimResult]:
+                    units: UnitTable | None = None,
+                    tracked: Mapping[str, UnitTable] | None = None) -> list[ClaimResult]:
     """The claims table C1-C6 from per-method scores (and, for C4, an offset sweep).
 
     With ``units`` (the common-frame :class:`evaluation.units.UnitTable` of the same methods),
-    every comparison is the paired test over units and every value the common-frame one."""
-    p = _picks(scores, units)
+    every comparison is the paired test over units and every value the common-frame one.
+    ``tracked``: tables by frame set (those named ``tracked:<sensor>`` are read), for a single
+    sensor under ``MIN_COVERAGE`` (module docstring)."""
+    p = _picks(scores, units, tracked)
     deep, deep_rest, evo, mag = p.deep, p.deep_rest, p.evo, p.mag
     cal, uncal, best_cal, best_uncal = p.cal, p.uncal, p.best_cal, p.best_uncal
     selfcal, best_selfcal = p.selfcal, p.best_selfcal

@@ -526,8 +526,9 @@ def write_report(result: ComparisonResult, out_dir: str | os.PathLike[str], *,
                           protect=[data] if data else []) as tmp:
         tum_paths = write_estimates(result, tmp)
         d = result.to_dict(tum_paths=tum_paths, claims=())  # claims: once, with the sweep
+        tables = {k: UnitTable.from_dict(t) for k, t in d["units"].items()}
         claims = evaluate_claims(scores_from_methods(d["methods"]), offset_sweep,
-                                 units=UnitTable.from_dict(d["units"]["common"]))
+                                 units=tables["common"], tracked=tables)
         d["claims"] = [c.to_dict() for c in claims]
         if offset_sweep is not None:
             d["offset_sweep"] = json_clean(offset_sweep.to_dict())

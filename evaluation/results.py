@@ -174,16 +174,17 @@ class ComparisonResult:
         return [m.name for m in self.methods]
 
     def unit_tables(self) -> dict[str, UnitTable]:
-        """Per-recording sums of every scored method, on the common frames (the headline) and
-        on each method's own valid frames (:mod:`evaluation.units`); computed once per result
-        (``results.json``, the report and the figures read the same tables)."""
+        """Per-recording sums of every scored method, on the common frames (the headline), on
+        each method's own valid frames and on the common frames each single sensor tracks
+        (:mod:`evaluation.units`); computed once per result (``results.json``, the report and
+        the figures read the same tables)."""
         return dict(self._unit_tables)
 
     @functools.cached_property
     def _unit_tables(self) -> dict[str, UnitTable]:
-        from .units import FRAME_SETS, unit_table
+        from .units import frame_sets, unit_table
 
-        return {k: unit_table(self, k) for k in FRAME_SETS}
+        return {k: unit_table(self, k) for k in frame_sets(self)}
 
     def to_dict(self, *, tum_paths: Mapping[str, Mapping[str, str]] | None = None,
                 claims: Sequence[ClaimResult] | None = None) -> dict[str, Any]:
@@ -206,6 +207,7 @@ class ComparisonResult:
         tables = self.unit_tables()
         d["units"] = {k: t.to_dict() for k, t in tables.items()}
         if claims is None:
-            claims = evaluate_claims(scores_from_methods(d["methods"]), units=tables["common"])
+            claims = evaluate_claims(scores_from_methods(d["methods"]), units=tables["common"],
+                                     tracked=tables)
         d["claims"] = [c.to_dict() for c in claims]
         return json_clean(d)

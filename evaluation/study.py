@@ -158,7 +158,7 @@ def run_cell(cell: StudyCell) -> dict[str, Any]:
                              **({"training": dict(m.training)} if m.training else {})}
                     for m in result.methods},
         "n_frames": n_frames,
-        "units": {k: tables[k].to_dict() for k in FRAME_SETS},
+        "units": {k: t.to_dict() for k, t in tables.items()},
         "wall_time_s": time.perf_counter() - t0,
         # the largest resident size of the process that ran it, this cell or one before it
         # (Linux reports KiB)
@@ -381,8 +381,10 @@ def summarise(cells: Sequence[Mapping[str, Any]], *, final: bool = False,
     cells = [c for c in all_cells if not c["cell"].get("train_seed")]
     if not cells:
         raise ConfigError("no cell with the default training seed to summarise")
-    tables = {k: concat([UnitTable.from_dict(c["units"][k]) for c in cells])
-              for k in FRAME_SETS}
+    # the tracked: sets join where every cell has them (cells written before them lack them)
+    keys = list(FRAME_SETS) + [k for k in cells[0]["units"] if k not in FRAME_SETS
+                               and all(k in c["units"] for c in cells)]
+    tables = {k: concat([UnitTable.from_dict(c["units"][k]) for c in cells]) for k in keys}
     n_frames = float(sum(sum(c["n_frames"].values()) for c in cells))
     names = list(tables["own"].methods)
     methods = {n: _method_summary(tables, n, n_frames) for n in names}
@@ -398,7 +400,7 @@ def summarise(cells: Sequence[Mapping[str, Any]], *, final: bool = False,
         pc = paired(tables["common"], a, metric, b, metric)
         if pc is not None:
             comparisons.append({"a": a, "b": b, "metric": metric, **pc.to_dict()})
-    claims = evaluate_claims(_scores_for_claims(methods), units=tables["common"])
+    claims = evaluate_claims(_scores_for_claims(methods), units=tables["common"], tracked=tables)
     return StudyResult(tuple(all_cells), tables, methods, tuple(comparisons), tuple(claims),
                        final, wall_time_s, tuple(notes), _training_seeds(all_cells))
 

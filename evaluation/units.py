@@ -11,6 +11,13 @@ of frames scored on that unit. Two frame sets:
   everyone's frame set to its own); every method's error is then computed on exactly these frames,
   so a method is never scored on the easy frames only.
 - ``own``: each method on its own valid frames (the all-valid-frames view of ``results.json``).
+- ``tracked:<sensor>``, one per single-sensor reference (``evo-only``, ``magnetic-only``) in the
+  comparison: the common frames on which that sensor also marks its estimate valid. A sensor that
+  tracks fewer than ``MIN_COVERAGE`` of the frames (EVO on the ``realistic`` preset, 69 %) does
+  not shrink the common frames, so on those it has no paired number; the claims that set a fused
+  method against it read this table instead, every method scored on the frames the sensor
+  tracks (the frames where it is at its best: the comparison favours the sensor, never the
+  fuser).
 
 Errors against path length (the paper's Fig. 7) enter as the mean translational / rotational RMSE
 of the anchored sub-trajectories of each length (:func:`evaluation.metrics.errors_vs_length`, run on
@@ -48,7 +55,8 @@ class ComparisonLike(Protocol):
     recordings: Mapping[str, Any]
     options: Any
 
-__all__ = ["METRICS", "MIN_COVERAGE", "FRAME_SETS", "UnitScores", "UnitTable", "unit_table",
+__all__ = ["METRICS", "MIN_COVERAGE", "FRAME_SETS", "SINGLE_SENSORS", "TRACKED", "tracked_key",
+           "frame_sets", "UnitScores", "UnitTable", "unit_table",
            "common_masks", "concat", "pooled_rmse", "pooled_length", "pooled_interval",
            "length_interval", "paired", "unit_rmse", "unit_length"]
 
@@ -58,6 +66,22 @@ METRICS = {"translation_mm": "translation_mm", "rotation_deg": "rotation_deg",
 #: A method enters the common frame set only with at least this pooled coverage.
 MIN_COVERAGE = 0.9
 FRAME_SETS = ("common", "own")
+#: The single-sensor references, each with a ``tracked:<name>`` frame set where present.
+SINGLE_SENSORS = ("evo-only", "magnetic-only")
+TRACKED = "tracked:"
+
+
+def tracked_key(sensor: str) -> str:
+    """The frame set of the common frames that ``sensor`` tracks."""
+    return TRACKED + sensor
+
+
+def frame_sets(result: ComparisonLike) -> tuple[str, ...]:
+    """The frame sets of a comparison's tables: :data:`FRAME_SETS`, then one ``tracked:`` set
+    per single-sensor reference that has scores."""
+    present = [m.name for m in result.methods
+               if m.name in SINGLE_SENSORS and m.pooled is not None]
+    return FRAME_SETS + tuple(tracked_key(n) for n in present)
 _LENGTH_METRICS = ("translation_mm", "rotation_deg")
 
 
@@ -159,15 +183,19 @@ def unit_table(result: ComparisonLike, frames: str = "common", *, seed: int | No
     ``result.dataset``, else 0). Methods without scores (failed, unavailable) are left out."""
     from .metrics import errors_vs_length
 
-    if frames not in FRAME_SETS:
-        raise ValueError(f"frames must be one of {FRAME_SETS}, got {frames!r}")
+    if frames not in frame_sets(result):
+        raise ValueError(f"frames must be one of {frame_sets(result)}, got {frames!r}")
     if seed is None:
         s = result.dataset.get("seed")
         seed = int(s) if isinstance(s, int | np.integer) else 0
     scoring = result.options.scoring
     lengths = tuple(float(x) for x in scoring.lengths_m)
     recs = list(result.recordings)
-    masks = common_masks(result) if frames == "common" else {}
+    masks = common_masks(result) if frames != "own" else {}
+    if frames.startswith(TRACKED):  # the common frames the sensor tracks
+        sensor = next(m for m in result.methods if m.name == frames[len(TRACKED):])
+        masks = {rec: (mask & sensor.scores[rec].errors.valid if rec in sensor.scores
+                       else np.zeros_like(mask)) for rec, mask in masks.items()}
     methods: dict[str, UnitScores] = {}
     for m in result.methods:
         if m.pooled is None:
@@ -181,14 +209,14 @@ def unit_table(result: ComparisonLike, frames: str = "common", *, seed: int | No
             sc = m.scores.get(rec)
             if sc is None:
                 continue
-            valid = sc.errors.valid & masks[rec] if frames == "common" else sc.errors.valid
+            valid = sc.errors.valid & masks[rec] if frames != "own" else sc.errors.valid
             n[u] = int(valid.sum())
             for k, attr in METRICS.items():
                 e = getattr(sc.errors, attr)
                 if e is not None:
                     sums[k][u] = float(np.sum(np.square(e[valid]))) if n[u] else 0.0
             le = sc.lengths
-            if frames == "common":  # the same sub-trajectory rule, started on common frames only
+            if frames != "own":  # the same sub-trajectory rule, started on its frames only
                 est = replace(m.estimates[rec], valid=valid)
                 le = errors_vs_length(est, result.recordings[rec].gt, lengths, scoring.length_step)
             l_cnt[u] = le.count

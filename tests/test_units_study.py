@@ -150,9 +150,50 @@ def test_common_frames_are_shared_and_own_frames_match_the_pooled_scores(smoke_r
 
 def test_results_json_carries_units_and_statistical_claims(smoke_result) -> None:
     d = smoke_result.to_dict()
-    assert set(d["units"]) == {"common", "own"}
+    assert set(d["units"]) == {"common", "own", "tracked:evo-only", "tracked:magnetic-only"}
     t = UnitTable.from_dict(d["units"]["common"])
     assert set(t.methods) == {"evo-only", "magnetic-only", "ekf"}
+
+
+def test_tracked_frames_are_the_common_frames_a_sensor_tracks(smoke_result) -> None:
+    """On smoke EVO alone takes part (coverage >= 90 %), so the common frames are within those
+    it tracks: its tracked table, built by another mask, must equal the common one, method by
+    method and metric by metric."""
+    common = unit_table(smoke_result, "common")
+    tracked = unit_table(smoke_result, "tracked:evo-only")
+    assert set(tracked.methods) == set(common.methods)
+    for name in tracked.methods:
+        np.testing.assert_array_equal(tracked.methods[name].n, common.methods[name].n)
+        for metric in ("translation_mm", "direction_deg"):
+            assert pooled_rmse(tracked, name, metric) == pytest.approx(
+                pooled_rmse(common, name, metric), rel=1e-12)
+    with pytest.raises(ValueError, match="frames must be one of"):
+        unit_table(smoke_result, "tracked:ekf")
+
+
+def test_a_low_coverage_sensor_is_judged_on_the_frames_it_tracks() -> None:
+    """EVO alone under 90 % coverage: without its tracked table C1's checks against it lack a
+    number; with it, they are paired there (and the label says so)."""
+    deep = _scores([0.5] * 6, group="deep", calibrated=None)
+    evo = _scores([1.0, 1.1, 1.2, 1.3, 1.4, 1.5], group="single-sensor")
+    common = _table({"deep": deep, "evo-only": evo})
+    tracked = UnitTable("tracked:evo-only", common.units, common.lengths_m,
+                        {"deep": _scores([2.0] * 6, group="deep", calibrated=None),
+                         "evo-only": evo})
+    scores = [_ms("deep", "deep"), MethodScores("evo-only", "single-sensor", None, coverage=0.69)]
+    without = {c.id: c for c in evaluate_claims(scores, units=common)}["C1"]
+    assert without.checks[0].passed is None and "coverage 69 % < 90 %" in without.checks[0].numbers
+    with_ = {c.id: c for c in evaluate_claims(scores, units=common,
+                                              tracked={"tracked:evo-only": tracked})}["C1"]
+    first = with_.checks[0]
+    assert "evo-only, on the 69 % of frames it tracks" in first.what
+    # paired on the tracked table (deep 2.0 there, worse than EVO), not on the common one (0.5)
+    assert first.passed is False and "better on 0/6" in first.numbers
+    # a sensor at full coverage ignores its tracked table
+    full = [_ms("deep", "deep"), MethodScores("evo-only", "single-sensor", None, coverage=1.0)]
+    c1 = {c.id: c for c in evaluate_claims(full, units=common,
+                                           tracked={"tracked:evo-only": tracked})}["C1"]
+    assert c1.checks[0].passed is True and "tracks" not in c1.checks[0].what
 
 
 def test_shipped_checkpoints_and_tests_never_touch_the_final_seeds() -> None:
