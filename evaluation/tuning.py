@@ -39,16 +39,20 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from fusionlab.errors import ConfigError
 from fusionlab.progress import ProgressFn, noop_progress
 
+if TYPE_CHECKING:
+    from .units import UnitTable
+
 __all__ = ["TUNING_FORMAT", "DEEP_SPACE", "FILTER_SPACE", "GRAPH_SPACE", "TunePlan",
            "validation_error", "suggest", "run_tuning", "write_tuning_report",
-           "check_tuning_target", "require_optuna"]
+           "check_tuning_target", "require_optuna", "JudgeCell", "TUNED_SUFFIX", "judge_cells",
+           "run_judge_cell", "judge_summary", "run_judge"]
 
 TUNING_FORMAT = "fusionlab-tuning"
 TUNING_VERSION = 1
@@ -370,6 +374,166 @@ def _summary(study: Any, optuna: Any, space: Space) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------------------------
+# the final seeds judge the best configurations against the registered ones
+# ----------------------------------------------------------------------------------------------
+#: the name a tuned configuration runs under beside its registered one
+TUNED_SUFFIX = "-tuned"
+
+
+@dataclass(frozen=True)
+class JudgeCell:
+    """One task of :func:`judge_final`: ``method`` with the search's best ``params`` (and, with
+    ``registered``, its registered configuration beside it) on ``split`` of ``preset`` at
+    ``seed``. A stored cell (:class:`evaluation.study.CellStore`)."""
+
+    preset: str
+    seed: int
+    split: str
+    method: str
+    params: tuple[tuple[str, Any], ...]
+    registered: bool = True
+
+    @property
+    def label(self) -> str:
+        return f"{self.method} on {self.preset} seed {self.seed} {self.split}"
+
+    def key_fields(self) -> dict[str, Any]:
+        return json.loads(json.dumps(asdict(self)))
+
+
+def run_judge_cell(cell: JudgeCell) -> dict[str, Any]:
+    """Fit and score the cell's configurations on its dataset's split (``compare`` with the
+    deep methods trained, or read from the checkpoint cache, as a study's cells are)."""
+    from fusionlab.registry import group_of, make_method, resolve
+
+    from .datasets import cached_preset
+    from .harness import MethodEntry, compare
+    from .results import CompareOptions, DeepPolicy
+
+    t0 = time.perf_counter()
+    spec, calibrated = resolve(cell.method)
+    group = group_of(cell.method)
+    mode = calibrated if spec.has_uncalibrated else None
+    tuned = make_method(cell.method, dict(cell.params))
+    entries = [MethodEntry.from_fuser(tuned, cell.method + TUNED_SUFFIX, group=group,
+                                      calibrated=mode)]
+    if cell.registered:
+        entries.append(MethodEntry.from_registry(cell.method))
+    cached = cached_preset(cell.preset, cell.seed)
+    result = compare(cached.path, entries, cell.split, workers=1,
+                     options=CompareOptions(deep=DeepPolicy.AUTO))
+    tables = result.unit_tables()
+    return {"cell": cell.key_fields(), "fingerprint": result.dataset.get("fingerprint"),
+            "methods": {m.name: {"status": m.status.value, "error": m.error,
+                                 **({"training": dict(m.training)} if m.training else {})}
+                        for m in result.methods},
+            "units": {k: tables[k].to_dict() for k in ("common", "own")},
+            "wall_time_s": time.perf_counter() - t0}
+
+
+def judge_cells(d: Mapping[str, Any], seeds: Sequence[int], *,
+                skip_registered: Sequence[str] = ()) -> list[JudgeCell]:
+    """One cell per (tuned method with a best trial, seed); ``skip_registered``: methods whose
+    registered configuration is not run again (its numbers come from an earlier study)."""
+    plan = d["plan"]
+    cells = []
+    for name, m in d["methods"].items():
+        if m.get("best") is None:
+            continue
+        params = tuple(sorted(m["best"]["params"].items()))
+        for seed in seeds:
+            cells.append(JudgeCell(plan["preset"], int(seed), plan["split"], name, params,
+                                   registered=name not in skip_registered))
+    return cells
+
+
+def _aligned(tables: Sequence[UnitTable]) -> UnitTable:
+    """One table of every method of ``tables`` on the units they all hold (in the first one's
+    order): for a paired test across tables of the same units."""
+    from .units import UnitScores, UnitTable
+
+    units = [u for u in tables[0].units if all(u in t.units for t in tables[1:])]
+    methods: dict[str, UnitScores] = {}
+    for t in tables:
+        index = np.array([t.units.index(u) for u in units], dtype=np.int64)
+        for name, sc in t.methods.items():
+            methods[name] = UnitScores(
+                sc.group, sc.calibrated, sc.dof, sc.n[index],
+                {k: v[index] for k, v in sc.sum_sq.items()},
+                {k: v[index] for k, v in sc.length_sum.items()}, sc.length_count[index])
+    return UnitTable(tables[0].frames, tuple(units), tables[0].lengths_m, methods)
+
+
+def judge_summary(results: Sequence[Mapping[str, Any]], *,
+                  earlier: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Per method: the registered and the tuned configuration's pooled RMSE (own frames, 95 %
+    cluster-bootstrap interval over seeds and recordings) and the paired ratio tuned /
+    registered with its Wilcoxon test. A method whose registered configuration was not run
+    takes it from ``earlier`` (a study's ``results.json`` on the same seeds: its ``own`` units,
+    the datasets' fingerprints checked)."""
+    from .study import interval_dict
+    from .units import UnitTable, concat, paired, pooled_interval
+
+    by_method: dict[str, list[Mapping[str, Any]]] = {}
+    for r in results:
+        by_method.setdefault(r["cell"]["method"], []).append(r)
+    out: dict[str, Any] = {}
+    for name, rs in by_method.items():
+        tuned = name + TUNED_SUFFIX
+        own = concat([UnitTable.from_dict(r["units"]["own"]) for r in rs])
+        source = "this run"
+        if not all(r["cell"]["registered"] for r in rs):
+            if earlier is None or name not in earlier.get("units", {}).get("own", {}).get(
+                    "methods", {}):
+                raise ConfigError(f"the registered {name} was not run and no earlier study "
+                                  "holds it")
+            prints = {int(c["cell"]["seed"]): c.get("fingerprint")
+                      for c in earlier.get("cells", []) if not c["cell"].get("train_seed")}
+            for r in rs:
+                seed = int(r["cell"]["seed"])
+                if prints.get(seed) != r.get("fingerprint"):
+                    raise ConfigError(f"seed {seed}: the earlier study's dataset "
+                                      f"{prints.get(seed)} is not this run's "
+                                      f"{r.get('fingerprint')}")
+            own = _aligned([own, UnitTable.from_dict(earlier["units"]["own"])])
+            source = "earlier study"
+        row: dict[str, Any] = {"registered_from": source,
+                               "seeds": sorted({int(r["cell"]["seed"]) for r in rs})}
+        for metric in ("translation_mm", "rotation_deg"):
+            pc = paired(own, tuned, metric, name)
+            row[metric] = {"registered": interval_dict(pooled_interval(own, name, metric)),
+                           "tuned": interval_dict(pooled_interval(own, tuned, metric)),
+                           "paired": None if pc is None else pc.to_dict()}
+        row["training"] = {r["cell"]["seed"]: r["methods"].get(tuned, {}).get("training")
+                           for r in rs if r["methods"].get(tuned, {}).get("training")}
+        out[name] = row
+    return out
+
+
+def run_judge(d: Mapping[str, Any], seeds: Sequence[int], *, backend: str = "ray",
+              workers: int | None = None, store_dir: str | os.PathLike[str] | None = None,
+              reuse: Sequence[str] = (), earlier: Mapping[str, Any] | None = None,
+              progress: ProgressFn = noop_progress) -> dict[str, Any]:
+    """:func:`judge_cells` on ``seeds``, run as a study's cells are (Ray or serial; stored in
+    ``store_dir`` and resumed from it), then :func:`judge_summary`. ``reuse``: methods whose
+    registered configuration is read from ``earlier`` instead of being run again."""
+    from .study import CellStore, run_stored
+
+    if reuse and earlier is None:
+        raise ConfigError("reusing registered results needs the earlier study's results.json")
+    cells = judge_cells(d, seeds, skip_registered=reuse)
+    if not cells:
+        raise ConfigError("no method of the search has a complete trial to judge")
+    t0 = time.perf_counter()
+    results = run_stored(run_judge_cell, cells, backend=backend, workers=workers,
+                         progress=progress, noun="judge cells",
+                         store=CellStore(store_dir) if store_dir is not None else None)
+    return {"seeds": sorted({int(s) for s in seeds}), "reused": sorted(reuse),
+            "methods": judge_summary(results, earlier=earlier),
+            "wall_time_s": time.perf_counter() - t0}
+
+
+# ----------------------------------------------------------------------------------------------
 # report
 # ----------------------------------------------------------------------------------------------
 def render_tuning(d: Mapping[str, Any], figure: str | None, command: str) -> str:
@@ -401,7 +565,39 @@ def render_tuning(d: Mapping[str, Any], figure: str | None, command: str) -> str
     lines += ["", "The registered configurations are not changed by this report: adopting a "
               "best configuration is a change of the variant's config in code (and, for a deep "
               "method, of its shipped checkpoint), judged on the final seeds.", ""]
+    final = d.get("final")
+    if final:
+        lines += _render_judge(final)
     return "\n".join(lines)
+
+
+def _render_judge(final: Mapping[str, Any]) -> list[str]:
+    def iv(x: Mapping[str, Any] | None) -> str:
+        return "–" if not x else f"{x['value']:.3g} [{x['low']:.3g}, {x['high']:.3g}]"
+
+    seeds = ", ".join(str(s) for s in final["seeds"])
+    lines = ["## The final seeds judge", "",
+             f"Each best configuration (a deep one trained with the registered epoch budget and "
+             f"patience, not the trials') against the registered one on the test parts of the "
+             f"final seeds {seeds}, every method on its own valid frames; pooled RMSE with the "
+             "95 % cluster-bootstrap interval (seeds, then recordings), and the paired ratio "
+             "tuned / registered per recording with its two-sided Wilcoxon p. "
+             + (f"The registered {', '.join(final['reused'])} is read from an earlier study on "
+                "the same datasets (fingerprints checked), not run again. " if final["reused"]
+                else "")
+             + f"{final['wall_time_s']:.0f} s.", "",
+             "| method | T mm registered | T mm tuned | T ratio (p) | R deg registered "
+             "| R deg tuned | R ratio (p) |", "|---|---|---|---|---|---|---|"]
+    for name, m in final["methods"].items():
+        cols = []
+        for metric in ("translation_mm", "rotation_deg"):
+            x = m[metric]
+            pc = x["paired"]
+            ratio = "–" if pc is None else (f"{pc['ratio']['value']:.2f} [{pc['ratio']['low']:.2f}"
+                                            f", {pc['ratio']['high']:.2f}] ({pc['p_value']:.2g})")
+            cols += [iv(x["registered"]), iv(x["tuned"]), ratio]
+        lines.append(f"| {name} | " + " | ".join(cols) + " |")
+    return lines + [""]
 
 
 def plot_tuning(d: Mapping[str, Any], path: Path) -> None:

@@ -46,6 +46,21 @@ def tune_command(
         bool, typer.Option(help="Refresh an existing tuning report there (only its own "
                                 "files).")
     ] = False,
+    judge_final: Annotated[
+        bool, typer.Option(help="After the search, judge each best configuration against the "
+                                "registered one on the final seeds' test parts (the only "
+                                "look at them; stored and resumed in <journal-dir>/judge).")
+    ] = False,
+    judge_reuse: Annotated[
+        str, typer.Option(help="Methods whose registered configuration is read from "
+                               "--judge-earlier instead of being run again, comma-separated.")
+    ] = "",
+    judge_earlier: Annotated[
+        Path | None, typer.Option(help="An earlier final-seed study's results.json (for "
+                                       "--judge-reuse).")
+    ] = None,
+    backend: Annotated[str, typer.Option(help="The judge's backend: ray or serial.")] = "ray",
+    workers: Annotated[int | None, typer.Option(help="The judge's worker processes.")] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Matched tuning budget: the same number of Optuna trials per method on the validation
@@ -63,11 +78,29 @@ def tune_command(
     plan = TU.TunePlan(methods=tuple(parse_methods(methods) or ()), trials=trials,
                        preset=preset, seed=seed, split=split, epochs=epochs, patience=patience,
                        rotation_weight=rotation_weight, sampler_seed=sampler_seed)
+    reuse = tuple(parse_methods(judge_reuse) or ()) if judge_reuse else ()
+    earlier = None
+    if judge_earlier is not None:
+        import json
+
+        try:
+            earlier = json.loads(Path(judge_earlier).read_text())
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"--judge-earlier {judge_earlier}: not a readable results.json "
+                              f"({e})") from None
+    if reuse and not judge_final:
+        raise ConfigError("--judge-reuse needs --judge-final")
     TU.require_optuna()
     TU.check_tuning_target(out, force=force)
+    journal = journal_dir if journal_dir is not None else cache_dir() / "tuning"
     with progress_bar("tune", disable=quiet) as bar:
-        d = TU.run_tuning(plan, journal_dir if journal_dir is not None
-                          else cache_dir() / "tuning", progress=bar)
+        d = TU.run_tuning(plan, journal, progress=bar)
+        if judge_final:
+            from evaluation.study import FINAL_SEEDS
+
+            d["final"] = TU.run_judge(d, FINAL_SEEDS, backend=backend, workers=workers,
+                                      store_dir=Path(journal) / "judge", reuse=reuse,
+                                      earlier=earlier, progress=bar)
     report = TU.write_tuning_report(d, out, force=force,
                                     command="fusionlab tune " + " ".join(_argv()))
     for name, m in d["methods"].items():

@@ -97,3 +97,42 @@ def test_parallel_processes_share_the_cap_and_the_registered_value(tmp_path, mon
     assert again["methods"]["ekf"]["n_trials"] == 2  # the cap: no trial beyond the budget
     assert again["methods"]["ekf"]["registered"] == first["methods"]["ekf"]["registered"]
     assert not (journal / f"{name}.registered.lock").exists()
+
+
+def _search_with_best(params: dict) -> dict:
+    """A search summary (as :func:`run_tuning` returns it) whose ekf's best trial is ``params``."""
+    return {"plan": {"preset": "smoke", "split": "paper"},
+            "methods": {"ekf": {"best": {"params": params}}}}
+
+
+def test_the_judge_cross_checks_two_paths_to_the_registered_numbers(tmp_path) -> None:
+    """A 'best' configuration equal to the registered one scores as the registered one: run
+    beside it (ratio exactly 1), and read from an earlier study of the same datasets (the units
+    aligned by seed and recording, ratio exactly 1 again); another configuration moves the
+    ratio; a study of other data is refused."""
+    from evaluation.study import StudyCell, run_study
+    from evaluation.tuning import JudgeCell, judge_summary, run_judge, run_judge_cell
+
+    same = _search_with_best({"evo_noise_scale": 1.0, "mag_pos_noise_scale": 3.0,
+                              "mag_axis_noise_scale": 2.5, "gate_probability": 0.999})
+    d = run_judge(same, (0, 1), backend="serial", store_dir=tmp_path / "judge")
+    row = d["methods"]["ekf"]
+    assert row["seeds"] == [0, 1] and row["registered_from"] == "this run"
+    t = row["translation_mm"]
+    assert t["tuned"]["value"] == pytest.approx(t["registered"]["value"], rel=1e-12)
+    assert t["paired"]["ratio"]["value"] == pytest.approx(1.0, abs=1e-12)
+    earlier = run_study([StudyCell("smoke", s, "paper", ("ekf",)) for s in (0, 1)],
+                        backend="serial").to_dict()
+    reused = run_judge(same, (0, 1), backend="serial", reuse=("ekf",), earlier=earlier)
+    r = reused["methods"]["ekf"]
+    assert r["registered_from"] == "earlier study"
+    assert r["translation_mm"]["registered"]["value"] == pytest.approx(
+        t["registered"]["value"], rel=1e-12)
+    assert r["translation_mm"]["paired"]["ratio"]["value"] == pytest.approx(1.0, abs=1e-12)
+    other = run_judge_cell(JudgeCell("smoke", 0, "paper", "ekf",
+                                     (("evo_noise_scale", 5.0),), registered=True))
+    moved = judge_summary([other])["ekf"]["translation_mm"]
+    assert moved["tuned"]["value"] != pytest.approx(moved["registered"]["value"], rel=1e-3)
+    wrong = dict(earlier, cells=[{**c, "fingerprint": "0" * 16} for c in earlier["cells"]])
+    with pytest.raises(ConfigError, match="not this run's"):
+        run_judge(same, (0, 1), backend="serial", reuse=("ekf",), earlier=wrong)
