@@ -27,7 +27,8 @@ computed once, by whichever process takes its lock, and kept in the study).
 What this does not do: it does not change the registered configurations. Adopting a tuned one
 means changing the variant's config in code and retraining its shipped checkpoint; the report
 gives the best configuration and its validation value beside the registered configuration's,
-and the final seeds judge the two (``fusionlab study --seeds final``).
+and, with ``--judge-final``, the final seeds judge the two (:func:`run_judge`: the only look at
+the final seeds, after the choice).
 """
 
 from __future__ import annotations
@@ -549,8 +550,9 @@ def render_tuning(d: Mapping[str, Any], figure: str | None, command: str) -> str
              + (f" in {d['wall_time_s']:.0f} s" if d.get("wall_time_s") else "") + ".", ""]
     if figure:
         lines += [f"![trial values]({figure})", ""]
-    lines += ["| method | trials (complete / pruned) | registered config: value (T mm, R deg) "
-              "| best trial: value (T mm, R deg) | best parameters |", "|---|---|---|---|---|"]
+    lines += ["| method | trials (complete / pruned) | registered config when searched: value "
+              "(T mm, R deg) | best trial: value (T mm, R deg) | best parameters |",
+              "|---|---|---|---|---|"]
     for name, m in d["methods"].items():
         reg = m["registered"]
         b = m["best"]
@@ -562,9 +564,11 @@ def render_tuning(d: Mapping[str, Any], figure: str | None, command: str) -> str
         lines.append(f"| {name} | {m['n_trials']} ({m['n_complete']} / {m['n_pruned']}) | "
                      f"{reg['value']:.3g} ({reg['val_trans_rmse_mm']:.3g}, "
                      f"{reg['val_rot_rmse_deg']:.3g}) | {best} | {params} |")
-    lines += ["", "The registered configurations are not changed by this report: adopting a "
-              "best configuration is a change of the variant's config in code (and, for a deep "
-              "method, of its shipped checkpoint), judged on the final seeds.", ""]
+    lines += ["", "The registered configuration's value is kept in the search's journal from "
+              "when the search ran (a later change of the registered configuration does not "
+              "rewrite it). This report changes no configuration: adopting a best one is a "
+              "change in code (``fusionlab.registry.TUNED``, a deep variant's config and its "
+              "shipped checkpoint).", ""]
     final = d.get("final")
     if final:
         lines += _render_judge(final)

@@ -13,11 +13,17 @@ have no modes: they fit no calibration and estimate it with the pose from the de
 ``graph-batch-tight``, group ``classical-tight``) update on the 64 raw Hall readings
 (docs/conventions.md, "Tightly coupled fusion"); they are *opt-in*: named with ``--methods``,
 never in the default method list (:func:`method_names`).
+
+A spec's ``config`` holds the options its registered configuration sets over its class's
+defaults: for ``graph-batch`` (every mode), the noise multipliers and robust kernel ``fusionlab
+tune`` chose on the validation parts (:data:`TUNED`, ``reports/tuning/``); a caller's options go
+over them, and a config object passed whole is used as it is.
 """
 
 from __future__ import annotations
 
 import importlib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +57,23 @@ class MethodSpec:
     has_unanchored: bool = False
     #: whether ``fusionlab compare`` runs it when no methods are named (False: only by name)
     in_default: bool = True
+    #: the registered configuration's options over the class defaults, as (name, value) pairs
+    config: tuple[tuple[str, Any], ...] = ()
+
+
+#: The registered options of ``graph-batch`` over its class defaults: the best trial (18) of
+#: ``fusionlab tune`` (20 seeded TPE trials per method, benchmark development seed 0, the paper
+#: split's validation parts only; ``reports/tuning/``, where the final seeds judge it against the
+#: former hand-picked values, the class defaults). The search's best ``ekf`` trial was not
+#: adopted: it failed the project's acceptance tests on the smoke preset (under silent EVO jumps
+#: 6.2x its clean error against the 1.5x aim, ``tests/test_faults.py``; without the initial pose
+#: 19 deg of roll against 10, ``tests/test_units_study.py``), so ``ekf`` keeps its class defaults.
+TUNED: dict[str, tuple[tuple[str, Any], ...]] = {
+    "graph-batch": (("evo_sigma_scale", 0.6483949201547563),
+                    ("mag_pos_sigma_scale", 2.949746045938426),
+                    ("mag_axis_sigma_scale", 4.397844140065314),
+                    ("robust_k", 2.0542540214752956)),
+}
 
 
 METHODS: dict[str, MethodSpec] = {
@@ -67,7 +90,7 @@ METHODS: dict[str, MethodSpec] = {
         MethodSpec("ukf", "baselines.filters:UKF", "manifold-aware UKF on SE(3) (filterpy)", True),
         MethodSpec("graph-batch", "baselines.graph:GraphBatch",
                    "GTSAM factor graph, Levenberg-Marquardt batch smoother", True,
-                   has_unanchored=True),
+                   has_unanchored=True, config=TUNED["graph-batch"]),
         MethodSpec("graph-isam2", "baselines.graph:GraphISAM2",
                    "GTSAM factor graph, causal iSAM2", True, has_unanchored=True),
         MethodSpec("ekf-selfcal", "baselines.filters:EKFSelfCal",
@@ -154,6 +177,8 @@ def make_method(name: str, config: Any = None, **kwargs: Any) -> Fuser:
     cls = getattr(module, cls_name)
     if spec.has_uncalibrated:
         kwargs.setdefault("calibrated", calibrated)
+    if spec.config and (config is None or isinstance(config, Mapping)):
+        config = {**dict(spec.config), **dict(config or {})}
     fuser = cls(config, **kwargs)
     fuser.name = name
     if not anchored:

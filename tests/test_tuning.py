@@ -113,8 +113,9 @@ def test_the_judge_cross_checks_two_paths_to_the_registered_numbers(tmp_path) ->
     from evaluation.study import StudyCell, run_study
     from evaluation.tuning import JudgeCell, judge_summary, run_judge, run_judge_cell
 
-    same = _search_with_best({"evo_noise_scale": 1.0, "mag_pos_noise_scale": 3.0,
-                              "mag_axis_noise_scale": 2.5, "gate_probability": 0.999})
+    from fusionlab.registry import METHODS
+
+    same = _search_with_best(dict(METHODS["ekf"].config))  # the registered configuration
     d = run_judge(same, (0, 1), backend="serial", store_dir=tmp_path / "judge")
     row = d["methods"]["ekf"]
     assert row["seeds"] == [0, 1] and row["registered_from"] == "this run"
