@@ -112,7 +112,6 @@ def test_the_judge_cross_checks_two_paths_to_the_registered_numbers(tmp_path) ->
     ratio; a study of other data is refused."""
     from evaluation.study import StudyCell, run_study
     from evaluation.tuning import JudgeCell, judge_summary, run_judge, run_judge_cell
-
     from fusionlab.registry import METHODS
 
     same = _search_with_best(dict(METHODS["ekf"].config))  # the registered configuration
