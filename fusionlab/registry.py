@@ -15,9 +15,9 @@ have no modes: they fit no calibration and estimate it with the pose from the de
 never in the default method list (:func:`method_names`).
 
 A spec's ``config`` holds the options its registered configuration sets over its class's
-defaults: for ``graph-batch`` (every mode), the noise multipliers and robust kernel ``fusionlab
-tune`` chose on the validation parts (:data:`TUNED`, ``reports/tuning/``); a caller's options go
-over them, and a config object passed whole is used as it is.
+defaults (:data:`TUNED`; none at present: why the search's classical choices were not adopted is
+said there); a caller's options go over them, and a config object passed whole is used as it
+is.
 """
 
 from __future__ import annotations
@@ -61,19 +61,16 @@ class MethodSpec:
     config: tuple[tuple[str, Any], ...] = ()
 
 
-#: The registered options of ``graph-batch`` over its class defaults: the best trial (18) of
-#: ``fusionlab tune`` (20 seeded TPE trials per method, benchmark development seed 0, the paper
-#: split's validation parts only; ``reports/tuning/``, where the final seeds judge it against the
-#: former hand-picked values, the class defaults). The search's best ``ekf`` trial was not
-#: adopted: it failed the project's acceptance tests on the smoke preset (under silent EVO jumps
-#: 6.2x its clean error against the 1.5x aim, ``tests/test_faults.py``; without the initial pose
-#: 19 deg of roll against 10, ``tests/test_units_study.py``), so ``ekf`` keeps its class defaults.
-TUNED: dict[str, tuple[tuple[str, Any], ...]] = {
-    "graph-batch": (("evo_sigma_scale", 0.6483949201547563),
-                    ("mag_pos_sigma_scale", 2.949746045938426),
-                    ("mag_axis_sigma_scale", 4.397844140065314),
-                    ("robust_k", 2.0542540214752956)),
-}
+#: Registered options over the class defaults, by method (none at present). ``fusionlab tune``'s
+#: best trials for ``ekf`` and ``graph-batch`` (20 seeded TPE trials each, benchmark development
+#: seed 0's validation parts; ``reports/tuning/``) were not adopted. ``ekf``'s failed the smoke
+#: preset's acceptance tests (6.2x its clean error under silent EVO jumps against the 1.5x aim,
+#: ``tests/test_faults.py``; 19 deg of roll without the initial pose against 10,
+#: ``tests/test_units_study.py``). ``graph-batch``'s (EVO 0.648, position 2.95, axis 4.40, robust
+#: k 2.05) raised the ``realistic`` preset's development seed 0 from 2.56 to 4.04 mm on the common
+#: frames: multipliers that scale the noise fitted on each dataset must serve every preset, and a
+#: search on the benchmark alone cannot choose them (docs/conventions.md, "Tuned configurations").
+TUNED: dict[str, tuple[tuple[str, Any], ...]] = {}
 
 
 METHODS: dict[str, MethodSpec] = {
@@ -90,7 +87,7 @@ METHODS: dict[str, MethodSpec] = {
         MethodSpec("ukf", "baselines.filters:UKF", "manifold-aware UKF on SE(3) (filterpy)", True),
         MethodSpec("graph-batch", "baselines.graph:GraphBatch",
                    "GTSAM factor graph, Levenberg-Marquardt batch smoother", True,
-                   has_unanchored=True, config=TUNED["graph-batch"]),
+                   has_unanchored=True),
         MethodSpec("graph-isam2", "baselines.graph:GraphISAM2",
                    "GTSAM factor graph, causal iSAM2", True, has_unanchored=True),
         MethodSpec("ekf-selfcal", "baselines.filters:EKFSelfCal",
