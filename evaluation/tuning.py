@@ -567,7 +567,7 @@ def render_tuning(d: Mapping[str, Any], figure: str | None, command: str) -> str
     lines += ["", "The registered configuration's value is kept in the search's journal from "
               "when the search ran (a later change of the registered configuration does not "
               "rewrite it). This report changes no configuration: adopting a best one is a "
-              "change in code (``fusionlab.registry.TUNED``, a deep variant's config and its "
+              "change in code (a fuser's config defaults, or a deep variant's config and its "
               "shipped checkpoint).", ""]
     final = d.get("final")
     if final:

@@ -13,17 +13,11 @@ have no modes: they fit no calibration and estimate it with the pose from the de
 ``graph-batch-tight``, group ``classical-tight``) update on the 64 raw Hall readings
 (docs/conventions.md, "Tightly coupled fusion"); they are *opt-in*: named with ``--methods``,
 never in the default method list (:func:`method_names`).
-
-A spec's ``config`` holds the options its registered configuration sets over its class's
-defaults (:data:`TUNED`; none at present: why the search's classical choices were not adopted is
-said there); a caller's options go over them, and a config object passed whole is used as it
-is.
 """
 
 from __future__ import annotations
 
 import importlib
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -57,20 +51,6 @@ class MethodSpec:
     has_unanchored: bool = False
     #: whether ``fusionlab compare`` runs it when no methods are named (False: only by name)
     in_default: bool = True
-    #: the registered configuration's options over the class defaults, as (name, value) pairs
-    config: tuple[tuple[str, Any], ...] = ()
-
-
-#: Registered options over the class defaults, by method (none at present). ``fusionlab tune``'s
-#: best trials for ``ekf`` and ``graph-batch`` (20 seeded TPE trials each, benchmark development
-#: seed 0's validation parts; ``reports/tuning/``) were not adopted. ``ekf``'s failed the smoke
-#: preset's acceptance tests (6.2x its clean error under silent EVO jumps against the 1.5x aim,
-#: ``tests/test_faults.py``; 19 deg of roll without the initial pose against 10,
-#: ``tests/test_units_study.py``). ``graph-batch``'s (EVO 0.648, position 2.95, axis 4.40, robust
-#: k 2.05) raised the ``realistic`` preset's development seed 0 from 2.56 to 4.04 mm on the common
-#: frames: multipliers that scale the noise fitted on each dataset must serve every preset, and a
-#: search on the benchmark alone cannot choose them (docs/conventions.md, "Tuned configurations").
-TUNED: dict[str, tuple[tuple[str, Any], ...]] = {}
 
 
 METHODS: dict[str, MethodSpec] = {
@@ -174,8 +154,6 @@ def make_method(name: str, config: Any = None, **kwargs: Any) -> Fuser:
     cls = getattr(module, cls_name)
     if spec.has_uncalibrated:
         kwargs.setdefault("calibrated", calibrated)
-    if spec.config and (config is None or isinstance(config, Mapping)):
-        config = {**dict(spec.config), **dict(config or {})}
     fuser = cls(config, **kwargs)
     fuser.name = name
     if not anchored:

@@ -112,9 +112,7 @@ def test_the_judge_cross_checks_two_paths_to_the_registered_numbers(tmp_path) ->
     ratio; a study of other data is refused."""
     from evaluation.study import StudyCell, run_study
     from evaluation.tuning import JudgeCell, judge_summary, run_judge, run_judge_cell
-    from fusionlab.registry import METHODS
-
-    same = _search_with_best(dict(METHODS["ekf"].config))  # the registered configuration
+    same = _search_with_best({})  # no option over the registered configuration
     d = run_judge(same, (0, 1), backend="serial", store_dir=tmp_path / "judge")
     row = d["methods"]["ekf"]
     assert row["seeds"] == [0, 1] and row["registered_from"] == "this run"
@@ -137,20 +135,3 @@ def test_the_judge_cross_checks_two_paths_to_the_registered_numbers(tmp_path) ->
     with pytest.raises(ConfigError, match="not this run's"):
         run_judge(same, (0, 1), backend="serial", reuse=("ekf",), earlier=wrong)
 
-
-def test_a_specs_registered_options_go_under_the_callers(monkeypatch) -> None:
-    """``MethodSpec.config`` (where a tuned configuration would be registered): the registry's
-    options over the class defaults, a caller's dict over them, a config object as given."""
-    import dataclasses
-
-    import fusionlab.registry as reg
-    from baselines.filters.config import FilterConfig
-
-    spec = dataclasses.replace(reg.METHODS["ekf"], config=(("evo_noise_scale", 0.5),
-                                                           ("mag_pos_noise_scale", 2.0)))
-    monkeypatch.setitem(reg.METHODS, "ekf", spec)
-    assert reg.make_method("ekf").config.evo_noise_scale == 0.5
-    assert reg.make_method("ekf-uncalibrated").config.mag_pos_noise_scale == 2.0
-    mixed = reg.make_method("ekf", {"evo_noise_scale": 3.0}).config
-    assert (mixed.evo_noise_scale, mixed.mag_pos_noise_scale) == (3.0, 2.0)
-    assert reg.make_method("ekf", FilterConfig()).config.evo_noise_scale == 1.0
