@@ -47,7 +47,7 @@ from fusionlab.errors import ConfigError
 from fusionlab.progress import ProgressFn, noop_progress
 
 from .datasets import scaling_split_name, takes_for_sizes
-from .study import CellStore, StudyCell, run_grid
+from .study import CellStore, StudyCell, interval_dict, run_grid
 from .units import UnitTable, concat, paired, pooled_interval
 
 __all__ = ["SCALING_FORMAT", "DEFAULT_SIZES", "ScalingPlan", "epoch_budget", "scaling_cells",
@@ -167,10 +167,6 @@ def _pair_table(a: UnitTable, name: str, b: UnitTable, other: str, seed: int) ->
                               {name: a.methods[name], other: b.methods[other]}), seed)
 
 
-def _iv(iv: Any) -> dict[str, Any] | None:
-    return None if iv is None else iv.to_dict()
-
-
 def summarise_scaling(cells: Sequence[Mapping[str, Any]], plan: ScalingPlan) -> dict[str, Any]:
     """Per size and method: pooled RMSE intervals, the paired ratio to the best calibrated
     classical fuser, training time and memory; the answer per deep method."""
@@ -201,8 +197,8 @@ def summarise_scaling(cells: Sequence[Mapping[str, Any]], plan: ScalingPlan) -> 
             joined = concat([_relabel(tables[t], t) for t in seeds])
             m: dict[str, Any] = {
                 "status": main["methods"][name]["status"], "train_seeds": seeds,
-                **{k: _iv(pooled_interval(joined, name, k)) for k in _METRICS},
-                "per_seed": {str(t): {k: _iv(pooled_interval(tables[t], name, k))
+                **{k: interval_dict(pooled_interval(joined, name, k)) for k in _METRICS},
+                "per_seed": {str(t): {k: interval_dict(pooled_interval(tables[t], name, k))
                                       for k in _METRICS} for t in seeds},
                 "fit_time_s": [next(c for c in group if int(c["cell"].get("train_seed") or 0)
                                     == t)["methods"][name].get("fit_time_s") for t in seeds],
