@@ -148,21 +148,28 @@ def run_cell(cell: StudyCell) -> dict[str, Any]:
                            unseen_lab=cell.split == "unseen-lab")
     result = compare(cached.path, _entries(cell), cell.split, workers=1,
                      options=CompareOptions(deep=DeepPolicy(cell.deep)))
-    tables = result.unit_tables()
-    n_frames = {rec: len(r.frame_times) for rec, r in result.recordings.items()}
     return {
         "cell": cell.key_fields(),
+        **comparison_record(result),
+        "wall_time_s": time.perf_counter() - t0,
+        # the largest resident size of the process that ran it, this cell or one before it
+        # (Linux reports KiB)
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+
+
+def comparison_record(result: Any) -> dict[str, Any]:
+    """What a stored cell keeps of a :class:`evaluation.results.ComparisonResult`: the dataset's
+    fingerprint, each method's status (and training record), the test recordings' frame counts
+    and the unit tables (JSON-ready)."""
+    return {
         "fingerprint": result.dataset.get("fingerprint"),
         "methods": {m.name: {"status": m.status.value, "error": m.error, "group": m.group,
                              "calibrated": m.calibrated, "fit_time_s": m.fit_time_s,
                              **({"training": dict(m.training)} if m.training else {})}
                     for m in result.methods},
-        "n_frames": n_frames,
-        "units": {k: t.to_dict() for k, t in tables.items()},
-        "wall_time_s": time.perf_counter() - t0,
-        # the largest resident size of the process that ran it, this cell or one before it
-        # (Linux reports KiB)
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "n_frames": {rec: len(r.frame_times) for rec, r in result.recordings.items()},
+        "units": {k: t.to_dict() for k, t in result.unit_tables().items()},
     }
 
 

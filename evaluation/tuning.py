@@ -40,15 +40,12 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from fusionlab.errors import ConfigError
 from fusionlab.progress import ProgressFn, noop_progress
-
-if TYPE_CHECKING:
-    from .units import UnitTable
 
 __all__ = ["TUNING_FORMAT", "DEEP_SPACE", "FILTER_SPACE", "GRAPH_SPACE", "TunePlan",
            "validation_error", "suggest", "run_tuning", "write_tuning_report",
@@ -410,6 +407,7 @@ def run_judge_cell(cell: JudgeCell) -> dict[str, Any]:
     from .datasets import cached_preset
     from .harness import MethodEntry, compare
     from .results import CompareOptions, DeepPolicy
+    from .study import comparison_record
 
     t0 = time.perf_counter()
     spec, calibrated = resolve(cell.method)
@@ -423,12 +421,7 @@ def run_judge_cell(cell: JudgeCell) -> dict[str, Any]:
     cached = cached_preset(cell.preset, cell.seed)
     result = compare(cached.path, entries, cell.split, workers=1,
                      options=CompareOptions(deep=DeepPolicy.AUTO))
-    tables = result.unit_tables()
-    return {"cell": cell.key_fields(), "fingerprint": result.dataset.get("fingerprint"),
-            "methods": {m.name: {"status": m.status.value, "error": m.error,
-                                 **({"training": dict(m.training)} if m.training else {})}
-                        for m in result.methods},
-            "units": {k: tables[k].to_dict() for k in ("common", "own")},
+    return {"cell": cell.key_fields(), **comparison_record(result),
             "wall_time_s": time.perf_counter() - t0}
 
 
@@ -448,23 +441,6 @@ def judge_cells(d: Mapping[str, Any], seeds: Sequence[int], *,
     return cells
 
 
-def _aligned(tables: Sequence[UnitTable]) -> UnitTable:
-    """One table of every method of ``tables`` on the units they all hold (in the first one's
-    order): for a paired test across tables of the same units."""
-    from .units import UnitScores, UnitTable
-
-    units = [u for u in tables[0].units if all(u in t.units for t in tables[1:])]
-    methods: dict[str, UnitScores] = {}
-    for t in tables:
-        index = np.array([t.units.index(u) for u in units], dtype=np.int64)
-        for name, sc in t.methods.items():
-            methods[name] = UnitScores(
-                sc.group, sc.calibrated, sc.dof, sc.n[index],
-                {k: v[index] for k, v in sc.sum_sq.items()},
-                {k: v[index] for k, v in sc.length_sum.items()}, sc.length_count[index])
-    return UnitTable(tables[0].frames, tuple(units), tables[0].lengths_m, methods)
-
-
 def judge_summary(results: Sequence[Mapping[str, Any]], *,
                   earlier: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Per method: the registered and the tuned configuration's pooled RMSE (own frames, 95 %
@@ -473,7 +449,7 @@ def judge_summary(results: Sequence[Mapping[str, Any]], *,
     takes it from ``earlier`` (a study's ``results.json`` on the same seeds: its ``own`` units,
     the datasets' fingerprints checked)."""
     from .study import interval_dict
-    from .units import UnitTable, concat, paired, pooled_interval
+    from .units import UnitTable, align, concat, paired, pooled_interval
 
     by_method: dict[str, list[Mapping[str, Any]]] = {}
     for r in results:
@@ -496,7 +472,7 @@ def judge_summary(results: Sequence[Mapping[str, Any]], *,
                     raise ConfigError(f"seed {seed}: the earlier study's dataset "
                                       f"{prints.get(seed)} is not this run's "
                                       f"{r.get('fingerprint')}")
-            own = _aligned([own, UnitTable.from_dict(earlier["units"]["own"])])
+            own = align([own, UnitTable.from_dict(earlier["units"]["own"])])
             source = "earlier study"
         row: dict[str, Any] = {"registered_from": source,
                                "seeds": sorted({int(r["cell"]["seed"]) for r in rs})}

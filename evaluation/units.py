@@ -57,7 +57,7 @@ class ComparisonLike(Protocol):
 
 __all__ = ["METRICS", "MIN_COVERAGE", "FRAME_SETS", "SINGLE_SENSORS", "TRACKED", "tracked_key",
            "frame_sets", "UnitScores", "UnitTable", "unit_table",
-           "common_masks", "concat", "pooled_rmse", "pooled_length", "pooled_interval",
+           "common_masks", "concat", "align", "pooled_rmse", "pooled_length", "pooled_interval",
            "length_interval", "paired", "unit_rmse", "unit_length"]
 
 #: The per-frame metrics, with the field of :class:`evaluation.scoring.FrameErrors` they come from.
@@ -257,6 +257,22 @@ def concat(tables: Sequence[UnitTable]) -> UnitTable:
             {m: np.concatenate([p.length_sum[m] for p in parts]) for m in proto.length_sum},
             np.concatenate([p.length_count for p in parts]))
     return UnitTable(frames, units, lengths, out)
+
+
+def align(tables: Sequence[UnitTable]) -> UnitTable:
+    """One table of every method of ``tables`` on the units they all hold, in the first one's
+    order (tables of the same recordings from different runs, for a paired test across them; a
+    method in several tables keeps the last one's scores)."""
+    units = [u for u in tables[0].units if all(u in t.units for t in tables[1:])]
+    methods: dict[str, UnitScores] = {}
+    for t in tables:
+        index = np.array([t.units.index(u) for u in units], dtype=np.int64)
+        for name, sc in t.methods.items():
+            methods[name] = UnitScores(
+                sc.group, sc.calibrated, sc.dof, sc.n[index],
+                {k: v[index] for k, v in sc.sum_sq.items()},
+                {k: v[index] for k, v in sc.length_sum.items()}, sc.length_count[index])
+    return UnitTable(tables[0].frames, tuple(units), tables[0].lengths_m, methods)
 
 
 # ----------------------------------------------------------------------------------------------
