@@ -220,9 +220,6 @@ def _lstm(lstm: nn.LSTM, x: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tenso
             return inp.unsqueeze(1), h_out[0], c_out[0]
         return inp.unsqueeze(1), torch.cat(h_out, dim=1), torch.cat(c_out, dim=1)
     b = x.shape[0]
-    if layers == 1:
-        out, (h1, c1) = lstm(x, (h.unsqueeze(0).contiguous(), c.unsqueeze(0).contiguous()))
-        return out, h1[0], c1[0]
     h0 = h.view(b, layers, hs).transpose(0, 1).contiguous()
     c0 = c.view(b, layers, hs).transpose(0, 1).contiguous()
     out, (h1, c1) = lstm(x, (h0, c0))
