@@ -104,6 +104,7 @@ __all__ = [
     "mag_outage",
     "mag_invalid_nan",
     "resolve_mag",
+    "inject_fault_pair",
     "hall_dead_sensors",
     "hall_noisy_sensor",
     "hall_saturated_sensor",
@@ -790,29 +791,36 @@ def _splice(full: Stream, part: Stream, t_start: float, t_end: float) -> Stream:
     return concat_streams([p for p in pieces if len(p)] or [part.select(inside)])
 
 
-def inject_faults(dataset: Dataset, split: str, fault: Fault, seed: int = 0, *,
-                  flag: bool = False) -> Dataset:
+def inject_fault_pair(dataset: Dataset, split: str, fault: Fault, seed: int = 0
+                      ) -> tuple[Dataset, Dataset]:
     """``dataset`` with ``fault`` applied to every test part of ``split`` (in place in the
     full recordings, so the harness slices the faulty part exactly where it took the clean one;
-    training and validation parts are untouched; ground truth never changes).
-
-    ``flag=True``: the fault's attainable reference instead: each clean test part with the
-    samples the fault corrupts (the same draws) flagged invalid (:func:`flagged`)."""
+    training and validation parts are untouched; ground truth never changes), and the fault's
+    attainable reference: each clean test part with the samples the fault corrupts (the same
+    draws) flagged invalid (:func:`flagged`). The fault is drawn and injected once for both (an
+    array fault re-runs the solver on every changed sample)."""
     if fault.inject is None:
         raise ConfigError(f"fault '{fault.name}' is a streaming fault: see run_stream_fault")
     sp = dataset.split(split)
-    recs = dict(dataset.recordings)
+    faulty, reference = dict(dataset.recordings), dict(dataset.recordings)
     for part in sp.test:
-        full = recs[part.recording]
-        clean = full.slice_time(part.t_start, part.t_end)
+        clean = dataset.recordings[part.recording].slice_time(part.t_start, part.t_end)
         bad, corrupted = fault.inject(clean, fault_rng(seed, fault.name, part.recording))
-        if flag:
-            bad = flagged(clean, corrupted)
-        streams = {k: _splice(full.streams[k], bad.streams[k], part.t_start, part.t_end)
-                   for k in full.streams}
-        recs[part.recording] = dataclasses.replace(full, streams=streams)
-    tag = "+flagged" if flag else ""
-    return Dataset(f"{dataset.name}+{fault.name}{tag}", recs, dataset.splits, dataset.attrs)
+        for recs, rec in ((faulty, bad), (reference, flagged(clean, corrupted))):
+            full = recs[part.recording]  # a recording's earlier test parts already in it
+            streams = {k: _splice(full.streams[k], rec.streams[k], part.t_start, part.t_end)
+                       for k in full.streams}
+            recs[part.recording] = dataclasses.replace(full, streams=streams)
+    name = f"{dataset.name}+{fault.name}"
+    return (Dataset(name, faulty, dataset.splits, dataset.attrs),
+            Dataset(name + "+flagged", reference, dataset.splits, dataset.attrs))
+
+
+def inject_faults(dataset: Dataset, split: str, fault: Fault, seed: int = 0, *,
+                  flag: bool = False) -> Dataset:
+    """The faulty dataset of :func:`inject_fault_pair`, or with ``flag=True`` its attainable
+    reference."""
+    return inject_fault_pair(dataset, split, fault, seed)[1 if flag else 0]
 
 
 def _same_where_valid(a: Recording, b: Recording) -> bool:
@@ -1324,8 +1332,7 @@ def run_faults(
     cells: dict[str, dict[str, dict[str, Any]]] = {}
     for f in rec_faults:
         progress(step, total, f.name)
-        faulted = inject_faults(base, split, f, seed)
-        reference = inject_faults(base, split, f, seed, flag=True)
+        faulted, reference = inject_fault_pair(base, split, f, seed)
         if not deep:
             faulted, reference = without_streams(faulted, after), without_streams(reference,
                                                                                    after)
