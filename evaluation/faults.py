@@ -78,6 +78,9 @@ __all__ = [
     "FAULTS_FORMAT",
     "FAULTS_VERSION",
     "DEFAULT_METHODS",
+    "SMOKE_FAULTS",
+    "SMOKE_MARGIN",
+    "SMOKE_RATIOS",
     "RATIO_AIM",
     "REFERENCE_SLACK",
     "Fault",
@@ -125,6 +128,33 @@ RATIO_AIM = 1.5
 REFERENCE_SLACK = 1.1
 _RATIO_CHECKS = ("ratio_ok", "attainable_ok")
 DEFAULT_METHODS = ("evo-only", "magnetic-only", "ekf", "ukf", "graph-batch", "graph-isam2")
+#: The development check of the robustness (``tests/test_faults.py``, and a tuning trial's
+#: constraint, ``evaluation.tuning.development_checks``): translation RMSE ratios (fault / clean,
+#: smoke preset seed 0, its test parts, valid frames) of the registered configurations measured
+#: after the robustness work, and the margin a regression may use. (Before it: ekf 8.4x stuck,
+#: 16x outlier bursts, 13.6x axis flips; graph-batch 40x and graph-isam2 35x silent EVO jumps.)
+#: The graphs' evo-invalid-nan rows are those of the EVO dropout test (baselines.common.
+#: gap_continuous; before it 1.68x / 1.57x on the benchmark). graph-isam2's mag-stuck-noisy
+#: rose from 1.11 to 1.21 with the take-back of the stuck samples: on these 8 s parts the
+#: samples it takes back (from an onset estimate 0.2-0.3 s early) cost about what the stuck
+#: ones did; on the benchmark's 33-40 s parts the take-back brought 2.08x down to 1.70x.
+SMOKE_RATIOS: dict[tuple[str, str], float] = {
+    ("ekf", "mag-stuck"): 1.11, ("ekf", "mag-stuck-noisy"): 1.15,
+    ("ekf", "mag-clock-jump"): 1.04, ("ekf", "mag-outlier-bursts"): 1.04,
+    ("ekf", "mag-axis-flips"): 1.04, ("ekf", "evo-silent-jumps"): 1.48,
+    ("graph-batch", "mag-stuck"): 1.38, ("graph-batch", "mag-stuck-noisy"): 1.53,
+    ("graph-batch", "mag-clock-jump"): 1.12, ("graph-batch", "mag-outlier-bursts"): 1.18,
+    ("graph-batch", "mag-axis-flips"): 1.00, ("graph-batch", "evo-silent-jumps"): 1.13,
+    ("graph-batch", "evo-invalid-nan"): 0.84,
+    ("graph-isam2", "mag-stuck"): 1.13, ("graph-isam2", "mag-stuck-noisy"): 1.21,
+    ("graph-isam2", "mag-clock-jump"): 1.05, ("graph-isam2", "mag-outlier-bursts"): 1.07,
+    ("graph-isam2", "mag-axis-flips"): 1.00, ("graph-isam2", "evo-silent-jumps"): 1.47,
+    ("graph-isam2", "evo-invalid-nan"): 0.96,
+}
+SMOKE_MARGIN = 0.15
+#: the faults of that check
+SMOKE_FAULTS = ("mag-stuck", "mag-stuck-noisy", "mag-clock-jump", "mag-outlier-bursts",
+                "mag-axis-flips", "evo-silent-jumps", "evo-invalid-nan")
 #: faulty sensor -> healthy one (``hall``: the array's faults, which reach ``mag`` through the
 #: solver, :func:`resolve_mag`)
 SINGLE_SENSOR = {"mag": "evo-only", "evo": "magnetic-only", "hall": "evo-only"}
@@ -1209,12 +1239,14 @@ class Prefitted(Fuser):
         return getattr(self.inner, "calibration", None)
 
 
-def fit_method(name: str, dataset: Dataset, split: str) -> Fuser:
-    """A registry method fitted on ``split``'s clean training part (validation part passed to
-    a ``fit`` that accepts it), as the harness fits it."""
+def fit_method(name: str, dataset: Dataset, split: str,
+               config: Mapping[str, Any] | None = None) -> Fuser:
+    """A registry method (its options over the registered ones: ``config``) fitted on
+    ``split``'s clean training part (validation part passed to a ``fit`` that accepts it), as
+    the harness fits it."""
     from fusionlab.registry import make_method
 
-    fuser = make_method(name)
+    fuser = make_method(name, dict(config) if config else None)
     train = dataset.parts(split, "train")
     if "validation" in inspect.signature(fuser.fit).parameters:
         fuser.fit(train, validation=dataset.parts(split, "validation"))
@@ -1265,9 +1297,11 @@ def run_faults(
     stream_recordings: int = 2,
     progress: ProgressFn = noop_progress,
     dataset_info: Mapping[str, Any] | None = None,
+    configs: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> FaultResults:
     """Run ``methods`` on ``split`` of ``dataset`` clean and under each fault; see the module
-    docstring. ``stream_recordings``: how many test parts each streaming fault runs on.
+    docstring. ``stream_recordings``: how many test parts each streaming fault runs on;
+    ``configs``: a classical method's options over its registered ones (a tuning trial's).
 
     Classical and single-sensor methods are fitted once on the clean training part
     (:class:`Prefitted`) and the harness then runs them on a dataset of the test parts alone
@@ -1288,6 +1322,9 @@ def run_faults(
     rec_faults = [f for f in chosen if not f.streaming]
     str_faults = [f for f in chosen if f.streaming]
     deep = [m for m in methods if groups[m] == "deep"]
+    configs = dict(configs or {})
+    if set(configs) - set(methods) or set(configs) & set(deep):
+        raise ConfigError("configs: only for the classical methods run here")
     total = len(methods) - len(deep) + 1 + 2 * len(rec_faults) + len(str_faults)
     step = 0
     notes: list[str] = []
@@ -1297,7 +1334,7 @@ def run_faults(
             continue
         progress(step, total, f"fit {name} on the clean training part")
         try:
-            fitted[name] = fit_method(name, dataset, split)
+            fitted[name] = fit_method(name, dataset, split, configs.get(name))
         except Exception as e:  # the harness reports it as failed below
             notes.append(f"{name} could not be fitted: {type(e).__name__}: {e}".splitlines()[0])
         step += 1

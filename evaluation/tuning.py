@@ -50,7 +50,9 @@ from fusionlab.progress import ProgressFn, noop_progress
 __all__ = ["TUNING_FORMAT", "DEEP_SPACE", "FILTER_SPACE", "GRAPH_SPACE", "TunePlan",
            "validation_error", "suggest", "run_tuning", "write_tuning_report",
            "check_tuning_target", "require_optuna", "JudgeCell", "TUNED_SUFFIX", "judge_cells",
-           "run_judge_cell", "judge_summary", "run_judge"]
+           "run_judge_cell", "judge_summary", "run_judge", "development_checks", "confirm",
+           "select", "recording_errors", "recording_values", "pooled_error", "roll_recovery",
+           "ROLL_CHECKED", "CHECK_FAILED"]
 
 TUNING_FORMAT = "fusionlab-tuning"
 TUNING_VERSION = 1
@@ -139,6 +141,13 @@ class TunePlan:
     patience: int = 8
     rotation_weight: float = 1.0  #: mm per degree in the value
     sampler_seed: int = 0
+    #: a classical trial must pass the development checks (:func:`development_checks`)
+    checks: bool = True
+    #: the development datasets (preset, seed) whose validation parts confirm a candidate
+    #: (empty: adopt on the search's value alone) and the one-sided Wilcoxon level of that
+    #: confirmation (:func:`confirm`)
+    confirm_on: tuple[tuple[str, int], ...] = (("benchmark", 1), ("realistic", 0))
+    alpha: float = 0.05
 
     def __post_init__(self) -> None:
         if self.trials < 1:
@@ -154,36 +163,145 @@ class TunePlan:
         if self.seed in FINAL_SEEDS:
             raise ConfigError(f"seed {self.seed} is a final seed: no design choice may look at "
                               "it (tune on a development seed)")
+        object.__setattr__(self, "confirm_on", tuple((str(p), int(s))
+                                                     for p, s in self.confirm_on))
+        for preset, seed in self.confirm_on:
+            if seed in FINAL_SEEDS:
+                raise ConfigError(f"--confirm-on {preset}:{seed}: a final seed; confirm on "
+                                  "development seeds")
+            if (preset, seed) == (self.preset, self.seed):
+                raise ConfigError(f"--confirm-on {preset}:{seed} is the search's own dataset "
+                                  "(the confirmation is on data the search did not choose on)")
+        if not 0.0 < self.alpha < 1.0:
+            raise ConfigError(f"--alpha must be in (0, 1), got {self.alpha}")
 
 
-def validation_error(fuser: Any, recordings: Sequence[Any]) -> tuple[float, float]:
-    """Pooled translation (mm) and rotation (deg) RMSE of a fitted fuser over the valid frames
-    of ``recordings`` (validation parts), each run from its first ground-truth pose."""
+def recording_errors(fuser: Any, recordings: Sequence[Any]) -> np.ndarray:
+    """(n, 4) per recording: the sums of squared translation (mm^2) and rotation (deg^2)
+    errors over its valid frames and their counts (``sq_t, n_t, sq_r, n_r``) of a fitted
+    fuser run on each (a validation part) from its first ground-truth pose."""
     from fusionlab.geometry import Pose
 
     from .scoring import NOMINAL_M_B, frame_errors
 
-    sq_t = sq_r = 0.0
-    n_t = n_r = 0
+    rows = []
     for rec in recordings:
         start = Pose(rec.gt.positions_m[0], rec.gt.rotations[0])
         est = fuser.estimate(rec.stripped(), initial_pose=start)
         m_B = rec.truth.m_B if rec.truth is not None else NOMINAL_M_B
         fe = frame_errors(est, rec.gt, m_B)
         t = fe.translation_mm[np.isfinite(fe.translation_mm)]
-        sq_t += float(np.sum(t * t))
-        n_t += t.size
-        if fe.rotation_deg is not None:
-            r = fe.rotation_deg[np.isfinite(fe.rotation_deg)]
-            sq_r += float(np.sum(r * r))
-            n_r += r.size
+        r = (np.zeros(0) if fe.rotation_deg is None
+             else fe.rotation_deg[np.isfinite(fe.rotation_deg)])
+        rows.append((float(np.sum(t * t)), t.size, float(np.sum(r * r)), r.size))
+    return np.array(rows, dtype=float).reshape(-1, 4)
+
+
+def pooled_error(sums: np.ndarray) -> tuple[float, float]:
+    """Pooled translation (mm) and rotation (deg) RMSE of :func:`recording_errors` rows."""
+    sq_t, n_t, sq_r, n_r = np.sum(sums, axis=0) if len(sums) else (0.0, 0, 0.0, 0)
     if n_t == 0:
         raise ConfigError("no valid validation frame to score")
     return math.sqrt(sq_t / n_t), (math.sqrt(sq_r / n_r) if n_r else math.nan)
 
 
+def validation_error(fuser: Any, recordings: Sequence[Any]) -> tuple[float, float]:
+    """Pooled translation (mm) and rotation (deg) RMSE of a fitted fuser over the valid frames
+    of ``recordings`` (validation parts), each run from its first ground-truth pose."""
+    return pooled_error(recording_errors(fuser, recordings))
+
+
+def recording_values(sums: np.ndarray, weight: float) -> np.ndarray:
+    """Each recording's value ``T rms + w R rms`` (its own frames) from
+    :func:`recording_errors` rows; NaN where it has no valid frame."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.sqrt(sums[:, 0] / sums[:, 1])
+        r = np.where(sums[:, 3] > 0, np.sqrt(sums[:, 2] / np.maximum(sums[:, 3], 1)), 0.0)
+    return t + weight * r
+
+
 def _value(t_mm: float, r_deg: float, weight: float) -> float:
     return t_mm + weight * (0.0 if math.isnan(r_deg) else r_deg)
+
+
+# ----------------------------------------------------------------------------------------------
+# the development checks a classical trial must pass, and the confirmation of a candidate
+# ----------------------------------------------------------------------------------------------
+#: a tuned method -> the registry method that shares its configuration and whose recovery of roll
+#: without an anchor is checked (``tests/test_units_study.py``): the filters' defaults are one
+#: ``FilterConfig``, so adopting a tuned ``ekf`` changes ``ekf-unanchored`` too
+ROLL_CHECKED: Mapping[str, str] = {"ekf": "ekf-unanchored"}
+#: the unanchored filter's roll RMSE over the second half of each smoke test part, mean (deg)
+ROLL_LATE_MAX_DEG = 10.0
+#: a check that could not run (an exception, NaN, coverage under 90 %): its constraint value
+CHECK_FAILED = 1.0e3
+
+
+def roll_recovery(result: Any, method: str) -> tuple[list[float], list[float]]:
+    """Per test recording of a ``compare`` result: ``method``'s roll RMSE (deg) over the whole
+    part and over its second half."""
+    whole, late = [], []
+    for sc in result.method(method).scores.values():
+        r = sc.errors.roll_deg
+        whole.append(float(np.sqrt(np.nanmean(r ** 2))))
+        late.append(float(np.sqrt(np.nanmean(r[len(r) // 2:] ** 2))))
+    return whole, late
+
+
+def development_checks(method: str, params: Mapping[str, Any]) -> dict[str, float]:
+    """The checks a classical configuration (``params`` over the registered one) must pass to
+    be chosen, on the smoke preset's seed 0 (development data the suite checks the registered
+    configurations on; no benchmark part, no final seed). Each is a margin, <= 0 passed (the
+    form of Optuna's constraints):
+
+    - the fault grid of ``tests/test_faults.py`` (:data:`evaluation.faults.SMOKE_FAULTS`): each
+      fault runs without an exception or NaN at over 90 % coverage (else
+      :data:`CHECK_FAILED`); where :data:`evaluation.faults.SMOKE_RATIOS` holds the method, its
+      translation ratio stays under the registered one's plus the margin, and its RMSE under
+      the healthy sensor's alone;
+    - a filter's unanchored sibling (:data:`ROLL_CHECKED`) with the same options recovers roll
+      (``tests/test_units_study.py``): the late half's roll RMSE below the whole part's on every
+      smoke test part, under :data:`ROLL_LATE_MAX_DEG` on average, the whole over twice it."""
+    from fusionlab.registry import group_of, make_method
+
+    from .datasets import cached_preset
+    from .faults import SMOKE_FAULTS, SMOKE_MARGIN, SMOKE_RATIOS, run_faults
+    from .harness import MethodEntry, compare
+
+    cached = cached_preset("smoke", 0)
+    grid = run_faults(cached.dataset, ("evo-only", "magnetic-only", method), SMOKE_FAULTS,
+                      workers=1, configs={method: dict(params)})
+    out: dict[str, float] = {}
+    for fault in SMOKE_FAULTS:
+        c = grid.cell(fault, method)
+        ratio = c.get("translation_ratio")
+        if (c.get("status") != "ok" or c.get("n_exceptions") or c.get("n_nan")
+                or not (c.get("coverage") or 0.0) > 0.9 or ratio is None
+                or not math.isfinite(ratio)):
+            out[f"{fault}: runs"] = CHECK_FAILED
+            continue
+        bound = SMOKE_RATIOS.get((method, fault))
+        if bound is not None:
+            out[f"{fault}: ratio"] = ratio - (bound + SMOKE_MARGIN)
+            healthy = c.get("healthy_translation_rmse_mm")
+            if healthy is not None:
+                out[f"{fault}: mm over the healthy sensor"] = c["translation_rmse_mm"] - healthy
+    sibling = ROLL_CHECKED.get(method)
+    if sibling is not None:
+        entry = MethodEntry.from_fuser(make_method(sibling, dict(params)), sibling,
+                                       group=group_of(sibling))
+        whole, late = roll_recovery(compare(cached.path, [entry], workers=1), sibling)
+        out[f"{sibling}: late roll deg over {ROLL_LATE_MAX_DEG:g}"] = (
+            float(np.mean(late)) - ROLL_LATE_MAX_DEG)
+        out[f"{sibling}: late minus whole roll deg"] = max(b - a for a, b in zip(whole, late,
+                                                                                 strict=True))
+        out[f"{sibling}: twice late minus whole roll deg"] = (2.0 * float(np.mean(late))
+                                                              - float(np.mean(whole)))
+    return out
+
+
+def _passes(checks: Mapping[str, float] | None) -> bool:
+    return checks is not None and all(v <= 0.0 for v in checks.values())
 
 
 class _Parts:
@@ -244,6 +362,11 @@ def _classical_objective(method: str, plan: TunePlan, parts: _Parts, space: Spac
         trial.set_user_attr("val_trans_rmse_mm", t)
         trial.set_user_attr("val_rot_rmse_deg", r)
         trial.set_user_attr("seconds", time.perf_counter() - t0)
+        if plan.checks:
+            checks = development_checks(method, params)
+            trial.set_user_attr("checks", checks)
+            for k, v in checks.items():  # what the sampler reads (Optuna >= 5)
+                trial.set_constraint(k, float(v))
         return _value(t, r, plan.rotation_weight)
 
     return objective
@@ -263,8 +386,11 @@ def _registered_score(method: str, plan: TunePlan, parts: _Parts) -> dict[str, A
         t, r = float(info["val_trans_rmse_mm"]), float(info["val_rot_rmse_deg"])
     else:
         t, r = validation_error(make_method(method).fit(parts.train), parts.validation)
-    return {"val_trans_rmse_mm": t, "val_rot_rmse_deg": r,
-            "value": _value(t, r, plan.rotation_weight)}
+    out = {"val_trans_rmse_mm": t, "val_rot_rmse_deg": r,
+           "value": _value(t, r, plan.rotation_weight)}
+    if plan.checks and group_of(method) != "deep":
+        out["checks"] = development_checks(method, {})
+    return out
 
 
 def _registered_value(study: Any, method: str, plan: TunePlan, parts: _Parts,
@@ -321,7 +447,9 @@ def run_tuning(plan: TunePlan, journal_dir: str | os.PathLike[str], *,
     for method in plan.methods:
         space = spaces[method]
         deep = space is DEEP_SPACE
-        name = f"{method}-{key}" + (f"-e{plan.epochs}p{plan.patience}" if deep else "")
+        checked = plan.checks and not deep
+        name = f"{method}-{key}" + (f"-e{plan.epochs}p{plan.patience}" if deep else "") + (
+            "-checked" if checked else "")
         storage = JournalStorage(JournalFileBackend(str(journal_dir / f"{name}.jsonl")))
         study = optuna.create_study(
             study_name=name, storage=storage, load_if_exists=True, direction="minimize",
@@ -332,10 +460,13 @@ def run_tuning(plan: TunePlan, journal_dir: str | os.PathLike[str], *,
         objective = (_deep_objective(method, plan, parts, optuna) if deep
                      else _classical_objective(method, plan, parts, space))
 
-        def report(st: Any, trial: Any, method: str = method) -> None:
+        def report(st: Any, trial: Any, method: str = method, checked: bool = checked
+                   ) -> None:
             n = sum(t.state in finished for t in st.trials)
-            best = st.best_value if any(t.state == optuna.trial.TrialState.COMPLETE
-                                        for t in st.trials) else math.nan
+            values = [t.value for t in st.trials
+                      if t.state == optuna.trial.TrialState.COMPLETE
+                      and (not checked or _passes(t.user_attrs.get("checks")))]
+            best = min(values) if values else math.nan
             progress(n, plan.trials, f"{method}: trial {trial.number} {trial.state.name.lower()}"
                                      f" (best {best:.3g})")
 
@@ -345,29 +476,141 @@ def run_tuning(plan: TunePlan, journal_dir: str | os.PathLike[str], *,
             cap = optuna.study.MaxTrialsCallback(plan.trials, states=finished)
             study.optimize(objective, n_trials=todo, callbacks=[report, cap],
                            catch=(ValueError,))
-        out["methods"][method] = _summary(study, optuna, space)
-        out["methods"][method]["registered"] = _registered_value(
+        summary = _summary(study, optuna, space, checked)
+        summary["registered"] = _registered_value(
             study, method, plan, parts, journal_dir / f"{name}.registered.lock", progress)
+        summary["selection"] = select(method, summary, plan, progress)
+        out["methods"][method] = summary
     out["wall_time_s"] = time.perf_counter() - t0
     return out
 
 
-def _summary(study: Any, optuna: Any, space: Space) -> dict[str, Any]:
+def _confirm_one(method: str, params: Mapping[str, Any], plan: TunePlan, preset: str,
+                 seed: int, progress: ProgressFn) -> tuple[np.ndarray, np.ndarray]:
+    """The registered and the candidate configuration's :func:`recording_errors` on the
+    validation parts of ``preset`` at ``seed``, each fitted on its training part as a trial is
+    (a classical one: one calibration, the registered fit's; a deep one: both trained with the
+    trials' budget)."""
+    from fusionlab.registry import group_of, make_method
+
+    cplan = TunePlan(**{**asdict(plan), "preset": preset, "seed": seed, "methods": (method,),
+                        "confirm_on": ()})
+    parts = _Parts(cplan, progress)
+    progress(0, 1, f"{method}: confirming on {preset} seed {seed}")
+    if group_of(method) == "deep":
+        budget = {"max_epochs": plan.epochs, "patience": plan.patience, "seed": 0}
+        fusers = []
+        for opts in ({}, dict(params)):
+            f = make_method(method, {**opts, **budget})
+            f.fit_split(parts.train, parts.validation, dataset_fingerprint=parts.fingerprint,
+                        generator=parts.generator, threads=1)
+            fusers.append(f)
+    else:
+        base = make_method(method).fit(parts.train)
+        fusers = [base, make_method(method, dict(params), calibration=base.calibration)]
+    reg, cand = (recording_errors(f, parts.validation) for f in fusers)
+    return reg, cand
+
+
+def confirm(method: str, params: Mapping[str, Any], plan: TunePlan,
+            progress: ProgressFn = noop_progress) -> dict[str, Any]:
+    """The candidate ``params`` against the registered configuration on the validation parts
+    of every dataset of ``plan.confirm_on`` (development data the search did not choose on):
+    each dataset's pooled value, and each validation recording's value, paired. Confirmed when
+    the candidate's pooled value is lower on **every** dataset and the one-sided Wilcoxon
+    signed-rank test over all their recordings of ``log(candidate / registered)`` (a ratio, so
+    that a preset with larger errors does not outweigh another) gives p < ``plan.alpha``."""
+    from scipy.stats import wilcoxon
+
+    w = plan.rotation_weight
+    per: list[dict[str, Any]] = []
+    logs: list[np.ndarray] = []
+    for preset, seed in plan.confirm_on:
+        reg, cand = _confirm_one(method, params, plan, preset, seed, progress)
+        v_reg, v_cand = recording_values(reg, w), recording_values(cand, w)
+        ok = np.isfinite(v_reg) & np.isfinite(v_cand) & (v_reg > 0) & (v_cand > 0)
+        logs.append(np.log(v_cand[ok] / v_reg[ok]))
+        row: dict[str, Any] = {"preset": preset, "seed": seed, "n_recordings": int(ok.sum())}
+        for label, sums in (("registered", reg), ("candidate", cand)):
+            t, r = pooled_error(sums)
+            row[label] = {"val_trans_rmse_mm": t, "val_rot_rmse_deg": r,
+                          "value": _value(t, r, w)}
+        row["better"] = row["candidate"]["value"] < row["registered"]["value"]
+        per.append(row)
+    d = np.concatenate(logs) if logs else np.zeros(0)
+    p = float(wilcoxon(d, alternative="less").pvalue) if np.any(d != 0.0) else 1.0
+    return {"datasets": per, "n_recordings": int(d.size),
+            "recordings_better": int(np.sum(d < 0.0)), "wilcoxon_p_less": p,
+            "median_ratio": float(np.exp(np.median(d))) if d.size else math.nan,
+            "confirmed": bool(per and all(r["better"] for r in per) and p < plan.alpha)}
+
+
+def select(method: str, summary: Mapping[str, Any], plan: TunePlan,
+           progress: ProgressFn = noop_progress) -> dict[str, Any]:
+    """The search's choice (docs/conventions.md, "Tuned configurations"): the candidate is the
+    best complete trial (a classical one: of those that pass the development checks); it
+    replaces the registered configuration only when it is better on the search's validation
+    parts and :func:`confirm` confirms it on ``plan.confirm_on``; otherwise the registered
+    configuration is the choice. ``adopt``: the candidate is the choice and differs from the
+    registered configuration."""
+    from fusionlab.registry import make_method
+
+    reg = summary["registered"]
+    best = summary["best"]
+    out: dict[str, Any] = {"alpha": plan.alpha,
+                           "confirm_on": [list(x) for x in plan.confirm_on],
+                           "registered_passes": (None if "checks" not in reg
+                                                 else _passes(reg["checks"])),
+                           "confirmation": None}
+    if best is None:
+        return {**out, "choice": "registered", "adopt": False,
+                "reason": "no complete trial passes the development checks"}
+    out["candidate"] = best["number"]
+    if make_method(method, dict(best["params"])).config == make_method(method).config:
+        return {**out, "choice": "registered", "adopt": False,
+                "reason": "the candidate is the registered configuration"}
+    if not best["value"] < reg["value"]:
+        return {**out, "choice": "registered", "adopt": False,
+                "reason": "the candidate is not better on the search's validation parts"}
+    if not plan.confirm_on:
+        return {**out, "choice": "candidate", "adopt": True,
+                "reason": "better on the search's validation parts (no confirmation asked)"}
+    c = confirm(method, best["params"], plan, progress)
+    out["confirmation"] = c
+    where = ", ".join(f"{r['preset']}:{r['seed']}" for r in c["datasets"])
+    if c["confirmed"]:
+        return {**out, "choice": "candidate", "adopt": True,
+                "reason": f"confirmed on {where} (one-sided Wilcoxon p "
+                          f"{c['wilcoxon_p_less']:.2g} < {plan.alpha:g})"}
+    worse = [f"{r['preset']}:{r['seed']}" for r in c["datasets"] if not r["better"]]
+    return {**out, "choice": "registered", "adopt": False,
+            "reason": f"not confirmed on {where} (one-sided Wilcoxon p "
+                      f"{c['wilcoxon_p_less']:.2g}"
+                      + (f"; not better on {', '.join(worse)}" if worse else "") + ")"}
+
+
+def _summary(study: Any, optuna: Any, space: Space, checked: bool = False) -> dict[str, Any]:
     trials = []
     for t in study.trials:
         trials.append({"number": t.number, "state": t.state.name.lower(), "value": t.value,
                        "params": t.params, "user_attrs": t.user_attrs,
                        "seconds": (t.duration.total_seconds() if t.duration else None)})
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
-    best = min(complete, key=lambda t: t.value) if complete else None
+    eligible = [t for t in complete if _passes(t.user_attrs.get("checks"))] if checked \
+        else complete
+    best = min(eligible, key=lambda t: t.value) if eligible else None
+    best_any = min(complete, key=lambda t: t.value) if complete else None
     return {"space": {k: list(v) if not isinstance(v, tuple) else
                       [x if not isinstance(x, tuple) else list(x) for x in v]
                       for k, v in space.items()},
             "n_trials": len(trials), "n_complete": len(complete),
             "n_pruned": sum(t["state"] == "pruned" for t in trials),
+            "checked": checked, "n_passing": len(eligible) if checked else None,
             "best": None if best is None else {"number": best.number, "value": best.value,
                                                "params": best.params,
                                                "user_attrs": best.user_attrs},
+            "best_any": None if best_any is None else {"number": best_any.number,
+                                                       "value": best_any.value},
             "trials": trials}
 
 
@@ -526,8 +769,16 @@ def render_tuning(d: Mapping[str, Any], figure: str | None, command: str) -> str
              + (f" in {d['wall_time_s']:.0f} s" if d.get("wall_time_s") else "") + ".", ""]
     if figure:
         lines += [f"![trial values]({figure})", ""]
+    if plan.get("checks"):
+        lines += ["A classical trial must also pass the **development checks** on the smoke "
+                  "preset (`evaluation.tuning.development_checks`: the fault grid of "
+                  "`tests/test_faults.py` within the registered ratios' margin, and a filter's "
+                  "unanchored sibling recovering roll); its best trial among those that pass is "
+                  "the candidate. The sampler is told the checks as constraints.", ""]
     lines += ["| method | trials (complete / pruned) | registered config when searched: value "
-              "(T mm, R deg) | best trial: value (T mm, R deg) | best parameters |",
+              "(T mm, R deg) | candidate (best trial"
+              + (" passing the checks" if plan.get("checks") else "")
+              + "): value (T mm, R deg) | its parameters |",
               "|---|---|---|---|---|"]
     for name, m in d["methods"].items():
         reg = m["registered"]
@@ -537,6 +788,12 @@ def render_tuning(d: Mapping[str, Any], figure: str | None, command: str) -> str
             f"{b['user_attrs'].get('val_rot_rmse_deg', math.nan):.3g})")
         params = "–" if b is None else ", ".join(
             f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in b["params"].items())
+        if m.get("checked"):
+            best = (f"trial {b['number']}: " if b is not None else "") + best + (
+                f"; {m['n_passing']} of {m['n_complete']} pass the checks")
+            if m.get("best_any") and (b is None or m["best_any"]["number"] != b["number"]):
+                best += f" (best of all: trial {m['best_any']['number']}, " \
+                        f"{m['best_any']['value']:.3g})"
         lines.append(f"| {name} | {m['n_trials']} ({m['n_complete']} / {m['n_pruned']}) | "
                      f"{reg['value']:.3g} ({reg['val_trans_rmse_mm']:.3g}, "
                      f"{reg['val_rot_rmse_deg']:.3g}) | {best} | {params} |")
@@ -545,10 +802,48 @@ def render_tuning(d: Mapping[str, Any], figure: str | None, command: str) -> str
               "rewrite it). This report changes no configuration: adopting a best one is a "
               "change in code (a fuser's config defaults, or a deep variant's config and its "
               "shipped checkpoint).", ""]
+    if any("selection" in m for m in d["methods"].values()):
+        lines += _render_selection(d)
     final = d.get("final")
     if final:
         lines += _render_judge(final)
     return "\n".join(lines)
+
+
+def _render_selection(d: Mapping[str, Any]) -> list[str]:
+    plan = d["plan"]
+    on = ", ".join(f"`{p}` seed {s_}" for p, s_ in plan.get("confirm_on") or ())
+    lines = ["## The choice", "",
+             "The candidate replaces the registered configuration only when it is better on "
+             "the search's validation parts **and** "
+             + (f"on the validation parts of {on} (development data the search did not choose "
+                "on): better pooled on each, and per validation recording, paired, a one-sided "
+                "Wilcoxon signed-rank test of log(candidate / registered) over all of them "
+                f"at p < {plan.get('alpha', 0.05):g}" if on else "(no confirmation asked)")
+             + "; otherwise the registered configuration is the search's choice "
+             "(docs/conventions.md, \"Tuned configurations\").", "",
+             "| method | registered passes the checks | confirmation: registered -> candidate "
+             "value per dataset; recordings better / n, median ratio, p | choice | why |",
+             "|---|---|---|---|---|"]
+    for name, m in d["methods"].items():
+        sel = m.get("selection")
+        if not sel:
+            continue
+        rp = sel.get("registered_passes")
+        c = sel.get("confirmation")
+        conf = "–" if not c else ("; ".join(
+            f"{r['preset']}:{r['seed']} {r['registered']['value']:.4g} -> "
+            f"{r['candidate']['value']:.4g}" for r in c["datasets"])
+            + f"; {c['recordings_better']} / {c['n_recordings']}, "
+              f"{c['median_ratio']:.3f}, p {c['wilcoxon_p_less']:.2g}")
+        lines.append(f"| {name} | {'–' if rp is None else ('yes' if rp else '**no**')} | "
+                     f"{conf} | {sel['choice']} | {sel['reason']} |")
+    failed = {n: [k for k, v in m["registered"].get("checks", {}).items() if v > 0]
+              for n, m in d["methods"].items()}
+    for n, keys in failed.items():
+        if keys:
+            lines += ["", f"The registered {n} fails: " + "; ".join(keys) + "."]
+    return lines + [""]
 
 
 def _render_judge(final: Mapping[str, Any]) -> list[str]:
@@ -592,9 +887,14 @@ def plot_tuning(d: Mapping[str, Any], path: Path) -> None:
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
     for ax, name in zip(axes[0], names, strict=True):
         m = d["methods"][name]
-        xs = [t["number"] for t in m["trials"] if t["state"] == "complete"]
-        ys = [t["value"] for t in m["trials"] if t["state"] == "complete"]
-        ax.plot(xs, ys, "o", ms=4, label="trial")
+        done = [t for t in m["trials"] if t["state"] == "complete"]
+        ok = [t for t in done if not m.get("checked") or _passes(t["user_attrs"].get("checks"))]
+        bad = [t for t in done if t not in ok]
+        xs, ys = [t["number"] for t in ok], [t["value"] for t in ok]
+        ax.plot(xs, ys, "o", ms=4, label="trial" + (" passing the checks" if bad else ""))
+        if bad:
+            ax.plot([t["number"] for t in bad], [t["value"] for t in bad], "x", ms=5,
+                    color="tab:red", label="fails the checks")
         if ys:
             ax.plot(xs, np.minimum.accumulate(ys), "-", label="best so far")
         ax.axhline(m["registered"]["value"], color="k", ls="--", lw=1, label="registered")

@@ -34,6 +34,19 @@ def tune_command(
         float, typer.Option(help="mm per degree in the value T + w R.")
     ] = 1.0,
     sampler_seed: Annotated[int, typer.Option(help="Seed of the TPE sampler.")] = 0,
+    checks: Annotated[
+        bool, typer.Option(help="A classical trial must pass the development checks on the "
+                                "smoke preset (the fault grid, a filter's unanchored roll) to "
+                                "be the candidate; the sampler gets them as constraints.")
+    ] = True,
+    confirm_on: Annotated[
+        str, typer.Option(help="Development datasets PRESET:SEED, comma-separated, whose "
+                               "validation parts must confirm a candidate before it replaces "
+                               "the registered configuration ('' : no confirmation).")
+    ] = "benchmark:1,realistic:0",
+    alpha: Annotated[
+        float, typer.Option(help="Level of the confirmation's one-sided Wilcoxon test.")
+    ] = 0.05,
     out: Annotated[
         Path, typer.Option("--out", "-o", help="Report folder (results.json, report.md, "
                                                "trials.png).")
@@ -77,7 +90,8 @@ def tune_command(
         raise ConfigError(f"unknown preset '{preset}'; known: {', '.join(PRESETS)}")
     plan = TU.TunePlan(methods=tuple(parse_methods(methods) or ()), trials=trials,
                        preset=preset, seed=seed, split=split, epochs=epochs, patience=patience,
-                       rotation_weight=rotation_weight, sampler_seed=sampler_seed)
+                       rotation_weight=rotation_weight, sampler_seed=sampler_seed,
+                       checks=checks, confirm_on=_datasets(confirm_on), alpha=alpha)
     reuse = tuple(parse_methods(judge_reuse) or ()) if judge_reuse else ()
     earlier = None
     if judge_earlier is not None:
@@ -105,10 +119,27 @@ def tune_command(
                                     command="fusionlab tune " + " ".join(_argv()))
     for name, m in d["methods"].items():
         b = m["best"]
-        best = "none complete" if b is None else f"best {b['value']:.3g}"
+        best = "none complete" if b is None else f"candidate {b['value']:.3g}"
+        sel = m.get("selection") or {}
         typer.echo(f"{name:<26} registered {m['registered']['value']:.3g}, {best} "
-                   f"({m['n_complete']} complete, {m['n_pruned']} pruned)")
+                   f"({m['n_complete']} complete, {m['n_pruned']} pruned): "
+                   f"{sel.get('choice', '?')} ({sel.get('reason', '')})")
     typer.echo(f"wrote {report} in {d['wall_time_s']:.0f} s")
+
+
+def _datasets(text: str) -> tuple[tuple[str, int], ...]:
+    """``preset:seed,...`` as pairs; a ConfigError naming the bad item."""
+    from fusionlab.errors import ConfigError
+    from fusionlab.sim import PRESETS
+
+    out = []
+    for item in (x.strip() for x in text.split(",") if x.strip()):
+        preset, _, seed = item.partition(":")
+        if preset not in PRESETS or not seed.strip().lstrip("-").isdigit():
+            raise ConfigError(f"--confirm-on: '{item}' is not PRESET:SEED with a known preset "
+                              f"({', '.join(PRESETS)})")
+        out.append((preset, int(seed)))
+    return tuple(out)
 
 
 def _argv() -> list[str]:

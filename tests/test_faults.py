@@ -275,31 +275,12 @@ def test_attainable_aim_rule() -> None:
 
 # --- the estimators under the faults ----------------------------------------------------------
 
-#: Translation RMSE ratios (fault / clean, smoke test parts, valid frames) measured after the
-#: robustness work, and the margin a regression may use. (Before it: ekf 8.4x stuck, 16x
-#: outlier bursts, 13.6x axis flips; graph-batch 40x and graph-isam2 35x silent EVO jumps.)
-#: The graphs' evo-invalid-nan rows are those of the EVO dropout test (baselines.common.
-#: gap_continuous; before it 1.68x / 1.57x on the benchmark). graph-isam2's mag-stuck-noisy
-#: rose from 1.11 to 1.21 with the take-back of the stuck samples: on these 8 s parts the
-#: samples it takes back (from an onset estimate 0.2-0.3 s early) cost about what the stuck
-#: ones did; on the benchmark's 33-40 s parts the take-back brought 2.08x down to 1.70x.
-MEASURED = {
-    ("ekf", "mag-stuck"): 1.11, ("ekf", "mag-stuck-noisy"): 1.15,
-    ("ekf", "mag-clock-jump"): 1.04, ("ekf", "mag-outlier-bursts"): 1.04,
-    ("ekf", "mag-axis-flips"): 1.04, ("ekf", "evo-silent-jumps"): 1.48,
-    ("graph-batch", "mag-stuck"): 1.38, ("graph-batch", "mag-stuck-noisy"): 1.53,
-    ("graph-batch", "mag-clock-jump"): 1.12, ("graph-batch", "mag-outlier-bursts"): 1.18,
-    ("graph-batch", "mag-axis-flips"): 1.00, ("graph-batch", "evo-silent-jumps"): 1.13,
-    ("graph-batch", "evo-invalid-nan"): 0.84,
-    ("graph-isam2", "mag-stuck"): 1.13, ("graph-isam2", "mag-stuck-noisy"): 1.21,
-    ("graph-isam2", "mag-clock-jump"): 1.05, ("graph-isam2", "mag-outlier-bursts"): 1.07,
-    ("graph-isam2", "mag-axis-flips"): 1.00, ("graph-isam2", "evo-silent-jumps"): 1.47,
-    ("graph-isam2", "evo-invalid-nan"): 0.96,
-}
-MARGIN = 0.15
+#: The registered configurations' ratios and their margin live in the library (the same check
+#: is a tuning trial's constraint): evaluation.faults.SMOKE_RATIOS, SMOKE_MARGIN.
+MEASURED = F.SMOKE_RATIOS
+MARGIN = F.SMOKE_MARGIN
 GRID_METHODS = ("evo-only", "magnetic-only", "ekf", "graph-batch", "graph-isam2")
-GRID_FAULTS = ("mag-stuck", "mag-stuck-noisy", "mag-clock-jump", "mag-outlier-bursts",
-               "mag-axis-flips", "evo-silent-jumps", "evo-invalid-nan")
+GRID_FAULTS = F.SMOKE_FAULTS
 
 
 @pytest.fixture(scope="module")
