@@ -902,7 +902,7 @@ def plot_tuning(d: Mapping[str, Any], path: Path) -> None:
         ax.set_xlabel("trial")
         ax.set_ylabel("validation T mm + w R deg")
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
