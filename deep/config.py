@@ -362,17 +362,15 @@ class DeepConfig:
 PAPER_CONFIG = DeepConfig(anchor=AnchorMode.RESIDUAL)
 #: The paper's network as it reads literally, without the initial pose (a sensitivity variant).
 UNANCHORED_CONFIG = DeepConfig()
-#: The anchored network: its structure chosen by hand (sessions 2-3, on the validation parts), its
-#: training hyperparameters by ``fusionlab tune`` (trial 17 of 20 seeded TPE trials on the
-#: benchmark's development seed 0 validation parts: hidden size, core layers, window, learning
-#: rate, dropout, weight decay, beta; ``reports/tuning/``, where the final seeds judge it against
-#: the former hand-picked 200 / 1e-3 / 0.1 / 0 / the paper's beta rule)
+#: The anchored network, its structure and training hyperparameters chosen by hand (sessions 2-3,
+#: on the validation parts). ``fusionlab tune``'s best trial (hidden 256, lr 3.25e-4, dropout 0.23,
+#: weight decay 8e-8, beta 0.03; ``reports/tuning/``) was adopted in session 9 and returned in
+#: session 10: under the tuning rule (docs/conventions.md, "Tuned configurations") it is not
+#: confirmed on the development data the search did not choose on (``tools/confirm-adopted``,
+#: ``reports/tuning/confirm-anchored.json``: worse on benchmark seed 1, p 0.26 over 40 recordings)
 ANCHORED_CONFIG = DeepConfig(anchor=AnchorMode.RESIDUAL_ROTATION, rotation=RotationRep.SIX_D,
                              head_skip=True, mag_to_core=True, body_rotation=True,
-                             camera_extrinsics=True, base_input=True, chunks_per_sequence=10,
-                             hidden_size=256, core_layers=1, window_frames=100,
-                             lr=0.000325346598143827, dropout=0.23119836509219055,
-                             weight_decay=8.361249821930692e-08, beta=0.03)
+                             camera_extrinsics=True, base_input=True, chunks_per_sequence=10)
 #: The paper's configuration (:data:`PAPER_CONFIG`, anchored as ``endo-vmfusenet`` is) with the
 #: raw Hall readings in place of the solver's pose in its magnetic branch, and nothing else
 #: changed: pose input against raw input (docs/conventions.md, "Deep methods").
