@@ -43,10 +43,10 @@ Four configurations are registered and shipped (:mod:`deep.variants`):
   small correction whichever magnetic input it reads (the untrained network, anchored EVO with
   identity calibration, gives 5.52 / 8.52 / 7.08).
 - ``endo-vmfusenet-anchored`` (``benchmark-anchored.pt``, :data:`deep.config.ANCHORED_CONFIG`):
-  beyond the paper. 2.54 / 4.10 / 3.23 with its tuned training hyperparameters (``fusionlab
-  tune``; 2.49 / 4.11 / 3.18 with the former hand-picked ones, which the figures below and the
-  ablation are of): it beats both single sensors in translation (by 16 % and 43 %) and
-  magnetic-only in direction (by 22 %), and does not beat evo-only in rotation
+  beyond the paper. 2.49 / 4.11 / 3.18 (its hand-picked training hyperparameters; ``fusionlab
+  tune``'s best trial, 2.54 / 4.10 / 3.23, was not confirmed under the tuning rule): it beats
+  both single sensors in translation (by 16 % and 43 %) and magnetic-only in direction (by
+  22 %), and does not beat evo-only in rotation
   (EVO through the hand-eye transform that ``baselines.calibration`` estimates: 3.27 deg). It
   learns a hand-eye transform and EVO scale per camera inside the network
   (``camera_extrinsics``): the learnt hand-eye rotations land within 0.4-0.9 deg of the
