@@ -479,7 +479,8 @@ def run_tuning(plan: TunePlan, journal_dir: str | os.PathLike[str], *,
         summary = _summary(study, optuna, space, checked)
         summary["registered"] = _registered_value(
             study, method, plan, parts, journal_dir / f"{name}.registered.lock", progress)
-        summary["selection"] = select(method, summary, plan, progress)
+        summary["selection"] = select(method, summary, plan, progress,
+                                      cache=_StudyCache(study, "confirmations"))
         out["methods"][method] = summary
     out["wall_time_s"] = time.perf_counter() - t0
     return out
@@ -545,8 +546,24 @@ def confirm(method: str, params: Mapping[str, Any], plan: TunePlan,
             "confirmed": bool(per and all(r["better"] for r in per) and p < plan.alpha)}
 
 
+class _StudyCache:
+    """A dict kept in one user attribute of an Optuna study (a confirmation trains networks:
+    a resumed search reads it instead of training them again)."""
+
+    def __init__(self, study: Any, attr: str) -> None:
+        self.study, self.attr = study, attr
+
+    def get(self, key: str) -> Any:
+        return (self.study.user_attrs.get(self.attr) or {}).get(key)
+
+    def put(self, key: str, value: Any) -> None:
+        d = dict(self.study.user_attrs.get(self.attr) or {})
+        d[key] = value
+        self.study.set_user_attr(self.attr, d)
+
+
 def select(method: str, summary: Mapping[str, Any], plan: TunePlan,
-           progress: ProgressFn = noop_progress) -> dict[str, Any]:
+           progress: ProgressFn = noop_progress, cache: Any = None) -> dict[str, Any]:
     """The search's choice (docs/conventions.md, "Tuned configurations"): the candidate is the
     best complete trial (a classical one: of those that pass the development checks); it
     replaces the registered configuration only when it is better on the search's validation
@@ -575,7 +592,15 @@ def select(method: str, summary: Mapping[str, Any], plan: TunePlan,
     if not plan.confirm_on:
         return {**out, "choice": "candidate", "adopt": True,
                 "reason": "better on the search's validation parts (no confirmation asked)"}
-    c = confirm(method, best["params"], plan, progress)
+    key = json.dumps({"params": best["params"], "registered": make_method(method).config.to_dict(),
+                      "on": plan.confirm_on, "epochs": plan.epochs, "patience": plan.patience,
+                      "w": plan.rotation_weight, "alpha": plan.alpha}, sort_keys=True,
+                     default=str)
+    c = cache.get(key) if cache is not None else None
+    if c is None:
+        c = confirm(method, best["params"], plan, progress)
+        if cache is not None:
+            cache.put(key, c)
     out["confirmation"] = c
     where = ", ".join(f"{r['preset']}:{r['seed']}" for r in c["datasets"])
     if c["confirmed"]:
