@@ -199,6 +199,19 @@ def test_tiny_offset_sweep_end_to_end(tmp_path: Path) -> None:
     assert d["series"]["translation_mm"]["magnetic-only"] == t["magnetic-only"]
     assert d["groups"]["fake-deep"]["group"] == "deep"
     assert len(d["points"]) == 2 and d["points"][1]["dataset"]["attrs"]["sweep_value"] == 0.1
+    # the intervals: their point estimate, pooled from the per-recording numbers, is the
+    # series' (two paths to the same RMSE), and the interval holds it; failed methods get none
+    from evaluation.sweeps.markdown import INTERVAL_TITLE, _recording_interval
+
+    for p, i in zip(d["points"], range(2), strict=True):
+        for m in p["methods"]:
+            iv = _recording_interval(m, "translation_mm")
+            if m["name"] == "broken":
+                assert iv is None
+                continue
+            assert iv.value == pytest.approx(t[m["name"]][i], rel=1e-9)
+            assert iv.low <= iv.value <= iv.high and iv.n_units == len(m["recordings"])
+    assert INTERVAL_TITLE in (out / "report.md").read_text()
 
     # what claim C4 reads: an OffsetSweep, and the verdict it gives
     sweep = read_offset_sweep(out)

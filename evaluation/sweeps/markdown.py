@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+from typing import Any
+
 from .data import SPLIT
 from .factors import SweepKind
 from .model import METRICS, SweepResult
 from .options import DEEP_METHOD
 
-__all__ = ["render_markdown"]
+__all__ = ["render_markdown", "interval_lines"]
+
+#: the metrics given with their interval, and the section's title
+INTERVAL_METRICS = ("translation_mm", "rotation_deg")
+INTERVAL_TITLE = "## With 95 % intervals"
 
 
 def _fmt(x: float | None) -> str:
@@ -37,6 +44,7 @@ def render_markdown(result: SweepResult, figure: str | None) -> str:
                   "|---|" + "---:|" * len(head)]
         for m, row in series.items():
             lines.append(f"| {m} | " + " | ".join(_fmt(v) for v in row) + " |")
+    lines += interval_lines(result.to_dict()["points"], head)
     problems = [(m, i, s) for m, row in result.statuses().items()
                 for i, s in enumerate(row) if s not in ("ok",)]
     if problems:
@@ -64,3 +72,55 @@ def render_markdown(result: SweepResult, figure: str | None) -> str:
     lines += ["", f"Run time {result.wall_time_s:.0f} s ({how}). All numbers: `results.json`.",
               ""]
     return "\n".join(lines)
+
+
+def _recording_interval(method: Mapping[str, Any], metric: str) -> Any:
+    """Pooled RMSE of one method at one value with its 95 % bootstrap interval over the test
+    recordings (``evaluation.stats.bootstrap_rmse``, one seed: the recordings resampled), from
+    its per-recording RMSE and frame counts; None without a number."""
+    from ..stats import bootstrap_rmse
+
+    if method.get("status") not in ("ok", "partial"):
+        return None
+    ss, nn = [], []
+    for r in method.get("recordings") or ():
+        m = r.get(metric)
+        if not m or m.get("rmse") is None or not m.get("n"):
+            continue
+        ss.append(float(m["rmse"]) ** 2 * float(m["n"]))
+        nn.append(float(m["n"]))
+    if not nn:
+        return None
+    return bootstrap_rmse([ss], [nn])
+
+
+def interval_lines(points: Sequence[Mapping[str, Any]], head: Sequence[str]) -> list[str]:
+    """The section of translation and rotation RMSE with their 95 % intervals over the test
+    recordings, per method and value, from a sweep's ``results.json`` points (the same numbers
+    as the tables above, each on the method's own valid frames)."""
+    names: list[str] = []
+    for p in points:
+        for m in p["methods"]:
+            if m["name"] not in names:
+                names.append(m["name"])
+    n_rec = max((len(m.get("recordings") or ()) for p in points for m in p["methods"]),
+                default=0)
+    lines = ["", INTERVAL_TITLE, "",
+             f"Each value's pooled RMSE with its 95 % bootstrap interval over the {n_rec} test "
+             "recordings of that value's dataset (one seed: the interval is the recordings' "
+             "spread, not the seeds')."]
+    for metric in INTERVAL_METRICS:
+        rows = []
+        for name in names:
+            cells = []
+            for p in points:
+                m = next((x for x in p["methods"] if x["name"] == name), None)
+                iv = None if m is None else _recording_interval(m, metric)
+                cells.append("-" if iv is None else
+                             f"{iv.value:.3g} [{iv.low:.3g}, {iv.high:.3g}]")
+            if any(c != "-" for c in cells):
+                rows.append(f"| {name} | " + " | ".join(cells) + " |")
+        if rows:
+            lines += ["", f"### {METRICS[metric]}", "", "| method | " + " | ".join(head) + " |",
+                      "|---|" + "---:|" * len(head), *rows]
+    return lines
