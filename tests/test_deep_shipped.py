@@ -25,10 +25,10 @@ from fusionlab.types import Dataset
 pytest.importorskip("fusionlab.sim.presets")
 
 #: variant -> translation mm / rotation deg / direction deg RMSE thresholds, about 4-7 % above
-#: the measured 5.30 / 7.55 / 6.26, 2.54 / 4.10 / 3.23 (the tuned anchored network), 3.22 / 104 /
+#: the measured 5.30 / 7.55 / 6.26, 2.49 / 4.11 / 3.18 (the anchored network), 3.22 / 104 /
 #: 27.9 and, on the raw Hall readings, 5.36 / 7.57 / 6.25; the unanchored network has no rotation
 #: threshold: without the anchor roll is a guess
-THRESHOLDS = {"endo-vmfusenet": (5.6, 8.0, 6.6), "endo-vmfusenet-anchored": (2.65, 4.4, 3.4),
+THRESHOLDS = {"endo-vmfusenet": (5.6, 8.0, 6.6), "endo-vmfusenet-anchored": (2.6, 4.4, 3.4),
               "endo-vmfusenet-unanchored": (3.4, None, 30.0),
               "endo-vmfusenet-hall": (5.65, 8.0, 6.6)}
 #: file -> (config it must be found for, thresholds): each variant's shipped checkpoint
