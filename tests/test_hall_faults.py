@@ -150,7 +150,8 @@ def _captured(smoke: Dataset, monkeypatch, methods, faults) -> list[Dataset]:
         return SimpleNamespace(methods=[])
 
     monkeypatch.setattr(H, "compare", compare)
-    monkeypatch.setattr(F, "fit_method", lambda name, ds, split: make_method(name))
+    monkeypatch.setattr(F, "fit_method",
+                        lambda name, ds, split, config=None: make_method(name, config))
     F.run_faults(smoke, methods, faults, workers=1)
     return seen
 
