@@ -51,7 +51,8 @@ __all__ = ["TUNING_FORMAT", "DEEP_SPACE", "FILTER_SPACE", "GRAPH_SPACE", "TunePl
            "validation_error", "suggest", "run_tuning", "write_tuning_report",
            "check_tuning_target", "require_optuna", "JudgeCell", "TUNED_SUFFIX", "judge_cells",
            "run_judge_cell", "judge_summary", "run_judge", "development_checks", "confirm",
-           "select", "recording_errors", "recording_values", "pooled_error", "roll_recovery",
+           "select", "confirmation_verdict", "recording_errors", "recording_values",
+           "pooled_error", "roll_recovery",
            "ROLL_CHECKED", "CHECK_FAILED"]
 
 TUNING_FORMAT = "fusionlab-tuning"
@@ -321,14 +322,30 @@ class _Parts:
         self.validation = ds.parts(plan.split, "validation")
 
 
-def _deep_objective(method: str, plan: TunePlan, parts: _Parts, optuna: Any
-                    ) -> Callable[[Any], float]:
+def _train_deep(method: str, options: Mapping[str, Any], plan: TunePlan, parts: _Parts,
+                callback: Callable[[Any], None] | None = None) -> Any:
+    """A deep method with ``options`` over its registered configuration, trained as every trial
+    is (``plan``'s epoch budget and patience, training seed 0, one thread) on ``parts``'
+    training part, early-stopped on its validation part."""
     from fusionlab.registry import make_method
 
+    fuser = make_method(method, {**options, "max_epochs": plan.epochs,
+                                 "patience": plan.patience, "seed": 0})
+    fuser.fit_split(parts.train, parts.validation, dataset_fingerprint=parts.fingerprint,
+                    generator=parts.generator, callback=callback, threads=1)
+    return fuser
+
+
+def _scored(t_mm: float, r_deg: float, weight: float) -> dict[str, float]:
+    """A configuration's validation record: its T and R RMSE and its value."""
+    return {"val_trans_rmse_mm": t_mm, "val_rot_rmse_deg": r_deg,
+            "value": _value(t_mm, r_deg, weight)}
+
+
+def _deep_objective(method: str, plan: TunePlan, parts: _Parts, optuna: Any
+                    ) -> Callable[[Any], float]:
     def objective(trial: Any) -> float:
         params = suggest(trial, DEEP_SPACE)
-        fuser = make_method(method, {**params, "max_epochs": plan.epochs,
-                                     "patience": plan.patience, "seed": 0})
 
         def on_epoch(log: Any) -> None:
             trial.report(_value(log.val_trans_rmse_mm, log.val_rot_rmse_deg,
@@ -336,9 +353,7 @@ def _deep_objective(method: str, plan: TunePlan, parts: _Parts, optuna: Any
             if trial.should_prune():
                 raise optuna.TrialPruned(f"pruned at epoch {log.epoch}")
 
-        fuser.fit_split(parts.train, parts.validation, dataset_fingerprint=parts.fingerprint,
-                        generator=parts.generator, callback=on_epoch, threads=1)
-        info = fuser.training_info()
+        info = _train_deep(method, params, plan, parts, callback=on_epoch).training_info()
         trial.set_user_attr("val_trans_rmse_mm", info.get("val_trans_rmse_mm"))
         trial.set_user_attr("val_rot_rmse_deg", info.get("val_rot_rmse_deg"))
         trial.set_user_attr("epochs_run", info.get("epochs_run"))
@@ -378,16 +393,11 @@ def _registered_score(method: str, plan: TunePlan, parts: _Parts) -> dict[str, A
     from fusionlab.registry import group_of, make_method
 
     if group_of(method) == "deep":
-        fuser = make_method(method, {"max_epochs": plan.epochs, "patience": plan.patience,
-                                     "seed": 0})
-        fuser.fit_split(parts.train, parts.validation, dataset_fingerprint=parts.fingerprint,
-                        generator=parts.generator, threads=1)
-        info = fuser.training_info()
+        info = _train_deep(method, {}, plan, parts).training_info()
         t, r = float(info["val_trans_rmse_mm"]), float(info["val_rot_rmse_deg"])
     else:
         t, r = validation_error(make_method(method).fit(parts.train), parts.validation)
-    out = {"val_trans_rmse_mm": t, "val_rot_rmse_deg": r,
-           "value": _value(t, r, plan.rotation_weight)}
+    out: dict[str, Any] = _scored(t, r, plan.rotation_weight)
     if plan.checks and group_of(method) != "deep":
         out["checks"] = development_checks(method, {})
     return out
@@ -499,13 +509,7 @@ def _confirm_one(method: str, params: Mapping[str, Any], plan: TunePlan, preset:
     parts = _Parts(cplan, progress)
     progress(0, 1, f"{method}: confirming on {preset} seed {seed}")
     if group_of(method) == "deep":
-        budget = {"max_epochs": plan.epochs, "patience": plan.patience, "seed": 0}
-        fusers = []
-        for opts in ({}, dict(params)):
-            f = make_method(method, {**opts, **budget})
-            f.fit_split(parts.train, parts.validation, dataset_fingerprint=parts.fingerprint,
-                        generator=parts.generator, threads=1)
-            fusers.append(f)
+        fusers = [_train_deep(method, opts, plan, parts) for opts in ({}, dict(params))]
     else:
         base = make_method(method).fit(parts.train)
         fusers = [base, make_method(method, dict(params), calibration=base.calibration)]
@@ -521,8 +525,6 @@ def confirm(method: str, params: Mapping[str, Any], plan: TunePlan,
     the candidate's pooled value is lower on **every** dataset and the one-sided Wilcoxon
     signed-rank test over all their recordings of ``log(candidate / registered)`` (a ratio, so
     that a preset with larger errors does not outweigh another) gives p < ``plan.alpha``."""
-    from scipy.stats import wilcoxon
-
     w = plan.rotation_weight
     per: list[dict[str, Any]] = []
     logs: list[np.ndarray] = []
@@ -533,17 +535,28 @@ def confirm(method: str, params: Mapping[str, Any], plan: TunePlan,
         logs.append(np.log(v_cand[ok] / v_reg[ok]))
         row: dict[str, Any] = {"preset": preset, "seed": seed, "n_recordings": int(ok.sum())}
         for label, sums in (("registered", reg), ("candidate", cand)):
-            t, r = pooled_error(sums)
-            row[label] = {"val_trans_rmse_mm": t, "val_rot_rmse_deg": r,
-                          "value": _value(t, r, w)}
+            row[label] = _scored(*pooled_error(sums), w)
         row["better"] = row["candidate"]["value"] < row["registered"]["value"]
         per.append(row)
-    d = np.concatenate(logs) if logs else np.zeros(0)
+    return confirmation_verdict(per, logs, plan.alpha)
+
+
+def confirmation_verdict(datasets: Sequence[Mapping[str, Any]], log_ratios: Sequence[Any],
+                         alpha: float) -> dict[str, Any]:
+    """:func:`confirm`'s verdict from its per-dataset rows (each with ``better``: the candidate
+    lower pooled there) and each dataset's per-recording ``log(candidate / registered)``:
+    confirmed when better on every dataset and the one-sided Wilcoxon signed-rank test over
+    all the recordings gives p < ``alpha``."""
+    from scipy.stats import wilcoxon
+
+    d = np.concatenate([np.asarray(x, dtype=float) for x in log_ratios]) if len(log_ratios) \
+        else np.zeros(0)
+    d = d[np.isfinite(d)]
     p = float(wilcoxon(d, alternative="less").pvalue) if np.any(d != 0.0) else 1.0
-    return {"datasets": per, "n_recordings": int(d.size),
+    return {"datasets": list(datasets), "n_recordings": int(d.size),
             "recordings_better": int(np.sum(d < 0.0)), "wilcoxon_p_less": p,
             "median_ratio": float(np.exp(np.median(d))) if d.size else math.nan,
-            "confirmed": bool(per and all(r["better"] for r in per) and p < plan.alpha)}
+            "confirmed": bool(datasets and all(r["better"] for r in datasets) and p < alpha)}
 
 
 class _StudyCache:
@@ -583,7 +596,8 @@ def select(method: str, summary: Mapping[str, Any], plan: TunePlan,
         return {**out, "choice": "registered", "adopt": False,
                 "reason": "no complete trial passes the development checks"}
     out["candidate"] = best["number"]
-    if make_method(method, dict(best["params"])).config == make_method(method).config:
+    registered = make_method(method).config
+    if make_method(method, dict(best["params"])).config == registered:
         return {**out, "choice": "registered", "adopt": False,
                 "reason": "the candidate is the registered configuration"}
     if not best["value"] < reg["value"]:
@@ -592,7 +606,7 @@ def select(method: str, summary: Mapping[str, Any], plan: TunePlan,
     if not plan.confirm_on:
         return {**out, "choice": "candidate", "adopt": True,
                 "reason": "better on the search's validation parts (no confirmation asked)"}
-    key = json.dumps({"params": best["params"], "registered": make_method(method).config.to_dict(),
+    key = json.dumps({"params": best["params"], "registered": registered.to_dict(),
                       "on": plan.confirm_on, "epochs": plan.epochs, "patience": plan.patience,
                       "w": plan.rotation_weight, "alpha": plan.alpha}, sort_keys=True,
                      default=str)

@@ -253,15 +253,13 @@ def test_the_unanchored_ekf_recovers_roll_on_smoke() -> None:
     and small on average."""
     from evaluation.datasets import cached_preset
     from evaluation.harness import compare
+    from evaluation.tuning import roll_recovery  # the tuning's development check reads it too
 
     res = compare(cached_preset("smoke", 0).path, ["ekf-unanchored"], workers=1)
     m = res.method("ekf-unanchored")
     assert m.group == "classical-unanchored" and m.pooled is not None
-    whole, late = [], []
-    for sc in m.scores.values():
-        r = sc.errors.roll_deg
-        whole.append(float(np.sqrt(np.nanmean(r**2))))
-        late.append(float(np.sqrt(np.nanmean(r[len(r) // 2:] ** 2))))
+    whole, late = roll_recovery(res, "ekf-unanchored")
+    assert len(whole) == len(m.scores)
     assert all(b < a for a, b in zip(whole, late, strict=True))
     assert np.mean(late) < 10.0 and np.mean(whole) > 2 * np.mean(late)
 
