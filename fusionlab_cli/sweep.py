@@ -97,6 +97,12 @@ def sweep_command(
         typer.Option(help="Training-time cap of the deep method in s (default 300 benchmark, "
                           "120 once, 60 per value)."),
     ] = None,
+    deep_epochs: Annotated[
+        int | None,
+        typer.Option(help="Epoch cap of each deep training (early stopping still applies); "
+                          "alone it replaces the time cap, so that a value's network does not "
+                          "depend on the machine's load."),
+    ] = None,
     deep_checkpoint: Annotated[
         Path | None,
         typer.Option(help="Evaluate this Endo-VMFuseNet checkpoint at every value (trained in "
@@ -131,7 +137,8 @@ def sweep_command(
     names = parse_methods(methods)
     resolve_preset(preset)
     options = SweepOptions(noise_target=noise_target, deep_training=deep_training,
-                           deep_budget_s=deep_budget, deep_checkpoint=deep_checkpoint)
+                           deep_budget_s=deep_budget, deep_epochs=deep_epochs,
+                           deep_checkpoint=deep_checkpoint)
     out_dir = out if out is not None else DEFAULT_OUT_ROOT / kind
     # the default folder is the tool's own reference report: refreshed without --force
     force = force or out is None

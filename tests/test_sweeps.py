@@ -358,6 +358,36 @@ def test_per_value_deep_training_happens_in_each_ray_task() -> None:
         assert any("trained on each value's training part" in n for n in m["notes"])
 
 
+def test_an_epoch_cap_replaces_the_time_cap_and_makes_per_value_training_reproducible() -> None:
+    pytest.importorskip("torch")
+    with pytest.raises(ConfigError):
+        SweepOptions(deep_epochs=0)
+    with pytest.raises(ConfigError):
+        SweepOptions(deep_epochs=2.5)  # type: ignore[arg-type]
+    options = SweepOptions(deep_training="per-value", deep_epochs=2)
+    assert options.budget_for(DeepTraining.PER_VALUE) is None  # no time cap left
+    assert SweepOptions(deep_epochs=2, deep_budget_s=9.0).budget_for(DeepTraining.ONCE) == 9.0
+
+    def deep_rows(result: object) -> list[tuple[float, dict]]:
+        rows = []
+        for p in result.points:  # type: ignore[attr-defined]
+            m = next(m for m in p.methods if m["name"] == DEEP_METHOD)
+            rows.append((m["pooled"]["translation_mm"], m["training"]))
+        return rows
+
+    runs = [run_sweep("offset", [0.0, 0.1], [DEEP_METHOD], preset=TINY, backend="serial",
+                      workers=1, options=options) for _ in range(2)]
+    first, again = (deep_rows(r) for r in runs)
+    assert runs[0].protocol["deep"]["epochs_cap"] == 2
+    assert runs[0].protocol["deep"]["budget_s"] is None
+    assert "2 epochs each" in runs[0].protocol["deep"]["note"]
+    for (rmse, training), (rmse2, _) in zip(first, again, strict=True):
+        assert 1 <= training["epochs_run"] <= 2 and not training.get("stopped_by_time_budget")
+        assert rmse == rmse2  # the same network at each value, whatever the machine's load
+    # the two values' networks differ: each was trained on its own value's training part
+    assert first[0][0] != first[1][0]
+
+
 def test_a_sweep_without_ray_runs_serially_unless_ray_is_asked_for(no_ray: None,
                                                                    tmp_path: Path) -> None:
     result = run_sweep("offset", [0.0], ["magnetic-only"], preset=TINY, workers=1)

@@ -31,7 +31,12 @@ Endo-VMFuseNet is
 :attr:`SweepOptions.deep_checkpoint` evaluates a given checkpoint at every value instead (it must
 have been trained in the same lab). Training runs with one torch thread (two workers share two
 cores) and is capped by :attr:`SweepOptions.deep_budget_s` (``DeepConfig.time_budget_s``;
-:data:`~evaluation.sweeps.options.DEFAULT_DEEP_BUDGET_S`). When the ``deep`` package (or torch)
+:data:`~evaluation.sweeps.options.DEFAULT_DEEP_BUDGET_S`), or by
+:attr:`SweepOptions.deep_epochs` (``DeepConfig.max_epochs``) alone. A time cap makes the epochs a
+network gets depend on the machine's load (16-32 epochs in 150 s on this project's 2-core machine
+under load, 5-6 in another run); an epoch cap makes a value's network the same on any machine
+(training is deterministic at one thread), which is what a sweep's comparison between values
+needs. When the ``deep`` package (or torch)
 is missing, or training fails, the method is reported ``unavailable`` / ``failed`` at every
 value, with the reason, and the others still run.
 """
@@ -105,19 +110,30 @@ class _DeepPlan:
     """How the deep method runs in this sweep."""
 
     mode: DeepTraining
-    budget_s: float
+    budget_s: float | None  #: training-time cap (s); None: no time cap (``epochs`` is given)
     checkpoint: Path | None = None  #: BENCHMARK / ONCE: the model every value evaluates
     status: str | None = None  #: BENCHMARK / ONCE: 'unavailable' / 'failed' without a model
     error: str | None = None
     note: str = ""
     info: dict[str, Any] = field(default_factory=dict)
+    epochs: int | None = None  #: epoch cap of each training; None: the configuration's own
+
+    def budget_text(self) -> str:
+        """The training budget in words: '<= 150 s', '20 epochs' or both."""
+        parts = ([f"{self.epochs} epochs"] if self.epochs is not None else []) + (
+            [f"<= {self.budget_s:g} s"] if self.budget_s is not None else [])
+        return ", ".join(parts) or "the configuration's own epochs"
 
 
 def _deep_run_config(plan: _DeepPlan) -> dict[str, Any]:
     """The registry's deep config with run-only changes (what a trained model computes is the
-    same): the time cap, and one torch thread. Two workers share two cores; and on a loaded
-    2-core machine a two-thread LSTM step was measured 80x slower than a one-thread one."""
-    return {"time_budget_s": plan.budget_s, "num_threads": 1}
+    same): the time cap, the epoch cap when one is given, and one torch thread. Two workers
+    share two cores; and on a loaded 2-core machine a two-thread LSTM step was measured 80x
+    slower than a one-thread one."""
+    config: dict[str, Any] = {"time_budget_s": plan.budget_s, "num_threads": 1}
+    if plan.epochs is not None:
+        config["max_epochs"] = plan.epochs
+    return config
 
 
 def _checkpoint_facts(path: Path) -> dict[str, Any]:
@@ -177,7 +193,7 @@ def _prepare_model(plan: _DeepPlan, preset: Preset, kind: SweepKind, seed: int,
             plan.info = {"train_dataset": data.name, "train_fingerprint": data.fingerprint()}
             # a shipped checkpoint if one fits (content matching only), else trained now; the
             # user's cache is neither read nor written
-            progress(0, 1, f"deep: a shipped checkpoint, else training (<= {plan.budget_s:g} s)")
+            progress(0, 1, f"deep: a shipped checkpoint, else training ({plan.budget_text()})")
             fuser = obtain(fuser, train, val, DeepPolicy.AUTO,
                            dataset_fingerprint=data.fingerprint(), directories=[SHIPPED_DIR],
                            cache=False)
@@ -197,7 +213,7 @@ def _prepare_model(plan: _DeepPlan, preset: Preset, kind: SweepKind, seed: int,
             train, val = data.parts(SPLIT, "train"), data.parts(SPLIT, "validation")
             plan.info = {"train_dataset": data.name, "train_fingerprint": data.fingerprint(),
                          "source": "trained now"}
-            progress(0, 1, f"deep: training (<= {plan.budget_s:g} s)")
+            progress(0, 1, f"deep: training ({plan.budget_text()})")
             fuser = obtain(fuser, train, val, DeepPolicy.RETRAIN,
                            dataset_fingerprint=data.fingerprint())
         path = directory / f"{name}.pt"
@@ -229,18 +245,21 @@ def _plan_deep(kind: SweepKind, options: SweepOptions, preset: Preset, seed: int
             raise ConfigError("no such deep checkpoint file", file=str(options.deep_checkpoint))
     elif mode is DeepTraining.BENCHMARK:
         _check_benchmark_lab(preset, seed)
-    budget = options.budget_for(mode)
+    plan = _DeepPlan(mode, options.budget_for(mode), checkpoint=options.deep_checkpoint,
+                     epochs=options.deep_epochs)
+    budget = plan.budget_text()
     if options.deep_checkpoint is not None:
         note = f"the checkpoint {options.deep_checkpoint}, evaluated unchanged at every value"
     elif mode is DeepTraining.BENCHMARK:
         note = (f"the benchmark's network, trained now on the benchmark's training part (same "
-                f"lab, other recordings; <= {budget:g} s), evaluated unchanged at every value")
+                f"lab, other recordings; {budget}), evaluated unchanged at every value")
     elif mode is DeepTraining.ONCE:
-        note = (f"trained once on the nominal sweep data's training part (<= {budget:g} s), "
+        note = (f"trained once on the nominal sweep data's training part ({budget}), "
                 "evaluated unchanged at every value")
     else:
-        note = f"trained on each value's training part (<= {budget:g} s each)"
-    return _DeepPlan(mode, budget, checkpoint=options.deep_checkpoint, note=note)
+        note = f"trained on each value's training part ({budget} each)"
+    plan.note = note
+    return plan
 
 
 def _deep_entry(plan: _DeepPlan, name: str = DEEP_METHOD) -> MethodEntry | None:
@@ -260,5 +279,6 @@ def _deep_entry(plan: _DeepPlan, name: str = DEEP_METHOD) -> MethodEntry | None:
 
 
 def _plan_facts(plans: Mapping[str, _DeepPlan]) -> dict[str, dict[str, Any]]:
-    return {n: {"training": p.mode.value, "budget_s": p.budget_s, "note": p.note, **p.info}
+    return {n: {"training": p.mode.value, "budget_s": p.budget_s, "epochs_cap": p.epochs,
+                "note": p.note, **p.info}
             for n, p in plans.items()}

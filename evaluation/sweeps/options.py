@@ -85,6 +85,10 @@ class SweepOptions:
     #: None: BENCHMARK for offset and noise, PER_VALUE for calibration and the realism factors
     deep_training: DeepTraining | None = None
     deep_budget_s: float | None = None  #: training-time cap (s); None: DEFAULT_DEEP_BUDGET_S
+    #: epoch cap of each training (early stopping still applies). Given alone it replaces the
+    #: time cap, so that what a value's network learns does not depend on the machine's load;
+    #: with ``deep_budget_s`` both caps apply
+    deep_epochs: int | None = None
     #: evaluate this checkpoint at every value instead of finding or training one (it must have
     #: been trained in this lab, i.e. with this seed); not with PER_VALUE
     deep_checkpoint: Path | None = None
@@ -98,11 +102,17 @@ class SweepOptions:
         b = self.deep_budget_s
         if b is not None and not (isinstance(b, (int, float)) and math.isfinite(b) and b > 0):
             raise ConfigError(f"deep_budget_s must be a positive number of seconds, got {b!r}")
+        e = self.deep_epochs
+        if e is not None and (isinstance(e, bool) or not isinstance(e, int) or e < 1):
+            raise ConfigError(f"deep_epochs must be a whole number of epochs >= 1, got {e!r}")
         if self.deep_checkpoint is not None:
             object.__setattr__(self, "deep_checkpoint", Path(self.deep_checkpoint))
 
     def training_for(self, kind: SweepKind) -> DeepTraining:
         return self.deep_training or _DEFAULT_DEEP_TRAINING[kind]
 
-    def budget_for(self, mode: DeepTraining) -> float:
-        return float(self.deep_budget_s or DEFAULT_DEEP_BUDGET_S[mode])
+    def budget_for(self, mode: DeepTraining) -> float | None:
+        """The training-time cap (s) of ``mode``; None when only an epoch cap is given."""
+        if self.deep_budget_s is not None:
+            return float(self.deep_budget_s)
+        return None if self.deep_epochs is not None else DEFAULT_DEEP_BUDGET_S[mode]
