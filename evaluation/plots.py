@@ -63,6 +63,7 @@ _BASE_COLORS = {
     "endo-vmfusenet-anchored": "#ff9896",
     "ekf-selfcal": "#0b3d91",
     "graph-batch-selfcal": "#7a0177",
+    "graph-batch-selfcal-registered": "#c51b8a",
 }
 _SPARE_COLORS = ("#bcbd22", "#17becf", "#7f7f7f", "#393b79", "#637939", "#8c6d31", "#843c39",
                  "#7b4173", "#3182bd", "#e6550d")

@@ -255,7 +255,10 @@ def _selfcal_table(methods: Sequence[Mapping[str, Any]]) -> list[str]:
     lines = ["Self-calibrated, no calibration step and no ground truth (ekf-selfcal: on each "
              "test recording with the pose, from the design values; graph-batch-selfcal: the "
              "lab's calibration from the training recordings' streams first, then on each test "
-             "recording with the pose): final errors, rms over the test recordings [worst]; the "
+             "recording with the pose; graph-batch-selfcal-registered: the same with each "
+             "training recording anchored at its first pose, which registers the array in W, "
+             "its one read of the ground truth): final errors, rms over the test recordings "
+             "[worst]; the "
              "design values' errors (what the uncalibrated mode assumes) and each method's own "
              "final 1-sigma (rms) beside them.",
              "", "| | " + " | ".join(label for _, label in _SELFCAL_COLUMNS) + " |",

@@ -9,8 +9,11 @@ mode) runs a method without the initial pose the protocol grants every method
 ``classical-unanchored``, which the claims never pick as "the best classical fuser". The
 self-calibrating fusers (``ekf-selfcal``, ``graph-batch-selfcal``, group ``classical-selfcal``)
 have no modes: they fit no calibration and estimate it with the pose from the design values
-(docs/conventions.md, "Self-calibration"). The tightly coupled fusers (``ekf-tight``,
-``graph-batch-tight``, group ``classical-tight``) update on the 64 raw Hall readings
+(docs/conventions.md, "Self-calibration"); ``graph-batch-selfcal-registered`` (group
+``classical-registered``) also anchors its training recordings at their first poses, which
+registers the array in W, and is left out of the claims' comparisons. The tightly coupled
+fusers (``ekf-tight``, ``graph-batch-tight``, group ``classical-tight``) update on the 64 raw
+Hall readings
 (docs/conventions.md, "Tightly coupled fusion"); they are *opt-in*: named with ``--methods``,
 never in the default method list (:func:`method_names`).
 """
@@ -26,7 +29,7 @@ from .fuser import Fuser
 
 __all__ = ["MethodSpec", "METHODS", "method_names", "make_method", "resolve",
            "UNCALIBRATED_SUFFIX", "UNANCHORED_SUFFIX", "UNANCHORED_GROUP", "SELFCAL_GROUP",
-           "TIGHT_GROUP"]
+           "REGISTERED_GROUP", "TIGHT_GROUP"]
 
 UNCALIBRATED_SUFFIX = "-uncalibrated"
 UNANCHORED_SUFFIX = "-unanchored"
@@ -34,6 +37,10 @@ UNANCHORED_GROUP = "classical-unanchored"
 #: The self-calibrating classical fusers (``-selfcal``): no calibration step, no ground truth;
 #: the classical side of the claims' "no calibration" comparison
 SELFCAL_GROUP = "classical-selfcal"
+#: A self-calibrating fuser that also reads one ground-truth pose per training recording (the
+#: array's registration in W from the anchors): reported beside the others, never the claims'
+#: "no calibration" side nor their calibrated one
+REGISTERED_GROUP = "classical-registered"
 #: The tightly coupled classical fusers: their magnetic update is on the raw Hall readings
 TIGHT_GROUP = "classical-tight"
 
@@ -79,6 +86,11 @@ METHODS: dict[str, MethodSpec] = {
                    "lever arm, axis and clocks from the training recordings' streams, then "
                    "refined with the pose on each recording (no calibration step, no ground "
                    "truth)", group=SELFCAL_GROUP),
+        MethodSpec("graph-batch-selfcal-registered", "baselines.graph:GraphBatchSelfCalRegistered",
+                   "graph-batch-selfcal with the array's registration in W estimated too, from "
+                   "each training recording anchored at its first pose (one ground-truth pose "
+                   "per training recording, the anchor every test recording gets)",
+                   group=REGISTERED_GROUP),
         MethodSpec("ekf-tight", "baselines.tight:EKFTight",
                    "error-state EKF updating on the 64 raw Hall readings (dipole plus octupole, "
                    "array calibration fitted on training data)", True, group=TIGHT_GROUP,

@@ -378,6 +378,57 @@ def test_the_lab_prior_lowers_the_test_error(smoke: Dataset, smoke_lab) -> None:
     assert group_of("graph-batch-selfcal") == "classical-selfcal"
 
 
+@pytest.fixture(scope="module")
+def smoke_registered(smoke: Dataset) -> G.GraphBatchSelfCal:
+    return make_method("graph-batch-selfcal-registered").fit(smoke.parts("paper", "train"))
+
+
+def test_anchored_training_recordings_register_the_array(smoke: Dataset, smoke_lab,
+                                                         smoke_registered) -> None:
+    """``graph-batch-selfcal-registered``: its lab's training recordings anchored at their first
+    poses (and nothing else of their ground truth), the array pose becomes a variable of the
+    lab: it ends closer to the simulator's true ``T_WS`` than the design puts it, with a 1-sigma
+    below the design prior's, and every test recording's prior carries it; on the smoke test
+    parts the graph is then lower in translation than ``graph-batch-selfcal``. Not a member of
+    the claims' self-calibrating group."""
+    lab, ref = smoke_registered.lab, smoke_registered.reference
+    assert lab is not None and lab.array_fitted and not smoke_lab.lab.array_fitted
+    v, C = lab.values, lab.values.n_cameras
+    S0 = ref.T_WS
+    R_est = v.W @ S0.rotation.as_matrix()
+    t_est = v.W @ np.asarray(S0.translation) + v.w
+    truth = next(iter(smoke.recordings.values())).truth
+    Rt, tt = truth.T_WS.rotation.as_matrix(), np.asarray(truth.T_WS.translation)
+    e_rot = math.degrees(Rotation.from_matrix(R_est.T @ Rt).magnitude())
+    d_rot = math.degrees(Rotation.from_matrix(S0.rotation.as_matrix().T @ Rt).magnitude())
+    e_t = 1e3 * np.linalg.norm(t_est - tt)
+    d_t = 1e3 * np.linalg.norm(np.asarray(S0.translation) - tt)
+    print(f"array: {e_rot:.2f} deg, {e_t:.2f} mm (design {d_rot:.2f} deg, {d_t:.2f} mm)")
+    assert e_rot < d_rot and e_t < 0.5 * d_t
+    sig = np.sqrt(np.diag(lab.cov))[7 * C:7 * C + 6]
+    prior_sig = np.sqrt(smoke_registered.config.filter.prior_variances())[7:13]
+    assert np.all(sig > 0) and np.all(sig < prior_sig)
+    ps = lab.prior_for(lab.recordings[0], lab.cameras[0], float(lab.t_mid[0]), ref,
+                       smoke_registered.config.filter)
+    np.testing.assert_allclose(ps.cov[7:13, 7:13], lab.cov[7 * C:7 * C + 6, 7 * C:7 * C + 6])
+    np.testing.assert_array_equal(ps.state.W, v.W)
+    np.testing.assert_array_equal(ps.state.w, v.w)
+    err = {"registered": [], "selfcal": []}
+    for rec in smoke.parts("paper", "test"):
+        for k, m in (("registered", smoke_registered), ("selfcal", smoke_lab)):
+            est = m.estimate(rec.stripped(), initial_pose=rec.gt.poses[0])
+            err[k].append(np.linalg.norm(est.trajectory.positions_m - rec.gt.positions_m,
+                                         axis=1))
+    rms = {k: 1e3 * float(np.sqrt(np.mean(np.concatenate(e) ** 2))) for k, e in err.items()}
+    print(", ".join(f"{k} T {v_:.2f} mm" for k, v_ in rms.items()))
+    assert rms["registered"] < rms["selfcal"]
+    assert group_of("graph-batch-selfcal-registered") == "classical-registered"
+    from fusionlab.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="lab=True"):
+        G.GraphSelfCalConfig(lab=False, lab_anchors=True)
+
+
 def test_a_lab_needs_training_streams() -> None:
     from fusionlab.errors import MethodError
 

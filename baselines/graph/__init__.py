@@ -74,7 +74,13 @@ from .config import GraphConfig, LossBridge, MagAssociation, RobustKernel
 from .inputs import GraphInputs, graph_inputs
 from .isam2 import GraphISAM2
 from .oracle import oracle_noise
-from .selfcal import GraphBatchSelfCal, GraphSelfCalConfig, LabCalibration, fit_lab
+from .selfcal import (
+    GraphBatchSelfCal,
+    GraphBatchSelfCalRegistered,
+    GraphSelfCalConfig,
+    LabCalibration,
+    fit_lab,
+)
 from .stream import GraphISAM2Stream
 
 __all__ = [
@@ -87,6 +93,7 @@ __all__ = [
     "associate_magnetic",
     "GraphBatch",
     "GraphBatchSelfCal",
+    "GraphBatchSelfCalRegistered",
     "GraphSelfCalConfig",
     "LabCalibration",
     "fit_lab",

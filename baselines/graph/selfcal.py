@@ -19,6 +19,15 @@ Two stages, neither with ground truth:
    variable there: without an anchor W is a gauge the streams cannot fix, and it stays at its
    design prior. The result is a mean and a joint covariance (the Schur complement of the
    calibration at the solution).
+
+   ``lab_anchors`` (``graph-batch-selfcal-registered``): each training recording is anchored at
+   its first pose, as every test recording is (one ground-truth pose per training recording,
+   nothing else of the ground truth), so W is no longer a gauge and the array pose ``T_WS``
+   becomes one more variable of the lab, estimated from every training recording at once. That
+   is the one quantity no stream observes (``reports/selfcal-gap/``: with the array pose at the
+   truth graph-batch-selfcal comes within 1.1x of graph-batch, with everything else left to the
+   streams): the array's registration in the tracker's frame, here taken from the anchors a lab
+   records anyway rather than from a calibration against the tracker's full trajectory.
 2. **Each test recording** starts from that: the causal ``ekf-selfcal`` with the lab's mean and
    covariance as its initial calibration (the clock offset the recording's training part gave,
    its variance widened by the drift over the time between), then the graph over the recording
@@ -47,7 +56,7 @@ import numpy as np
 from fusionlab.errors import ConfigError, MethodError
 from fusionlab.fuser import Estimate, Fuser
 from fusionlab.geometry import Pose
-from fusionlab.lie import hat_batch, so3_exp_batch, tangent_basis
+from fusionlab.lie import hat_batch, so3_exp_batch, so3_log_batch, tangent_basis
 from fusionlab.options import config_from
 from fusionlab.types import Recording
 
@@ -77,7 +86,8 @@ from .factors import _Factors
 from .fuser import _trajectory
 from .inputs import GraphInputs, _first, graph_inputs
 
-__all__ = ["GraphSelfCalConfig", "GraphBatchSelfCal", "LabCalibration", "fit_lab",
+__all__ = ["GraphSelfCalConfig", "GraphBatchSelfCal", "GraphBatchSelfCalRegistered",
+           "LabCalibration", "fit_lab",
            "REASSOCIATE_S"]
 
 _I3 = np.eye(3)
@@ -109,6 +119,9 @@ class GraphSelfCalConfig(GraphConfig):
     lm_relative_tol: float = 1.0e-6
     filter: Any = None
     lab: bool = True
+    #: anchor the lab's training recordings at their first poses and estimate the array pose
+    #: there (module docstring; ``graph-batch-selfcal-registered``)
+    lab_anchors: bool = False
     reassociations: int = 1
     #: the magnetic guard's clock-jump test (off: it compares the samples with EVO's magnet
     #: through the calibration, and under the design values and an unknown clock offset it
@@ -123,6 +136,9 @@ class GraphSelfCalConfig(GraphConfig):
                               "(association next-frame)")
         if self.reassociations < 0:
             raise ConfigError("GraphSelfCalConfig.reassociations must be >= 0")
+        if self.lab_anchors and not self.lab:
+            raise ConfigError("GraphSelfCalConfig.lab_anchors anchors the lab's training "
+                              "recordings: it needs lab=True")
 
     @classmethod
     def from_any(cls, config: Any) -> GraphSelfCalConfig:  # noqa: D102
@@ -264,8 +280,10 @@ class LabCalibration:
     """What the training streams gave (:func:`fit_lab`): the calibration ``values`` (per camera
     of ``cameras``, the lab's, one clock offset per recording of ``recordings``) and their joint
     covariance ``cov`` (:class:`~baselines.graph.calgraph.CalValues`' global order; the array
-    pose's rows zero: it was held at the design value), each recording's mid time ``t_mid`` (s,
-    camera clock), and ``info`` (cost, iterations, seconds)."""
+    pose's rows zero unless ``array_fitted``: it was held at the design value), each
+    recording's mid time ``t_mid`` (s, camera clock), ``info`` (cost, iterations, seconds) and
+    ``array_fitted`` (the training recordings were anchored and the array pose estimated:
+    ``lab_anchors``)."""
 
     cameras: tuple[str, ...]
     recordings: tuple[str, ...]
@@ -273,13 +291,15 @@ class LabCalibration:
     cov: np.ndarray
     t_mid: np.ndarray
     info: dict[str, Any]
+    array_fitted: bool = False
 
     def prior_for(self, recording: str, camera: str, t_mid: float, ref: Calibration,
                   cfg: SelfCalConfig) -> CalPriorState:
         """The prior of one recording (the filter's 19-vector): the lab's mean and covariance
         for its camera, lever arm, axis and (when the training part held the recording) clock
-        offset, its variance widened by the drift over the time since (:data:`DRIFT_RMS`);
-        the design priors for the array pose and for what the training part did not hold."""
+        offset, its variance widened by the drift over the time since (:data:`DRIFT_RMS`), and
+        the array pose when :attr:`array_fitted`; the design priors for what the lab did not
+        estimate."""
         var = cfg.prior_variances()
         ref0 = CalState.reference(ref.p_BM_m, ref.m_B)
         cov = np.diag(var)
@@ -291,6 +311,8 @@ class LabCalibration:
         src = np.full(19, -1)
         if c is not None:
             src[0:7] = np.arange(7 * c, 7 * c + 7)
+        if self.array_fitted:
+            src[7:13] = np.arange(7 * C, 7 * C + 6)
         src[13:18] = np.arange(7 * C + 6, 7 * C + 11)
         if r is not None:
             src[18] = 7 * C + 11 + r
@@ -301,7 +323,9 @@ class LabCalibration:
         m, J = v.axis()
         state = CalState(
             v.R_X[c] if c is not None else ref0.R_X, v.t_X[c] if c is not None else ref0.t_X,
-            float(v.f[c]) if c is not None else 1.0, ref0.W, ref0.w, v.p_BM.copy(), v.u.copy(),
+            float(v.f[c]) if c is not None else 1.0,
+            v.W.copy() if self.array_fitted else ref0.W,
+            v.w.copy() if self.array_fitted else ref0.w, v.p_BM.copy(), v.u.copy(),
             m, J, float(v.offset[r]) if r is not None else 0.0)
         return CalPriorState(state, 0.5 * (cov + cov.T))
 
@@ -309,23 +333,28 @@ class LabCalibration:
         v = self.values
         return {"cameras": list(self.cameras), "recordings": list(self.recordings),
                 "scale_f": v.f.tolist(), "p_BM": v.p_BM.tolist(), "u_m": v.u.tolist(),
-                "offset_s": v.offset.tolist(),
+                "offset_s": v.offset.tolist(), "array_fitted": self.array_fitted,
+                **({"array_rotvec": so3_log_batch(v.W[None])[0].tolist(),
+                    "array_translation_m": v.w.tolist()} if self.array_fitted else {}),
                 "sigma": np.sqrt(np.maximum(np.diag(self.cov), 0.0)).tolist(), **self.info}
 
 
 def fit_lab(train: list[Recording], fuser: GraphBatchSelfCal) -> LabCalibration:
     """The lab's calibration from the training recordings' streams (module docstring, stage 1):
-    no ground truth (each recording is stripped first), no anchor."""
+    no ground truth (each recording is stripped first), no anchor; with ``lab_anchors`` each
+    recording's first ground-truth pose, and nothing else of it, anchors its graph (as the
+    harness anchors a test recording) and the array pose is estimated too."""
     t_start = time.perf_counter()
     cfg = fuser.config
+    anchors = [_anchor(r) if cfg.lab_anchors else None for r in train]
     recs = [r.stripped() for r in train]
     if not recs:
         raise MethodError("graph-batch-selfcal: no training recordings to estimate the lab from")
     cameras = tuple(sorted({r.meta.camera for r in recs}))
     graphs, inputs, offsets, starts = [], [], [], []
-    for rec in recs:
+    for rec, anchor in zip(recs, anchors, strict=True):
         st = fuser._bare_start(rec, None)
-        rg, inp = fuser._graph(rec, st, 0.0, None, cameras.index(rec.meta.camera))
+        rg, inp = fuser._graph(rec, st, 0.0, anchor, cameras.index(rec.meta.camera))
         graphs.append(rg)
         inputs.append(inp)
         offsets.append(0.0)
@@ -333,7 +362,8 @@ def fit_lab(train: list[Recording], fuser: GraphBatchSelfCal) -> LabCalibration:
     ref = starts[0].reference
     ref0 = CalState.reference(ref.p_BM_m, ref.m_B)
     cal0 = _values([ref0] * len(cameras), offsets, ref)
-    prior = _design_prior(ref, cfg.filter, len(cameras), len(recs), hold_array=True)
+    prior = _design_prior(ref, cfg.filter, len(cameras), len(recs),
+                          hold_array=not cfg.lab_anchors)
     sol = solve(graphs, cal0, prior, max_iterations=int(cfg.lm_max_iterations),
                 relative_tol=float(cfg.lm_relative_tol))
     iterations = [sol.iterations]
@@ -346,7 +376,7 @@ def fit_lab(train: list[Recording], fuser: GraphBatchSelfCal) -> LabCalibration:
             st = dataclasses.replace(starts[r], R=sol.R[r], p=sol.p[r],
                                      cal=_state(sol.cal, graphs[r].camera, r))
             offsets[r] = float(sol.cal.offset[r])
-            graphs[r], inputs[r] = fuser._graph(recs[r], st, offsets[r], None,
+            graphs[r], inputs[r] = fuser._graph(recs[r], st, offsets[r], anchors[r],
                                                 graphs[r].camera)
         graphs = [dataclasses.replace(g, R=sol.R[r], p=sol.p[r]) if r not in moved else g
                   for r, g in enumerate(graphs)]
@@ -358,7 +388,17 @@ def fit_lab(train: list[Recording], fuser: GraphBatchSelfCal) -> LabCalibration:
             "n_frames": int(sum(len(g) for g in graphs)),
             "n_mag_factors": int(sum(len(g.mag) for g in graphs)),
             "seconds": time.perf_counter() - t_start}
-    return LabCalibration(cameras, tuple(r.name for r in recs), sol.cal, sol.cov, t_mid, info)
+    return LabCalibration(cameras, tuple(r.name for r in recs), sol.cal, sol.cov, t_mid, info,
+                          array_fitted=cfg.lab_anchors)
+
+
+def _anchor(recording: Recording) -> Pose:
+    """A training recording's first ground-truth pose: the anchor the harness gives a test
+    recording (``evaluation.harness``), and all ``lab_anchors`` reads of the ground truth."""
+    if recording.gt is None:
+        raise MethodError(f"graph-batch-selfcal-registered: the training recording "
+                          f"'{recording.name}' has no ground truth to anchor it")
+    return Pose(recording.gt.positions_m[0], recording.gt.rotations[0])
 
 
 # --- the fuser ---------------------------------------------------------------------------------
@@ -680,3 +720,20 @@ def _history(cal: CalState, start: _Start, sigma: np.ndarray | None, t_end: floa
     if sigma is not None:
         h["sigma"] = sigma[None]
     return h
+
+
+class GraphBatchSelfCalRegistered(GraphBatchSelfCal):
+    """``graph-batch-selfcal-registered``: ``graph-batch-selfcal`` with ``lab_anchors`` (module
+    docstring): the lab's training recordings anchored at their first poses, so that the lab's
+    calibration includes the array's registration in W. It reads one ground-truth pose per
+    training recording, so it is not in the ``classical-selfcal`` group that the claims'
+    "no calibration" comparison takes its classical side from (docs/conventions.md,
+    "Self-calibration"). A mapping config overrides single options of it."""
+
+    name = "graph-batch-selfcal-registered"
+
+    def __init__(self, config: GraphSelfCalConfig | Mapping[str, Any] | None = None, *,
+                 reference: Calibration | None = None, noise: NoiseModel | None = None) -> None:
+        if not isinstance(config, GraphSelfCalConfig):
+            config = {"lab_anchors": True, **dict(config or {})}
+        super().__init__(config, reference=reference, noise=noise)
