@@ -388,6 +388,32 @@ def test_an_epoch_cap_replaces_the_time_cap_and_makes_per_value_training_reprodu
     assert first[0][0] != first[1][0]
 
 
+def test_a_values_claims_are_decided_as_compare_decides_them_on_the_same_data() -> None:
+    """Two paths: the claims at a sweep value and those of ``compare`` (its results' own
+    evaluation, on the per-recording tables) on the same simulated data and methods, the
+    network retrained by each the same way (one epoch, one thread: deterministic), are the
+    same, number for number, paired tests included; before, a sweep judged on pooled values
+    alone (no paired tests, no tracked-frame rule for a sensor under the coverage rule)."""
+    pytest.importorskip("torch")
+    from evaluation.harness import CompareOptions, DeepPolicy, compare
+    from evaluation.sweeps.data import SPLIT, resolve_preset, simulate_sweep_dataset
+    from evaluation.sweeps.deep_plan import _deep_entry, _plan_deep
+
+    classical = ["evo-only", "magnetic-only", "ekf", "ekf-uncalibrated"]
+    options = SweepOptions(deep_training="per-value", deep_epochs=1)
+    result = run_sweep("offset", [0.05], [DEEP_METHOD, *classical], preset=TINY,
+                       backend="serial", workers=1, options=options)
+    ds = simulate_sweep_dataset(SweepKind.OFFSET, 0.05, preset=TINY, seed=0)
+    plan = _plan_deep(SweepKind.OFFSET, options, resolve_preset(TINY), 0)
+    direct = compare(ds, [_deep_entry(plan, DEEP_METHOD), *classical], SPLIT, workers=1,
+                     options=CompareOptions(deep=DeepPolicy.RETRAIN)).to_dict()["claims"]
+    swept = [c.to_dict() for c in result.points[0].claims]
+    assert swept == direct
+    c1 = next(c for c in swept if c["id"] == "C1")
+    numbers = [ch["numbers"] or "" for ch in c1["checks"]]
+    assert any("p = " in n and "better on" in n for n in numbers), numbers
+
+
 def test_a_sweep_without_ray_runs_serially_unless_ray_is_asked_for(no_ray: None,
                                                                    tmp_path: Path) -> None:
     result = run_sweep("offset", [0.0], ["magnetic-only"], preset=TINY, workers=1)

@@ -89,11 +89,17 @@ def _slim(method: dict[str, Any]) -> dict[str, Any]:
 def _point(value: float, ds: Dataset, result: ComparisonResult | None, names: Sequence[str],
            plans: Mapping[str, _DeepPlan], wall_s: float) -> SweepPoint:
     from ..claims import evaluate_claims, scores_from_methods
+    from ..units import UnitTable
 
     by_name: dict[str, dict[str, Any]] = {}
+    tables: dict[str, UnitTable] = {}
     if result is not None:
-        d = result.to_dict()
+        d = result.to_dict(claims=())
         by_name = {m["name"]: _slim(m) for m in d["methods"]}
+        # the claims on the per-recording tables, as compare and study decide them: paired
+        # tests over the recordings, and a sensor below the coverage rule (EVO on `realistic`)
+        # judged on the frames it tracks
+        tables = {k: UnitTable.from_dict(t) for k, t in d["units"].items()}
     for name, plan in plans.items():
         m = by_name.get(name)
         if m is None:  # no model to evaluate (missing package or failed training)
@@ -104,7 +110,7 @@ def _point(value: float, ds: Dataset, result: ComparisonResult | None, names: Se
         by_name[name] = m
     methods = tuple(by_name[n] for n in names)
     scores = scores_from_methods(list(methods))
-    claims = tuple(evaluate_claims(scores))
+    claims = tuple(evaluate_claims(scores, units=tables.get("common"), tracked=tables))
     s = ds.summary()
     dataset = {"name": ds.name, "fingerprint": s["fingerprint"], "frames": s["frames"],
                "n_recordings": len(s["recordings"]), "splits": s["splits"],
