@@ -258,9 +258,8 @@ def _selfcal_table(methods: Sequence[Mapping[str, Any]]) -> list[str]:
              "recording with the pose; graph-batch-selfcal-registered: the same with each "
              "training recording anchored at its first pose, which registers the array in W, "
              "its one read of the ground truth): final errors, rms over the test recordings "
-             "[worst]; the "
-             "design values' errors (what the uncalibrated mode assumes) and each method's own "
-             "final 1-sigma (rms) beside them.",
+             "[worst]; the design values' errors (what the uncalibrated mode assumes) and each "
+             "method's own final 1-sigma (rms) beside them.",
              "", "| | " + " | ".join(label for _, label in _SELFCAL_COLUMNS) + " |",
              "|" + "---|" * (len(_SELFCAL_COLUMNS) + 1)]
 

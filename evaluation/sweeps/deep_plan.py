@@ -36,9 +36,8 @@ cores) and is capped by :attr:`SweepOptions.deep_budget_s` (``DeepConfig.time_bu
 network gets depend on the machine's load (16-32 epochs in 150 s on this project's 2-core machine
 under load, 5-6 in another run); an epoch cap makes a value's network the same on any machine
 (training is deterministic at one thread), which is what a sweep's comparison between values
-needs. When the ``deep`` package (or torch)
-is missing, or training fails, the method is reported ``unavailable`` / ``failed`` at every
-value, with the reason, and the others still run.
+needs. When the ``deep`` package (or torch) is missing, or training fails, the method is
+reported ``unavailable`` / ``failed`` at every value, with the reason, and the others still run.
 """
 
 from __future__ import annotations
