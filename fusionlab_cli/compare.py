@@ -9,12 +9,13 @@ with exit code 2.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-__all__ = ["compare_command", "evaluate_command", "parse_methods", "parse_lengths"]
+__all__ = ["compare_command", "evaluate_command", "parse_methods", "parse_lengths", "name_width"]
 
 DEFAULT_OUT = Path("reports/benchmark")
 QUICK_OUT = Path("reports/smoke")
@@ -53,6 +54,12 @@ def parse_lengths(text: str | None) -> tuple[float, ...] | None:
     if not out or not all(math.isfinite(x) and x > 0 for x in out):
         raise ConfigError(f"--lengths must be positive lengths in metres, got {text!r}")
     return out
+
+
+def name_width(names: Iterable[str]) -> int:
+    """The summary table's method column: 28 characters, wider for a longer name (two spaces
+    always part it from the status)."""
+    return max([28, *(len(n) + 2 for n in names)])
 
 
 def _fmt(x: float | None, spec: str = ".3g") -> str:
@@ -207,15 +214,16 @@ def compare_command(
         result = compare(data, names, split, workers=workers, progress=bar, options=options)
         bar(1, 1, "writing the report")
         write_report(result, out_dir, offset_sweep=sweep, force=force)
-    header = (f"{'method':<28}{'status':<13}{'T mm':>9}{'R deg':>9}{'D deg':>9}{'cover':>8}"
+    w = name_width(m.name for m in result.methods)
+    header = (f"{'method':<{w}}{'status':<13}{'T mm':>9}{'R deg':>9}{'D deg':>9}{'cover':>8}"
               f"{'frames/s':>11}")
     typer.echo(header)
     for m in result.methods:
         p = m.pooled
         if p is None:
-            typer.echo(f"{m.name:<28}{m.status.value:<13}  {m.error or ''}")
+            typer.echo(f"{m.name:<{w}}{m.status.value:<13}  {m.error or ''}")
             continue
-        typer.echo(f"{m.name:<28}{m.status.value:<13}{_fmt(p.translation_mm.rmse):>9}"
+        typer.echo(f"{m.name:<{w}}{m.status.value:<13}{_fmt(p.translation_mm.rmse):>9}"
                    f"{_fmt(p.rotation_deg.rmse if p.rotation_deg else None):>9}"
                    f"{_fmt(p.direction_deg.rmse):>9}{_fmt(100 * p.coverage, '.1f'):>7}%"
                    f"{_fmt(p.frames_per_s, '.0f'):>11}")
@@ -226,7 +234,7 @@ def compare_command(
             continue
         if bb.get("status") == "ok":
             fused = bb["all"]["fused"]
-            typer.echo(f"{label:<41}"
+            typer.echo(f"{label:<{w + 13}}"
                        + "".join(f"{_fmt((fused.get(k) or {}).get('value')):>9}"
                                  for k in ("translation_mm", "rotation_deg", "direction_deg"))
                        + f"   ({bb['time_s']:.1f} s)")

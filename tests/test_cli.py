@@ -127,3 +127,14 @@ def test_train_variant_and_overrides_reach_the_checkpoint(tmp_path: Path,
                            "--out", str(tmp_path / "b.pt"))
     assert code == 2 and "unknown --variant 'nope'" in err and "Traceback" not in err
     assert not (tmp_path / "b.pt").exists()
+
+
+def test_the_compare_summary_keeps_a_long_method_name_apart_from_its_status() -> None:
+    """The summary table's method column widens for a name longer than its 28 characters
+    (``graph-batch-selfcal-registered`` ran into its status, 'registeredok', before)."""
+    from fusionlab_cli.compare import name_width
+
+    names = ["ekf", "graph-batch-selfcal-registered"]
+    w = name_width(names)
+    assert f"{names[1]:<{w}}{'ok':<13}".split() == [names[1], "ok"]
+    assert name_width(["ekf", "graph-batch"]) == 28  # the usual table is unchanged
