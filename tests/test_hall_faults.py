@@ -23,14 +23,14 @@ ARRAY_FAULTS = [n for n, f in F.FAULTS.items() if f.sensor == "hall" and not f.s
 #: with the bad-sensor screen (the array fit of ``_FIT``), measured; a regression may add
 #: MARGIN.
 MEASURED = {
-    ("ekf-tight", "hall-dead-sensors"): 1.20, ("ekf-tight", "hall-noisy-sensor"): 1.00,
-    ("ekf-tight", "hall-saturated-sensor"): 1.00, ("ekf-tight", "hall-nan-sensor"): 0.99,
-    ("ekf-tight", "hall-gain-drift"): 1.20,
-    ("graph-batch-tight", "hall-dead-sensors"): 1.07,
-    ("graph-batch-tight", "hall-noisy-sensor"): 1.02,
-    ("graph-batch-tight", "hall-saturated-sensor"): 0.96,
+    ("ekf-tight", "hall-dead-sensors"): 1.27, ("ekf-tight", "hall-noisy-sensor"): 1.01,
+    ("ekf-tight", "hall-saturated-sensor"): 1.16, ("ekf-tight", "hall-nan-sensor"): 1.00,
+    ("ekf-tight", "hall-gain-drift"): 1.19,
+    ("graph-batch-tight", "hall-dead-sensors"): 0.91,
+    ("graph-batch-tight", "hall-noisy-sensor"): 1.00,
+    ("graph-batch-tight", "hall-saturated-sensor"): 0.98,
     ("graph-batch-tight", "hall-nan-sensor"): 0.96,
-    ("graph-batch-tight", "hall-gain-drift"): 1.44,
+    ("graph-batch-tight", "hall-gain-drift"): 1.35,
 }
 MARGIN = 0.15
 _FIT = {"array_fit": ArrayFitConfig(max_samples=1500, rounds=2).to_dict()}
@@ -216,8 +216,8 @@ def test_tight_fusers_under_array_faults(smoke: Dataset, tight: EKFTight, graph,
 def test_the_bad_sensor_screen_helps_against_dead_sensors(smoke: Dataset, tight: EKFTight
                                                           ) -> None:
     """Three dead sensors: the screen (the per-sensor innovation gate, 5 sigma) keeps the
-    filter within 1.2x of clean; without it (a gate at 1e9 sigma) the dead readings pull the
-    filter to 8.6x (measured)."""
+    filter within 1.27x of clean; without it (a gate at 1e9 sigma) the dead readings pull the
+    filter to 8.4x (measured)."""
     untreated = EKFTight(dataclasses.replace(tight.config, sensor_gate_sigma=1e9),
                          calibration=tight.calibration, array=tight.array)
     bad, parts = _faulted(smoke, "hall-dead-sensors")

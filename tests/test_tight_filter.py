@@ -206,6 +206,43 @@ def test_streaming_equals_batch(smoke: Dataset, smoke_tight: EKFTight) -> None:
                                rtol=0, atol=1e-9)
 
 
+def _with_background(rec: Recording, vectors_W: np.ndarray, b_W: np.ndarray) -> Recording:
+    """``rec`` with a uniform field ``b_W`` (T) added to every reading, as each sensor reads it
+    (``v_k . b``: the lab's ambient drift since the array was zeroed)."""
+    hall = rec.streams["hall"]
+    z = np.array(hall.values) + vectors_W @ b_W
+    return dataclasses.replace(rec, streams={**rec.streams, "hall": hall.with_(values=z)})
+
+
+def test_the_background_field_is_projected_not_averaged(smoke: Dataset, smoke_tight: EKFTight
+                                                         ) -> None:
+    """A recording's uniform background is unknown and constant over it: as white noise of its
+    size it would be a bias on every sample (docs/conventions.md, "Tightly coupled fusion").
+    The fit adds its three patterns to the nuisance; a filter with them keeps its error under a
+    background four times the simulator's drift, one without them does not."""
+    array = smoke_tight.array
+    q = array.report["rounds"][-1]["n_coil_nuisance"]
+    U = array.nuisance
+    assert U.shape[1] == q + 3
+    # the last three columns span the uniform field's patterns
+    B = np.linalg.qr(array.vectors_W)[0]
+    assert np.linalg.svd(U[:, q:].T @ B, compute_uv=False).min() > 0.999
+    without = EKFTight(smoke_tight.config, calibration=smoke_tight.calibration,
+                       array=array.with_(nuisance=U[:, :q], nuisance_cov=array.nuisance_cov[:q, :q],
+                                         n_background=0))
+    b = np.array([2.0, -2.0, 2.0]) * 1e-6
+    clean, with_bg, without_bg = [], [], []
+    for part in smoke.parts("paper", "test"):
+        t0 = part.gt.poses[0]
+        bg = _with_background(part, array.vectors_W, b)
+        clean.append(_rmse(smoke_tight.estimate(part.stripped(), initial_pose=t0), part))
+        with_bg.append(_rmse(smoke_tight.estimate(bg.stripped(), initial_pose=t0), part))
+        without_bg.append(_rmse(without.estimate(bg.stripped(), initial_pose=t0), part))
+    clean_m, with_m, without_m = (float(np.mean(x)) for x in (clean, with_bg, without_bg))
+    assert with_m < 1.1 * clean_m
+    assert without_m > 2.0 * with_m
+
+
 def _hall_faults(rec: Recording, rng: np.random.Generator) -> Recording:
     """Sensor faults of the readings: 3 dead sensors (stuck at 0 T), 2 stuck at a rail (+30 mT),
     spikes of 200 uT on 5 % of the readings of 4 others, a 1 s run of samples saturated

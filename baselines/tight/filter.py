@@ -80,9 +80,11 @@ class TightConfig(FilterConfig):
     ``hall_noise_scale``: multiplier on the array calibration's reading noise (the plain
     filter's ``mag_*_noise_scale`` are for the 5-DoF solution and serve here only the start, the
     recovery's agreement test and the bridge check). 1.5: the benchmark's *validation* parts,
-    calibration fitted on the training parts, T RMSE pooled over the 20 parts 1.418 / 1.384 /
-    1.390 mm at 1 / 1.5 / 2 (one part, lost by EVO and the guard's clock test for 2 s, is
-    6 mm for every fuser; the median part 0.218 / 0.216 / 0.221 mm); ``sensor_gate_sigma``
+    calibration fitted on the training parts, T RMSE pooled over the 20 parts 1.428 / 1.429 /
+    1.395 / 1.402 mm at 1 / 1.25 / 1.5 / 2 with the background in the nuisance (before it:
+    1.417 / 1.418 / 1.383 / 1.389; one part, lost by EVO and the guard's clock test for 2 s,
+    is 6 mm for every fuser); ``graph-batch-tight`` chooses its own
+    (:class:`~baselines.tight.graph.GraphTightConfig`); ``sensor_gate_sigma``
     4, 5 and 8 gave the same (no bad sensor in clean data). ``sensor_gate_sigma``,
     ``max_bad_sensor_fraction``, ``min_sensors``, ``max_abs_reading_T``: the bad-sensor screen
     (module docstring). ``nominal_sigma_T``: the uncalibrated mode's noise per reading.

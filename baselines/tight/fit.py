@@ -90,6 +90,15 @@ class ArrayFitConfig:
     alternations. ``nuisance_threshold``: a residual principal component is nuisance when its
     variance exceeds this times the median one (the white-noise floor; the coil residual's
     components are hundreds of times above it); ``max_nuisance``: at most this many.
+    ``background``: the lab's uniform background change since the array was zeroed (the
+    ambient drift, drawn once per recording: ``fusionlab.sim.magnetics.MagneticParams.
+    background_std_T``) is unknown to every recording, training and test alike, so its three
+    patterns (the sensors' sensitivity vectors along x, y, z of W: ``v_k . B_bg``) join the
+    nuisance basis, with ``background_sd_T`` per coefficient: many times the drift itself, so
+    that the update all but projects them out. Treated as noise of its own size (it is a
+    constant per recording, not white per sample), the background is a bias on every sample of
+    a recording: on development seed 1's test parts it kept ``graph-batch-tight`` 0.33 mm from
+    the truth against 0.20 mm with it projected (docs/conventions.md, "Tightly coupled fusion").
     ``max_nfev``: least-squares evaluations per spatial step. ``prior_*``: the array's build
     tolerance, the 1-sigma of each sensor's position (per axis), tilt (per axis: the x and y
     components of its sensitivity vector in S), gain and offset against the design, as its
@@ -102,6 +111,8 @@ class ArrayFitConfig:
     rounds: int = 3
     nuisance_threshold: float = 4.0
     max_nuisance: int = 16
+    background: bool = True
+    background_sd_T: float = 1.0e-5
     max_nfev: int = 30
     prior_position_m: float = float(max(_BUILD.placement_std_m))
     prior_tilt_rad: float = _BUILD.tilt_std_rad
@@ -113,6 +124,8 @@ class ArrayFitConfig:
             raise ConfigError("ArrayFitConfig: max_samples >= 100, rounds >= 1, max_nfev >= 1")
         if not self.nuisance_threshold > 1 or self.max_nuisance < 0:
             raise ConfigError("ArrayFitConfig: nuisance_threshold > 1, max_nuisance >= 0")
+        if not (math.isfinite(self.background_sd_T) and self.background_sd_T > 0):
+            raise ConfigError("ArrayFitConfig: background_sd_T must be finite and > 0")
 
     @classmethod
     def from_any(cls, config: Any) -> ArrayFitConfig:
@@ -292,10 +305,10 @@ def fit_array(train: Sequence[Recording], calib: Calibration,
         x = np.concatenate([np.zeros(3), sol.x[3:-2], np.zeros(2)])
         resid = samples.z - _predict(samples, u["s_W"], u["v_W"], u["o"], u["p_BM"], u["m"],
                                      magnet)
-        U, c, lam = _nuisance(resid, cfg)
+        U, c, lam, q = _nuisance(resid, cfg, u["v_W"] if cfg.background else None)
         history.append({"round": rnd, "nfev": int(sol.nfev), "cost": float(sol.cost),
                         "rms_uT": float(np.sqrt(np.mean(resid ** 2)) / _UT),
-                        "n_nuisance": int(U.shape[1])})
+                        "n_nuisance": int(U.shape[1]), "n_coil_nuisance": q})
     # centre the nuisance: its mean is part of the offsets
     mean_c = c.mean(axis=0) if len(c) else np.zeros(U.shape[1])
     off = u["o"] + U @ mean_c
@@ -303,6 +316,10 @@ def fit_array(train: Sequence[Recording], calib: Calibration,
     white = resid - c @ U.T - U @ mean_c
     sigma = 1.4826 * np.median(np.abs(white - np.median(white, axis=0)), axis=0)
     cov = (c.T @ c) / max(len(c) - 1, 1)
+    # the background's coefficients: unknown per recording, a near-projection (the config)
+    cov[q:, :] = 0.0
+    cov[:, q:] = 0.0
+    cov[q:, q:] = cfg.background_sd_T ** 2 * np.eye(U.shape[1] - q)
     report = {"samples": int(len(samples.z)), "recordings": list(samples.names),
               "rounds": history, "nuisance_eigen_uT2": (lam / _UT ** 2).tolist(),
               "white_rms_uT": float(np.sqrt(np.mean(white ** 2)) / _UT),
@@ -312,7 +329,7 @@ def fit_array(train: Sequence[Recording], calib: Calibration,
               "config": cfg.to_dict()}
     return ArrayCalibration(u["s_W"], u["v_W"], off, np.maximum(sigma, 1e-9), U, cov,
                             p_BM_m=u["p_BM"], m_B=u["m"], magnet=magnet, calibrated=True,
-                            report=report)
+                            report=report, n_background=U.shape[1] - q)
 
 
 
@@ -323,13 +340,19 @@ def _predict(s: TrainingSamples, pos: np.ndarray, vec: np.ndarray, off: np.ndarr
     return np.einsum("nkc,kc->nk", B, vec) + off
 
 
-def _nuisance(resid: np.ndarray, cfg: ArrayFitConfig
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``U`` (K, q), ``c = r U`` (N, q) and every eigenvalue of the residual covariance."""
-    cov = resid.T @ resid / len(resid)
+def _nuisance(resid: np.ndarray, cfg: ArrayFitConfig, vectors: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """``U`` (K, q + b), ``c = r U`` (N, q + b), every eigenvalue of the residual covariance
+    and ``q``: the residuals' ``q`` principal components above the threshold, then, with the
+    sensitivity ``vectors`` (K, 3), the ``b = 3`` orthonormal patterns of a uniform background
+    field (the principal components taken from the residuals without them)."""
+    k = resid.shape[1]
+    B = np.zeros((k, 0)) if vectors is None else np.linalg.qr(np.asarray(vectors))[0]
+    r = resid - (resid @ B) @ B.T
+    cov = r.T @ r / len(r)
     lam, V = np.linalg.eigh(cov)
     lam, V = lam[::-1], V[:, ::-1]
-    floor = float(np.median(lam))
+    floor = float(np.median(lam[:k - B.shape[1]]))  # the projected patterns' zeros left out
     q = int(min(cfg.max_nuisance, np.sum(lam > cfg.nuisance_threshold * floor)))
-    U = V[:, :q]
-    return U, resid @ U, lam
+    U = np.column_stack([V[:, :q], B])
+    return U, resid @ U, lam, q

@@ -62,13 +62,17 @@ _LAMBDA0, _LAMBDA_MAX = 1e-5, 1e5
 class GraphTightConfig(GraphConfig):
     """Options of ``graph-batch-tight``: the graph's (:class:`GraphConfig`; its magnetic
     sigma multipliers are unused: the readings' noise is the array calibration's),
-    ``hall_noise_scale`` on that noise, ``robust_probability`` (the Huber threshold on a
+    ``hall_noise_scale`` on that noise (None: the filter's; 1.0 on the benchmark's *validation*
+    parts, the array fitted on the training parts, T RMSE pooled over the 20 parts 0.211 /
+    0.215 / 0.222 / 0.242 mm at 1 / 1.25 / 1.5 / 2; its ``ekf-tight`` start keeps the
+    filter's),
+    ``robust_probability`` (the Huber threshold on a
     sample's whitened residual norm: ``sqrt(chi2.ppf(p, 64))``), and ``filter``, the options of
     the ``ekf-tight`` start (:class:`~baselines.tight.filter.TightConfig`, a mapping of its
     fields or an instance), whose array calibration, bad-sensor screen and reading noise the
     graph shares."""
 
-    hall_noise_scale: float | None = None  #: None: the filter's
+    hall_noise_scale: float | None = 1.0  #: None: the filter's
     robust_probability: float = 0.999
     filter: Any = None
 

@@ -74,6 +74,10 @@ class ArrayCalibration:
     magnet: RingModel = field(default_factory=RingModel.design)
     calibrated: bool = True
     report: Mapping[str, Any] = field(default_factory=dict)
+    #: the last ``n_background`` nuisance columns are a uniform background's patterns, their
+    #: variance a near-projection (unknown per recording), not the field's size: the bad-sensor
+    #: screen leaves them out of a reading's standard deviation (:attr:`HallModel.sd`)
+    n_background: int = 0
 
     def __post_init__(self) -> None:
         k = len(self.positions_W)
@@ -87,6 +91,9 @@ class ArrayCalibration:
         C = np.array(self.nuisance_cov, dtype=np.float64).reshape(U.shape[1], U.shape[1])
         object.__setattr__(self, "nuisance", U)
         object.__setattr__(self, "nuisance_cov", 0.5 * (C + C.T))
+        if not 0 <= self.n_background <= U.shape[1]:
+            raise ValueError(f"ArrayCalibration.n_background must be in [0, {U.shape[1]}], got "
+                             f"{self.n_background}")
         if not np.all(self.sigma_T > 0):
             raise ValueError("ArrayCalibration.sigma_T must be > 0")
         m = np.array(self.m_B, dtype=np.float64)
@@ -130,6 +137,20 @@ class ArrayCalibration:
     def with_(self, **changes: Any) -> ArrayCalibration:
         return replace(self, **changes)
 
+    def with_background(self, sd_T: float) -> ArrayCalibration:
+        """This array with the three patterns of a uniform background field (``v_k . B_bg``:
+        the sensitivity vectors' columns) added to its nuisance, ``sd_T`` per coefficient and
+        uncorrelated with the rest (what :func:`baselines.tight.fit.fit_array` adds to the
+        fitted nuisance with ``ArrayFitConfig.background``)."""
+        U = self.nuisance
+        B = np.linalg.qr(self.vectors_W - U @ (U.T @ self.vectors_W))[0]
+        q = U.shape[1]
+        C = np.zeros((q + 3, q + 3))
+        C[:q, :q] = self.nuisance_cov
+        C[q:, q:] = sd_T * sd_T * np.eye(3)
+        return replace(self, nuisance=np.column_stack([U, B]), nuisance_cov=C,
+                       n_background=self.n_background + 3)
+
     # --- the array in S -------------------------------------------------------------------
     @property
     def T_WS(self) -> Pose:
@@ -148,15 +169,18 @@ class ArrayCalibration:
         return {"positions_S": pos, "axes_S": vec / g[:, None], "gains": g}
 
     # --- noise ------------------------------------------------------------------------------
-    def noise_cov(self, scale: float = 1.0) -> np.ndarray:
-        """``R_z = scale^2 (diag(sigma^2) + U Sigma_c U^T)`` (K, K)."""
-        U = self.nuisance
-        return scale * scale * (np.diag(self.sigma_T ** 2) + U @ self.nuisance_cov @ U.T)
+    def noise_cov(self, scale: float = 1.0, background: bool = True) -> np.ndarray:
+        """``R_z = scale^2 (diag(sigma^2) + U Sigma_c U^T)`` (K, K); ``background=False``:
+        without the background's columns (:attr:`n_background`)."""
+        q = self.nuisance.shape[1] - (0 if background else self.n_background)
+        U, C = self.nuisance[:, :q], self.nuisance_cov[:q, :q]
+        return scale * scale * (np.diag(self.sigma_T ** 2) + U @ C @ U.T)
 
     def to_dict(self) -> dict[str, Any]:
         return {"positions_W": self.positions_W.tolist(), "vectors_W": self.vectors_W.tolist(),
                 "offsets_T": self.offsets_T.tolist(), "sigma_T": self.sigma_T.tolist(),
                 "nuisance": self.nuisance.tolist(), "nuisance_cov": self.nuisance_cov.tolist(),
+                "n_background": self.n_background,
                 "p_BM_m": self.p_BM_m.tolist(), "m_B": self.m_B.tolist(),
                 "magnet": {"moment_Am2": self.magnet.moment_Am2,
                            "kappa_m2": self.magnet.kappa_m2},
@@ -178,7 +202,10 @@ class HallModel:
         L = np.linalg.cholesky(self.R_z)
         Li = np.linalg.inv(L)
         self.precision = Li.T @ Li  #: ``R_z^-1``
-        self.sd = np.sqrt(np.diag(self.R_z))  #: per-reading standard deviation (T)
+        #: per-reading standard deviation (T) the bad-sensor screen judges a reading by: the
+        #: background's near-projection left out (a reading's departure from its prediction at
+        #: the field's physical size)
+        self.sd = np.sqrt(np.diag(array.noise_cov(noise_scale, background=False)))
 
     def predict(self, R: np.ndarray, p: np.ndarray, levers: np.ndarray, axes: np.ndarray
                 ) -> np.ndarray:

@@ -27,8 +27,9 @@ __all__ = ["bench_rows", "bench_tight", "truth_array"]
 def truth_array(config: Any = None, seed: int = 0) -> Any:
     """The bench lab's as-built array (``fusionlab.sim.simulate.draw_lab``) as an
     ``ArrayCalibration``: true sensors and pose, the true coil residual's column space as the
-    nuisance with a (20 uT)^2 coefficient variance, 1 uT per reading."""
-    from baselines.tight import ArrayCalibration
+    nuisance with a (20 uT)^2 coefficient variance and the background's patterns as the fit adds
+    them (``ArrayCalibration.with_background``), 1 uT per reading."""
+    from baselines.tight import ArrayCalibration, ArrayFitConfig
     from fusionlab.sim.simulate import SimConfig, draw_lab
 
     config = config or SimConfig(include_hall=True)
@@ -38,7 +39,8 @@ def truth_array(config: Any = None, seed: int = 0) -> Any:
     return ArrayCalibration.from_array(lab.T_WS, a.true_positions_S, a.true_axes_S, a.gains,
                                        a.offsets_T, config.magnetic.array.noise_T, nuisance=U,
                                        nuisance_cov=(20e-6) ** 2 * np.eye(U.shape[1]),
-                                       p_BM_m=lab.p_BM_m, m_B=lab.m_B)
+                                       p_BM_m=lab.p_BM_m, m_B=lab.m_B
+                                       ).with_background(ArrayFitConfig().background_sd_T)
 
 
 def _best(fn: Any, repeats: int) -> tuple[float, float, Any]:
