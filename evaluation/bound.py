@@ -1449,14 +1449,65 @@ def _training_informations(dataset: Dataset, split: str, source: SimulatorSource
     return out
 
 
+def _methods_on_bound_frames(bounds: Sequence[RecordingBound],
+                             masks: Mapping[str, np.ndarray] | None,
+                             errors: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]],
+                             seed: int) -> dict[str, Any]:
+    """Per method and metric: its pooled RMSE on the frames the bound covers (the ``masks``'
+    frames, every frame where None, where both the bound and the method's error are finite),
+    the bound's RMSE equivalent on exactly those frames, and their ratio, each with its
+    cluster-bootstrap interval over the test recordings. ``errors[method][recording][metric]``:
+    the method's per-frame errors (mm, deg; NaN where it is invalid)."""
+    from .stats import bootstrap_rmse, bootstrap_rmse_ratio
+
+    out: dict[str, Any] = {}
+    for method, per in errors.items():
+        rows: dict[str, Any] = {}
+        for metric in BOUND_METRICS:
+            se, sb, nn = [], [], []
+            for b in bounds:
+                e = per.get(b.name, {}).get(metric)
+                if e is None:
+                    continue
+                e = np.asarray(e, dtype=np.float64)
+                v = b.variances[metric]
+                if e.shape != v.shape:
+                    raise ValueError(f"{method} on {b.name}: {len(e)} frames, the bound {len(v)}")
+                keep = np.isfinite(v) & np.isfinite(e)
+                if masks is not None and b.name in masks:
+                    keep &= np.asarray(masks[b.name], dtype=bool)
+                if keep.any():
+                    se.append(float(np.sum(e[keep] ** 2)))
+                    sb.append(_SCALE[metric] ** 2 * float(v[keep].sum()))
+                    nn.append(float(keep.sum()))
+            if not nn:
+                rows[metric] = None
+                continue
+            m = bootstrap_rmse([se], [nn], seed=seed)
+            bnd = bootstrap_rmse([sb], [nn], seed=seed)
+            r = bootstrap_rmse_ratio([se], [sb], seed=seed)
+            rows[metric] = {"value": m.value, "low": m.low, "high": m.high,
+                            "bound": bnd.value, "ratio": {"value": r.value, "low": r.low,
+                                                          "high": r.high},
+                            "n_frames": int(sum(nn)), "n_recordings": len(nn)}
+        out[method] = rows
+    return out
+
+
 def comparison_bound(dataset: Dataset, split: str, test: Mapping[str, Recording],
                      masks: Mapping[str, np.ndarray] | None = None,
-                     options: BoundOptions | None = None) -> dict[str, Any]:
+                     options: BoundOptions | None = None,
+                     errors: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]] | None = None
+                     ) -> dict[str, Any]:
     """The bound beside a comparison (JSON-ready): ``status`` ok / not available (``reason``),
     the pooled RMSE equivalents with their cluster-bootstrap interval over the test recordings
     on all test frames (``all``) and on the comparison's common frames (``common``, ``masks``),
     the single-sample bound beside it (with the calibration known only), per recording, the
-    stated approximations and the time. With ``options.calibration`` ``"trained"`` the
+    stated approximations and the time; with ``errors`` (method -> recording -> metric -> the
+    per-frame errors, mm and deg) each method on the bound's own frames beside the bound there
+    and their ratio (``methods``, :func:`_methods_on_bound_frames`: a frame inside a tracking
+    loss has no bound on roll, rotation and position, so a method's error there has nothing to
+    be set against). With ``options.calibration`` ``"trained"`` the
     calibration of each test recording's lab is a nuisance with the split's training parts
     of that lab as its prior (``training``: their samples and recordings)."""
     from fusionlab.types import OPTIONAL_RAW_STREAMS
@@ -1496,5 +1547,6 @@ def comparison_bound(dataset: Dataset, split: str, test: Mapping[str, Recording]
     return {"status": "ok", "reason": None, **head, "preset": source.preset, **extra,
             "all": _pooled(bounds, None, seed, labels),
             "common": _pooled(bounds, masks, seed, labels) if masks is not None else None,
+            "methods": _methods_on_bound_frames(bounds, masks, errors, seed) if errors else {},
             "recordings": per, "time_s": time.perf_counter() - t0,
             "cpu_s": time.process_time() - c0}

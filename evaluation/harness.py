@@ -602,6 +602,11 @@ def compare(
     return result
 
 
+#: The per-frame errors (:class:`~evaluation.scoring.FrameErrors`) set against the bound on its
+#: own frames (``bound.methods``)
+_BOUND_ERRORS = ("translation_mm", "rotation_deg", "direction_deg", "roll_deg")
+
+
 def _bound(dataset: Dataset, split: str, test: Mapping[str, Recording],
            result: ComparisonResult, options: CompareOptions, progress: ProgressFn,
            total: int) -> dict[str, Any]:
@@ -612,10 +617,16 @@ def _bound(dataset: Dataset, split: str, test: Mapping[str, Recording],
     from .bound import CALIBRATED_ON_TRAINING, comparison_bound
     from .units import common_masks
 
+    errors = {m.name: {rec: {k: getattr(sc.errors, k) for k in _BOUND_ERRORS
+                             if getattr(sc.errors, k) is not None}
+                       for rec, sc in m.scores.items()}
+              for m in result.methods if m.scores}
+
     def guarded(**kw: Any) -> dict[str, Any]:
         t0 = time.perf_counter()
         try:
-            return comparison_bound(dataset, split, test, common_masks(result), **kw)
+            return comparison_bound(dataset, split, test, common_masks(result), errors=errors,
+                                    **kw)
         except Exception as e:  # a report detail must not sink the run
             return {"status": "failed", "reason": one_line(e),
                     "time_s": time.perf_counter() - t0}

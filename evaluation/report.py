@@ -446,6 +446,34 @@ def _bound_section(d: Mapping[str, Any]) -> list[str]:
     elif tr:
         lines.append(f"- the array calibrated on the training part: {tr.get('status')}: "
                      f"{tr.get('reason')}")
+    lines.append("")
+    for label, bd in (("the calibration known", b),
+                      ("the array calibrated on the training part", tr)):
+        if bd and bd.get("status") == "ok" and bd.get("methods"):
+            lines += _methods_against_bound(bd["methods"], label)
+    return lines
+
+
+def _methods_against_bound(methods: Mapping[str, Any], label: str) -> list[str]:
+    """Each method on the bound's own frames and its ratio to the bound there
+    (``bound.methods``: :func:`evaluation.bound.comparison_bound`)."""
+    def cell(x: Mapping[str, Any] | None) -> tuple[str, str]:
+        if not x:
+            return "–", "–"
+        r = x["ratio"]
+        return (f"{_f(x['value'])} [{_f(x['low'])}, {_f(x['high'])}] (bound {_f(x['bound'])})",
+                f"{r['value']:.2f} [{r['low']:.2f}, {r['high']:.2f}]")
+
+    lines = [f"### Each method against the bound, {label}", "",
+             "On the bound's own frames (the common frames where the bound is finite: a frame "
+             "inside a tracking loss has none on roll, rotation and position): the method's "
+             "pooled RMSE with its interval and the bound's RMSE equivalent on exactly those "
+             "frames, then their ratio (x bound) with its cluster-bootstrap interval.", "",
+             "| method | T mm | x bound | R deg | x bound | D deg | x bound | roll deg | "
+             "x bound |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, rows in methods.items():
+        cells = [c for m in _BOUND_METRICS for c in cell(rows.get(m))]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 

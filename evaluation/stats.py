@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 from scipy import stats as sps
 
-__all__ = ["Interval", "PairedComparison", "bootstrap_rmse", "bootstrap_mean_of_ratio",
-           "bootstrap_mean",
+__all__ = ["Interval", "PairedComparison", "bootstrap_rmse", "bootstrap_rmse_ratio",
+           "bootstrap_mean_of_ratio", "bootstrap_mean",
            "paired_comparison", "rank_biserial"]
 
 #: Bootstrap resamples by default (the third significant digit of a 95 % bound is then stable).
@@ -112,6 +112,16 @@ def bootstrap_rmse(sum_sq: Sequence[Sequence[float]], counts: Sequence[Sequence[
     scored frames, ``counts[s][r]`` their number (seeds may hold different recordings).
     """
     return _ratio_of_sums(sum_sq, counts, n_boot=n_boot, confidence=confidence, seed=seed,
+                          transform=math.sqrt)
+
+
+def bootstrap_rmse_ratio(sum_sq_a: Sequence[Sequence[float]], sum_sq_b: Sequence[Sequence[float]],
+                         *, n_boot: int = N_BOOT, confidence: float = 0.95, seed: int = 0
+                         ) -> Interval:
+    """The ratio of two pooled RMSEs on the same frames, ``sqrt(sum(sum_sq_a) /
+    sum(sum_sq_b))`` (e.g. a method's against the Cramér-Rao bound's variances), and its
+    cluster-bootstrap interval: the frame counts cancel, each unit is resampled with both."""
+    return _ratio_of_sums(sum_sq_a, sum_sq_b, n_boot=n_boot, confidence=confidence, seed=seed,
                           transform=math.sqrt)
 
 

@@ -806,6 +806,47 @@ def test_bound_of_the_smoke_test_parts(smoke: Dataset) -> None:
     assert np.array_equal(a[1], b[1])
 
 
+def test_each_method_is_set_against_the_bound_on_the_bounds_own_frames(smoke: Dataset) -> None:
+    """``bound.methods``: a method whose error at each frame is the bound's own standard
+    deviation stands at 1x the bound, one at twice it at 2x, whatever it does on the frames the
+    bound leaves out (inside a loss) or where it is invalid; a frame mask narrows both sides."""
+    from evaluation.bound import BOUND_METRICS, recording_bound
+
+    test = _smoke_test(smoke)
+    src = simulator_source(smoke.attrs)
+    sd = {}
+    for name, part in test.items():
+        v = recording_bound(part, smoke.recording(name, skip_streams=OPTIONAL_RAW_STREAMS),
+                            src).variances
+        sd[name] = {k: np.sqrt(v[k]) * (1e3 if k == "translation_mm" else math.degrees(1.0))
+                    for k in BOUND_METRICS}
+    rng = np.random.default_rng(3)
+    at, twice = {}, {}
+    for name, per in sd.items():
+        at[name], twice[name] = {}, {}
+        invalid = rng.random(len(next(iter(per.values())))) < 0.2  # the method's: ignored
+        for k, e in per.items():
+            e = np.where(np.isfinite(e), e, 1e3)  # where the bound is not finite: ignored
+            e = np.where(invalid, np.nan, e)
+            at[name][k], twice[name][k] = e, 2.0 * e
+    masks = {name: np.arange(len(next(iter(per.values())))) % 3 != 0 for name, per in sd.items()}
+    out = comparison_bound(smoke, "paper", test, masks, errors={"at": at, "twice": twice})
+    assert out["status"] == "ok", out.get("reason")
+    for k in BOUND_METRICS:
+        a, b = out["methods"]["at"][k], out["methods"]["twice"][k]
+        assert a["ratio"]["value"] == pytest.approx(1.0, rel=1e-9)
+        assert b["ratio"]["value"] == pytest.approx(2.0, rel=1e-9)
+        assert b["ratio"]["low"] == pytest.approx(2.0, rel=1e-9)  # every resample is 2x
+        assert a["value"] == pytest.approx(a["bound"], rel=1e-9)
+        n = sum(int((np.isfinite(at[r][k]) & (at[r][k] < 1e3) & masks[r]).sum()) for r in at)
+        assert a["n_frames"] == n
+    # a frame inside a loss is out of T, R and roll, not of D
+    assert out["methods"]["at"]["direction_deg"]["n_frames"] >= \
+        out["methods"]["at"]["translation_mm"]["n_frames"]
+    # without errors: no method rows
+    assert comparison_bound(smoke, "paper", test)["methods"] == {}
+
+
 @pytest.mark.parametrize("attach", ["nearest", "previous"])
 def test_attaching_samples_whole_to_one_frame_changes_little(smoke: Dataset, attach: str
                                                              ) -> None:
