@@ -113,3 +113,71 @@ def test_bench_rows_on_the_quick_recording() -> None:
         "custom magnetic factor, linearization per sample"]
     assert rows[0].reference == "ekf, this run" and rows[1].reference == "graph-batch, this run"
     assert all(r.value > 0 and r.ratio > 0 for r in rows)
+
+
+# --- EVO's one-frame wrong matches (evo_spikes) -----------------------------------------------
+def _with_spike(rec, frame: int, dp_m: np.ndarray, drot_rad: np.ndarray):
+    """``rec`` with one frame's EVO pose moved (a wrong match the next frame does not keep)."""
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    evo = rec.streams["evo"]
+    v = np.array(evo.values)
+    v[frame, :3] += dp_m
+    v[frame, 3:7] = (Rotation.from_quat(v[frame, 3:7]) * Rotation.from_rotvec(drot_rad)).as_quat()
+    return dataclasses.replace(rec, streams={**rec.streams, "evo": evo.with_(values=v)})
+
+
+def test_evo_spikes_finds_the_wrong_match_and_nothing_on_a_clean_stream(smoke: Dataset) -> None:
+    """A spike moves its neighbours' midpoints by half of itself: only the spike's frame is
+    marked (untracked), and a clean stream, whose deviations are EVO's noise, has none at 20
+    sigma; the simulator's outlier frames (truth) are what it finds on the smoke parts."""
+    from baselines.tight.graph import evo_spikes
+    from evaluation.bound import _resimulate_evo, simulator_source
+
+    part = smoke.parts("paper", "test")[0]
+    sig_r, sig_t = np.radians(0.025), 15e-6
+    src = simulator_source(smoke.attrs)
+    found_all, true_all = [], []
+    for p in smoke.parts("paper", "test"):
+        full = smoke.recording(p.name)
+        sim = _resimulate_evo(src, src.origin(full), full)[0]
+        i0 = int(np.searchsorted(np.asarray(full.gt.t), np.asarray(p.gt.t)[0]))
+        true_all.append(set(np.flatnonzero(sim.outliers[i0:i0 + len(p.gt.t)]).tolist()))
+        found_all.append(set(evo_spikes(p, sig_r, sig_t, 20.0)[1]))
+    assert set().union(*found_all)  # the smoke parts do hold wrong matches
+    for found, true in zip(found_all, true_all, strict=True):
+        assert found <= true  # nothing but the simulator's outliers
+    clean = next(j for j in range(50, len(part.gt.t) - 50)
+                 if all(j + d not in true_all[0] for d in range(-2, 3)))
+    bad = _with_spike(part, clean, np.array([2e-3, -1e-3, 1e-3]), np.zeros(3))
+    out, found = evo_spikes(bad, sig_r, sig_t, 20.0)
+    assert clean in found and clean - 1 not in found and clean + 1 not in found
+    assert not out.streams["evo"].valid[clean] and out.streams["evo"].valid[clean + 1]
+    rot = _with_spike(part, clean, np.zeros(3), np.radians([2.0, 0.0, -1.0]))
+    assert clean in evo_spikes(rot, sig_r, sig_t, 20.0)[1]
+
+
+def test_a_wrong_match_is_taken_out_of_the_tight_graph(smoke: Dataset, truth_graph) -> None:
+    """3 mm on one frame's EVO pose: the graph with the spike screen keeps that frame near its
+    neighbours; without it (``spike_sigma`` None) the frame follows EVO's spike (a 3 mm step in
+    one 25 Hz frame passes the physical-plausibility test of 4 mm)."""
+    from baselines.calibration.types import NoiseModel
+    from fusionlab.sim import PRESETS
+
+    rec, _, _ = truth_graph
+    j = 150
+    bad = _with_spike(rec, j, np.array([2e-3, 2e-3, -1e-3]), np.zeros(3))
+    # EVO's noise as the benchmark's training part fits it (15 um, 0.025 deg per frame)
+    calib = Calibration.from_truth([rec]).with_(
+        noise=NoiseModel(evo_trans_m=15e-6, evo_rot_rad=float(np.radians(0.025))))
+    array = truth_array(PRESETS["smoke"].config)
+    err = {}
+    for k in (20.0, None):
+        est = GraphBatchTight({"spike_sigma": k}, calibration=calib, array=array).estimate(
+            bad.stripped(), initial_pose=rec.gt.poses[0])
+        err[k] = float(np.linalg.norm(est.trajectory.positions_m[j] - rec.gt.positions_m[j]))
+        if k is not None:
+            assert est.info["n_evo_spikes"] >= 1
+    assert err[20.0] < 0.5e-3 < 1.5e-3 < err[None]

@@ -52,7 +52,7 @@ from ..graph.inputs import _first, graph_inputs
 from .filter import EKFTight, TightConfig, _magnet, hall_usable
 from .model import ArrayCalibration, HallModel
 
-__all__ = ["GraphTightConfig", "GraphBatchTight", "TightGraph"]
+__all__ = ["GraphTightConfig", "GraphBatchTight", "TightGraph", "evo_spikes"]
 
 #: Levenberg-Marquardt's damping: start, and the largest before giving up on a step
 _LAMBDA0, _LAMBDA_MAX = 1e-5, 1e5
@@ -67,7 +67,9 @@ class GraphTightConfig(GraphConfig):
     0.215 / 0.222 / 0.242 mm at 1 / 1.25 / 1.5 / 2; its ``ekf-tight`` start keeps the
     filter's),
     ``robust_probability`` (the Huber threshold on a
-    sample's whitened residual norm: ``sqrt(chi2.ppf(p, 64))``), and ``filter``, the options of
+    sample's whitened residual norm: ``sqrt(chi2.ppf(p, 64))``), ``spike_sigma`` (EVO's
+    one-frame wrong matches too small for the physical-plausibility test, :func:`evo_spikes`),
+    and ``filter``, the options of
     the ``ekf-tight`` start (:class:`~baselines.tight.filter.TightConfig`, a mapping of its
     fields or an instance), whose array calibration, bad-sensor screen and reading noise the
     graph shares."""
@@ -75,6 +77,9 @@ class GraphTightConfig(GraphConfig):
     hall_noise_scale: float | None = 1.0  #: None: the filter's
     robust_probability: float = 0.999
     filter: Any = None
+    #: a one-frame EVO spike (:func:`evo_spikes`): a frame whose EVO pose leaves the midpoint of
+    #: its neighbours' by more than this many EVO sigmas; None: none looked for
+    spike_sigma: float | None = 20.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -205,6 +210,12 @@ class GraphBatchTight(Fuser):
         """The graph of a (stripped) recording and its start: the ``ekf-tight`` estimate, the
         odometry factors of ``graph-batch``, one custom factor per magnetic sample."""
         t0 = time.perf_counter()
+        spikes: tuple[int, ...] = ()
+        cfg = self.config
+        if cfg.spike_sigma is not None and self.calibration is not None:
+            nm = self.calibration.noise
+            recording, spikes = evo_spikes(recording, nm.evo_rot_rad * cfg.evo_sigma_scale,
+                                           nm.evo_trans_m * cfg.evo_sigma_scale, cfg.spike_sigma)
         start = self._filter._estimate(recording, initial_pose)
         t_filter = time.perf_counter() - t0
         calib = self.calibration
@@ -248,7 +259,7 @@ class GraphBatchTight(Fuser):
         for fac in factors:
             graph.add(fac)
         return TightGraph(graph, values, batch, factors, inp, calib, start, keep, used,
-                          t_filter)
+                          t_filter, spikes)
 
     def _estimate(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
         tg = self.build(recording, initial_pose)
@@ -264,6 +275,7 @@ class GraphBatchTight(Fuser):
         info = {k_: v for k_, v in tg.start.info.items() if k_ != "config"}
         info.update({
             "calibrated": self.calibrated, "n_frames": n, "n_mag_factors": int(tg.keep.sum()),
+            "n_evo_spikes": len(tg.spikes),
             "n_mag_unusable": int((~tg.keep).sum()),
             "hall_sensors_dropped": int((~tg.used[tg.keep]).sum()),
             "lm_iterations": iterations, "initial_error": initial_error,
@@ -274,12 +286,61 @@ class GraphBatchTight(Fuser):
         return Estimate(self.name, recording.name, traj, valid, 0.0, 6, info=info)
 
 
+def evo_spikes(recording: Recording, sigma_rot: float, sigma_trans: float, k: float
+               ) -> tuple[Recording, tuple[int, ...]]:
+    """``recording`` with EVO's one-frame wrong matches marked untracked, as a smoother can find
+    them: frame ``i`` whose EVO pose leaves the midpoint of its two neighbours' (translation,
+    and rotation by the half-way turn) by more than ``k`` sigmas (``sigma_*``: EVO's noise per
+    frame; on a smooth path the deviation has sd ``sigma / sqrt(2)`` per axis). The
+    physical-plausibility test of :class:`~baselines.common.EvoTrack` (0.1 m/s, 90 deg/s: 4 mm
+    and 3.6 deg in a 25 Hz frame) lets the simulator's wrong matches through (2-3 mm and
+    2-3 deg per axis, a hundred sigmas and more) and, being causal, may keep the spike in its
+    chain and refuse the frame after it; marked untracked, the spike is a one-frame dropout
+    (EVO's span from ``i - 1`` to ``i + 1``, in which it cancels, and the bridge into ``i``).
+    A spike moves its neighbours' midpoints by half of itself: the frame of the largest
+    deviation of the three is the one marked; both its neighbours tracked, none of the three a
+    map's origin. Returns the recording and the frames marked."""
+    from scipy.spatial.transform import Rotation
+
+    from fusionlab.types import is_evo_map_origin
+
+    evo = recording.streams["evo"]
+    n = len(evo.t)
+    if n < 3:
+        return recording, ()
+    v = np.asarray(evo.values, dtype=np.float64)
+    ok = np.asarray(evo.valid, dtype=bool) & ~np.asarray(is_evo_map_origin(v[:, :7]), bool)
+    i = np.flatnonzero(ok[1:-1] & ok[:-2] & ok[2:]) + 1
+    if not len(i):
+        return recording, ()
+    p = v[:, :3]
+    dev_t = np.linalg.norm(p[i] - 0.5 * (p[i - 1] + p[i + 1]), axis=1)
+    Ra, Ri, Rb = (Rotation.from_quat(v[j, 3:7]) for j in (i - 1, i, i + 1))
+    half = Rotation.from_rotvec(0.5 * (Ra.inv() * Rb).as_rotvec())
+    dev_r = np.linalg.norm(((Ra * half).inv() * Ri).as_rotvec(), axis=1)
+    # a spike at j moves its neighbours' midpoints by half of it: the spike is the frame whose
+    # deviation, in sigmas, is the largest of the three
+    z = np.zeros(n)
+    z[i] = np.maximum(dev_t / sigma_trans, dev_r / sigma_rot)
+    peak = (z[i] > k) & (z[i] >= z[i - 1]) & (z[i] >= z[i + 1])
+    found = tuple(int(j) for j in i[peak])
+    if not found:
+        return recording, ()
+    valid = np.asarray(evo.valid, dtype=bool).copy()
+    valid[list(found)] = False
+    vals = v.copy()
+    vals[list(found)] = np.nan
+    return (dataclasses.replace(recording, streams={**recording.streams,
+                                                    "evo": evo.with_(values=vals, valid=valid)}),
+            found)
+
+
 @dataclass(frozen=True, eq=False)
 class TightGraph:
     """What :meth:`GraphBatchTight.build` makes: the graph, its start, the batched magnetic
     factors (``batch``, ``factors``), the inputs and calibration it was built from, the start's
     estimate, which samples got a factor (``keep``) and which readings each kept (``used``),
-    and how long the start took (s)."""
+    how long the start took (s) and the EVO spikes taken out."""
 
     graph: gtsam.NonlinearFactorGraph
     values: gtsam.Values
@@ -291,6 +352,7 @@ class TightGraph:
     keep: np.ndarray
     used: np.ndarray
     seconds_filter: float
+    spikes: tuple[int, ...] = ()  #: EVO's one-frame wrong matches taken out (:func:`evo_spikes`)
 
 
 def _levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int,
