@@ -4,6 +4,7 @@ its benchmark rows."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -118,8 +119,6 @@ def test_bench_rows_on_the_quick_recording() -> None:
 # --- EVO's one-frame wrong matches (evo_spikes) -----------------------------------------------
 def _with_spike(rec, frame: int, dp_m: np.ndarray, drot_rad: np.ndarray):
     """``rec`` with one frame's EVO pose moved (a wrong match the next frame does not keep)."""
-    import dataclasses
-
     from scipy.spatial.transform import Rotation
 
     evo = rec.streams["evo"]
@@ -157,6 +156,12 @@ def test_evo_spikes_finds_the_wrong_match_and_nothing_on_a_clean_stream(smoke: D
     assert not out.streams["evo"].valid[clean] and out.streams["evo"].valid[clean + 1]
     rot = _with_spike(part, clean, np.zeros(3), np.radians([2.0, 0.0, -1.0]))
     assert clean in evo_spikes(rot, sig_r, sig_t, 20.0)[1]
+    # a step EVO keeps (every frame from ``clean`` on moved) is no spike
+    evo = part.streams["evo"]
+    v = np.array(evo.values)
+    v[clean:, :3] += np.array([2e-3, -1e-3, 1e-3])
+    step = dataclasses.replace(part, streams={**part.streams, "evo": evo.with_(values=v)})
+    assert not set(evo_spikes(step, sig_r, sig_t, 20.0)[1]) & {clean - 1, clean, clean + 1}
 
 
 def test_a_wrong_match_is_taken_out_of_the_tight_graph(smoke: Dataset, truth_graph) -> None:

@@ -297,8 +297,9 @@ def evo_spikes(recording: Recording, sigma_rot: float, sigma_trans: float, k: fl
     2-3 deg per axis, a hundred sigmas and more) and, being causal, may keep the spike in its
     chain and refuse the frame after it; marked untracked, the spike is a one-frame dropout
     (EVO's span from ``i - 1`` to ``i + 1``, in which it cancels, and the bridge into ``i``).
-    A spike moves its neighbours' midpoints by half of itself: the frame of the largest
-    deviation of the three is the one marked; both its neighbours tracked, none of the three a
+    A spike moves its neighbours' midpoints by half of itself: the frame marked is the one whose
+    deviation is more than 1.5 times each neighbour's (a step EVO keeps, an unflagged jump,
+    moves two midpoints alike and is not one); both its neighbours tracked, none of the three a
     map's origin. Returns the recording and the frames marked."""
     from scipy.spatial.transform import Rotation
 
@@ -318,11 +319,12 @@ def evo_spikes(recording: Recording, sigma_rot: float, sigma_trans: float, k: fl
     Ra, Ri, Rb = (Rotation.from_quat(v[j, 3:7]) for j in (i - 1, i, i + 1))
     half = Rotation.from_rotvec(0.5 * (Ra.inv() * Rb).as_rotvec())
     dev_r = np.linalg.norm(((Ra * half).inv() * Ri).as_rotvec(), axis=1)
-    # a spike at j moves its neighbours' midpoints by half of it: the spike is the frame whose
-    # deviation, in sigmas, is the largest of the three
+    # a spike at j moves its neighbours' midpoints by half of it: the spike's deviation, in
+    # sigmas, is twice theirs; a step EVO keeps (an unflagged relocalization jump at j) moves
+    # the midpoints of j - 1 and j alike, and is left to the front-end's jump test
     z = np.zeros(n)
     z[i] = np.maximum(dev_t / sigma_trans, dev_r / sigma_rot)
-    peak = (z[i] > k) & (z[i] >= z[i - 1]) & (z[i] >= z[i + 1])
+    peak = (z[i] > k) & (z[i] > 1.5 * z[i - 1]) & (z[i] > 1.5 * z[i + 1])
     found = tuple(int(j) for j in i[peak])
     if not found:
         return recording, ()
