@@ -976,11 +976,10 @@ def _run_stream(fuser: Any, rec: Recording, measurements: list[Measurement]
                 ) -> tuple[list[tuple[float, np.ndarray, np.ndarray]], str | None, int | None]:
     """Push every measurement; ``(frame time, position, quaternion)`` per frame output, the
     exception (one line) if one was raised, the stream's skipped count."""
-    from fusionlab.geometry import Pose
 
     test = rec.stripped()
     assert rec.gt is not None
-    T0 = Pose(rec.gt.positions_m[0], rec.gt.rotations[0])
+    T0 = rec.gt.poses[0]
     kwargs: dict[str, Any] = {"initial_pose": T0}
     params = inspect.signature(fuser.stream).parameters
     if "recording" in params:

@@ -64,7 +64,6 @@ import numpy as np
 
 from fusionlab.errors import ConfigError, UnavailableError, one_line
 from fusionlab.fuser import Estimate, FitContext, Fuser
-from fusionlab.geometry import Pose
 from fusionlab.progress import ProgressFn, noop_progress
 from fusionlab.types import OPTIONAL_RAW_STREAMS, Dataset, Recording
 
@@ -288,7 +287,7 @@ def _fit_and_estimate(dataset: Dataset, fingerprint: str, task: _Task,
         try:
             if rec.gt is None:
                 raise ConfigError("test recording has no ground truth", recording=rec.name)
-            start = Pose(rec.gt.positions_m[0], rec.gt.rotations[0])
+            start = rec.gt.poses[0]
             out.estimates[rec.name] = fuser.estimate(rec.stripped(), initial_pose=start)
         except Exception as e:
             out.recording_errors[rec.name] = f"estimate: {one_line(e)}"

@@ -181,13 +181,12 @@ def recording_errors(fuser: Any, recordings: Sequence[Any]) -> np.ndarray:
     """(n, 4) per recording: the sums of squared translation (mm^2) and rotation (deg^2)
     errors over its valid frames and their counts (``sq_t, n_t, sq_r, n_r``) of a fitted
     fuser run on each (a validation part) from its first ground-truth pose."""
-    from fusionlab.geometry import Pose
 
     from .scoring import NOMINAL_M_B, frame_errors
 
     rows = []
     for rec in recordings:
-        start = Pose(rec.gt.positions_m[0], rec.gt.rotations[0])
+        start = rec.gt.poses[0]
         est = fuser.estimate(rec.stripped(), initial_pose=start)
         m_B = rec.truth.m_B if rec.truth is not None else NOMINAL_M_B
         fe = frame_errors(est, rec.gt, m_B)

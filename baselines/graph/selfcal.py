@@ -398,7 +398,7 @@ def _anchor(recording: Recording) -> Pose:
     if recording.gt is None:
         raise MethodError(f"graph-batch-selfcal-registered: the training recording "
                           f"'{recording.name}' has no ground truth to anchor it")
-    return Pose(recording.gt.positions_m[0], recording.gt.rotations[0])
+    return recording.gt.poses[0]
 
 
 # --- the fuser ---------------------------------------------------------------------------------
