@@ -1460,17 +1460,18 @@ def _methods_on_bound_frames(bounds: Sequence[RecordingBound],
     the method's per-frame errors (mm, deg; NaN where it is invalid)."""
     from .stats import bootstrap_rmse, bootstrap_rmse_ratio
 
+    variances = [b.variances for b in bounds]  # a property that computes: once per bound
     out: dict[str, Any] = {}
     for method, per in errors.items():
         rows: dict[str, Any] = {}
         for metric in BOUND_METRICS:
             se, sb, nn = [], [], []
-            for b in bounds:
+            for b, var in zip(bounds, variances, strict=True):
                 e = per.get(b.name, {}).get(metric)
                 if e is None:
                     continue
                 e = np.asarray(e, dtype=np.float64)
-                v = b.variances[metric]
+                v = var[metric]
                 if e.shape != v.shape:
                     raise ValueError(f"{method} on {b.name}: {len(e)} frames, the bound {len(v)}")
                 keep = np.isfinite(v) & np.isfinite(e)

@@ -976,7 +976,6 @@ def _run_stream(fuser: Any, rec: Recording, measurements: list[Measurement]
                 ) -> tuple[list[tuple[float, np.ndarray, np.ndarray]], str | None, int | None]:
     """Push every measurement; ``(frame time, position, quaternion)`` per frame output, the
     exception (one line) if one was raised, the stream's skipped count."""
-
     test = rec.stripped()
     assert rec.gt is not None
     T0 = rec.gt.poses[0]

@@ -601,11 +601,6 @@ def compare(
     return result
 
 
-#: The per-frame errors (:class:`~evaluation.scoring.FrameErrors`) set against the bound on its
-#: own frames (``bound.methods``)
-_BOUND_ERRORS = ("translation_mm", "rotation_deg", "direction_deg", "roll_deg")
-
-
 def _bound(dataset: Dataset, split: str, test: Mapping[str, Recording],
            result: ComparisonResult, options: CompareOptions, progress: ProgressFn,
            total: int) -> dict[str, Any]:
@@ -613,10 +608,12 @@ def _bound(dataset: Dataset, split: str, test: Mapping[str, Recording],
     frames those of the methods' common set; a failure of it is reported, never raised."""
     if not options.bound:
         return {"status": "off", "reason": "not computed (compare --no-bound)"}
-    from .bound import CALIBRATED_ON_TRAINING, comparison_bound
+    from .bound import BOUND_METRICS, CALIBRATED_ON_TRAINING, comparison_bound
     from .units import common_masks
 
-    errors = {m.name: {rec: {k: getattr(sc.errors, k) for k in _BOUND_ERRORS
+    # each method's per-frame errors (FrameErrors: the bound's metrics by name), set against
+    # the bound on its own frames (bound.methods)
+    errors = {m.name: {rec: {k: getattr(sc.errors, k) for k in BOUND_METRICS
                              if getattr(sc.errors, k) is not None}
                        for rec, sc in m.scores.items()}
               for m in result.methods if m.scores}

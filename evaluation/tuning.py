@@ -181,7 +181,6 @@ def recording_errors(fuser: Any, recordings: Sequence[Any]) -> np.ndarray:
     """(n, 4) per recording: the sums of squared translation (mm^2) and rotation (deg^2)
     errors over its valid frames and their counts (``sq_t, n_t, sq_r, n_r``) of a fitted
     fuser run on each (a validation part) from its first ground-truth pose."""
-
     from .scoring import NOMINAL_M_B, frame_errors
 
     rows = []

@@ -65,14 +65,12 @@ class GraphTightConfig(GraphConfig):
     ``hall_noise_scale`` on that noise (None: the filter's; 1.0 on the benchmark's *validation*
     parts, the array fitted on the training parts, T RMSE pooled over the 20 parts 0.211 /
     0.215 / 0.222 / 0.242 mm at 1 / 1.25 / 1.5 / 2; its ``ekf-tight`` start keeps the
-    filter's),
-    ``robust_probability`` (the Huber threshold on a
-    sample's whitened residual norm: ``sqrt(chi2.ppf(p, 64))``), ``spike_sigma`` (EVO's
-    one-frame wrong matches too small for the physical-plausibility test, :func:`evo_spikes`),
-    and ``filter``, the options of
-    the ``ekf-tight`` start (:class:`~baselines.tight.filter.TightConfig`, a mapping of its
-    fields or an instance), whose array calibration, bad-sensor screen and reading noise the
-    graph shares."""
+    filter's), ``robust_probability`` (the Huber threshold on a sample's whitened residual
+    norm: ``sqrt(chi2.ppf(p, 64))``), ``spike_sigma`` (EVO's one-frame wrong matches too small
+    for the physical-plausibility test, :func:`evo_spikes`), and ``filter``, the options of the
+    ``ekf-tight`` start (:class:`~baselines.tight.filter.TightConfig`, a mapping of its fields
+    or an instance), whose array calibration, bad-sensor screen and reading noise the graph
+    shares."""
 
     hall_noise_scale: float | None = 1.0  #: None: the filter's
     robust_probability: float = 0.999
@@ -221,7 +219,6 @@ class GraphBatchTight(Fuser):
         calib = self.calibration
         array = self.array
         assert calib is not None and array is not None
-        cfg = self.config
         if cfg.smoother_bridge_speed_m_s is not None:
             cfg = dataclasses.replace(cfg, bridge_speed_m_s=cfg.smoother_bridge_speed_m_s)
         calib = calib.with_(p_BM_m=array.p_BM_m, m_B=array.m_B)
