@@ -526,9 +526,11 @@ class MagGuard:
         self.stuck_runs: list[tuple[float, float]] = []
         self.new_stuck: float | None = None
         self._test: dict[str, Any] | None = None
+        #: every clock test so far, its final verdict included (:meth:`hindsight_offsets`)
+        self._tests: list[dict[str, Any]] = []
         self._n = 0
         self.counters = {"stuck_dropped": 0, "clock_held": 0, "clock_jumps": 0,
-                         "clock_tests": 0}
+                         "clock_tests": 0, "clock_reversals": 0}
 
     # -- EVO ---------------------------------------------------------------------------------
     def frame(self, t: float, R_VB: np.ndarray | None, p_VB: np.ndarray | None, *,
@@ -687,6 +689,7 @@ class MagGuard:
         self.counters["clock_tests"] += 1
         self._test = {"delta": step - period, "t_gap": t_base, "anchors": anchors,
                       "llr": 0.0, "n": 0, "decided": False, "jumped": False, "held": []}
+        self._tests.append(self._test)
         return out
 
     def _update_test(self, t_base: float, p: np.ndarray, item: tuple[Any, ...]
@@ -728,11 +731,29 @@ class MagGuard:
         # decided: monitor, switch on strong contrary evidence
         if T["jumped"] and T["llr"] <= -cfg.clock_llr:
             self._set_jump(T, False)
+            self.counters["clock_reversals"] += 1
         elif not T["jumped"] and T["llr"] >= cfg.clock_llr:
             self._set_jump(T, True)
+            self.counters["clock_reversals"] += 1
         if elapsed >= cfg.clock_monitor_s:
             self._test = None
         return False, []
+
+    def hindsight_offsets(self, t_base: np.ndarray) -> np.ndarray:
+        """(n,) the clock correction of samples at camera-clock times ``t_base`` (uncorrected)
+        with hindsight: every clock test's *final* verdict applied to all the samples after its
+        step. What a smoother uses: causally, the samples between a first verdict and its
+        reversal keep the first (on the benchmark's training part ``s2-cam1``, development
+        seed 0, a 0.36 s dropout first taken for a jump put 4.5 s of samples 0.34 s early:
+        5 deg of axis error in ``graph-batch-tight`` until the monitor reversed it); the
+        smoother's samples get the verdict the test ended with. ``t_used = t_base - offset``,
+        as :meth:`samples` corrects them."""
+        t_base = np.asarray(t_base, dtype=np.float64)
+        off = np.zeros(t_base.shape)
+        for T in self._tests:
+            if T["jumped"]:
+                off[t_base >= T["t_gap"]] += T["delta"]
+        return off
 
     def _set_jump(self, T: dict[str, Any], jumped: bool) -> None:
         if jumped == T["jumped"]:

@@ -241,3 +241,56 @@ def test_ekf_replays_evo_dropouts_without_relocalization(
                if (p := stream.push(m)) is not None]
         np.testing.assert_allclose(np.array([p.translation for p in out]),
                                    e.trajectory.positions_m, atol=1e-9)
+
+
+def _clock_test_run(jump_s: float, fake_s: float) -> tuple[object, np.ndarray, np.ndarray]:
+    """A capsule moving at 10 mm/s (EVO exact), magnetic samples at 50 Hz with 0.2 mm noise and
+    a 0.3 s step in their timestamps at 4 s: with ``jump_s`` 0 a dropout (14 samples lost),
+    else the clock jumping by ``jump_s`` (nothing lost). For ``fake_s`` s after the step the
+    positions are those of ``0.28`` s earlier (a solver error that looks like a jump). Returns
+    the guard, the causal correction of each sample it let through and the time stamps."""
+    from baselines.common import MagGuard
+
+    rng = np.random.default_rng(3)
+    guard = MagGuard(P_BM, 1e-3)
+    v = np.array([0.01, 0.0, 0.0])
+    stream = []  # (time stamp, position), released at the first frame at or after the stamp
+    for k in range(int(12 * 50)):
+        t_true = k * 0.02
+        if jump_s == 0.0 and 4.0 < t_true < 4.29:  # the dropout
+            continue
+        t_stamp = t_true + (jump_s if t_true > 4.0 + 1e-9 else 0.0)
+        t_seen = t_true - (0.28 if 4.0 < t_true < 4.3 + fake_s else 0.0)
+        stream.append((round(t_stamp, 9), v * t_seen + P_BM + rng.normal(0.0, 2e-4, 3),
+                       len(stream)))
+    used: list[float] = []
+    q = 0
+    for i in range(int(12 * RATE_HZ)):
+        t = i / RATE_HZ
+        guard.frame(t, np.eye(3), v * t)
+        batch = []
+        while q < len(stream) and stream[q][0] <= t + 1e-9:
+            batch.append(stream[q])
+            q += 1
+        # each used sample's correction: its stamp less the time the guard gives it
+        used += [stream[s_[2]][0] - s_[0] for s_ in guard.samples(batch)]
+    bases = [s_[0] for s_ in stream[:q]]
+    return guard, np.array(used), np.array(bases)
+
+
+def test_a_reversed_clock_verdict_is_applied_to_every_sample_in_hindsight() -> None:
+    """A dropout first taken for a jump (the samples after it look 0.28 s early for 0.6 s): the
+    causal guard shifts the samples until its monitor reverses the verdict, the smoother's
+    hindsight offsets shift none; a true jump is corrected for every sample after it."""
+    guard, used, bases = _clock_test_run(0.0, 0.6)
+    assert guard.counters["clock_tests"] == 1 and guard.counters["clock_reversals"] == 1
+    assert guard.counters["clock_jumps"] == 0  # the final verdict: a dropout
+    assert np.sum(used > 0.1) >= 20  # causally, the samples before the reversal were moved
+    np.testing.assert_array_equal(guard.hindsight_offsets(bases), 0.0)
+    guard, used, bases = _clock_test_run(0.3, 0.0)
+    assert np.sum(np.abs(used - 0.3) < 1e-3) >= 300  # causally corrected too
+    assert guard.counters["clock_jumps"] == 1 and guard.counters["clock_reversals"] == 0
+    off = guard.hindsight_offsets(bases)
+    after = bases >= 4.0 + 0.3 - 1e-9
+    np.testing.assert_allclose(off[after], 0.3, atol=1e-3)  # the step less one period ~ 0.3
+    np.testing.assert_array_equal(off[~after], 0.0)

@@ -129,9 +129,11 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
                 takebacks.append((i, float(guard.new_stuck)))
                 guard.new_stuck = None
         keep[bounds[n]:] = True  # after the last frame: dropped by the association anyway
-        if hindsight:  # a smoother: the stuck samples used before each detection go too
+        if hindsight:  # a smoother: the stuck samples used before each detection go too,
             for t_on, t_det in guard.stuck_runs:
                 keep &= ~((t_used >= t_on) & (t_used <= t_det))
+            # and every sample gets its clock test's final verdict (MagGuard.hindsight_offsets)
+            t_used = np.where(keep, t_base - guard.hindsight_offsets(t_base), t_used)
         valid, t_used, min_release = valid[keep], t_used[keep], min_release[keep]
         guard_counts = dict(guard.counters)
     a = associate_magnetic(evo.t, inc_rv, inc_t, t_used, calib.p_BM_m, calib.m_B,
