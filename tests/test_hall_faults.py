@@ -21,16 +21,20 @@ ARRAY_FAULTS = [n for n, f in F.FAULTS.items() if f.sensor == "hall" and not f.s
 
 #: Translation RMSE ratio (fault / clean, the four smoke test parts pooled) of the tight fusers
 #: with the bad-sensor screen (the array fit of ``_FIT``), measured; a regression may add
-#: MARGIN.
+#: MARGIN. Since the clocks are fitted on the readings (``TightConfig.clock_from_readings``) the
+#: clean error is 0.284 mm (ekf-tight) and 0.116 mm (graph-batch-tight), and the faults' extra
+#: error weighs more: dead sensors 0.407 / 0.175 mm, gain drift 0.402 / 0.348 mm. After the
+#: onset more than half of the samples' 5-DoF solutions fail the solver's gate
+#: (test_array_faults_values) and the tight fusers drop a sample whose ``mag`` is invalid.
 MEASURED = {
-    ("ekf-tight", "hall-dead-sensors"): 1.27, ("ekf-tight", "hall-noisy-sensor"): 1.01,
-    ("ekf-tight", "hall-saturated-sensor"): 1.16, ("ekf-tight", "hall-nan-sensor"): 1.00,
-    ("ekf-tight", "hall-gain-drift"): 1.19,
-    ("graph-batch-tight", "hall-dead-sensors"): 0.91,
-    ("graph-batch-tight", "hall-noisy-sensor"): 1.00,
-    ("graph-batch-tight", "hall-saturated-sensor"): 0.98,
-    ("graph-batch-tight", "hall-nan-sensor"): 0.96,
-    ("graph-batch-tight", "hall-gain-drift"): 1.35,
+    ("ekf-tight", "hall-dead-sensors"): 1.44, ("ekf-tight", "hall-noisy-sensor"): 1.02,
+    ("ekf-tight", "hall-saturated-sensor"): 1.01, ("ekf-tight", "hall-nan-sensor"): 1.03,
+    ("ekf-tight", "hall-gain-drift"): 1.42,
+    ("graph-batch-tight", "hall-dead-sensors"): 1.51,
+    ("graph-batch-tight", "hall-noisy-sensor"): 1.03,
+    ("graph-batch-tight", "hall-saturated-sensor"): 1.01,
+    ("graph-batch-tight", "hall-nan-sensor"): 0.99,
+    ("graph-batch-tight", "hall-gain-drift"): 3.01,
 }
 MARGIN = 0.15
 _FIT = {"array_fit": ArrayFitConfig(max_samples=1500, rounds=2).to_dict()}
@@ -215,17 +219,48 @@ def test_tight_fusers_under_array_faults(smoke: Dataset, tight: EKFTight, graph,
 
 def test_the_bad_sensor_screen_helps_against_dead_sensors(smoke: Dataset, tight: EKFTight
                                                           ) -> None:
-    """Three dead sensors: the screen (the per-sensor innovation gate, 5 sigma) keeps the
-    filter within 1.27x of clean; without it (a gate at 1e9 sigma) the dead readings pull the
-    filter to 8.4x (measured)."""
-    untreated = EKFTight(dataclasses.replace(tight.config, sensor_gate_sigma=1e9),
-                         calibration=tight.calibration, array=tight.array)
+    """Three dead sensors (reading 0 T): the screen's two tests, the per-sensor innovation gate
+    (5 sigma) and the stuck-reading run (``stuck_sensor_run`` 5), keep the filter within 1.44x
+    of clean, each alone within 1.44x (the run) and 1.54x (the gate); with neither (a gate at
+    1e9 sigma, no run test) the dead readings pull it to 11.5x (measured)."""
+    def variant(gate: float, run: int) -> EKFTight:
+        cfg = dataclasses.replace(tight.config, sensor_gate_sigma=gate, stuck_sensor_run=run)
+        return EKFTight(cfg, calibration=tight.calibration, array=tight.array)
+
+    untreated = variant(1e9, 0)
     bad, parts = _faulted(smoke, "hall-dead-sensors")
     clean = _pooled_mm(tight, parts, parts)
     assert _pooled_mm(untreated, parts, parts) == pytest.approx(clean, rel=1e-9)
     treated, plain = _pooled_mm(tight, bad, parts), _pooled_mm(untreated, bad, parts)
-    assert treated < 1.35 * clean
+    assert treated < 1.6 * clean
+    assert _pooled_mm(variant(1e9, 5), bad, parts) < 1.6 * clean  # the run test alone
+    assert _pooled_mm(variant(5.0, 0), bad, parts) < 1.7 * clean  # the gate alone
     assert plain > 4.0 * clean and plain > 3.0 * treated
+
+
+def test_a_stuck_sensor_is_masked_alike_in_the_batch_and_the_stream() -> None:
+    """The run test on rows one at a time (the stream's) marks what the vectorised one does:
+    from the reading completing a run of ``run`` identical readings on; NaN never runs."""
+    from baselines.tight.filter import stuck_row, stuck_sensors
+
+    rng = np.random.default_rng(4)
+    v = rng.normal(size=(40, 5))
+    v[10:30, 1] = 0.0  # dead from row 10
+    v[5:8, 2] = v[5, 2]  # a run of 3: below 5
+    v[20:, 3] = np.nan
+    v[12:18, 4] = v[12, 4]  # a run of 6
+    got = stuck_sensors(v, 5)
+    want = np.zeros(v.shape, bool)
+    want[14:30, 1] = True
+    want[16:18, 4] = True
+    np.testing.assert_array_equal(got, want)
+    assert not stuck_sensors(v, 0).any()
+    rows = []
+    last, n = None, None
+    for z in v:  # the stream's, as TightStream keeps it
+        last, n, stuck = stuck_row(last, n, z, 5)
+        rows.append(stuck)
+    np.testing.assert_array_equal(np.array(rows), got)
 
 
 def test_the_stream_masks_a_nan_reading_in_a_valid_row(smoke: Dataset, tight: EKFTight

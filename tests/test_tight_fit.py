@@ -83,3 +83,32 @@ def test_the_fit_caps_its_samples_and_refuses_recordings_without_readings(smoke:
             for r in train]
     with pytest.raises(FusionlabError, match="hall"):
         fit_array(bare, calib)
+
+
+def test_the_readings_fix_each_training_clock(smoke: Dataset, smoke_fit) -> None:
+    """fit_clocks from the 5-DoF calibration's clocks (on the smoke preset 1-150 ms off, its
+    slow parts worst) and from those clocks put 40 ms further off: the same clocks from both
+    starts, each closer to the simulator's than the 5-DoF fit's, the mean error a third of it
+    or less (measured: 149 / 1.4 / 18 / 90 ms to 25 / 0.5 / 12 / 17 ms; the array, fitted
+    with the 5-DoF clocks, keeps some of their error)."""
+    from baselines.calibration.types import ClockModel
+    from baselines.tight import fit_clocks
+
+    train = smoke.parts("paper", "train")
+    calib, array = smoke_fit
+    clocks, report = fit_clocks(train, calib, array)
+    off = calib.with_(clocks={k: ClockModel(c.offset_s + 0.04, c.drift)
+                              for k, c in calib.clocks.items()})
+    again, _ = fit_clocks(train, off, array)
+    assert set(clocks) == set(again) == {r.name for r in train}
+
+    def error(c: ClockModel, r) -> float:  # at the part's middle (the drift is held at 0)
+        t = float(np.mean(r.gt.t))
+        return abs(c.cam_to_mag(t) - t - r.truth.clock_offset_s - r.truth.clock_drift * t)
+
+    old = np.array([error(calib.clocks[r.name], r) for r in train])
+    new = np.array([error(clocks[r.name], r) for r in train])
+    for r in train:
+        assert abs(again[r.name].offset_s - clocks[r.name].offset_s) < 1e-4, r.name
+        assert report[r.name]["offset_se_ms"] < 10.0
+    assert np.all(new < old) and new.mean() < old.mean() / 3

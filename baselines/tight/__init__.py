@@ -14,13 +14,13 @@ from typing import Any
 
 from .field import RingModel, field_along, field_components, fit_kappa, octupole_kappa
 from .filter import EKFTight, HallSample, TightConfig, TightStream, hall_usable, tight_measurements
-from .fit import MAX_ARRAY_FIT_SAMPLES, ArrayFitConfig, fit_array, training_samples
+from .fit import MAX_ARRAY_FIT_SAMPLES, ArrayFitConfig, fit_array, fit_clocks, training_samples
 from .model import NOMINAL_HALL_SIGMA_T, ArrayCalibration, HallModel
 
 __all__ = [
     "RingModel", "octupole_kappa", "fit_kappa", "field_along", "field_components",
     "ArrayCalibration", "HallModel", "NOMINAL_HALL_SIGMA_T",
-    "ArrayFitConfig", "fit_array", "training_samples", "MAX_ARRAY_FIT_SAMPLES",
+    "ArrayFitConfig", "fit_array", "fit_clocks", "training_samples", "MAX_ARRAY_FIT_SAMPLES",
     "TightConfig", "HallSample", "EKFTight", "TightStream", "hall_usable", "tight_measurements",
     "GraphBatchTight", "GraphTightConfig",
 ]

@@ -66,7 +66,7 @@ from ..filters.engine import _Engine
 from ..filters.fuser import EKF, FilterStream
 from ..measurement import RawMag, frame_batches
 from .field import RingModel
-from .fit import ArrayFitConfig, fit_array
+from .fit import ArrayFitConfig, fit_array, fit_clocks
 from .model import NOMINAL_HALL_SIGMA_T, ArrayCalibration, HallModel
 
 __all__ = ["TightConfig", "HallSample", "EKFTight", "TightStream", "hall_usable",
@@ -99,6 +99,17 @@ class TightConfig(FilterConfig):
     nominal_sigma_T: float = NOMINAL_HALL_SIGMA_T
     array_fit: Any = None
     octupole: bool = True
+    #: each training recording's clock offset re-fitted on its raw readings, then the array
+    #: again with those clocks (:func:`~baselines.tight.fit.fit_clocks`)
+    clock_from_readings: bool = True
+    #: a sensor whose reading repeats bit for bit this many samples running (its 1 uT noise
+    #: makes that impossible for a live one) is dead or stuck: from the repeat that completes
+    #: the run on, its readings are masked for the bad-sensor screen (:func:`stuck_sensors`;
+    #: 0: not looked for). The screen's gate alone passes a dead sensor (stuck at 0 T) far
+    #: enough from the magnet that its true reading is within 5 sigma of 0, as a bias on every
+    #: sample: 3 such sensors took ``ekf-tight`` on a smoke test part from 0.127 to 0.435 mm,
+    #: and to 0.133 mm with the run test
+    stuck_sensor_run: int = 5
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -108,6 +119,9 @@ class TightConfig(FilterConfig):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"TightConfig.{name} must be finite and > 0, got {v!r}")
+        if self.stuck_sensor_run < 0 or self.stuck_sensor_run == 1:
+            raise ConfigError("TightConfig.stuck_sensor_run must be 0 (off) or >= 2, got "
+                              f"{self.stuck_sensor_run!r}")
         if not 0.0 <= self.max_bad_sensor_fraction < 1.0 or self.min_sensors < 7:
             raise ConfigError("TightConfig: max_bad_sensor_fraction in [0, 1), min_sensors >= 7")
 
@@ -317,11 +331,43 @@ class _TightEngine(_Engine):
 
 
 # --- the readings as data ------------------------------------------------------------------
-def hall_usable(recording: Recording) -> tuple[np.ndarray, np.ndarray]:
+def stuck_sensors(values: np.ndarray, run: int) -> np.ndarray:
+    """(n, K) which readings of consecutive rows ``values`` (n, K) belong to a run of at least
+    ``run`` bit-identical readings of their sensor, from the reading that completes the run on
+    (causal: a reading is judged by itself and the rows before it); ``run`` 0: none."""
+    v = np.asarray(values)
+    n = len(v)
+    out = np.zeros(v.shape, dtype=bool)
+    if run <= 0 or n < run:
+        return out
+    same = np.zeros(v.shape, dtype=bool)
+    same[1:] = v[1:] == v[:-1]  # NaN is never equal: no run
+    # run length of identical readings ending at each row (1 for a change)
+    idx = np.where(~same, np.arange(n)[:, None], 0)
+    start = np.maximum.accumulate(idx, axis=0)
+    return np.arange(n)[:, None] - start + 1 >= run
+
+
+def stuck_row(last: np.ndarray | None, count: np.ndarray | None, z: np.ndarray, run: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`stuck_sensors` one row at a time (a stream's): from each sensor's last reading
+    and the length of its run (None before the first row), ``(z, the runs, stuck)``."""
+    if last is None or count is None:
+        count = np.ones(len(z), dtype=np.int64)
+    else:
+        count = np.where(z == last, count + 1, 1)
+    stuck = count >= run if run > 0 else np.zeros(len(z), dtype=bool)
+    return z.copy(), count, stuck
+
+
+def hall_usable(recording: Recording, stuck_run: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """``(values, usable)`` of a recording's ``hall`` stream aligned with its ``mag`` samples:
     usable where the reading row is valid, finite and not a bit-identical repeat of the row
-    before it (a frozen output). A :class:`MethodError` without the stream, or when its clock
-    is not ``mag``'s (docs/conventions.md, "Streams of a recording")."""
+    before it (a frozen output); in ``values`` (a copy) the readings of a stuck sensor
+    (:func:`stuck_sensors` with ``stuck_run``, over the valid rows) are NaN, for the
+    bad-sensor screen. A
+    :class:`MethodError` without the stream, or when its clock is not ``mag``'s
+    (docs/conventions.md, "Streams of a recording")."""
     hall = recording.streams.get("hall")
     if hall is None:
         raise MethodError("the tightly coupled fusers need the raw Hall readings ('hall')",
@@ -330,10 +376,14 @@ def hall_usable(recording: Recording) -> tuple[np.ndarray, np.ndarray]:
     if len(hall) != len(mag) or not np.array_equal(hall.t, mag.t):
         raise MethodError("the 'hall' timestamps are not the 'mag' stream's",
                           recording=recording.name, stream="hall")
-    v = np.asarray(hall.values)
-    ok = hall.valid & np.isfinite(v).all(axis=1)
+    v = np.array(hall.values, dtype=np.float64)
+    valid = np.asarray(hall.valid, dtype=bool)
+    ok = valid & np.isfinite(v).all(axis=1)
     if len(v) > 1:
         ok[1:] &= ~np.all(v[1:] == v[:-1], axis=1)
+    rows = np.flatnonzero(valid)
+    stuck = stuck_sensors(v[rows], stuck_run)
+    v[rows] = np.where(stuck, np.nan, v[rows])
     return v, ok
 
 
@@ -381,8 +431,14 @@ class EKFTight(EKF):
         if self._injected or not self.calibrated:
             return
         assert self.calibration is not None
-        self.array = fit_array(train, self.calibration, self.config.array_fit,
-                               _magnet(self.config))
+        cfg = self.config
+        self.array = fit_array(train, self.calibration, cfg.array_fit, _magnet(cfg))
+        if cfg.clock_from_readings:
+            clocks, report = fit_clocks(train, self.calibration, self.array)
+            calib = self.calibration
+            self.calibration = calib.with_(clocks={**calib.clocks, **clocks},
+                                           report={**calib.report, "clocks_from_readings": report})
+            self.array = fit_array(train, self.calibration, cfg.array_fit, _magnet(cfg))
 
     def _engine(self, initial_pose: Pose | None) -> _TightEngine:
         assert self.calibration is not None and self.array is not None
@@ -392,7 +448,7 @@ class EKFTight(EKF):
         return _TightEngine(_TightCore(self.config, model), self.config, calib, initial_pose)
 
     def _frame_batches(self, recording: Recording, prep: Prepared) -> list[list[RawMag]]:
-        values, usable = hall_usable(recording)
+        values, usable = hall_usable(recording, self.config.stuck_sensor_run)
         mm = dataclasses.replace(prep.mag, valid=prep.mag.valid & usable)
         return frame_batches(mm, recording.frame_times, values)
 
@@ -433,6 +489,8 @@ class TightStream(FilterStream):
         super().__init__(engine, calib, camera=camera, clock=clock)
         self._pending: dict[float, list[Any]] = {}  # t_mag -> [mag (p_W, m_W) | None, z | None]
         self._last_z: np.ndarray | None = None
+        self._run_z: np.ndarray | None = None  # each sensor's last reading and its run
+        self._run_n: np.ndarray | None = None
 
     def push(self, m: Measurement) -> Pose | None:
         if m.stream == "hall":
@@ -462,6 +520,7 @@ class TightStream(FilterStream):
         repeat = self._last_z is not None and np.array_equal(z, self._last_z)
         self._last_z = z
         k = self._engine.core.k
+        stuck = self._stuck(z) if len(z) == k else None
         # a non-finite reading in a valid row (a sensor's failed read: only a stream can hold
         # one) is masked by the update's bad-sensor screen; a row with more of them than the
         # screen may drop is skipped whole
@@ -470,7 +529,15 @@ class TightStream(FilterStream):
                 or bad > self._engine.core.tcfg.max_bad_sensor_fraction * k):
             self.skipped += 1
             return
-        self._pair(t_mag, 1, z)
+        assert stuck is not None
+        self._pair(t_mag, 1, np.where(stuck, np.nan, z))
+
+    def _stuck(self, z: np.ndarray) -> np.ndarray:
+        """The readings of this valid row whose sensor has repeated them bit for bit
+        ``stuck_sensor_run`` rows running (:func:`stuck_row`)."""
+        self._run_z, self._run_n, stuck = stuck_row(self._run_z, self._run_n, z,
+                                                    self._engine.core.tcfg.stuck_sensor_run)
+        return stuck
 
     def _pair(self, t_mag: float, slot: int, value: Any) -> None:
         entry = self._pending.setdefault(t_mag, [None, None])

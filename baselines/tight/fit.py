@@ -66,12 +66,12 @@ from fusionlab.types import Recording
 
 from ..calibration import CalibrationError
 from ..calibration.streams import _GtInterp
-from ..calibration.types import Calibration
+from ..calibration.types import Calibration, ClockModel
 from .field import RingModel, field_components
-from .model import ArrayCalibration
+from .model import ArrayCalibration, HallModel
 
-__all__ = ["ArrayFitConfig", "fit_array", "training_samples", "MAX_ARRAY_FIT_SAMPLES",
-           "TrainingSamples"]
+__all__ = ["ArrayFitConfig", "fit_array", "fit_clocks", "training_samples",
+           "MAX_ARRAY_FIT_SAMPLES", "TrainingSamples"]
 
 #: Default cap on the samples the array fit sees (module docstring).
 MAX_ARRAY_FIT_SAMPLES = 8_000
@@ -332,6 +332,89 @@ def fit_array(train: Sequence[Recording], calib: Calibration,
                             report=report, n_background=U.shape[1] - q)
 
 
+
+
+def fit_clocks(train: Sequence[Recording], calib: Calibration, array: ArrayCalibration, *,
+               drift: bool = False, iterations: int = 8, tol_s: float = 1e-6
+               ) -> tuple[dict[str, ClockModel], dict[str, Any]]:
+    """Each training recording's clock (offset and drift, ``t_mag = offset + (1 + drift)
+    t_cam``) re-fitted on its raw readings: Gauss-Newton on the readings' whitened residuals
+    (the fitted ``array``'s noise, its nuisance included) at the ground-truth pose of each
+    sample's camera time, whose derivative in time is the readings' Jacobian times the body
+    velocity (:meth:`_GtInterp.rates`), Huber-weighted per sample at
+    ``sqrt(chi2.ppf(0.999, K))``, from ``calib``'s clock.
+
+    Why: the 5-DoF calibration fits the clock on the solver's positions, whose systematic,
+    position-dependent error (millimetres) lets the offset go tens of milliseconds off (the
+    benchmark, development seed 0, at its test parts' time: 0.4-51 ms, rms 21 ms, the drift
+    held at 0), and at the capsule's 10-30 mm/s and 30-90 deg/s that is 0.3-1.5 mm and 1-4 deg
+    on every sample of the recording; from the readings 0.01-5.8 ms, rms 2.5 ms. ``drift``:
+    fit the drift too (off by default: from a 72 s training part its error reached 2.7e-4, 24 ms
+    at the test parts). Returns the clocks and, per recording, the change from ``calib``'s and
+    the fit's standard errors."""
+    from scipy.stats import chi2
+
+    model = HallModel(array)
+    k = array.n_sensors
+    Li = np.linalg.inv(np.linalg.cholesky(model.R_z))
+    huber = math.sqrt(float(chi2.ppf(0.999, k)))
+    clocks: dict[str, ClockModel] = {}
+    report: dict[str, Any] = {}
+    for r in train:
+        hall, clock = r.streams.get("hall"), calib.clocks.get(r.name)
+        if hall is None or r.gt is None or clock is None:
+            continue
+        keep = np.asarray(hall.valid, bool) & np.all(np.isfinite(hall.values), axis=1)
+        if r.mag is not None and len(r.mag) == len(hall):
+            keep &= r.mag.valid
+        t_mag = np.asarray(hall.t, dtype=np.float64)[keep]
+        z = np.asarray(hall.values, dtype=np.float64)[keep]
+        gt = _GtInterp(r)
+        fit_drift = drift
+        off, drift = float(clock.offset_s), float(clock.drift)
+        m = 2 if fit_drift else 1
+        cov = np.full((m, m), np.nan)
+        for _ in range(iterations):
+            t_cam = (t_mag - off) / (1.0 + drift)
+            inside = (t_cam > gt.t0 + 0.05) & (t_cam < gt.t1 - 0.05)
+            if inside.sum() < 50:
+                break
+            tc = t_cam[inside]
+            P, rot = gt(tc)
+            v, w_W = gt.rates(tc)
+            R = rot.as_matrix()
+            n = len(tc)
+            h, H, _ = model.linearize(R, P, np.tile(array.p_BM_m, (n, 1)),
+                                      np.tile(array.m_B, (n, 1)))
+            w_B = np.einsum("nji,nj->ni", R, w_W)  # the body-frame rate: R^T w_W
+            dh = np.einsum("nkj,nj->nk", H[:, :, :3], w_B) + np.einsum("nkj,nj->nk",
+                                                                        H[:, :, 3:], v)
+            e = (z[inside] - h) @ Li.T
+            g = dh @ Li.T
+            norm = np.sqrt(np.sum(e * e, axis=1))
+            wt = np.minimum(1.0, huber / np.maximum(norm, 1e-300))
+            # d t_cam / d (offset, drift)
+            a = np.stack([np.full(n, -1.0 / (1.0 + drift)), -tc / (1.0 + drift)], axis=1)[:, :m]
+            gg = np.sum(g * g, axis=1) * wt
+            ge = np.sum(g * e, axis=1) * wt
+            A = np.einsum("n,ni,nj->ij", gg, a, a)
+            b = np.einsum("n,ni->i", ge, a)
+            try:
+                cov = np.linalg.inv(A)
+            except np.linalg.LinAlgError:
+                break
+            d = np.append(cov @ b, 0.0)
+            off, drift = off + float(d[0]), drift + float(d[1])
+            if abs(d[0]) < tol_s and abs(d[1]) * max(abs(gt.t1), 1.0) < tol_s:
+                break
+        if not np.all(np.isfinite(cov)):
+            continue
+        clocks[r.name] = ClockModel(off, drift)
+        report[r.name] = {"offset_change_ms": (off - clock.offset_s) * 1e3,
+                          "drift_change": drift - clock.drift,
+                          "offset_se_ms": float(math.sqrt(cov[0, 0])) * 1e3,
+                          "drift_se": float(math.sqrt(cov[1, 1])) if fit_drift else None}
+    return clocks, report
 
 
 def _predict(s: TrainingSamples, pos: np.ndarray, vec: np.ndarray, off: np.ndarray,

@@ -223,7 +223,7 @@ class GraphBatchTight(Fuser):
             cfg = dataclasses.replace(cfg, bridge_speed_m_s=cfg.smoother_bridge_speed_m_s)
         calib = calib.with_(p_BM_m=array.p_BM_m, m_B=array.m_B)
         prep = prepare(recording, calib)
-        values_z, usable = hall_usable(recording)
+        values_z, usable = hall_usable(recording, self.config.filter.stuck_sensor_run)
         prep = dataclasses.replace(prep, mag=dataclasses.replace(
             prep.mag, valid=prep.mag.valid & usable))
         inp = graph_inputs(prep, cfg, hindsight=True)
