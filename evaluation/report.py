@@ -29,6 +29,7 @@ from fusionlab.io import write_tum
 from fusionlab.io.atomic import publish_directory
 from fusionlab.types import Trajectory
 
+from .bound import BOUND_METRICS
 from .claims import RULES_TEXT, ClaimResult, OffsetSweep, evaluate_claims, scores_from_methods
 from .diagnostics import render_sensor_section
 from .results import RESULTS_FORMAT, ComparisonResult
@@ -364,7 +365,6 @@ def _bound_variants(bound: Mapping[str, Any], frames: str
         ok = tr.get("status") == "ok" and tr.get(frames)
         out.insert(1, (_TRAINED_LABEL, tr[frames]["fused"] if ok else None))
     return out
-_BOUND_METRICS = ("translation_mm", "rotation_deg", "direction_deg", "roll_deg")
 
 
 def _bound_cell(x: Mapping[str, Any] | None, intervals: bool) -> str:
@@ -376,7 +376,7 @@ def _bound_cell(x: Mapping[str, Any] | None, intervals: bool) -> str:
 
 
 def _bound_rows(bound: Mapping[str, Any] | None, frames: str, *, intervals: bool,
-                width: int, cells: Sequence[str] = _BOUND_METRICS) -> list[str]:
+                width: int, cells: Sequence[str] = BOUND_METRICS) -> list[str]:
     """The Cramér-Rao bound as rows of a method table (``width`` cells after the name): the
     whole test part's and one sample's, on ``frames`` ("common" or "all"); one row saying
     why when it is not available."""
@@ -403,7 +403,7 @@ def _bound_section(d: Mapping[str, Any]) -> list[str]:
         return lines + [f"{b.get('status')}: {b.get('reason')}.", ""]
     recs = b["recordings"]
     n = sum(r["frames"] for r in recs.values())
-    unb = {k: sum(r["unbounded_frames"][k] for r in recs.values()) for k in _BOUND_METRICS}
+    unb = {k: sum(r["unbounded_frames"][k] for r in recs.values()) for k in BOUND_METRICS}
     fused_all = b["all"]["fused"]
     lines += [
         "What no method can beat on these data: the marginal covariance of each frame's body "
@@ -419,7 +419,7 @@ def _bound_section(d: Mapping[str, Any]) -> list[str]:
             continue
         for label, row in _bound_variants(b, frames):
             lines.append(f"| {what} | {label} | " + " | ".join(
-                _bound_cell(row.get(m), True) if row else "–" for m in _BOUND_METRICS) + " |")
+                _bound_cell(row.get(m), True) if row else "–" for m in BOUND_METRICS) + " |")
     t_n, d_n = (fused_all[k]["n_frames"] if fused_all.get(k) else 0
                 for k in ("translation_mm", "direction_deg"))
     lines += ["", f"- frames bounded: T {t_n}, D {d_n} of {n}" + (
@@ -472,7 +472,7 @@ def _methods_against_bound(methods: Mapping[str, Any], label: str) -> list[str]:
              "| method | T mm | x bound | R deg | x bound | D deg | x bound | roll deg | "
              "x bound |", "|---|---|---|---|---|---|---|---|---|"]
     for name, rows in methods.items():
-        cells = [c for m in _BOUND_METRICS for c in cell(rows.get(m))]
+        cells = [c for m in BOUND_METRICS for c in cell(rows.get(m))]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return lines + [""]
 

@@ -219,5 +219,12 @@ class GraphConfig:
         """A GraphConfig from None (defaults), a GraphConfig, or a mapping of its fields."""
         return config_from(cls, config, "GraphConfig")
 
+    def evo_sigmas(self, noise: Any) -> tuple[float, float]:
+        """1-sigma (rotation rad, translation m) of one EVO increment: the calibration's
+        per-frame noise (``noise``: its :class:`~baselines.calibration.types.NoiseModel`)
+        times ``evo_sigma_scale``."""
+        return (noise.evo_rot_rad * self.evo_sigma_scale,
+                noise.evo_trans_m * self.evo_sigma_scale)
+
     def to_dict(self) -> dict[str, Any]:
         return {k: (v.value if isinstance(v, Enum) else v) for k, v in asdict(self).items()}

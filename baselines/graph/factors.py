@@ -51,13 +51,13 @@ class _Factors:
         c, nm = config, calib.noise
         self.config = config
         self.calib = calib
-        evo = _diag6(nm.evo_rot_rad * c.evo_sigma_scale, nm.evo_trans_m * c.evo_sigma_scale)
+        self._evo_sig = c.evo_sigmas(nm)
+        evo = _diag6(*self._evo_sig)
         self.evo = _robust(c.robust, c.robust_k, evo) if c.robust_evo else evo
         self.sig_pos = nm.mag_pos_m * c.mag_pos_sigma_scale
         self.sig_axis = nm.mag_axis_rad * c.mag_axis_sigma_scale
         self._mag: dict[float, tuple[gtsam.noiseModel.Base, gtsam.noiseModel.Base]] = {}
         self._bridge: dict[float, gtsam.noiseModel.Base] = {}
-        self._evo_sig = (nm.evo_rot_rad * c.evo_sigma_scale, nm.evo_trans_m * c.evo_sigma_scale)
 
     def span(self, fr: _Frame) -> gtsam.BetweenFactorPose3 | None:
         """EVO's increment from the last trusted frame, X(a) -> X(b), across a tracking loss

@@ -211,9 +211,8 @@ class GraphBatchTight(Fuser):
         spikes: tuple[int, ...] = ()
         cfg = self.config
         if cfg.spike_sigma is not None and self.calibration is not None:
-            nm = self.calibration.noise
-            recording, spikes = evo_spikes(recording, nm.evo_rot_rad * cfg.evo_sigma_scale,
-                                           nm.evo_trans_m * cfg.evo_sigma_scale, cfg.spike_sigma)
+            recording, spikes = evo_spikes(recording, *cfg.evo_sigmas(self.calibration.noise),
+                                           cfg.spike_sigma)
         start = self._filter._estimate(recording, initial_pose)
         t_filter = time.perf_counter() - t0
         calib = self.calibration
