@@ -85,8 +85,9 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
     guard lets them through, attached to frames (the frame order of
     :class:`~baselines.graph.stream.GraphISAM2Stream`, sample by sample, so both see the same
     graph). ``hindsight`` (the batch smoother): the samples of a stuck run used before its
-    detection are dropped too. ``guard``: the magnetic guard's options (default
-    :class:`baselines.common.GuardConfig`'s)."""
+    detection are dropped too, and every sample gets its clock test's final verdict
+    (:meth:`~baselines.common.MagGuard.hindsight_offsets`). ``guard``: the magnetic guard's
+    options (default :class:`baselines.common.GuardConfig`'s)."""
     evo, mag, calib = prep.evo, prep.mag, prep.calibration
     guard_config = guard
     n = len(evo.t)
