@@ -50,6 +50,11 @@ def regime_command(
                                         "(default 60 per value; pretrained: 300, only if no "
                                         "shipped checkpoint fits).")
     ] = None,
+    deep_epochs: Annotated[
+        int | None, typer.Option(help="Epoch cap of each deep training (early stopping still "
+                                      "applies); alone it replaces the time cap, so that a "
+                                      "cell's network does not depend on the machine's load.")
+    ] = None,
     noise_target: Annotated[
         str, typer.Option(help="A noise factor scales both sensors, hall or evo.")
     ] = "both",
@@ -90,7 +95,7 @@ def regime_command(
     plan = RegimePlan(x, tuple(parse_values(x_values, x) or ()) or None,  # type: ignore[arg-type]
                       y, tuple(parse_values(y_values, y) or ()) or None,  # type: ignore[arg-type]
                       tuple(names) if names else DEFAULT_REGIME_METHODS, preset, seed,
-                      deep_training, deep_budget, noise_target).checked()
+                      deep_training, deep_budget, noise_target, deep_epochs).checked()
     check_engine_options(backend, address, workers)
     chosen, note = resolve_backend(backend, address)
     if note:

@@ -179,6 +179,8 @@ def test_a_consistent_margin_is_significant_and_a_contradicted_one_is_not() -> N
     (dict(preset="no-such-preset"), "preset"),
     (dict(deep_training="once"), "deep training"),
     (dict(deep_budget_s=0.0), "budget"),
+    (dict(deep_epochs=0), "epochs"),
+    (dict(deep_epochs=2.5), "epochs"),
     (dict(seed=-1), "seed"),
 ])
 def test_bad_factors_values_and_options_are_config_errors(change: dict, match: str) -> None:
@@ -240,3 +242,30 @@ def test_a_pretrained_deep_method_is_labelled_and_a_missing_one_reported(monkeyp
     assert "NOT retrained" in d["deep_methods"]["endo-vmfusenet-anchored"]["note"]
     assert any("unavailable" in n for n in d["run"]["notes"])
     assert cell["decisions"]["translation_mm"]["winner"] == "evo-only"
+
+
+def test_an_epoch_cap_replaces_the_time_cap_and_keys_the_cells(tmp_path: Path) -> None:
+    """``deep_epochs`` alone: no time cap, the cap in every cell's key, the training stopped
+    at it and said in the report; without it a cell's key is the one stored before there
+    was an epoch cap (a resumed map still finds its cells)."""
+    pytest.importorskip("torch")
+    from evaluation.sweeps.regime import regime_cells, write_regime_report
+
+    base = dict(x="evo-drift", x_values=(2.0,), y="evo-losses", y_values=(1.0,),
+                methods=("evo-only", "endo-vmfusenet-anchored"), preset="smoke")
+    capped = RegimePlan(**base, deep_epochs=2).checked()
+    assert capped.deep_budget_s is None and capped.deep_epochs == 2
+    (cell,) = regime_cells(capped)
+    assert cell.key_fields()["deep_epochs"] == 2 and cell.key_fields()["deep_budget_s"] is None
+    (plain,) = regime_cells(RegimePlan(**base).checked())
+    assert "deep_epochs" not in plain.key_fields() and plain.key_fields() != cell.key_fields()
+    both = RegimePlan(**base, deep_epochs=2, deep_budget_s=30.0).checked()
+    assert both.deep_budget_s == 30.0
+    d = run_regime(capped, backend="serial", workers=1)
+    m = d["cells"][0]["methods"]["endo-vmfusenet-anchored"]
+    assert m["status"] == "ok" and 1 <= m["training"]["epochs_run"] <= 2
+    assert d["protocol"]["deep_epochs"] == 2
+    assert d["deep_methods"]["endo-vmfusenet-anchored"]["epochs_cap"] == 2
+    report = write_regime_report(d, tmp_path / "out").read_text()
+    assert "at most 2 epochs of training per cell" in report
+    assert "budget 2 epochs of training per cell" in report

@@ -20,8 +20,10 @@ interval, Wilcoxon signed-rank test); the margin is *significant* when that test
 two in the winner's favour at 5 %, else the cell is a **tie** (:func:`cell_decision`).
 
 **Deep methods** (:data:`REGIME_DEEP`): ``per-value`` retrains every deep method on each cell's
-training part, each training capped at ``deep_budget_s`` (``DeepConfig.time_budget_s``;
-early stopping on the cell's validation part may end it sooner); ``pretrained`` applies the
+training part, each training capped at ``deep_budget_s`` (``DeepConfig.time_budget_s``)
+and/or ``deep_epochs`` (``DeepConfig.max_epochs``; alone, no time cap, so that a cell's
+network does not depend on the machine's load; early stopping on the cell's validation part
+may end it sooner); ``pretrained`` applies the
 benchmark's network (the shipped checkpoint for the seed, else one trained now on the
 benchmark's training part) unchanged in every cell: cheap, and labelled as such in the report,
 since the network never saw the cell's conditions (nor, off the benchmark preset or where a
@@ -101,7 +103,8 @@ def _shown(kind: str, v: float) -> str:
 class RegimeCell:
     """One cell of a map: ``methods`` on ``preset`` re-simulated at ``seed`` with factor ``x`` at
     ``x_value`` and ``y`` at ``y_value`` (library units), the deep methods trained as
-    ``deep_training`` says (a key of :data:`REGIME_DEEP`) within ``deep_budget_s``."""
+    ``deep_training`` says (a key of :data:`REGIME_DEEP`) within ``deep_budget_s`` (None: no
+    time cap) and ``deep_epochs`` (None: the configuration's own)."""
 
     preset: str
     seed: int
@@ -111,8 +114,9 @@ class RegimeCell:
     y_value: float
     methods: tuple[str, ...]
     deep_training: str
-    deep_budget_s: float
+    deep_budget_s: float | None
     noise_target: str = NoiseTarget.BOTH.value
+    deep_epochs: int | None = None
 
     @property
     def label(self) -> str:
@@ -120,8 +124,12 @@ class RegimeCell:
                 f"{self.y} {_shown(self.y, self.y_value)}")
 
     def key_fields(self) -> dict[str, Any]:
-        """The cell as stored (:class:`evaluation.study.CellStore`)."""
-        return json.loads(json.dumps(asdict(self)))
+        """The cell as stored (:class:`evaluation.study.CellStore`); without an epoch cap,
+        the key of the cells stored before there was one."""
+        d = json.loads(json.dumps(asdict(self)))
+        if d["deep_epochs"] is None:
+            del d["deep_epochs"]
+        return d
 
     def factors(self) -> tuple[tuple[str, float], tuple[str, float]]:
         return (self.x, self.x_value), (self.y, self.y_value)
@@ -162,6 +170,10 @@ class RegimePlan:
     deep_training: str = "per-value"
     deep_budget_s: float | None = None  #: None: the sweeps' default for the mode
     noise_target: str = NoiseTarget.BOTH.value
+    #: epoch cap of each deep training (``DeepConfig.max_epochs``), the same on any machine
+    #: where a time cap is not; None: the configuration's own. Given without a budget: no
+    #: time cap
+    deep_epochs: int | None = None
 
     def checked(self) -> RegimePlan:
         x = parse_enum(SweepKind, self.x, "factor").value
@@ -187,13 +199,17 @@ class RegimePlan:
         if b is not None and (isinstance(b, bool) or not isinstance(b, int | float)
                               or not math.isfinite(b) or b <= 0):
             raise ConfigError(f"the deep budget must be a positive number of seconds, got {b!r}")
-        budget = float(DEFAULT_DEEP_BUDGET_S[mode] if b is None else b)
+        e = self.deep_epochs
+        if e is not None and (isinstance(e, bool) or not isinstance(e, int) or e < 1):
+            raise ConfigError(f"the deep epochs must be a whole number >= 1, got {e!r}")
+        budget = (None if b is None and e is not None
+                  else float(DEFAULT_DEEP_BUDGET_S[mode] if b is None else b))
         if isinstance(self.methods, str) or any(not isinstance(m, str) for m in self.methods):
             raise ConfigError("a regime map's methods are registry names (its cells are stored "
                               "by them)")
         _entries(list(self.methods))  # unknown or repeated names: ConfigError
         return RegimePlan(x, xv, y, yv, tuple(self.methods), spec.name, check_seed(self.seed),
-                          self.deep_training, budget, noise)
+                          self.deep_training, budget, noise, e)
 
     @property
     def mode(self) -> DeepTraining:
@@ -202,9 +218,10 @@ class RegimePlan:
 
 def regime_cells(plan: RegimePlan) -> list[RegimeCell]:
     """The cells of a checked plan, row by row: ``y`` outer, ``x`` inner."""
-    assert plan.deep_budget_s is not None, "a checked plan"
+    assert plan.deep_budget_s is not None or plan.deep_epochs is not None, "a checked plan"
     return [RegimeCell(plan.preset, plan.seed, plan.x, xv, plan.y, yv, plan.methods,
-                       plan.deep_training, plan.deep_budget_s, plan.noise_target)
+                       plan.deep_training, plan.deep_budget_s, plan.noise_target,
+                       plan.deep_epochs)
             for yv in plan.y_values for xv in plan.x_values]
 
 
@@ -291,8 +308,8 @@ def run_regime(plan: RegimePlan, *, backend: str | None = None, address: str | N
         require_ray()
     cells = regime_cells(plan)
     entries, names = _entries(list(plan.methods))
-    assert plan.deep_budget_s is not None
-    plans = {n: _DeepPlan(plan.mode, plan.deep_budget_s)
+    assert plan.deep_budget_s is not None or plan.deep_epochs is not None
+    plans = {n: _DeepPlan(plan.mode, plan.deep_budget_s, epochs=plan.deep_epochs)
              for n, e in zip(names, entries, strict=True) if e is None}
     notes: list[str] = [fallback] if fallback else []
     todo = [c for c in cells if store is None or store.load(c) is None]
@@ -328,10 +345,19 @@ def run_regime(plan: RegimePlan, *, backend: str | None = None, address: str | N
     return d
 
 
+def _budget_words(protocol: Mapping[str, Any]) -> str:
+    """A map's deep training budget in words: '60 s', '20 epochs' or both."""
+    e, b = protocol.get("deep_epochs"), protocol.get("deep_budget_s")
+    return ", ".join(([f"{e} epochs"] if e is not None else [])
+                     + ([f"{b:g} s"] if b is not None else []))
+
+
 def _deep_note(plan: RegimePlan, p: _DeepPlan) -> str:
     if plan.mode is DeepTraining.PER_VALUE:
-        return (f"retrained on each cell's training part, at most {p.budget_s:g} s of training "
-                "per cell (DeepConfig.time_budget_s; early stopping on the cell's validation "
+        cap = _budget_words({"deep_epochs": p.epochs, "deep_budget_s": p.budget_s})
+        return (f"retrained on each cell's training part, at most {cap} of training "
+                "per cell (DeepConfig.time_budget_s, max_epochs; early stopping on the cell's "
+                "validation "
                 "part may end it sooner)")
     source = p.info.get("source", "the benchmark's network")
     ck = p.info.get("checkpoint")
@@ -426,6 +452,7 @@ def summarise_regime(results: Sequence[Mapping[str, Any]], plan: RegimePlan
             "noise_target": plan.noise_target,
             "classical": "calibrated on each cell's training part (the harness's protocol)",
             "deep_training": plan.deep_training, "deep_budget_s": plan.deep_budget_s,
+            "deep_epochs": plan.deep_epochs,
             "frames": "common: the frames every method covering >= 90 % of the test frames "
                       "marks valid",
             "candidates": f"methods with coverage >= {MIN_COVERAGE:g} (the claims' rule)",
@@ -478,7 +505,7 @@ def render_regime(d: Mapping[str, Any], figure: str | None, command: str) -> str
              f"{', '.join(f'{v:g}' for v in y['values_display'])}: {y['description']}.", "",
              f"Classical methods: {pr['classical']}."]
     for name, facts in (d.get("deep_methods") or {}).items():
-        budget = (f"; budget {pr['deep_budget_s']:g} s"
+        budget = (f"; budget {_budget_words(pr)}"
                   if pr["deep_training"] == "per-value" or facts.get("source") == "trained now"
                   else "")
         lines += ["", f"Deep method `{name}` ({pr['deep_training']}{budget}): {facts['note']}."]
@@ -520,7 +547,7 @@ def render_regime(d: Mapping[str, Any], figure: str | None, command: str) -> str
     deep = [(c, n, m) for c in d["cells"] for n, m in c["methods"].items()
             if m.get("group") == "deep"]
     if deep:
-        mode = (f"Mode `per-value`, budget {pr['deep_budget_s']:g} s of training per cell."
+        mode = (f"Mode `per-value`, budget {_budget_words(pr)} of training per cell."
                 if pr["deep_training"] == "per-value" else
                 "Mode `pretrained`: the network was trained in no cell (its lab: whether the "
                 "cell's data are simulated in the lab it was trained in).")
@@ -629,7 +656,7 @@ def plot_regime(d: Mapping[str, Any], path: str | os.PathLike[str]) -> Path:
     deep = ""
     if d.get("deep_methods"):
         deep = ("; deep methods retrained per cell, <= "
-                f"{pr['deep_budget_s']:g} s of training each"
+                f"{_budget_words(pr)} of training each"
                 if pr["deep_training"] == "per-value" else
                 "; deep methods pretrained (the benchmark's network, not retrained)")
     fig.suptitle(f"Regime map on {pr['preset']['name']} (seed {pr['seed']}): pooled RMSE of "
