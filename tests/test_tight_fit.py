@@ -112,3 +112,21 @@ def test_the_readings_fix_each_training_clock(smoke: Dataset, smoke_fit) -> None
         assert abs(again[r.name].offset_s - clocks[r.name].offset_s) < 1e-4, r.name
         assert report[r.name]["offset_se_ms"] < 10.0
     assert np.all(new < old) and new.mean() < old.mean() / 3
+
+
+def test_the_clock_fit_holds_a_given_drift_unless_asked_to_fit_it(smoke: Dataset, smoke_fit
+                                                                   ) -> None:
+    """A start clock with a drift keeps it (only the offset moves) by default, for every
+    recording; with ``drift=True`` the drift moves too and its standard error is reported."""
+    from baselines.calibration.types import ClockModel
+    from baselines.tight import fit_clocks
+
+    train = smoke.parts("paper", "train")
+    calib, array = smoke_fit
+    start = calib.with_(clocks={k: ClockModel(c.offset_s, 2e-5) for k, c in calib.clocks.items()})
+    held, rep = fit_clocks(train, start, array)
+    assert all(c.drift == 2e-5 for c in held.values()) and len(held) == len(train)
+    assert all(v["drift_se"] is None for v in rep.values())
+    free, rep = fit_clocks(train, start, array, drift=True)
+    assert all(c.drift != 2e-5 for c in free.values())
+    assert all(v["drift_se"] > 0 for v in rep.values())

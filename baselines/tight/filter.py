@@ -365,9 +365,8 @@ def hall_usable(recording: Recording, stuck_run: int = 0) -> tuple[np.ndarray, n
     usable where the reading row is valid, finite and not a bit-identical repeat of the row
     before it (a frozen output); in ``values`` (a copy) the readings of a stuck sensor
     (:func:`stuck_sensors` with ``stuck_run``, over the valid rows) are NaN, for the
-    bad-sensor screen. A
-    :class:`MethodError` without the stream, or when its clock is not ``mag``'s
-    (docs/conventions.md, "Streams of a recording")."""
+    bad-sensor screen. A :class:`MethodError` without the stream, or when its clock is not
+    ``mag``'s (docs/conventions.md, "Streams of a recording")."""
     hall = recording.streams.get("hall")
     if hall is None:
         raise MethodError("the tightly coupled fusers need the raw Hall readings ('hall')",

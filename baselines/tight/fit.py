@@ -360,6 +360,7 @@ def fit_clocks(train: Sequence[Recording], calib: Calibration, array: ArrayCalib
     huber = math.sqrt(float(chi2.ppf(0.999, k)))
     clocks: dict[str, ClockModel] = {}
     report: dict[str, Any] = {}
+    m = 2 if drift else 1  # the unknowns: offset (and drift)
     for r in train:
         hall, clock = r.streams.get("hall"), calib.clocks.get(r.name)
         if hall is None or r.gt is None or clock is None:
@@ -370,12 +371,10 @@ def fit_clocks(train: Sequence[Recording], calib: Calibration, array: ArrayCalib
         t_mag = np.asarray(hall.t, dtype=np.float64)[keep]
         z = np.asarray(hall.values, dtype=np.float64)[keep]
         gt = _GtInterp(r)
-        fit_drift = drift
-        off, drift = float(clock.offset_s), float(clock.drift)
-        m = 2 if fit_drift else 1
+        off, dr = float(clock.offset_s), float(clock.drift)
         cov = np.full((m, m), np.nan)
         for _ in range(iterations):
-            t_cam = (t_mag - off) / (1.0 + drift)
+            t_cam = (t_mag - off) / (1.0 + dr)
             inside = (t_cam > gt.t0 + 0.05) & (t_cam < gt.t1 - 0.05)
             if inside.sum() < 50:
                 break
@@ -394,7 +393,7 @@ def fit_clocks(train: Sequence[Recording], calib: Calibration, array: ArrayCalib
             norm = np.sqrt(np.sum(e * e, axis=1))
             wt = np.minimum(1.0, huber / np.maximum(norm, 1e-300))
             # d t_cam / d (offset, drift)
-            a = np.stack([np.full(n, -1.0 / (1.0 + drift)), -tc / (1.0 + drift)], axis=1)[:, :m]
+            a = np.stack([np.full(n, -1.0 / (1.0 + dr)), -tc / (1.0 + dr)], axis=1)[:, :m]
             gg = np.sum(g * g, axis=1) * wt
             ge = np.sum(g * e, axis=1) * wt
             A = np.einsum("n,ni,nj->ij", gg, a, a)
@@ -403,17 +402,17 @@ def fit_clocks(train: Sequence[Recording], calib: Calibration, array: ArrayCalib
                 cov = np.linalg.inv(A)
             except np.linalg.LinAlgError:
                 break
-            d = np.append(cov @ b, 0.0)
-            off, drift = off + float(d[0]), drift + float(d[1])
+            d = np.append(cov @ b, 0.0)  # (offset, drift[, 0])
+            off, dr = off + float(d[0]), dr + float(d[1])
             if abs(d[0]) < tol_s and abs(d[1]) * max(abs(gt.t1), 1.0) < tol_s:
                 break
         if not np.all(np.isfinite(cov)):
             continue
-        clocks[r.name] = ClockModel(off, drift)
+        clocks[r.name] = ClockModel(off, dr)
         report[r.name] = {"offset_change_ms": (off - clock.offset_s) * 1e3,
-                          "drift_change": drift - clock.drift,
+                          "drift_change": dr - clock.drift,
                           "offset_se_ms": float(math.sqrt(cov[0, 0])) * 1e3,
-                          "drift_se": float(math.sqrt(cov[1, 1])) if fit_drift else None}
+                          "drift_se": float(math.sqrt(cov[1, 1])) if drift else None}
     return clocks, report
 
 
