@@ -16,8 +16,10 @@ The update of one sample at the nominal pose (error state ``[dtheta_B, dp_W]``):
    garbage) is dropped; so is one farther from its prediction than ``sensor_gate_sigma`` times
    its predicted sigma (``sqrt(R_kk + (H P H^T)_kk)``: a dead, stuck or spiking sensor), unless
    more than ``max_bad_sensor_fraction`` of them are (then the filter, not the sensors, is off
-   and the sample is judged whole by its NIS gate and the recovery). A sample left with fewer
-   than ``min_sensors`` readings is not used (counted).
+   and the sample is judged whole by its NIS gate and the recovery); and so is the reading of a
+   sensor that has repeated it bit for bit ``stuck_sensor_run`` samples running (dead or stuck,
+   whatever its prediction: :func:`stuck_sensors`). A sample left with fewer than
+   ``min_sensors`` readings is not used (counted).
 3. **Whitening**: ``L^-1`` of the used sensors' noise ``R_z`` (white per sensor plus the
    nuisance subspace, :class:`~baselines.tight.model.ArrayCalibration`, times
    ``hall_noise_scale^2``) plus the sample's extra pose variance of its compensation mapped
