@@ -356,7 +356,7 @@ def fit_clocks(train: Sequence[Recording], calib: Calibration, array: ArrayCalib
 
     model = HallModel(array)
     k = array.n_sensors
-    Li = np.linalg.inv(np.linalg.cholesky(model.R_z))
+    Li = model.whitener
     huber = math.sqrt(float(chi2.ppf(0.999, k)))
     clocks: dict[str, ClockModel] = {}
     report: dict[str, Any] = {}

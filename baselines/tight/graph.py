@@ -111,7 +111,7 @@ class _Batch:
         self.z = np.where(used, z, 0.0)
         self.used = used
         self.sqrt_w = np.sqrt(weight)
-        self.L_full = _inverse_factor(model.R_z)
+        self.L_full = model.whitener
         # one whitening for every sample that keeps all its sensors, its own for the others
         self.special = np.flatnonzero(~used.all(axis=1))
         self.L_special = np.zeros((len(self.special), self.k, self.k))

@@ -199,8 +199,9 @@ class HallModel:
         self.vectors = np.ascontiguousarray(array.vectors_W)
         self.offsets = array.offsets_T
         self.R_z = array.noise_cov(noise_scale)
-        L = np.linalg.cholesky(self.R_z)
-        Li = np.linalg.inv(L)
+        #: ``L^-1`` with ``L L^T = R_z`` (Cholesky): ``L^-1 r`` is a sample's whitened residual
+        self.whitener = np.linalg.inv(np.linalg.cholesky(self.R_z))
+        Li = self.whitener
         self.precision = Li.T @ Li  #: ``R_z^-1``
         #: per-reading standard deviation (T) the bad-sensor screen judges a reading by: the
         #: background's near-projection left out (a reading's departure from its prediction at
