@@ -130,7 +130,7 @@ def test_reading_jacobian_wrt_the_body_error_state_matches_numerical() -> None:
     R, p, lever, axis = _pose_sample(rng)
     h, H, G = model.linearize(R, p, lever[None], axis[None])
     h0 = model.predict(R, p, lever[None], axis[None])
-    np.testing.assert_allclose(h, h0, rtol=1e-12)
+    np.testing.assert_allclose(h, h0, rtol=1e-12, atol=1e-12 * np.abs(h0).max())
     eps = 1e-7
     num = np.empty((len(GRID), 6))
     for i in range(6):
@@ -181,7 +181,7 @@ def test_information_and_compression_equal_the_full_kalman_update(dropped_k: int
     np.testing.assert_allclose(b, H[used].T @ W @ y[used], rtol=1e-8)
     assert c == pytest.approx(float(y[used] @ W @ y[used]), rel=1e-8)
     P = np.diag([1e-4] * 3 + [1e-7] * 3)
-    blk = _compress(A, b, c, int(used.sum()), dropped_k)
+    blk = _compress(A, b, c)
     small = kf_update(P, blk.y6, blk.H6, np.ones(6))
     # the full update: whitened readings through filterpy
     L = np.linalg.cholesky(Rz)
@@ -191,3 +191,35 @@ def test_information_and_compression_equal_the_full_kalman_update(dropped_k: int
     np.testing.assert_allclose(small.dx, full.dx, rtol=1e-7, atol=1e-14)
     np.testing.assert_allclose(small.P, full.P, rtol=1e-7, atol=1e-18)
     assert small.nis + blk.perp == pytest.approx(full.nis, rel=1e-7)
+
+
+def test_stacked_information_and_a_joint_compression_equal_the_samples_one_by_one() -> None:
+    """``information_batch`` of three samples (one without extra variance) equals
+    ``information`` of each; their summed information, compressed once, gives filterpy's
+    update on all 192 whitened readings stacked (the filter's joint step of a frame)."""
+    rng = np.random.default_rng(11)
+    model = HallModel(_array(rng), noise_scale=1.2)
+    poses = [_pose_sample(rng) for _ in range(3)]
+    H = np.stack([model.linearize(R, p, lv[None], ax[None])[1][0] for R, p, lv, ax in poses])
+    G = np.stack([model.linearize(R, p, lv[None], ax[None])[2][0] for R, p, lv, ax in poses])
+    y = rng.normal(scale=2e-6, size=(3, len(GRID)))
+    vp, va = np.array([2e-8, 0.0, 1e-8]), np.array([3e-5, 0.0, 2e-5])
+    A, b, c = model.information_batch(y, H, G, vp, va)
+    for j in range(3):
+        Aj, bj, cj = model.information(y[j], H[j], G[j], None, float(vp[j]), float(va[j]))
+        np.testing.assert_allclose(A[j], Aj, rtol=1e-10)
+        np.testing.assert_allclose(b[j], bj, rtol=1e-10)
+        assert c[j] == pytest.approx(cj, rel=1e-10)
+    P = np.diag([1e-4] * 3 + [1e-7] * 3)
+    blk = _compress(A.sum(axis=0), b.sum(axis=0), float(c.sum()))
+    joint = kf_update(P, blk.y6, blk.H6, np.ones(6))
+    yw, Hw = [], []
+    for j in range(3):
+        Rz = model.R_z + vp[j] * G[j, :, :3] @ G[j, :, :3].T + va[j] * G[j, :, 3:] @ G[j, :, 3:].T
+        L = np.linalg.cholesky(Rz)
+        yw.append(np.linalg.solve(L, y[j]))
+        Hw.append(np.linalg.solve(L, H[j]))
+    full = kf_update(P, np.concatenate(yw), np.vstack(Hw), np.ones(3 * len(GRID)))
+    np.testing.assert_allclose(joint.dx, full.dx, rtol=1e-7, atol=1e-14)
+    np.testing.assert_allclose(joint.P, full.P, rtol=1e-7, atol=1e-18)
+    assert joint.nis + blk.perp == pytest.approx(full.nis, rel=1e-7)

@@ -26,11 +26,10 @@ everywhere in the workspace (40-100 mm). :func:`fit_kappa` fits ``kappa`` to mag
 instead, a cross-check of the closed form (tests/test_tight_field.py).
 
 Tilted sensors read the field along their own axis, and a sensor's gain scales what it reads:
-sensor k reads ``v_k . B(s_k)``, ``v_k = g_k n_k`` its *sensitivity vector*. The dipole's part is
-``fusionlab.sim.magnetics._bz_core`` (the solver's kernel) with its ``normals`` option (the
-component along each sensor's vector), the octupole's a kernel of the same form
-(:func:`_octupole_bz_core`); the whole field vector, which the array calibration needs, is the
-same with the three unit vectors as normals.
+sensor k reads ``v_k . B(s_k)``, ``v_k = g_k n_k`` its *sensitivity vector*. Both multipoles are
+evaluated in one pass (:func:`field_along`), independently of the solver's dipole kernel
+(``fusionlab.sim.magnetics._bz_core``), which the tests hold it against; the whole field vector,
+which the array calibration needs, is the same with the three unit vectors as the sensors'.
 """
 
 from __future__ import annotations
@@ -45,7 +44,6 @@ from fusionlab.sim.magnetics import (
     MU0,
     MagneticParams,
     RingMagnetParams,
-    _bz_core,
     ring_moment,
 )
 
@@ -83,65 +81,70 @@ class RingModel:
         return RingModel(self.moment_Am2, 0.0)
 
 
-def _octupole_bz_core(p: np.ndarray, u: np.ndarray, cmk: float, sensors: np.ndarray,
-                      directions: tuple[np.ndarray, ...] = (), normals: np.ndarray | None = None
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """The field along each sensor's vector ``n_k`` (``normals`` (K, 3); None: ``e_z``) of axial
-    octupoles ``cmk = C M kappa`` at p (n, 3) with axes u (n, 3), (n, K), and its derivatives
-    stacked (n, 3 + D, K) as ``_bz_core``'s: d/dp (3 rows), then d/du . d per direction.
-
-    ``n . B = -(cmk / 4) G``, ``G = (15 a^2 / rho^7 - 3 / rho^5) (u.n) + (15 a / rho^7 - 35 a^3 /
-    rho^9) (r.n)``; ``dG/dr = alpha u + beta r + gamma n`` with ``alpha = 30 a (u.n) / rho^7 +
-    (r.n) (15 / rho^7 - 105 a^2 / rho^9)``, ``beta = (u.n) (15 / rho^7 - 105 a^2 / rho^9) + (r.n)
-    (315 a^3 / rho^11 - 105 a / rho^9)``, ``gamma = 15 a / rho^7 - 35 a^3 / rho^9``;
-    ``dG/du . d = alpha (r . d) + (d.n) (15 a^2 / rho^7 - 3 / rho^5)``; ``dB/dp = -dB/dr``."""
-    n, k = len(p), sensors.shape[0]
-    rx = sensors[None, :, 0] - p[:, 0:1]
-    ry = sensors[None, :, 1] - p[:, 1:2]
-    rz = sensors[None, :, 2] - p[:, 2:3]
-    nv = _E_Z if normals is None else normals
-    nx, ny, nz = nv[None, :, 0], nv[None, :, 1], nv[None, :, 2]
-    i2 = 1.0 / (rx * rx + ry * ry + rz * rz)
-    i5 = i2 * i2 * np.sqrt(i2)
-    i7 = i5 * i2
-    i9 = i7 * i2
-    ux, uy, uz = u[:, 0:1], u[:, 1:2], u[:, 2:3]
-    a = rx * ux + ry * uy + rz * uz
-    rn = rx * nx + ry * ny + rz * nz
-    un = ux * nx + uy * ny + uz * nz
-    a2 = a * a
-    w_u = 15.0 * a2 * i7 - 3.0 * i5  # the coefficient of u in G
-    gamma = (15.0 * i7 - 35.0 * a2 * i9) * a  # the coefficient of r, and of n in dG/dr
-    s15 = 15.0 * i7 - 105.0 * a2 * i9
-    alpha = 30.0 * a * un * i7 + rn * s15
-    beta = un * s15 + rn * (315.0 * a2 * a * i9 * i2 - 105.0 * a * i9)
-    f = -0.25 * cmk
-    bz = f * (w_u * un + gamma * rn)
-    out = np.empty((n, 3 + len(directions), k))
-    g = -f  # dB/dp = -dB/dr = (cmk / 4) dG/dr
-    out[:, 0] = g * (alpha * ux + beta * rx + gamma * nx)
-    out[:, 1] = g * (alpha * uy + beta * ry + gamma * ny)
-    out[:, 2] = g * (alpha * uz + beta * rz + gamma * nz)
-    for i, d in enumerate(directions):
-        dx, dy, dz = d[:, 0:1], d[:, 1:2], d[:, 2:3]
-        out[:, 3 + i] = f * (alpha * (rx * dx + ry * dy + rz * dz)
-                             + w_u * (dx * nx + dy * ny + dz * nz))
-    return bz, out
-
-
 def field_along(p: np.ndarray, u: np.ndarray, sensors: np.ndarray, vectors: np.ndarray,
                 model: RingModel, directions: tuple[np.ndarray, ...] = ()
                 ) -> tuple[np.ndarray, np.ndarray]:
     """What sensors with sensitivity vectors ``vectors`` (K, 3) at ``sensors`` (K, 3) read of
     magnets at p (n, 3) with unit axes u (n, 3): ``v_k . B(s_k)`` (n, K), and its derivatives
-    (n, 3 + D, K): d/dp (3 rows), then d/du . d for each direction d (n, 3) (u unconstrained)."""
-    h, der = _bz_core(p, u, model.moment_Am2, sensors, directions, vectors)
-    if model.kappa_m2 != 0.0:
-        ho, do = _octupole_bz_core(p, u, _C_DIPOLE * model.moment_Am2 * model.kappa_m2,
-                                   sensors, directions, vectors)
-        h += ho
-        der += do
-    return h, der
+    (n, 3 + D, K): d/dp (3 rows), then d/du . d for each direction d (n, 3) (u unconstrained).
+
+    Dipole and octupole in one pass over the shared geometry (``r = s - p``, ``rho``,
+    ``a = r . u``, ``r . v``, ``u . v``), every dot product with the sensors a matrix product,
+    so that a few samples (the filter's) cost few array operations. With ``n . B = C M F``,
+
+    ``F = 3 (r.v) a / rho^5 - (u.v) / rho^3 - (kappa / 4) [w (u.v) + g (r.v)]``,
+    ``w = 15 a^2 / rho^7 - 3 / rho^5``, ``g = a (15 / rho^7 - 35 a^2 / rho^9)``;
+
+    ``dF/dr = c_r r + c_u u + c_v v`` and ``dF/du . d = e_r (r.d) + e_v (d.v)``: the dipole's
+    ``c_r = 3 (u.v) / rho^5 - 15 (r.v) a / rho^7``, ``c_u = 3 (r.v) / rho^5``, ``c_v = 3 a /
+    rho^5``, ``e_r = c_u``, ``e_v = -1 / rho^3``; the octupole adds ``-(kappa / 4)`` times
+    ``beta``, ``alpha``, ``g``, ``alpha``, ``w`` to them, ``alpha = 30 a (u.v) / rho^7 + (r.v)
+    s``, ``beta = (u.v) s + (r.v) (315 a^3 / rho^11 - 105 a / rho^9)``, ``s = 15 / rho^7 - 105
+    a^2 / rho^9``; and ``dB/dp = -dB/dr``.
+    """
+    cm = _C_DIPOLE * model.moment_Am2
+    q = -0.25 * model.kappa_m2
+    S, V = sensors, vectors
+    r = S[None, :, :] - p[:, None, :]  # (n, K, 3)
+    i2 = 1.0 / np.einsum("nkc,nkc->nk", r, r)
+    i3 = i2 * np.sqrt(i2)
+    i5 = i3 * i2
+    a = u @ S.T - np.einsum("nc,nc->n", p, u)[:, None]  # r . u
+    rv = np.einsum("kc,kc->k", S, V)[None, :] - p @ V.T  # r . v
+    uv = u @ V.T  # u . v
+    a_i5 = a * i5
+    # the dipole: F = 3 rv a i5 - uv i3
+    F = 3.0 * rv * a_i5 - uv * i3
+    c_r = 3.0 * uv * i5 - 15.0 * i2 * rv * a_i5
+    c_u = 3.0 * rv * i5
+    c_v = 3.0 * a_i5
+    e_r = 3.0 * rv * i5
+    e_v = -i3
+    if q != 0.0:
+        i7 = i5 * i2
+        i9 = i7 * i2
+        a2 = a * a
+        w = 15.0 * a2 * i7 - 3.0 * i5
+        s15 = 15.0 * i7 - 105.0 * a2 * i9
+        g = a * (15.0 * i7 - 35.0 * a2 * i9)
+        alpha = 30.0 * a * uv * i7 + rv * s15
+        beta = uv * s15 + rv * (a * (315.0 * a2 * i9 * i2 - 105.0 * i9))
+        F += q * (w * uv + g * rv)
+        c_r += q * beta
+        c_u += q * alpha
+        c_v += q * g
+        e_r += q * alpha
+        e_v += q * w
+    nd = len(directions)
+    out = np.empty((len(p), 3 + nd, S.shape[0]))
+    # dB/dp = -C M dF/dr
+    grad = c_r[:, :, None] * r + c_u[:, :, None] * u[:, None, :] + c_v[:, :, None] * V[None]
+    out[:, :3] = (-cm) * grad.transpose(0, 2, 1)
+    if nd:
+        D = np.stack(directions, axis=1)  # (n, D, 3)
+        rd = D @ S.T - (D @ p[:, :, None])  # (n, D, K): r . d
+        out[:, 3:] = cm * (e_r[:, None] * rd + e_v[:, None] * (D @ V.T))
+    return cm * F, out
 
 
 def field_components(p: np.ndarray, u: np.ndarray, sensors: np.ndarray, model: RingModel,

@@ -24,17 +24,20 @@ The update of one sample at the nominal pose (error state ``[dtheta_B, dp_W]``):
    nuisance subspace, :class:`~baselines.tight.model.ArrayCalibration`, times
    ``hall_noise_scale^2``) plus the sample's extra pose variance of its compensation mapped
    through the field (``vp G_p G_p^T + va G_u G_u^T``).
-4. **Compression**: ``L^-1 H = Q R6`` (QR): the whitened readings carry the same information on
-   the state as the 6 numbers ``y6 = Q^T L^-1 y`` with ``H6 = R6`` and unit noise (the rest is
-   orthogonal to every state direction); the Kalman step is filterpy's Joseph update on them
+4. **Compression**: the sample's information ``A = H^T W H``, ``b = H^T W y`` (``W`` the
+   inverse of that noise, :meth:`~baselines.tight.model.HallModel.information`) is carried by
+   the 6 numbers ``y6`` with ``H6`` and unit noise, ``A = H6^T H6``, ``b = H6^T y6`` (from
+   ``A``'s eigendecomposition; the rest of the readings is orthogonal to every state direction);
+   the Kalman step is filterpy's Joseph update on them
    (:func:`baselines._filterpy_adapter.kf_update`), and the NIS is that of all the used readings,
    ``y6^T S6^-1 y6 + |L^-1 y|^2 - |y6|^2``, gated at ``chi2.ppf(gate_probability, used)``.
 5. **Recovery**: a rejected sample's evidence is the pose error it implies alone
    (``R6 dx = y6``), as the magnet's position and axis moved (the 5-DoF innovation's layout), so
    the engine's agreement test and inflation are the plain filter's.
 
-The samples of one frame are linearized together and applied jointly when each surely passes
-its gate (``|L^-1 y|^2`` bounds its NIS), else one by one (as ``ekf``'s).
+The samples of one frame are linearized together (their information in stacked products) and
+applied jointly when each surely passes its gate (``|L^-1 y|^2`` bounds its NIS): their
+information, which adds at one state, compressed once. Else one by one (as ``ekf``'s).
 
 Modes: calibrated (``calibrate`` on the training part, then :func:`baselines.tight.fit.fit_array`
 with its clocks; the lever arm and axis are the raw-reading fit's) and uncalibrated (the design
@@ -152,31 +155,44 @@ class HallSample:
 
 
 @dataclass(frozen=True, eq=False)
-class _Block:
-    """One sample's compressed update at a state: ``y6``, ``H6`` (unit noise), the whitened
-    residual's norm outside the state's directions, how many readings were used and dropped."""
+class _Info:
+    """One sample's information at a state (:meth:`HallModel.information`): ``A = H^T W H``,
+    ``b = H^T W y``, ``c = y^T W y`` (its whitened residual's square, an upper bound of its NIS),
+    how many readings were used and dropped."""
 
-    y6: np.ndarray
-    H6: np.ndarray
-    perp: float
+    A: np.ndarray
+    b: np.ndarray
+    c: float
     used: int
     dropped: int
 
     @property
     def bound(self) -> float:
         """``|L^-1 y|^2``: an upper bound of the sample's NIS."""
-        return float(self.y6 @ self.y6) + self.perp
+        return self.c
+
+
+@dataclass(frozen=True, eq=False)
+class _Block:
+    """The compressed update of one or more samples' information: ``y6``, ``H6`` (unit noise)
+    and the whitened residual's square outside the state's directions."""
+
+    y6: np.ndarray
+    H6: np.ndarray
+    perp: float
 
 
 @dataclass(frozen=True, eq=False)
 class _HallStep(GaussianStep):
-    """A raw update's step: the readings used (its chi-square dof) and the blocks."""
+    """A raw update's step: the readings used (its chi-square dof) and its samples'
+    information (one per sample, in order) and compressed block."""
 
     dof: int = 0
-    blocks: tuple[_Block, ...] = ()
+    infos: tuple[_Info, ...] = ()
+    block: _Block | None = None
 
 
-def _compress(A: np.ndarray, b: np.ndarray, c: float, used: int, dropped: int) -> _Block:
+def _compress(A: np.ndarray, b: np.ndarray, c: float) -> _Block:
     """The 6-dim measurement ``(y6, H6)`` with unit noise that carries the information
     ``(A = H^T W H, b = H^T W y)`` of the readings: ``A = V diag(w) V^T``, ``H6 = diag(sqrt w)
     V^T``, ``y6 = diag(1 / sqrt w) V^T b`` (directions with no information, such as the roll
@@ -186,7 +202,7 @@ def _compress(A: np.ndarray, b: np.ndarray, c: float, used: int, dropped: int) -
     sw = np.sqrt(np.where(keep, w, 0.0))
     H6 = sw[:, None] * V.T
     y6 = np.where(keep, (V.T @ b) / np.where(keep, sw, 1.0), 0.0)
-    return _Block(y6, H6, max(c - float(y6 @ y6), 0.0), used, dropped)
+    return _Block(y6, H6, max(c - float(y6 @ y6), 0.0))
 
 
 class _TightCore(_EkfCore):
@@ -199,44 +215,52 @@ class _TightCore(_EkfCore):
         self.k = model.array.n_sensors
         self._last: tuple[FilterState, Any, _HallStep] | None = None
 
-    def blocks(self, fs: FilterState, samples: Sequence[HallSample]) -> list[_Block | None]:
-        """Each sample's compressed update at ``fs`` (None: too few usable readings)."""
+    def infos(self, fs: FilterState, samples: Sequence[HallSample]) -> list[_Info | None]:
+        """Each sample's information at ``fs`` (None: too few usable readings); the samples
+        that keep every reading in one stacked evaluation."""
         cfg = self.tcfg
         levers = np.array([s.lever for s in samples])
         axes = np.array([s.axis for s in samples])
         h, H, G = self.hall.linearize(fs.R, fs.p, levers, axes)
+        Z = np.array([s.z for s in samples])
         P = fs.P[:6, :6]
-        var_z = self.hall.sd ** 2
-        out: list[_Block | None] = []
-        for j, s in enumerate(samples):
-            z = s.z
-            with np.errstate(invalid="ignore"):
-                ok = np.isfinite(z) & (np.abs(z) <= cfg.max_abs_reading_T)
-            y = np.where(ok, z - h[j], 0.0)
-            Hj = H[j]
-            pred = var_z + np.einsum("kj,jl,kl->k", Hj, P, Hj)
-            far = ok & (y * y > cfg.sensor_gate_sigma ** 2 * pred)
-            used = ok & ~far if far.sum() <= cfg.max_bad_sensor_fraction * self.k else ok
-            n_used = int(used.sum())
-            if n_used < cfg.min_sensors:
-                out.append(None)
-                continue
-            vp, va = s.extra_var
-            dropped = None if n_used == self.k else ~used
-            if dropped is not None:
-                y = np.where(used, y, 0.0)
-                Hj = np.where(used[:, None], Hj, 0.0)
-            A, bvec, c = self.hall.information(y, Hj, G[j], dropped, vp, va)
-            out.append(_compress(A, bvec, c, n_used, self.k - n_used))
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(Z) & (np.abs(Z) <= cfg.max_abs_reading_T)
+        Y = np.where(ok, Z - h, 0.0)
+        pred = self.hall.sd ** 2 + np.einsum("nkj,jl,nkl->nk", H, P, H)
+        far = ok & (Y * Y > cfg.sensor_gate_sigma ** 2 * pred)
+        screened = far.sum(axis=1) <= cfg.max_bad_sensor_fraction * self.k
+        used = np.where(screened[:, None], ok & ~far, ok)
+        n_used = used.sum(axis=1)
+        vp = np.array([s.extra_var[0] for s in samples])
+        va = np.array([s.extra_var[1] for s in samples])
+        out: list[_Info | None] = [None] * len(samples)
+        full = np.flatnonzero(n_used == self.k)
+        if len(full):
+            A, b, c = self.hall.information_batch(Y[full], H[full], G[full], vp[full], va[full])
+            for i, j in enumerate(full):
+                out[j] = _Info(A[i], b[i], float(c[i]), self.k, 0)
+        for j in np.flatnonzero((n_used < self.k) & (n_used >= cfg.min_sensors)):
+            u = used[j]
+            A, b, c = self.hall.information(np.where(u, Y[j], 0.0),
+                                            np.where(u[:, None], H[j], 0.0), G[j], ~u,
+                                            vp[j], va[j])
+            out[j] = _Info(A, b, c, int(n_used[j]), self.k - int(n_used[j]))
         return out
 
-    def step(self, fs: FilterState, blocks: Sequence[_Block]) -> _HallStep:
-        """The joint Joseph update of ``fs`` by the (compressed) blocks."""
-        y = np.concatenate([b.y6 for b in blocks])
-        H = np.vstack([b.H6 for b in blocks])
-        st = kf_update(fs.P, y, H, np.ones(len(y)))
-        return _HallStep(st.dx, st.P, st.y, st.S, st.nis + sum(b.perp for b in blocks),
-                         sum(b.used for b in blocks), tuple(blocks))
+    def step(self, fs: FilterState, infos: Sequence[_Info]) -> _HallStep:
+        """The joint Joseph update of ``fs`` by the samples' summed information (independent
+        readings at one state add), compressed to one 6-dim block."""
+        if len(infos) == 1:
+            A, b, c = infos[0].A, infos[0].b, infos[0].c
+        else:
+            A = sum(i.A for i in infos)
+            b = sum(i.b for i in infos)
+            c = sum(i.c for i in infos)
+        blk = _compress(A, b, c)
+        st = kf_update(fs.P, blk.y6, blk.H6, np.ones(len(blk.y6)))
+        return _HallStep(st.dx, st.P, st.y, st.S, st.nis + blk.perp,
+                         sum(i.used for i in infos), tuple(infos), blk)
 
     def propose(self, fs: FilterState, samples: Sequence[Any], r: np.ndarray) -> GaussianStep:
         """The joint step (``r`` unused: the noise is the array's); the last single-sample
@@ -244,11 +268,11 @@ class _TightCore(_EkfCore):
         if len(samples) == 1 and self._last is not None and self._last[0] is fs \
                 and self._last[1] is samples[0]:
             return self._last[2]
-        blocks = self.blocks(fs, samples)
-        if any(b is None for b in blocks):
+        infos = self.infos(fs, samples)
+        if any(i is None for i in infos):
             step = _HallStep(np.zeros(6), fs.P, np.zeros(0), None, math.inf, 0, ())
         else:
-            step = self.step(fs, blocks)  # type: ignore[arg-type]
+            step = self.step(fs, infos)  # type: ignore[arg-type]
         if len(samples) == 1:
             self._last = (fs, samples[0], step)
         return step
@@ -292,10 +316,9 @@ class _TightEngine(_Engine):
     def _evidence(self, fs: FilterState, s: Any, step: GaussianStep) -> np.ndarray:
         """The pose error the sample implies alone (``R6 dx = y6``), as the magnet's position
         and its axis in the chart of the predicted axis moved."""
-        blocks = getattr(step, "blocks", ())
-        if not blocks:
+        b = getattr(step, "block", None)
+        if b is None:
             return np.full(5, np.inf)
-        b = blocks[0]
         dx = np.linalg.lstsq(b.H6, b.y6, rcond=1e-9)[0]  # minimum norm: no roll
         R = fs.R
         th = R @ dx[:3]
@@ -307,23 +330,23 @@ class _TightEngine(_Engine):
 
     def _measure(self, fs: FilterState, s: Any) -> FilterState:
         step = self.core.propose(fs, (s,), np.zeros(0))
-        if not getattr(step, "blocks", ()):
+        if not getattr(step, "infos", ()):
             self.hall_counters["hall_unusable"] += 1
             return fs
-        self.hall_counters["hall_sensors_dropped"] += sum(b.dropped for b in step.blocks)
+        self.hall_counters["hall_sensors_dropped"] += sum(i.dropped for i in step.infos)
         return super()._measure(fs, s)  # the gate and recovery, on the same (kept) step
 
     def _update(self, fs: FilterState, samples: list[Any]) -> FilterState:
         if len(samples) == 1:
             return self._measure(fs, samples[0])
-        blocks = self.core.blocks(fs, samples)
-        if all(b is not None and b.bound <= self._gate_dof(b.used) for b in blocks):
-            step = self.core.step(fs, blocks)  # type: ignore[arg-type]
+        infos = self.core.infos(fs, samples)
+        if all(i is not None and i.bound <= self._gate_dof(i.used) for i in infos):
+            step = self.core.step(fs, infos)  # type: ignore[arg-type]
             if math.isfinite(step.nis + float(step.dx.sum()) + float(step.P.sum())):
                 c = self.counters
                 c.mag_accepted += len(samples)
                 c.nis_sum += step.nis
-                self.hall_counters["hall_sensors_dropped"] += sum(b.dropped for b in step.blocks)
+                self.hall_counters["hall_sensors_dropped"] += sum(i.dropped for i in step.infos)
                 self._rej_t0 = None
                 return self.core.inject(FilterState(fs.R, fs.p, fs.P, cal=fs.cal), step.dx,
                                         step.P)

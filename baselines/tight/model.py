@@ -260,31 +260,59 @@ class HallModel:
         noise: ``R_z`` without the ``dropped`` sensors (boolean mask, None: none; their rows
         of ``y`` and ``H`` must be 0) plus the extra pose variance of its compensation,
         ``G diag(vp I3, va I3) G^T`` (``G`` from :meth:`linearize`; ``vp = va = 0``: none).
+        :meth:`information_batch` is the same for samples without dropped sensors.
 
         Without materialising ``W`` per sample: the dropped sensors leave the precision's
         Schur complement ``Lam - Lam[:, D] Lam_DD^-1 Lam[D, :]`` (``Lam = R_z^-1``, precomputed),
         the extra variance a Woodbury correction of rank 6; every product is 64 x 7 or smaller,
         so nothing here starts BLAS threads."""
+        if dropped is None or not dropped.any():
+            A, b, c = self.information_batch(y[None], H[None], None if G is None else G[None],
+                                             np.array([vp]), np.array([va]))
+            return A[0], b[0], float(c[0])
         X = np.column_stack([y, H])  # (K, 7)
         lam = self.precision
+        D = np.flatnonzero(dropped)
+        LD = lam[:, D]
         M = lam @ X
-        if dropped is not None and dropped.any():
-            D = np.flatnonzero(dropped)
-            LD = lam[:, D]
-            M -= LD @ np.linalg.solve(lam[np.ix_(D, D)], M[D])  # the Schur complement
-            M[D] = 0.0
+        M -= LD @ np.linalg.solve(lam[np.ix_(D, D)], M[D])  # the Schur complement
+        M[D] = 0.0
         info = X.T @ M
         if G is not None and (vp > 0.0 or va > 0.0):
             # (R + G V G^T)^-1 = W - W G (V^-1 + G^T W G)^-1 G^T W
-            if dropped is not None and dropped.any():
-                G = np.where(dropped[:, None], 0.0, G)
+            G = np.where(dropped[:, None], 0.0, G)
             WG = lam @ G
-            if dropped is not None and dropped.any():
-                WG -= LD @ np.linalg.solve(lam[np.ix_(D, D)], WG[D])
-                WG[D] = 0.0
-            S = G.T @ WG
-            S[_D3, _D3] += 1.0 / max(vp, 1e-300)
-            S[_D3 + 3, _D3 + 3] += 1.0 / max(va, 1e-300)
-            T = X.T @ WG  # (7, 6)
-            info = info - T @ np.linalg.solve(S, T.T)
+            WG -= LD @ np.linalg.solve(lam[np.ix_(D, D)], WG[D])
+            WG[D] = 0.0
+            info = info - self._woodbury((X.T @ WG)[None], (G.T @ WG)[None], np.array([vp]),
+                                         np.array([va]))[0]
         return info[1:, 1:], info[1:, 0], float(info[0, 0])
+
+    def information_batch(self, y: np.ndarray, H: np.ndarray, G: np.ndarray | None,
+                          vp: np.ndarray, va: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`information` of n samples with every sensor used, stacked: ``y`` (n, K),
+        ``H`` and ``G`` (n, K, 6), ``vp`` and ``va`` (n,); ``(A (n, 6, 6), b (n, 6), c (n,))``
+        in a few stacked products (a frame's samples cost about what one does)."""
+        extra = (vp > 0.0) | (va > 0.0)
+        if G is None or not extra.any():
+            X = np.concatenate([y[:, :, None], H], axis=2)  # (n, K, 7)
+            info = X.transpose(0, 2, 1) @ (self.precision @ X)
+        else:
+            if not extra.all():  # a zero variance is no correction
+                G = np.where(extra[:, None, None], G, 0.0)
+            # one product gives X^T W X, X^T W G and G^T W G
+            XG = np.concatenate([y[:, :, None], H, G], axis=2)  # (n, K, 13)
+            Q = XG.transpose(0, 2, 1) @ (self.precision @ XG)
+            info = Q[:, :7, :7] - self._woodbury(Q[:, :7, 7:], Q[:, 7:, 7:], vp, va)
+        return info[:, 1:, 1:], info[:, 1:, 0], info[:, 0, 0]
+
+    @staticmethod
+    def _woodbury(T: np.ndarray, GWG: np.ndarray, vp: np.ndarray, va: np.ndarray) -> np.ndarray:
+        """``T (V^-1 + G^T W G)^-1 T^T`` (n, 7, 7), ``T = X^T W G`` (n, 7, 6), ``V = diag(vp
+        I3, va I3)``: what the extra pose variance takes off ``X^T W X`` (``(R + G V G^T)^-1 =
+        W - W G (V^-1 + G^T W G)^-1 G^T W``)."""
+        S = GWG.copy()
+        S[:, _D3, _D3] += (1.0 / np.maximum(vp, 1e-300))[:, None]
+        S[:, _D3 + 3, _D3 + 3] += (1.0 / np.maximum(va, 1e-300))[:, None]
+        return T @ np.linalg.solve(S, T.transpose(0, 2, 1))
