@@ -21,7 +21,7 @@ jumps, re-locked online against EVO).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -739,7 +739,7 @@ class MagGuard:
             self._test = None
         return False, []
 
-    def hindsight_offsets(self, t_base: np.ndarray) -> np.ndarray:
+    def hindsight_offsets(self, t_base: np.ndarray, flip: Collection[int] = ()) -> np.ndarray:
         """(n,) the clock correction of samples at camera-clock times ``t_base`` (uncorrected)
         with hindsight: every clock test's *final* verdict applied to all the samples after its
         step. What a smoother uses: causally, the samples between a first verdict and its
@@ -747,13 +747,20 @@ class MagGuard:
         seed 0, a 0.36 s dropout first taken for a jump put 4.5 s of samples 0.34 s early:
         5 deg of axis error in ``graph-batch-tight`` until the monitor reversed it); the
         smoother's samples get the verdict the test ended with. ``t_used = t_base - offset``,
-        as :meth:`samples` corrects them."""
+        as :meth:`samples` corrects them. ``flip``: the indices (in :attr:`clock_tests`' order)
+        of tests whose final verdict is taken reversed (a smoother weighing both)."""
         t_base = np.asarray(t_base, dtype=np.float64)
         off = np.zeros(t_base.shape)
-        for T in self._tests:
-            if T["jumped"]:
+        for i, T in enumerate(self._tests):
+            if T["jumped"] != (i in flip):
                 off[t_base >= T["t_gap"]] += T["delta"]
         return off
+
+    @property
+    def clock_tests(self) -> list[tuple[float, float, bool]]:
+        """Every clock test so far: ``(t_gap, delta, jumped)``, its step's camera-clock time
+        (uncorrected), the jump it weighed (s) and its final verdict."""
+        return [(float(T["t_gap"]), float(T["delta"]), bool(T["jumped"])) for T in self._tests]
 
     def _set_jump(self, T: dict[str, Any], jumped: bool) -> None:
         if jumped == T["jumped"]:

@@ -186,3 +186,42 @@ def test_a_wrong_match_is_taken_out_of_the_tight_graph(smoke: Dataset, truth_gra
         if k is not None:
             assert est.info["n_evo_spikes"] >= 1
     assert err[20.0] < 0.5e-3 < 1.5e-3 < err[None]
+
+
+def test_the_graph_weighs_each_clock_verdict_and_reverses_a_wrong_one(smoke: Dataset,
+                                                                      monkeypatch) -> None:
+    """A 0.5 s magnetic clock jump on a smoke part, which the guard finds: the graph weighs the
+    verdict and keeps it; handed the reversed (wrong) verdict, it stays far off with
+    ``clock_hypotheses = 0`` and with the default weighs both, reverses it back and ends
+    where the right verdict does."""
+    from baselines.common import MagGuard
+    from evaluation import faults as F
+    from evaluation.scoring import frame_errors
+    from fusionlab.sim import PRESETS
+
+    rec = smoke["s1-cam3"].slice_frames(0, 300)
+    part = F.FAULTS["mag-clock-jump"].inject(rec, F.fault_rng(0, "mag-clock-jump", rec.name)
+                                            ).recording
+    kw = {"calibration": Calibration.from_truth([rec]),
+          "array": truth_array(PRESETS["smoke"].config)}
+
+    def run(hyp):
+        est = GraphBatchTight({"clock_hypotheses": hyp}, **kw).estimate(
+            part.stripped(), initial_pose=part.gt.poses[0])
+        err = frame_errors(est, part.gt, part.truth.m_B).translation_mm
+        return est, float(np.sqrt(np.nanmean(err ** 2)))
+
+    right, e_right = run(4)
+    assert right.info["clock_tests"] == 1 and right.info["clock_jumps"] == 1
+    assert right.info["clock_tests_weighed"] == 1 and right.info["clock_verdicts_reversed"] == 0
+    # from here on the guard's verdict comes out reversed: a wrong one
+    hindsight = MagGuard.hindsight_offsets
+    monkeypatch.setattr(MagGuard, "hindsight_offsets",
+                        lambda self, t, flip=(): hindsight(self, t, set(flip) ^ {0}))
+    wrong, e_wrong = run(0)
+    mended, e_mended = run(4)
+    assert wrong.info["clock_tests_weighed"] == 0
+    assert mended.info["clock_verdicts_reversed"] == 1
+    assert e_wrong > 5.0 * e_right
+    assert e_mended == pytest.approx(e_right, rel=1e-6)
+    assert mended.info["final_error"] == pytest.approx(right.info["final_error"], rel=1e-6)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,6 +57,10 @@ class GraphInputs:
     #: (K,) each factor's sample: its index in the prepared magnetic samples (the raw
     #: readings' row, :mod:`baselines.tight`); empty: unknown
     mag_index: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    #: the guard's clock tests, ``(t_gap, delta, jumped)`` each
+    #: (:attr:`~baselines.common.MagGuard.clock_tests`; the verdicts as applied, ``flip``'s
+    #: reversed)
+    clock_tests: tuple[tuple[float, float, bool], ...] = ()
 
     def __len__(self) -> int:
         return len(self.t)
@@ -79,15 +83,16 @@ def _span_of(span: tuple[int, np.ndarray, np.ndarray, bool] | None, config: Grap
 
 
 def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False,
-                 guard: GuardConfig | None = None) -> GraphInputs:
+                 guard: GuardConfig | None = None, flip: Collection[int] = ()) -> GraphInputs:
     """The graph's inputs from a prepared recording (:func:`baselines.common.prepare`): EVO
     increments (jumps refused), spans across tracking losses, and the magnetic samples as the
     guard lets them through, attached to frames (the frame order of
     :class:`~baselines.graph.stream.GraphISAM2Stream`, sample by sample, so both see the same
     graph). ``hindsight`` (the batch smoother): the samples of a stuck run used before its
     detection are dropped too, and every sample gets its clock test's final verdict
-    (:meth:`~baselines.common.MagGuard.hindsight_offsets`). ``guard``: the magnetic guard's
-    options (default :class:`baselines.common.GuardConfig`'s)."""
+    (:meth:`~baselines.common.MagGuard.hindsight_offsets`; ``flip``: the tests, by index, whose
+    verdict is taken reversed). ``guard``: the magnetic guard's options (default
+    :class:`baselines.common.GuardConfig`'s)."""
     evo, mag, calib = prep.evo, prep.mag, prep.calibration
     guard_config = guard
     n = len(evo.t)
@@ -112,6 +117,7 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
     t_used = t_base.copy()
     min_release = np.searchsorted(evo.t, t_base, side="left")
     guard_counts = None
+    clock_tests: tuple[tuple[float, float, bool], ...] = ()
     takebacks: list[tuple[int, float]] = []
     if config.mag_guard and len(valid):
         guard = MagGuard(calib.p_BM_m, calib.noise.mag_pos_m, guard_config)
@@ -134,7 +140,9 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
             for t_on, t_det in guard.stuck_runs:
                 keep &= ~((t_used >= t_on) & (t_used <= t_det))
             # and every sample gets its clock test's final verdict (MagGuard.hindsight_offsets)
-            t_used = np.where(keep, t_base - guard.hindsight_offsets(t_base), t_used)
+            t_used = np.where(keep, t_base - guard.hindsight_offsets(t_base, flip), t_used)
+            clock_tests = tuple((t, d, j != (i in flip))
+                                for i, (t, d, j) in enumerate(guard.clock_tests))
         valid, t_used, min_release = valid[keep], t_used[keep], min_release[keep]
         guard_counts = dict(guard.counters)
     a = associate_magnetic(evo.t, inc_rv, inc_t, t_used, calib.p_BM_m, calib.m_B,
@@ -150,7 +158,7 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
         weight=a["weight"][order], n_dropped=int(mag.valid.sum()) - n_used,
         spans=tuple(spans), n_jumps=track.n_jumps, guard=guard_counts,
         mag_t=t_used[a["sample"]][order], takebacks=() if hindsight else tuple(takebacks),
-        mag_index=s[order],
+        mag_index=s[order], clock_tests=clock_tests,
     )
 
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,6 +78,13 @@ class GraphTightConfig(GraphConfig):
     #: a one-frame EVO spike (:func:`evo_spikes`): a frame whose EVO pose leaves the midpoint of
     #: its neighbours' by more than this many EVO sigmas; None: none looked for
     spike_sigma: float | None = 20.0
+    #: the guard's clock tests (at most this many per recording, in order) weighed again by
+    #: the whole graph: each one's verdict reversed and the graph solved again, the reversal
+    #: kept when its final error (the negative log-likelihood) on the samples both timings
+    #: attach to a frame is lower by more than ``clock_llr_margin``; 0: the guard's verdicts
+    #: as they are
+    clock_hypotheses: int = 4
+    clock_llr_margin: float = 8.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -87,6 +94,13 @@ class GraphTightConfig(GraphConfig):
 
             raise ConfigError("graph-batch-tight attaches each sample to its next frame "
                               "(association next-frame)")
+        if self.clock_hypotheses < 0 or not (math.isfinite(self.clock_llr_margin)
+                                             and self.clock_llr_margin >= 0):
+            from fusionlab.errors import ConfigError
+
+            raise ConfigError("GraphTightConfig: clock_hypotheses >= 0 and clock_llr_margin "
+                              f"finite and >= 0, got {self.clock_hypotheses!r}, "
+                              f"{self.clock_llr_margin!r}")
 
     @classmethod
     def from_any(cls, config: Any) -> GraphTightConfig:  # noqa: D102
@@ -204,16 +218,23 @@ class GraphBatchTight(Fuser):
     def _fit(self, train: list[Recording]) -> None:
         self._filter.fit(train)
 
-    def build(self, recording: Recording, initial_pose: Pose | None) -> TightGraph:
+    def build(self, recording: Recording, initial_pose: Pose | None, *,
+              flip: Collection[int] = (), prior: TightGraph | None = None) -> TightGraph:
         """The graph of a (stripped) recording and its start: the ``ekf-tight`` estimate, the
-        odometry factors of ``graph-batch``, one custom factor per magnetic sample."""
+        odometry factors of ``graph-batch``, one custom factor per magnetic sample. ``flip``:
+        the guard's clock tests (by index) whose final verdict is taken reversed; ``prior``: a
+        graph of the same recording whose start (and EVO spikes) this one reuses."""
         t0 = time.perf_counter()
-        spikes: tuple[int, ...] = ()
         cfg = self.config
-        if cfg.spike_sigma is not None and self.calibration is not None:
-            recording, spikes = evo_spikes(recording, *cfg.evo_sigmas(self.calibration.noise),
-                                           cfg.spike_sigma)
-        start = self._filter._estimate(recording, initial_pose)
+        if prior is not None:
+            recording, spikes, start = prior.recording, prior.spikes, prior.start
+        else:
+            spikes: tuple[int, ...] = ()
+            if cfg.spike_sigma is not None and self.calibration is not None:
+                recording, spikes = evo_spikes(recording,
+                                               *cfg.evo_sigmas(self.calibration.noise),
+                                               cfg.spike_sigma)
+            start = self._filter._estimate(recording, initial_pose)
         t_filter = time.perf_counter() - t0
         calib = self.calibration
         array = self.array
@@ -225,7 +246,7 @@ class GraphBatchTight(Fuser):
         values_z, usable = hall_usable(recording, self.config.filter.stuck_sensor_run)
         prep = dataclasses.replace(prep, mag=dataclasses.replace(
             prep.mag, valid=prep.mag.valid & usable))
-        inp = graph_inputs(prep, cfg, hindsight=True)
+        inp = graph_inputs(prep, cfg, hindsight=True, flip=flip)
         f = _Factors(cfg, calib)
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
@@ -255,7 +276,7 @@ class GraphBatchTight(Fuser):
         for fac in factors:
             graph.add(fac)
         return TightGraph(graph, values, batch, factors, inp, calib, start, keep, used,
-                          t_filter, spikes)
+                          t_filter, spikes, recording, tuple(sorted(flip)))
 
     def _estimate(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
         tg = self.build(recording, initial_pose)
@@ -264,6 +285,21 @@ class GraphBatchTight(Fuser):
         t1 = time.perf_counter()
         result, iterations, initial_error, final_error = _levenberg_marquardt(
             tg.graph, tg.values, n, int(cfg.lm_max_iterations), float(cfg.lm_relative_tol))
+        # each clock test weighed again by the whole graph: its verdict reversed, solved again,
+        # kept where the readings and EVO together fit it better (a likelihood ratio)
+        weighed = reversed_ = 0
+        for i in range(min(len(tg.inputs.clock_tests), cfg.clock_hypotheses)):
+            alt = self.build(recording, initial_pose, flip=set(tg.flip) ^ {i}, prior=tg)
+            r_alt, it_alt, e0_alt, e_alt = _levenberg_marquardt(
+                alt.graph, alt.values, n, int(cfg.lm_max_iterations),
+                float(cfg.lm_relative_tol))
+            weighed += 1
+            iterations += it_alt
+            # on the same data: a timing that moves samples past either end drops them
+            both = np.intersect1d(tg.samples, alt.samples)
+            if _error_on(alt, r_alt, both) < _error_on(tg, result, both) - cfg.clock_llr_margin:
+                tg, result, initial_error, final_error = alt, r_alt, e0_alt, e_alt
+                reversed_ += 1
         t_lm = time.perf_counter() - t1
         R, p = _poses_from_values(result, n)
         traj = _trajectory(tg.inputs.t, R, p, self.name, recording.name)
@@ -271,7 +307,8 @@ class GraphBatchTight(Fuser):
         info = {k_: v for k_, v in tg.start.info.items() if k_ != "config"}
         info.update({
             "calibrated": self.calibrated, "n_frames": n, "n_mag_factors": int(tg.keep.sum()),
-            "n_evo_spikes": len(tg.spikes),
+            "n_evo_spikes": len(tg.spikes), "clock_tests_weighed": weighed,
+            "clock_verdicts_reversed": reversed_,
             "n_mag_unusable": int((~tg.keep).sum()),
             "hall_sensors_dropped": int((~tg.used[tg.keep]).sum()),
             "lm_iterations": iterations, "initial_error": initial_error,
@@ -338,7 +375,8 @@ class TightGraph:
     """What :meth:`GraphBatchTight.build` makes: the graph, its start, the batched magnetic
     factors (``batch``, ``factors``), the inputs and calibration it was built from, the start's
     estimate, which samples got a factor (``keep``) and which readings each kept (``used``),
-    how long the start took (s) and the EVO spikes taken out."""
+    how long the start took (s), the EVO spikes taken out, the recording without them and the
+    clock tests it takes reversed."""
 
     graph: gtsam.NonlinearFactorGraph
     values: gtsam.Values
@@ -351,6 +389,23 @@ class TightGraph:
     used: np.ndarray
     seconds_filter: float
     spikes: tuple[int, ...] = ()  #: EVO's one-frame wrong matches taken out (:func:`evo_spikes`)
+    recording: Recording | None = None  #: the recording it was built from, spikes taken out
+    flip: tuple[int, ...] = ()  #: the clock tests whose verdict it takes reversed
+
+    @property
+    def samples(self) -> np.ndarray:
+        """Each magnetic factor's sample: its index in the prepared magnetic samples."""
+        return self.inputs.mag_index[self.keep]
+
+
+def _error_on(tg: TightGraph, values: gtsam.Values, samples: np.ndarray) -> float:
+    """The graph's error at ``values`` with only the magnetic factors of ``samples`` (indices
+    into the prepared samples, :attr:`TightGraph.samples`): the other factors are the same in
+    every graph of one recording."""
+    out = float(tg.graph.error(values))
+    for j in np.flatnonzero(~np.isin(tg.samples, samples)):
+        out -= float(tg.factors[j].error(values))
+    return out
 
 
 def _levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int,
