@@ -225,3 +225,27 @@ def test_the_graph_weighs_each_clock_verdict_and_reverses_a_wrong_one(smoke: Dat
     assert e_wrong > 5.0 * e_right
     assert e_mended == pytest.approx(e_right, rel=1e-6)
     assert mended.info["final_error"] == pytest.approx(right.info["final_error"], rel=1e-6)
+
+
+def test_the_span_across_a_found_spike_is_evos_own_increment(truth_graph) -> None:
+    """A spike's span (``i - 1`` to ``i + 1``, which EVO's tracker may have judged a
+    relocalization) loses the relocalization error; not at the second frame, where the first
+    may be the wrong match, nor where the span is another's."""
+    from baselines.tight.graph import _spike_spans
+
+    _, _, tg = truth_graph
+    inp = tg.inputs
+    spans = [None] * len(inp)
+    rv, dp = np.array([0.01, -0.02, 0.0]), np.array([1e-3, 0.0, 0.0])
+    spans[51] = (49, rv, dp, True)  # across a spike at 50
+    spans[2] = (0, rv, dp, True)  # across a "spike" at 1: frame 0 has no increment into it
+    spans[81] = (78, rv, dp, True)  # a two-frame loss, not a spike's span
+    n = len(inp)
+    spans[n - 1] = (n - 3, rv, dp, True)  # a "spike" at the second-last frame
+    inp = dataclasses.replace(inp, spans=tuple(spans))
+    assert bool(inp.inc_valid[49]) and bool(inp.inc_valid[52]) and not bool(inp.inc_valid[0])
+    out = _spike_spans(inp, (1, 50, 80, n - 2))
+    assert out.spans[51][3] is False
+    np.testing.assert_array_equal(out.spans[51][1], rv)
+    assert out.spans[2][3] is True and out.spans[81][3] is True and out.spans[n - 1][3] is True
+    assert sum(s is not None for s in out.spans) == 4

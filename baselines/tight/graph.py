@@ -78,6 +78,11 @@ class GraphTightConfig(GraphConfig):
     #: a one-frame EVO spike (:func:`evo_spikes`): a frame whose EVO pose leaves the midpoint of
     #: its neighbours' by more than this many EVO sigmas; None: none looked for
     spike_sigma: float | None = 20.0
+    #: the span across a spike :func:`evo_spikes` found is EVO's own increment over two frames
+    #: (its noise, no relocalization error: the spike's neighbours are one chain); False: as
+    #: EVO's tracker judged the one-frame gap (a relocalization's error unless the increment
+    #: continues the last twist, which a turning capsule's does not)
+    spike_span_evo: bool = True
     #: the guard's clock tests (at most this many per recording, in order) weighed again by
     #: the whole graph: each one's verdict reversed and the graph solved again, the reversal
     #: kept when its final error (the negative log-likelihood) on the samples both timings
@@ -247,6 +252,8 @@ class GraphBatchTight(Fuser):
         prep = dataclasses.replace(prep, mag=dataclasses.replace(
             prep.mag, valid=prep.mag.valid & usable))
         inp = graph_inputs(prep, cfg, hindsight=True, flip=flip)
+        if cfg.spike_span_evo and spikes:
+            inp = _spike_spans(inp, spikes)
         f = _Factors(cfg, calib)
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
@@ -368,6 +375,22 @@ def evo_spikes(recording: Recording, sigma_rot: float, sigma_trans: float, k: fl
     return (dataclasses.replace(recording, streams={**recording.streams,
                                                     "evo": evo.with_(values=vals, valid=valid)}),
             found)
+
+
+def _spike_spans(inp: Any, spikes: tuple[int, ...]) -> Any:
+    """``inp`` with the span across each spike (frame ``i - 1`` to ``i + 1``) free of the
+    relocalization error, where both neighbours were tested against their own neighbours
+    (EVO's increment into ``i - 1`` and out of ``i + 1``): at a recording's second frame the
+    first may be the wrong match, which the midpoint test puts on the second, and so at its
+    second-last."""
+    spans = list(inp.spans)
+    n = len(spans)
+    for i in spikes:
+        sp = spans[i + 1] if i + 2 < n else None
+        if (sp is not None and sp[0] == i - 1 and sp[3] and bool(inp.inc_valid[i - 1])
+                and bool(inp.inc_valid[i + 2])):
+            spans[i + 1] = (sp[0], sp[1], sp[2], False)
+    return dataclasses.replace(inp, spans=tuple(spans))
 
 
 @dataclass(frozen=True, eq=False)
