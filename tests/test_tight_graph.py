@@ -249,3 +249,22 @@ def test_the_span_across_a_found_spike_is_evos_own_increment(truth_graph) -> Non
     np.testing.assert_array_equal(out.spans[51][1], rv)
     assert out.spans[2][3] is True and out.spans[81][3] is True and out.spans[n - 1][3] is True
     assert sum(s is not None for s in out.spans) == 4
+
+
+def test_a_timing_is_weighed_on_the_readings_the_other_kept() -> None:
+    """The rows of the samples both graphs have take the prior graph's reading mask, by sample
+    index, whatever their order; a sample only the new graph has keeps its own screen."""
+    from baselines.tight.graph import _same_readings
+
+    rng = np.random.default_rng(5)
+    used = np.ones((4, 64), bool)
+    prior_used = rng.random((5, 64)) > 0.2
+    prior_index = np.array([9, 3, 7, 1, 5])
+    index = np.array([1, 2, 7, 9])  # sample 2 only in the new graph
+    out = _same_readings(used, index, prior_used, prior_index)
+    np.testing.assert_array_equal(out[0], prior_used[3])
+    np.testing.assert_array_equal(out[1], used[1])
+    np.testing.assert_array_equal(out[2], prior_used[2])
+    np.testing.assert_array_equal(out[3], prior_used[0])
+    np.testing.assert_array_equal(_same_readings(used, index, prior_used[:0], prior_index[:0]),
+                                  used)

@@ -85,8 +85,9 @@ class GraphTightConfig(GraphConfig):
     spike_span_evo: bool = True
     #: the guard's clock tests (at most this many per recording, in order) weighed again by
     #: the whole graph: each one's verdict reversed and the graph solved again, the reversal
-    #: kept when its final error (the negative log-likelihood) on the samples both timings
-    #: attach to a frame is lower by more than ``clock_llr_margin``; 0: the guard's verdicts
+    #: kept when its final error (the negative log-likelihood) on the same readings of the
+    #: samples both timings attach to a frame is lower by more than ``clock_llr_margin``
+    #: (then solved once more with its own screen of the readings); 0: the guard's verdicts
     #: as they are
     clock_hypotheses: int = 4
     clock_llr_margin: float = 8.0
@@ -224,11 +225,13 @@ class GraphBatchTight(Fuser):
         self._filter.fit(train)
 
     def build(self, recording: Recording, initial_pose: Pose | None, *,
-              flip: Collection[int] = (), prior: TightGraph | None = None) -> TightGraph:
+              flip: Collection[int] = (), prior: TightGraph | None = None,
+              same_readings: bool = False) -> TightGraph:
         """The graph of a (stripped) recording and its start: the ``ekf-tight`` estimate, the
         odometry factors of ``graph-batch``, one custom factor per magnetic sample. ``flip``:
         the guard's clock tests (by index) whose final verdict is taken reversed; ``prior``: a
-        graph of the same recording whose start (and EVO spikes) this one reuses."""
+        graph of the same recording whose start (and EVO spikes) this one reuses, and with
+        ``same_readings`` the readings each of its samples kept (for errors to compare)."""
         t0 = time.perf_counter()
         cfg = self.config
         if prior is not None:
@@ -271,6 +274,8 @@ class GraphBatchTight(Fuser):
         z = values_z[inp.mag_index] if len(inp.mag_index) else np.zeros((0, array.n_sensors))
         used = _screen(model, fcfg, R0[inp.mag_frame], p0[inp.mag_frame], inp.lever_B,
                        inp.axis_B, z)
+        if prior is not None and same_readings:  # the prior's readings: comparable errors
+            used = _same_readings(used, inp.mag_index, prior.used, prior.inputs.mag_index)
         keep = used.sum(axis=1) >= fcfg.min_sensors
         batch = _Batch(model, inp.mag_frame[keep], inp.lever_B[keep], inp.axis_B[keep],
                        z[keep], used[keep], inp.weight[keep])
@@ -295,17 +300,22 @@ class GraphBatchTight(Fuser):
         # each clock test weighed again by the whole graph: its verdict reversed, solved again,
         # kept where the readings and EVO together fit it better (a likelihood ratio)
         weighed = reversed_ = 0
+        lm = (n, int(cfg.lm_max_iterations), float(cfg.lm_relative_tol))
         for i in range(min(len(tg.inputs.clock_tests), cfg.clock_hypotheses)):
-            alt = self.build(recording, initial_pose, flip=set(tg.flip) ^ {i}, prior=tg)
-            r_alt, it_alt, e0_alt, e_alt = _levenberg_marquardt(
-                alt.graph, alt.values, n, int(cfg.lm_max_iterations),
-                float(cfg.lm_relative_tol))
+            flip = set(tg.flip) ^ {i}
+            alt = self.build(recording, initial_pose, flip=flip, prior=tg, same_readings=True)
+            r_alt, it_alt, _, _ = _levenberg_marquardt(alt.graph, alt.values, *lm)
             weighed += 1
             iterations += it_alt
-            # on the same data: a timing that moves samples past either end drops them
+            # on the same data: the same readings of each sample, and only the samples both
+            # timings attach (one that moves samples past either end drops them)
             both = np.intersect1d(tg.samples, alt.samples)
             if _error_on(alt, r_alt, both) < _error_on(tg, result, both) - cfg.clock_llr_margin:
-                tg, result, initial_error, final_error = alt, r_alt, e0_alt, e_alt
+                # the timing taken, with its own screen of the readings
+                tg = self.build(recording, initial_pose, flip=flip, prior=tg)
+                result, it_own, initial_error, final_error = _levenberg_marquardt(
+                    tg.graph, tg.values, *lm)
+                iterations += it_own
                 reversed_ += 1
         t_lm = time.perf_counter() - t1
         R, p = _poses_from_values(result, n)
@@ -419,6 +429,23 @@ class TightGraph:
     def samples(self) -> np.ndarray:
         """Each magnetic factor's sample: its index in the prepared magnetic samples."""
         return self.inputs.mag_index[self.keep]
+
+
+def _same_readings(used: np.ndarray, index: np.ndarray, prior_used: np.ndarray,
+                   prior_index: np.ndarray) -> np.ndarray:
+    """``used`` (a graph's screen, one row per sample ``index``) with the rows of the samples
+    the prior graph also has replaced by the prior's: the screen predicts each reading at the
+    start's pose of the frame a sample is attached to, so another timing would drop other
+    readings, and fewer readings are a smaller error whatever the timing's merit."""
+    out = used.copy()
+    if not len(prior_index):
+        return out
+    order = np.argsort(prior_index, kind="stable")
+    ranked = prior_index[order]
+    at = np.minimum(np.searchsorted(ranked, index), len(order) - 1)
+    hit = ranked[at] == index
+    out[hit] = prior_used[order[at[hit]]]
+    return out
 
 
 def _error_on(tg: TightGraph, values: gtsam.Values, samples: np.ndarray) -> float:
