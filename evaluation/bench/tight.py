@@ -44,14 +44,16 @@ def truth_array(config: Any = None, seed: int = 0) -> Any:
 
 
 def _best(fn: Any, repeats: int) -> tuple[float, float, Any]:
-    """(best wall s, its CPU s, the last result) of ``repeats`` calls."""
+    """(best wall s, its CPU s, its result) of ``repeats`` calls: the result's own timings
+    (the graph's start and Levenberg-Marquardt) are then those of the run whose wall is
+    reported."""
     best, cpu, out = np.inf, np.inf, None
     for _ in range(max(1, repeats)):
         t0, c0 = time.perf_counter(), time.process_time()
-        out = fn()
+        res = fn()
         w, c = time.perf_counter() - t0, time.process_time() - c0
         if w < best:
-            best, cpu = w, c
+            best, cpu, out = w, c, res
     return best, cpu, out
 
 
