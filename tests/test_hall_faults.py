@@ -22,19 +22,21 @@ ARRAY_FAULTS = [n for n, f in F.FAULTS.items() if f.sensor == "hall" and not f.s
 #: Translation RMSE ratio (fault / clean, the four smoke test parts pooled) of the tight fusers
 #: with the bad-sensor screen (the array fit of ``_FIT``), measured; a regression may add
 #: MARGIN. Since the clocks are fitted on the readings (``TightConfig.clock_from_readings``) the
-#: clean error is 0.284 mm (ekf-tight) and 0.116 mm (graph-batch-tight), and the faults' extra
-#: error weighs more: dead sensors 0.407 / 0.175 mm, gain drift 0.402 / 0.348 mm. After the
+#: clean error is 0.284 mm (ekf-tight) and 0.106 mm (graph-batch-tight; 0.116 before its
+#: tighter prior at the initial pose), and the faults' extra error weighs more: dead sensors
+#: 0.407 / 0.168 mm, gain drift 0.402 / 0.337 mm (graph-batch-tight 0.175 and 0.348 mm, 1.51x
+#: and 3.01x, before the prior). After the
 #: onset more than half of the samples' 5-DoF solutions fail the solver's gate
 #: (test_array_faults_values) and the tight fusers drop a sample whose ``mag`` is invalid.
 MEASURED = {
     ("ekf-tight", "hall-dead-sensors"): 1.44, ("ekf-tight", "hall-noisy-sensor"): 1.02,
     ("ekf-tight", "hall-saturated-sensor"): 1.01, ("ekf-tight", "hall-nan-sensor"): 1.03,
     ("ekf-tight", "hall-gain-drift"): 1.42,
-    ("graph-batch-tight", "hall-dead-sensors"): 1.51,
+    ("graph-batch-tight", "hall-dead-sensors"): 1.59,
     ("graph-batch-tight", "hall-noisy-sensor"): 1.03,
-    ("graph-batch-tight", "hall-saturated-sensor"): 1.01,
+    ("graph-batch-tight", "hall-saturated-sensor"): 1.02,
     ("graph-batch-tight", "hall-nan-sensor"): 0.99,
-    ("graph-batch-tight", "hall-gain-drift"): 3.01,
+    ("graph-batch-tight", "hall-gain-drift"): 3.20,
 }
 MARGIN = 0.15
 _FIT = {"array_fit": ArrayFitConfig(max_samples=1500, rounds=2).to_dict()}

@@ -73,6 +73,13 @@ class GraphTightConfig(GraphConfig):
     shares."""
 
     hall_noise_scale: float | None = 1.0  #: None: the filter's
+    #: the prior at a given initial pose (the protocol's: the ground truth at the first frame,
+    #: which the bound takes as known): 30 um and 0.015 deg, against ``graph-batch``'s 0.1 mm
+    #: and 0.05 deg. On the benchmark's validation parts (200 frames each, the array fitted on
+    #: the training parts), T against the trained bound on seeds 0 / 1 / 2: 1.304 / 1.449 /
+    #: 1.850x at 0.1 mm, 1.274 / 1.388 / 1.828x here, 1.277 / 1.383 / 1.828x at 10 um
+    prior_trans_m: float = 3.0e-5
+    prior_rot_rad: float = math.radians(0.015)
     robust_probability: float = 0.999
     filter: Any = None
     #: a one-frame EVO spike (:func:`evo_spikes`): a frame whose EVO pose leaves the midpoint of
