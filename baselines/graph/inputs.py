@@ -61,6 +61,8 @@ class GraphInputs:
     #: (:attr:`~baselines.common.MagGuard.clock_tests`; the verdicts as applied, ``flip``'s
     #: reversed)
     clock_tests: tuple[tuple[float, float, bool], ...] = ()
+    #: the pass over the frames these inputs were attached from (:func:`with_clock_verdicts`)
+    causal: _CausalPass | None = dataclasses.field(default=None, repr=False)
 
     def __len__(self) -> int:
         return len(self.t)
@@ -82,6 +84,29 @@ def _span_of(span: tuple[int, np.ndarray, np.ndarray, bool] | None, config: Grap
     return a, Rotation.from_matrix(dR).as_rotvec(), np.asarray(dp, dtype=np.float64), lost
 
 
+@dataclass(frozen=True, eq=False)
+class _CausalPass:
+    """What :func:`graph_inputs` takes from its pass over the frames, which no verdict taken in
+    hindsight changes: EVO through its tracker, and the magnetic samples (``valid``, in time
+    order) through the guard (None: off) with what it kept, their corrected times and release
+    frames, and its take-backs."""
+
+    prep: Prepared
+    config: GraphConfig
+    inc_rv: np.ndarray
+    inc_t: np.ndarray
+    inc_valid: np.ndarray
+    spans: tuple[tuple[int, np.ndarray, np.ndarray, bool] | None, ...]
+    n_jumps: int
+    valid: np.ndarray
+    t_base: np.ndarray
+    t_used: np.ndarray
+    min_release: np.ndarray
+    keep: np.ndarray | None
+    takebacks: tuple[tuple[int, float], ...]
+    guard: MagGuard | None
+
+
 def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False,
                  guard: GuardConfig | None = None, flip: Collection[int] = ()) -> GraphInputs:
     """The graph's inputs from a prepared recording (:func:`baselines.common.prepare`): EVO
@@ -91,10 +116,23 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
     graph). ``hindsight`` (the batch smoother): the samples of a stuck run used before its
     detection are dropped too, and every sample gets its clock test's final verdict
     (:meth:`~baselines.common.MagGuard.hindsight_offsets`; ``flip``: the tests, by index, whose
-    verdict is taken reversed). ``guard``: the magnetic guard's options (default
-    :class:`baselines.common.GuardConfig`'s)."""
+    verdict is taken reversed; :func:`with_clock_verdicts` for other ones without a new pass).
+    ``guard``: the magnetic guard's options (default :class:`baselines.common.GuardConfig`'s)."""
+    return _attached(_causal_pass(prep, config, guard), hindsight, flip)
+
+
+def with_clock_verdicts(inputs: GraphInputs, flip: Collection[int]) -> GraphInputs:
+    """``inputs`` (of :func:`graph_inputs` with ``hindsight``) with the clock tests ``flip``
+    (by index) taken reversed instead: the same pass over the frames (EVO's tracker and the
+    guard are not run again), the samples re-timed and attached again."""
+    if inputs.causal is None:
+        raise ValueError("inputs without their pass over the frames (not from graph_inputs)")
+    return _attached(inputs.causal, True, flip)
+
+
+def _causal_pass(prep: Prepared, config: GraphConfig, guard_config: GuardConfig | None
+                 ) -> _CausalPass:
     evo, mag, calib = prep.evo, prep.mag, prep.calibration
-    guard_config = guard
     n = len(evo.t)
     inc_rv = np.where(evo.inc_valid[:, None], evo.inc.rotation.as_rotvec(), 0.0)
     inc_t = np.where(evo.inc_valid[:, None], evo.inc.translation, 0.0)
@@ -116,8 +154,8 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
     t_base = mag.t_cam[valid]
     t_used = t_base.copy()
     min_release = np.searchsorted(evo.t, t_base, side="left")
-    guard_counts = None
-    clock_tests: tuple[tuple[float, float, bool], ...] = ()
+    keep = None
+    guard = None
     takebacks: list[tuple[int, float]] = []
     if config.mag_guard and len(valid):
         guard = MagGuard(calib.p_BM_m, calib.noise.mag_pos_m, guard_config)
@@ -136,29 +174,43 @@ def graph_inputs(prep: Prepared, config: GraphConfig, *, hindsight: bool = False
                 takebacks.append((i, float(guard.new_stuck)))
                 guard.new_stuck = None
         keep[bounds[n]:] = True  # after the last frame: dropped by the association anyway
+    return _CausalPass(prep, config, inc_rv, inc_t, inc_valid, tuple(spans), track.n_jumps,
+                       valid, t_base, t_used, min_release, keep, tuple(takebacks), guard)
+
+
+def _attached(c: _CausalPass, hindsight: bool, flip: Collection[int]) -> GraphInputs:
+    """The pass's samples (with hindsight: re-timed by the clock verdicts, ``flip``'s
+    reversed) attached to frames."""
+    evo, mag, calib, config = c.prep.evo, c.prep.mag, c.prep.calibration, c.config
+    n = len(evo.t)
+    valid, t_used, min_release = c.valid, c.t_used, c.min_release
+    guard_counts = None
+    clock_tests: tuple[tuple[float, float, bool], ...] = ()
+    if c.guard is not None and c.keep is not None:
+        guard, keep = c.guard, c.keep
         if hindsight:  # a smoother: the stuck samples used before each detection go too,
             for t_on, t_det in guard.stuck_runs:
-                keep &= ~((t_used >= t_on) & (t_used <= t_det))
+                keep = keep & ~((t_used >= t_on) & (t_used <= t_det))
             # and every sample gets its clock test's final verdict (MagGuard.hindsight_offsets)
-            t_used = np.where(keep, t_base - guard.hindsight_offsets(t_base, flip), t_used)
+            t_used = np.where(keep, c.t_base - guard.hindsight_offsets(c.t_base, flip), t_used)
             clock_tests = tuple((t, d, j != (i in flip))
                                 for i, (t, d, j) in enumerate(guard.clock_tests))
         valid, t_used, min_release = valid[keep], t_used[keep], min_release[keep]
         guard_counts = dict(guard.counters)
-    a = associate_magnetic(evo.t, inc_rv, inc_t, t_used, calib.p_BM_m, calib.m_B,
+    a = associate_magnetic(evo.t, c.inc_rv, c.inc_t, t_used, calib.p_BM_m, calib.m_B,
                            config.association, config.max_lead_s)
     s = valid[a["sample"]]
     release = np.maximum(a["release"], np.minimum(min_release[a["sample"]], n - 1))
     n_used = len(np.unique(a["sample"]))
     order = np.argsort(release, kind="stable")  # release order (late samples: their frame)
     return GraphInputs(
-        t=evo.t, inc_rotvec=inc_rv, inc_trans_m=inc_t, inc_valid=inc_valid,
+        t=evo.t, inc_rotvec=c.inc_rv, inc_trans_m=c.inc_t, inc_valid=c.inc_valid,
         mag_frame=a["frame"][order], mag_release=release[order], mag_p_W=mag.p_WM[s][order],
         mag_m_W=mag.m_W[s][order], lever_B=a["lever_B"][order], axis_B=a["axis_B"][order],
         weight=a["weight"][order], n_dropped=int(mag.valid.sum()) - n_used,
-        spans=tuple(spans), n_jumps=track.n_jumps, guard=guard_counts,
-        mag_t=t_used[a["sample"]][order], takebacks=() if hindsight else tuple(takebacks),
-        mag_index=s[order], clock_tests=clock_tests,
+        spans=c.spans, n_jumps=c.n_jumps, guard=guard_counts,
+        mag_t=t_used[a["sample"]][order], takebacks=() if hindsight else c.takebacks,
+        mag_index=s[order], clock_tests=clock_tests, causal=c,
     )
 
 

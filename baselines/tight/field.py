@@ -51,7 +51,6 @@ __all__ = ["RingModel", "octupole_kappa", "fit_kappa", "field_along", "field_com
            "ring_field_model"]
 
 _C_DIPOLE = MU0 / (4.0 * math.pi)
-_E_Z = np.array([[0.0, 0.0, 1.0]])
 
 
 def octupole_kappa(ring: RingMagnetParams | MagneticParams | None = None) -> float:

@@ -48,7 +48,7 @@ from ..graph.config import GraphConfig, MagAssociation
 from ..graph.consistency import consistent_frames
 from ..graph.factors import _Factors, _poses_from_values
 from ..graph.fuser import _trajectory
-from ..graph.inputs import _first, graph_inputs
+from ..graph.inputs import _first, graph_inputs, with_clock_verdicts
 from .filter import EKFTight, TightConfig, _magnet, hall_usable
 from .model import ArrayCalibration, HallModel
 
@@ -237,7 +237,8 @@ class GraphBatchTight(Fuser):
         """The graph of a (stripped) recording and its start: the ``ekf-tight`` estimate, the
         odometry factors of ``graph-batch``, one custom factor per magnetic sample. ``flip``:
         the guard's clock tests (by index) whose final verdict is taken reversed; ``prior``: a
-        graph of the same recording whose start (and EVO spikes) this one reuses, and with
+        graph of the same recording whose start, EVO spikes, readings and pass over the frames
+        (:func:`~baselines.graph.inputs.with_clock_verdicts`) this one reuses, and with
         ``same_readings`` the readings each of its samples kept (for errors to compare)."""
         t0 = time.perf_counter()
         cfg = self.config
@@ -257,11 +258,15 @@ class GraphBatchTight(Fuser):
         if cfg.smoother_bridge_speed_m_s is not None:
             cfg = dataclasses.replace(cfg, bridge_speed_m_s=cfg.smoother_bridge_speed_m_s)
         calib = calib.with_(p_BM_m=array.p_BM_m, m_B=array.m_B)
-        prep = prepare(recording, calib)
-        values_z, usable = hall_usable(recording, self.config.filter.stuck_sensor_run)
-        prep = dataclasses.replace(prep, mag=dataclasses.replace(
-            prep.mag, valid=prep.mag.valid & usable))
-        inp = graph_inputs(prep, cfg, hindsight=True, flip=flip)
+        if prior is not None:  # the same pass over the frames, other clock verdicts
+            values_z = prior.readings
+            inp = with_clock_verdicts(prior.inputs, flip)
+        else:
+            prep = prepare(recording, calib)
+            values_z, usable = hall_usable(recording, self.config.filter.stuck_sensor_run)
+            prep = dataclasses.replace(prep, mag=dataclasses.replace(
+                prep.mag, valid=prep.mag.valid & usable))
+            inp = graph_inputs(prep, cfg, hindsight=True, flip=flip)
         if cfg.spike_span_evo and spikes:
             inp = _spike_spans(inp, spikes)
         f = _Factors(cfg, calib)
@@ -295,7 +300,7 @@ class GraphBatchTight(Fuser):
         for fac in factors:
             graph.add(fac)
         return TightGraph(graph, values, batch, factors, inp, calib, start, keep, used,
-                          t_filter, spikes, recording, tuple(sorted(flip)))
+                          t_filter, spikes, recording, tuple(sorted(flip)), values_z)
 
     def _estimate(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
         tg = self.build(recording, initial_pose)
@@ -415,8 +420,8 @@ class TightGraph:
     """What :meth:`GraphBatchTight.build` makes: the graph, its start, the batched magnetic
     factors (``batch``, ``factors``), the inputs and calibration it was built from, the start's
     estimate, which samples got a factor (``keep``) and which readings each kept (``used``),
-    how long the start took (s), the EVO spikes taken out, the recording without them and the
-    clock tests it takes reversed."""
+    how long the start took (s), the EVO spikes taken out, the recording without them, the
+    clock tests it takes reversed and the readings."""
 
     graph: gtsam.NonlinearFactorGraph
     values: gtsam.Values
@@ -431,6 +436,8 @@ class TightGraph:
     spikes: tuple[int, ...] = ()  #: EVO's one-frame wrong matches taken out (:func:`evo_spikes`)
     recording: Recording | None = None  #: the recording it was built from, spikes taken out
     flip: tuple[int, ...] = ()  #: the clock tests whose verdict it takes reversed
+    #: (n, K) the recording's readings as the fuser reads them (:func:`hall_usable`)
+    readings: np.ndarray | None = None
 
     @property
     def samples(self) -> np.ndarray:
