@@ -119,9 +119,15 @@ class _DeepPlan:
 
     def budget_text(self) -> str:
         """The training budget in words: '<= 150 s', '20 epochs' or both."""
-        parts = ([f"{self.epochs} epochs"] if self.epochs is not None else []) + (
-            [f"<= {self.budget_s:g} s"] if self.budget_s is not None else [])
-        return ", ".join(parts) or "the configuration's own epochs"
+        return (_budget_words(self.epochs, self.budget_s, at_most="<= ")
+                or "the configuration's own epochs")
+
+
+def _budget_words(epochs: int | None, budget_s: float | None, at_most: str = "") -> str:
+    """A deep training budget in words: '20 epochs', '150 s' (``at_most`` before the seconds)
+    or both; empty without either."""
+    return ", ".join(([f"{epochs} epochs"] if epochs is not None else [])
+                     + ([f"{at_most}{budget_s:g} s"] if budget_s is not None else []))
 
 
 def _deep_run_config(plan: _DeepPlan) -> dict[str, Any]:

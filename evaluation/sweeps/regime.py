@@ -57,7 +57,7 @@ from ..engine import check_backend, require_ray, resolve_backend
 from ..study import CellStore, format_interval, interval_dict, run_stored
 from ..units import MIN_COVERAGE, UnitTable, paired, pooled_interval, pooled_rmse
 from .data import SPLIT, recording_seed, resolve_preset, simulate_factors_dataset, truth_summary
-from .deep_plan import _DeepPlan, _plan_facts, _prepare_model
+from .deep_plan import _budget_words, _DeepPlan, _plan_facts, _prepare_model
 from .factors import (
     FACTORS,
     NoiseTarget,
@@ -345,16 +345,14 @@ def run_regime(plan: RegimePlan, *, backend: str | None = None, address: str | N
     return d
 
 
-def _budget_words(protocol: Mapping[str, Any]) -> str:
-    """A map's deep training budget in words: '60 s', '20 epochs' or both."""
-    e, b = protocol.get("deep_epochs"), protocol.get("deep_budget_s")
-    return ", ".join(([f"{e} epochs"] if e is not None else [])
-                     + ([f"{b:g} s"] if b is not None else []))
+def _protocol_budget(protocol: Mapping[str, Any]) -> str:
+    """A stored map's deep training budget in words: '60 s', '20 epochs' or both."""
+    return _budget_words(protocol.get("deep_epochs"), protocol.get("deep_budget_s"))
 
 
 def _deep_note(plan: RegimePlan, p: _DeepPlan) -> str:
     if plan.mode is DeepTraining.PER_VALUE:
-        cap = _budget_words({"deep_epochs": p.epochs, "deep_budget_s": p.budget_s})
+        cap = _budget_words(p.epochs, p.budget_s)
         return (f"retrained on each cell's training part, at most {cap} of training "
                 "per cell (DeepConfig.time_budget_s, max_epochs; early stopping on the cell's "
                 "validation "
@@ -505,7 +503,7 @@ def render_regime(d: Mapping[str, Any], figure: str | None, command: str) -> str
              f"{', '.join(f'{v:g}' for v in y['values_display'])}: {y['description']}.", "",
              f"Classical methods: {pr['classical']}."]
     for name, facts in (d.get("deep_methods") or {}).items():
-        budget = (f"; budget {_budget_words(pr)}"
+        budget = (f"; budget {_protocol_budget(pr)}"
                   if pr["deep_training"] == "per-value" or facts.get("source") == "trained now"
                   else "")
         lines += ["", f"Deep method `{name}` ({pr['deep_training']}{budget}): {facts['note']}."]
@@ -547,7 +545,7 @@ def render_regime(d: Mapping[str, Any], figure: str | None, command: str) -> str
     deep = [(c, n, m) for c in d["cells"] for n, m in c["methods"].items()
             if m.get("group") == "deep"]
     if deep:
-        mode = (f"Mode `per-value`, budget {_budget_words(pr)} of training per cell."
+        mode = (f"Mode `per-value`, budget {_protocol_budget(pr)} of training per cell."
                 if pr["deep_training"] == "per-value" else
                 "Mode `pretrained`: the network was trained in no cell (its lab: whether the "
                 "cell's data are simulated in the lab it was trained in).")
@@ -656,7 +654,7 @@ def plot_regime(d: Mapping[str, Any], path: str | os.PathLike[str]) -> Path:
     deep = ""
     if d.get("deep_methods"):
         deep = ("; deep methods retrained per cell, <= "
-                f"{_budget_words(pr)} of training each"
+                f"{_protocol_budget(pr)} of training each"
                 if pr["deep_training"] == "per-value" else
                 "; deep methods pretrained (the benchmark's network, not retrained)")
     fig.suptitle(f"Regime map on {pr['preset']['name']} (seed {pr['seed']}): pooled RMSE of "
