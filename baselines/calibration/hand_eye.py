@@ -13,7 +13,7 @@ result into noise levels.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,7 +31,7 @@ from .robust import _MAD_TO_SIGMA, _rms, _robust_sigma
 from .streams import _segments
 
 __all__ = ["MotionPairs", "motion_pairs", "HandEyeResult", "calibrate_hand_eye",
-           "evo_noise_levels"]
+           "evo_noise_levels", "increment_errors"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -229,10 +229,11 @@ def calibrate_hand_eye(recordings: Sequence[Recording], config: CalibrationConfi
     return HandEyeResult(cam, T_BC, scale, len(pairs), report)
 
 
-def evo_noise_levels(recordings: Sequence[Recording], T_BC: Mapping[str, Pose],
-                     scale: Mapping[str, float]) -> dict[str, float]:
-    """Per-frame EVO increment noise: residual of ``dT_gt^-1 dT_evo`` per axis (robust sigma)."""
-    e_t, e_r = [], []
+def increment_errors(recordings: Sequence[Recording], T_BC: Mapping[str, Pose],
+                     scale: Mapping[str, float]) -> Iterator[tuple[str, Pose, Pose]]:
+    """Per recording with a tracked step: its camera, the per-frame errors
+    ``dT_gt^-1 dT_evo`` of EVO's body increments through ``T_BC`` and ``scale``, and those
+    measured increments (one row per tracked step)."""
     for rec in recordings:
         cam = rec.meta.camera
         inc = evo_body_increments(rec.evo, T_BC[cam], scale[cam])
@@ -242,7 +243,15 @@ def evo_noise_levels(recordings: Sequence[Recording], T_BC: Mapping[str, Pose],
             continue
         d_gt = gt[:-1].inv() @ gt[1:]
         idx = np.flatnonzero(ok[1:])
-        err = d_gt[idx].inv() @ inc.inc[idx + 1]
+        meas = inc.inc[idx + 1]
+        yield cam, d_gt[idx].inv() @ meas, meas
+
+
+def evo_noise_levels(recordings: Sequence[Recording], T_BC: Mapping[str, Pose],
+                     scale: Mapping[str, float]) -> dict[str, float]:
+    """Per-frame EVO increment noise: residual of ``dT_gt^-1 dT_evo`` per axis (robust sigma)."""
+    e_t, e_r = [], []
+    for _, err, _ in increment_errors(recordings, T_BC, scale):
         e_t.append(err.translation)
         e_r.append(err.rotation.as_rotvec())
     if not e_t:
@@ -251,4 +260,3 @@ def evo_noise_levels(recordings: Sequence[Recording], T_BC: Mapping[str, Pose],
     et, er = np.concatenate(e_t), np.concatenate(e_r)
     return {"evo_trans_m": _robust_sigma(et), "evo_rot_rad": _robust_sigma(er),
             "evo_trans_rms_m": _rms(et), "evo_rot_rms_rad": _rms(er)}
-

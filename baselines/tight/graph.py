@@ -41,14 +41,16 @@ from fusionlab.geometry import Pose
 from fusionlab.options import config_from
 from fusionlab.types import Recording
 
+from ..calibration.evo_steps import EvoDrift, EvoStepNoise, fit_evo_drift, fit_evo_step_noise
 from ..calibration.types import Calibration
 from ..common import prepare
 from ..graph.batch import _odometry_factors
 from ..graph.config import GraphConfig, MagAssociation
 from ..graph.consistency import consistent_frames
-from ..graph.factors import _Factors, _poses_from_values
+from ..graph.factors import _diag6, _Factors, _pose3, _poses_from_values, _robust
 from ..graph.fuser import _trajectory
 from ..graph.inputs import _first, graph_inputs, with_clock_verdicts
+from .drift import DriftFactors, drift_factors
 from .filter import EKFTight, TightConfig, _magnet, hall_usable
 from .model import ArrayCalibration, HallModel
 
@@ -98,6 +100,27 @@ class GraphTightConfig(GraphConfig):
     #: as they are
     clock_hypotheses: int = 4
     clock_llr_margin: float = 8.0
+    #: each EVO increment's noise from its own step, per camera (sigma = floor + frac |step|,
+    #: :mod:`baselines.calibration.evo_steps`, fitted on the training part) in place of the
+    #: calibration's one pooled sigma. On the benchmark's validation parts, T against the
+    #: trained bound on seeds 0 / 1 / 2: 1.274 / 1.388 / 1.828x pooled, 1.217 / 1.180 / 1.631x
+    #: per step (R 1.081 / 1.274 / 1.363x -> 1.073 / 1.273 / 1.323x). A calibration given
+    #: without its fit (``calibration=`` without ``evo_noise=``) keeps the pooled sigma.
+    evo_step_noise: bool = True
+    #: EVO's translation drift as unknowns (:mod:`baselines.tight.drift`): a bias per metre of
+    #: image travel, one per ``drift_block`` frames, a random walk, its spread and walk per
+    #: camera fitted on the training part (:func:`~baselines.calibration.evo_steps
+    #: .fit_evo_drift`); needs ``evo_step_noise``. Validation T / R ratios on seeds 0 / 1 / 2
+    #: (with the rate limit below): 1.216 / 1.181 / 1.591x and 1.063 / 1.256 / 1.261x without,
+    #: 1.203 / 1.163 / 1.526x and 1.024 / 1.262 / 1.250x with it (the same at 10 frames a block)
+    evo_drift: bool = True
+    drift_block: int = 25
+    #: EVO's fastest plausible turn (:class:`~baselines.common.EvoTrack`): 180 deg/s, not the
+    #: loose fusers' 90, which the benchmark's ground truth itself exceeds (0.18 % of the
+    #: frames of seed 0, up to 108 deg/s: real increments refused, the frames bridged). A wrong
+    #: match (2-3 deg per axis) is left to the spike test (``spike_sigma``). Validation D ratio
+    #: on seed 2: 1.490 -> 1.364x, R 1.365 -> 1.281x
+    evo_max_rate_rad_s: float = math.radians(180.0)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -205,7 +228,9 @@ def _inverse_factor(R: np.ndarray) -> np.ndarray:
 class GraphBatchTight(Fuser):
     """``graph-batch-tight`` (module docstring). ``GraphBatchTight(config, calibrated=True)
     .fit(train).estimate(rec.stripped(), initial_pose=T0)``; ``calibration=`` and ``array=``
-    inject both calibrations (no fitting)."""
+    inject both calibrations (no fitting), ``evo_noise=`` EVO's per-step noise
+    (:class:`~baselines.calibration.evo_steps.EvoStepNoise`; None: the calibration's pooled
+    sigma)."""
 
     name = "graph-batch-tight"
     causal = False
@@ -213,12 +238,19 @@ class GraphBatchTight(Fuser):
 
     def __init__(self, config: GraphTightConfig | Mapping[str, Any] | None = None, *,
                  calibrated: bool = True, calibration: Calibration | None = None,
-                 array: ArrayCalibration | None = None) -> None:
+                 array: ArrayCalibration | None = None,
+                 evo_noise: EvoStepNoise | None = None, evo_drift: EvoDrift | None = None
+                 ) -> None:
         super().__init__(GraphTightConfig.from_any(config))
         self._filter = EKFTight(self.config.filter, calibrated=calibrated,
                                 calibration=calibration, array=array)
         self.calibrated = self._filter.calibrated
         self._fitted = self._filter._fitted
+        #: EVO's per-step noise (fitted on the training part when calibrated and
+        #: ``evo_step_noise``); None: the calibration's pooled sigma
+        self.evo_noise = evo_noise
+        #: EVO's drift (fitted with :attr:`evo_noise` when ``evo_drift``); None: none modelled
+        self.evo_drift = evo_drift
 
     @property
     def calibration(self) -> Calibration | None:
@@ -230,6 +262,13 @@ class GraphBatchTight(Fuser):
 
     def _fit(self, train: list[Recording]) -> None:
         self._filter.fit(train)
+        calib = self.calibration
+        if (self.config.evo_step_noise and self.calibrated and not self._filter._injected
+                and calib is not None):
+            self.evo_noise = fit_evo_step_noise(train, calib.T_BC, calib.evo_scale)
+            if self.config.evo_drift:
+                self.evo_drift = fit_evo_drift(train, calib.T_BC, calib.evo_scale,
+                                               self.evo_noise)
 
     def build(self, recording: Recording, initial_pose: Pose | None, *,
               flip: Collection[int] = (), prior: TightGraph | None = None,
@@ -278,8 +317,28 @@ class GraphBatchTight(Fuser):
         p0 = np.asarray(start.trajectory.positions_m)
         for i in range(n):
             values.insert(X(i), gtsam.Pose3(gtsam.Rot3(R0[i]), p0[i]))
-        for _, factor, _ in _odometry_factors(f, inp):
+        steps = self._evo_sigmas(recording, inp)
+        drift = self.evo_drift if (steps is not None and cfg.evo_drift) else None
+        plain: list[int] = []
+        for fr, factor, _ in _odometry_factors(f, inp):
+            if drift is not None and fr.inc_valid and fr.span is None:
+                plain.append(fr.i)
+                continue
+            if steps is not None and fr.inc_valid and fr.span is None:  # EVO's own increment
+                model = _diag6(steps[0][fr.i], steps[1][fr.i])
+                if cfg.robust_evo:  # as the pooled model is (_Factors.evo)
+                    model = _robust(cfg.robust, cfg.robust_k, model)
+                factor = gtsam.BetweenFactorPose3(X(fr.i - 1), X(fr.i),
+                                                  _pose3(fr.rotvec, fr.trans), model)
             graph.add(factor)
+        drifts = None
+        if drift is not None and steps is not None:
+            unit = gtsam.noiseModel.Unit.Create(6)
+            drifts = drift_factors(graph, values, inp, np.array(plain, dtype=np.int64),
+                                   steps[0], steps[1], drift, recording.meta.camera,
+                                   cfg.drift_block,
+                                   _robust(cfg.robust, cfg.robust_k, unit) if cfg.robust_evo
+                                   else unit)
         fcfg = self.config.filter
         scale = fcfg.hall_noise_scale if cfg.hall_noise_scale is None else cfg.hall_noise_scale
         model = HallModel(array.with_(magnet=_magnet(fcfg)), scale)
@@ -300,7 +359,17 @@ class GraphBatchTight(Fuser):
         for fac in factors:
             graph.add(fac)
         return TightGraph(graph, values, batch, factors, inp, calib, start, keep, used,
-                          t_filter, spikes, recording, tuple(sorted(flip)), values_z)
+                          t_filter, spikes, recording, tuple(sorted(flip)), values_z, drifts)
+
+    def _evo_sigmas(self, recording: Recording, inp: Any
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per frame: the 1-sigma (rotation rad, translation m) of EVO's increment into it
+        from its own step (:attr:`evo_noise`), times ``evo_sigma_scale``; None: the pooled."""
+        if self.evo_noise is None or not self.config.evo_step_noise:
+            return None
+        r, t = self.evo_noise.sigmas(recording.meta.camera, inp.inc_rotvec, inp.inc_trans_m)
+        k = self.config.evo_sigma_scale
+        return k * r, k * t
 
     def _estimate(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
         tg = self.build(recording, initial_pose)
@@ -337,6 +406,8 @@ class GraphBatchTight(Fuser):
         info.update({
             "calibrated": self.calibrated, "n_frames": n, "n_mag_factors": int(tg.keep.sum()),
             "n_evo_spikes": len(tg.spikes), "clock_tests_weighed": weighed,
+            "evo_step_noise": (None if self._evo_sigmas(recording, tg.inputs) is None
+                               else self.evo_noise.to_dict()),
             "clock_verdicts_reversed": reversed_,
             "n_mag_unusable": int((~tg.keep).sum()),
             "hall_sensors_dropped": int((~tg.used[tg.keep]).sum()),
@@ -344,6 +415,8 @@ class GraphBatchTight(Fuser):
             "final_error": final_error, "n_inconsistent": int((~valid).sum()),
             "seconds_filter": tg.seconds_filter, "seconds_lm": t_lm,
             "seconds_model": tg.batch.seconds, "model_evaluations": tg.batch.evaluations,
+            "seconds_drift_model": tg.drift.seconds if tg.drift is not None else 0.0,
+            "evo_drift": None if tg.drift is None else self.evo_drift.to_dict(),
             "config": self.config.to_dict()})
         return Estimate(self.name, recording.name, traj, valid, 0.0, 6, info=info)
 
@@ -421,7 +494,7 @@ class TightGraph:
     factors (``batch``, ``factors``), the inputs and calibration it was built from, the start's
     estimate, which samples got a factor (``keep``) and which readings each kept (``used``),
     how long the start took (s), the EVO spikes taken out, the recording without them, the
-    clock tests it takes reversed and the readings."""
+    clock tests it takes reversed, the readings and EVO's factors with drift."""
 
     graph: gtsam.NonlinearFactorGraph
     values: gtsam.Values
@@ -438,6 +511,8 @@ class TightGraph:
     flip: tuple[int, ...] = ()  #: the clock tests whose verdict it takes reversed
     #: (n, K) the recording's readings as the fuser reads them (:func:`hall_usable`)
     readings: np.ndarray | None = None
+    #: EVO's factors with drift (:mod:`baselines.tight.drift`), None when its drift is not
+    drift: DriftFactors | None = None
 
     @property
     def samples(self) -> np.ndarray:
