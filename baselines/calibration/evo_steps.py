@@ -30,6 +30,7 @@ from fusionlab.geometry import Pose
 from fusionlab.types import Recording
 
 from .hand_eye import increment_errors
+from .robust import _MAD_TO_SIGMA
 
 __all__ = ["StepNoise", "EvoStepNoise", "fit_evo_step_noise", "DriftWalk", "EvoDrift",
            "fit_evo_drift", "image_travel"]
@@ -94,11 +95,15 @@ def _fit_component(e: np.ndarray, step: np.ndarray, trim_sigma: float, max_round
     e, step = e[ok], step[ok]
     n = len(e)
     e2 = (e * e).sum(axis=1)
-    keep = np.ones(n, dtype=bool)
-    med = float(np.median(np.abs(e))) * 1.4826 + 1e-15
-    x = np.log([med, 1e-2])
+    # the first trim against the pooled robust sigma, wide (a fast step's noise is a few
+    # times the median's, a wrong match a hundred times); each round starts afresh (at a
+    # fraction near zero the gradient in log b vanishes: a start there would stay)
+    pooled = _MAD_TO_SIGMA * float(np.median(np.abs(e))) + 1e-15
+    keep = (np.abs(e) <= 10.0 * pooled).all(axis=1)
+    x = np.zeros(2)
     for _ in range(max_rounds):
         ee, ss = e2[keep], step[keep]
+        x0 = np.log([pooled, max(pooled / max(float(np.median(ss)), 1e-12), 1e-6)])
 
         def nll(x: np.ndarray, ee: np.ndarray = ee, ss: np.ndarray = ss
                 ) -> tuple[float, np.ndarray]:
@@ -108,7 +113,7 @@ def _fit_component(e: np.ndarray, step: np.ndarray, trim_sigma: float, max_round
             d = 3.0 / sig - ee / sig ** 3  # d f / d sig
             return f, np.array([float(np.sum(d)) * a, float(np.sum(d * ss)) * b])
 
-        x = minimize(nll, x, jac=True, method="L-BFGS-B",
+        x = minimize(nll, x0, jac=True, method="L-BFGS-B",
                      bounds=[(-40.0, 5.0), (-30.0, 5.0)]).x
         sig = math.exp(x[0]) + math.exp(x[1]) * step
         new = (np.abs(e) <= trim_sigma * sig[:, None]).all(axis=1)
