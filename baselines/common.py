@@ -249,9 +249,12 @@ class CalibratedFuser(Fuser):
 
 
 # --- EVO jumps --------------------------------------------------------------------------------
-#: Fastest plausible capsule motion: 0.1 m/s and 90 deg/s, about 3x the fastest motion in the
-#: simulator's ground truth (35 mm/s, 27 deg/s) and far above a capsule moved by peristalsis
-#: or an external magnet; an EVO increment beyond it (plus one relocalization error) is a jump.
+#: Fastest plausible capsule motion: 0.1 m/s and 90 deg/s; an EVO increment beyond it (plus one
+#: relocalization error) is a jump. The speed is 3x the fastest in the benchmark's ground truth
+#: (35-39 mm/s on seeds 0-2); the turn rate is *not* above it: the ground truth turns at up to
+#: 108-119 deg/s (0.09-0.18 % of its frames beyond 90), whose real increments the loose fusers
+#: refuse and bridge. ``graph-batch-tight`` takes 180 deg/s (``GraphTightConfig``); the loose
+#: fusers keep 90 so that the committed benchmark stays as measured.
 MAX_SPEED_M_S = 0.1
 MAX_RATE_RAD_S = math.radians(90.0)
 

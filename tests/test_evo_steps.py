@@ -187,3 +187,25 @@ def test_with_no_bias_the_drift_factor_is_gtsams_between_factor() -> None:
         ref = between.whitenedError(v)
         # gtsam's error is Log(measured^-1 predicted), ours predicted against measured: the sign
         np.testing.assert_allclose(-e, ref, rtol=0, atol=0.02 * np.abs(ref).max())
+
+
+def test_the_tight_graph_keeps_a_turn_the_loose_front_end_refuses() -> None:
+    """The benchmark's ground truth turns at up to 108-119 deg/s: a 100 deg/s turn at 30 Hz is
+    a real increment to the tight graph's front-end and a jump to the loose fusers' 90."""
+    from scipy.spatial.transform import Rotation
+
+    from baselines.graph.config import GraphConfig
+    from baselines.graph.inputs import _evo_track
+    from baselines.tight.graph import GraphTightConfig
+
+    dt, rate = 1.0 / 30.0, np.radians(100.0)
+    kept = {}
+    for name, cfg in (("tight", GraphTightConfig()), ("loose", GraphConfig())):
+        track = _evo_track(cfg)
+        ok = []
+        for k in range(8):
+            R = Rotation.from_rotvec([0.0, 0.0, rate * dt * k]).as_matrix()
+            ok.append(track.step(k * dt, R, np.array([1e-4 * k, 0.0, 0.0]))[0])
+        kept[name] = ok[1:]
+    assert all(kept["tight"])
+    assert not any(kept["loose"])

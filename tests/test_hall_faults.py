@@ -22,21 +22,22 @@ ARRAY_FAULTS = [n for n, f in F.FAULTS.items() if f.sensor == "hall" and not f.s
 #: Translation RMSE ratio (fault / clean, the four smoke test parts pooled) of the tight fusers
 #: with the bad-sensor screen (the array fit of ``_FIT``), measured; a regression may add
 #: MARGIN. Since the clocks are fitted on the readings (``TightConfig.clock_from_readings``) the
-#: clean error is 0.284 mm (ekf-tight) and 0.106 mm (graph-batch-tight; 0.116 before its
-#: tighter prior at the initial pose), and the faults' extra error weighs more: dead sensors
-#: 0.407 / 0.168 mm, gain drift 0.402 / 0.337 mm (graph-batch-tight 0.175 and 0.348 mm, 1.51x
-#: and 3.01x, before the prior). After the
+#: clean error is 0.284 mm (ekf-tight) and 0.104 mm (graph-batch-tight with EVO's per-step
+#: noise and drift, session 15; 0.106 before them, 0.116 before its tighter prior at the initial
+#: pose), and the faults' extra error weighs more: dead sensors 0.407 / 0.144 mm, gain drift
+#: 0.402 / 0.341 mm (graph-batch-tight before session 15: 0.168 and 0.337 mm, 1.59x and
+#: 3.20x; before the prior 0.175 and 0.348 mm, 1.51x and 3.01x). After the
 #: onset more than half of the samples' 5-DoF solutions fail the solver's gate
 #: (test_array_faults_values) and the tight fusers drop a sample whose ``mag`` is invalid.
 MEASURED = {
     ("ekf-tight", "hall-dead-sensors"): 1.44, ("ekf-tight", "hall-noisy-sensor"): 1.02,
     ("ekf-tight", "hall-saturated-sensor"): 1.01, ("ekf-tight", "hall-nan-sensor"): 1.03,
     ("ekf-tight", "hall-gain-drift"): 1.42,
-    ("graph-batch-tight", "hall-dead-sensors"): 1.59,
-    ("graph-batch-tight", "hall-noisy-sensor"): 1.03,
-    ("graph-batch-tight", "hall-saturated-sensor"): 1.02,
-    ("graph-batch-tight", "hall-nan-sensor"): 0.99,
-    ("graph-batch-tight", "hall-gain-drift"): 3.20,
+    ("graph-batch-tight", "hall-dead-sensors"): 1.38,
+    ("graph-batch-tight", "hall-noisy-sensor"): 1.04,
+    ("graph-batch-tight", "hall-saturated-sensor"): 1.01,
+    ("graph-batch-tight", "hall-nan-sensor"): 0.96,
+    ("graph-batch-tight", "hall-gain-drift"): 3.28,
 }
 MARGIN = 0.15
 _FIT = {"array_fit": ArrayFitConfig(max_samples=1500, rounds=2).to_dict()}
@@ -204,10 +205,12 @@ def _faulted(smoke: Dataset, name: str) -> tuple[list[Recording], list[Recording
 
 
 @pytest.fixture(scope="module")
-def graph(tight: EKFTight):
+def graph(smoke: Dataset, tight: EKFTight):
+    """``graph-batch-tight`` on the filter's calibrations, EVO's noise and drift fitted."""
     from baselines.tight import GraphBatchTight
 
-    return GraphBatchTight({"filter": _FIT}, calibration=tight.calibration, array=tight.array)
+    return GraphBatchTight({"filter": _FIT}, calibration=tight.calibration,
+                           array=tight.array).fit(smoke.parts("paper", "train"))
 
 
 @pytest.mark.parametrize("method,fault", sorted(MEASURED))

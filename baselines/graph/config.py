@@ -105,9 +105,10 @@ class GraphConfig:
         Extra iSAM2 updates after the last frame for ``info['smoothed']`` (not causal output);
         0 disables the smoothed trajectory.
     evo_max_speed_m_s, evo_max_rate_rad_s:
-        An EVO increment faster than this (0.1 m/s, 90 deg/s: about 3x the fastest capsule
-        motion in the ground truth) is an unflagged relocalization jump: treated as a tracking
-        break (a bridge factor instead of the increment).
+        An EVO increment faster than this (0.1 m/s, 90 deg/s; :data:`baselines.common
+        .MAX_RATE_RAD_S`: the benchmark's ground truth turns faster in 0.1-0.2 % of its frames)
+        is an unflagged relocalization jump: treated as a tracking break (a bridge factor
+        instead of the increment).
     span_losses, max_span_s, reloc_rot_sigma_rad, reloc_trans_sigma_m:
         Across a tracking loss of at most ``max_span_s``, a robust between factor of EVO's
         increment from the last tracked frame before the loss to the first one after it, with

@@ -320,7 +320,18 @@ def fit_array(train: Sequence[Recording], calib: Calibration,
     cov[q:, :] = 0.0
     cov[:, q:] = 0.0
     cov[q:, q:] = cfg.background_sd_T ** 2 * np.eye(U.shape[1] - q)
+    # for a fuser that estimates each recording's background as one unknown: the components
+    # of the residuals with each recording's mean (its background) taken out, none projected
+    r0 = resid.copy()
+    for i in np.unique(samples.recording):
+        sel = samples.recording == i
+        r0[sel] -= r0[sel].mean(axis=0)
+    Us, cs, lam_s, qs = _nuisance(r0, cfg, None)
+    cs = cs - cs.mean(axis=0)
+    cov_s = (cs.T @ cs) / max(len(cs) - 1, 1)
     report = {"samples": int(len(samples.z)), "recordings": list(samples.names),
+              "shared_background_nuisance": {"n": int(qs),
+                                             "eigen_uT2": (lam_s[:qs] / _UT ** 2).tolist()},
               "rounds": history, "nuisance_eigen_uT2": (lam / _UT ** 2).tolist(),
               "white_rms_uT": float(np.sqrt(np.mean(white ** 2)) / _UT),
               "sigma_median_uT": float(np.median(sigma) / _UT),
@@ -329,7 +340,8 @@ def fit_array(train: Sequence[Recording], calib: Calibration,
               "config": cfg.to_dict()}
     return ArrayCalibration(u["s_W"], u["v_W"], off, np.maximum(sigma, 1e-9), U, cov,
                             p_BM_m=u["p_BM"], m_B=u["m"], magnet=magnet, calibrated=True,
-                            report=report, n_background=U.shape[1] - q)
+                            report=report, n_background=U.shape[1] - q,
+                            shared_nuisance=Us, shared_nuisance_cov=cov_s)
 
 
 

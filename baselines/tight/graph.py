@@ -33,7 +33,7 @@ from typing import Any
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import X
+from gtsam.symbol_shorthand import G, X
 from scipy.stats import chi2
 
 from fusionlab.fuser import Estimate, Fuser
@@ -121,6 +121,13 @@ class GraphTightConfig(GraphConfig):
     #: match (2-3 deg per axis) is left to the spike test (``spike_sigma``). Validation D ratio
     #: on seed 2: 1.490 -> 1.364x, R 1.365 -> 1.281x
     evo_max_rate_rad_s: float = math.radians(180.0)
+    #: the recording's uniform background field as one unknown shared by all its samples
+    #: (``G(0)``, 3 numbers, ``background_sd_T`` per component a loose prior), as the bound
+    #: has it, in place of the array's per-sample near-projection of its three patterns
+    #: (``ArrayCalibration.n_background``): the projection throws away, in every sample, the
+    #: pose information along the patterns that hundreds of samples pin the field down with
+    background_unknown: bool = True
+    background_sd_T: float = 1.0e-5
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -153,9 +160,12 @@ class _Batch:
     poses of the last :class:`gtsam.Values` seen, and looked up by each factor."""
 
     def __init__(self, model: HallModel, frames: np.ndarray, levers: np.ndarray,
-                 axes: np.ndarray, z: np.ndarray, used: np.ndarray, weight: np.ndarray
-                 ) -> None:
+                 axes: np.ndarray, z: np.ndarray, used: np.ndarray, weight: np.ndarray,
+                 background: np.ndarray | None = None) -> None:
         self.model = model
+        #: (K_sensors, 3) the readings' patterns of a uniform field (the sensitivity vectors),
+        #: when the background is an unknown of the graph (``G(0)``); None: it is not
+        self.Gb = background
         self.frames, self.levers, self.axes = frames, levers, axes
         self.k = model.array.n_sensors
         self.z = np.where(used, z, 0.0)
@@ -170,22 +180,24 @@ class _Batch:
             self.L_special[i][np.ix_(u, u)] = _inverse_factor(model.R_z[np.ix_(u, u)])
         self.R: np.ndarray | None = None  # (K, 3, 3) the poses the cache was computed at
         self.p: np.ndarray | None = None
+        self.g: np.ndarray | None = None  # the background it was computed at
+        self.Jg: np.ndarray | None = None  # (K, 64, 3) d e / d background
         self.e: np.ndarray | None = None  # (K, 64) whitened residuals
         self.J: np.ndarray | None = None  # (K, 64, 6) in gtsam's Pose3 tangent
         self.evaluations = 0
         self.seconds = 0.0
 
-    def at(self, j: int, pose: gtsam.Pose3, values: gtsam.Values, jacobian: bool
-           ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Factor ``j``'s whitened residual (and Jacobian) at ``pose``, evaluating every
-        factor at ``values`` first when its cache was computed elsewhere."""
+    def at(self, j: int, pose: gtsam.Pose3, values: gtsam.Values, jacobian: bool,
+           g: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Factor ``j``'s whitened residual (and Jacobian) at ``pose`` (and background ``g``),
+        evaluating every factor at ``values`` first when its cache was computed elsewhere."""
         t = pose.translation()
         p = self.p
         # the pose it was computed at: its translation, bit for bit (a Levenberg-Marquardt
         # step that left a pose's translation exactly as it was and turned it is not a case
         # a dense linear solve produces; the rotation's conversion would double the cost)
         if (p is None or (jacobian and self.J is None) or t[0] != p[j, 0] or t[1] != p[j, 1]
-                or t[2] != p[j, 2]):
+                or t[2] != p[j, 2] or (g is not None and not np.array_equal(g, self.g))):
             self._evaluate(values, jacobian)
         assert self.e is not None
         return self.e[j], (self.J[j] if jacobian and self.J is not None else None)
@@ -200,7 +212,12 @@ class _Batch:
             h, H, _ = m.linearize(R, p, self.levers, self.axes)
         else:
             h, H = m.predict(R, p, self.levers, self.axes), None
-        r = np.where(self.used, h - self.z, 0.0)
+        r = h - self.z
+        g = None
+        if self.Gb is not None:
+            g = values.atVector(G(0))
+            r = r + self.Gb @ g
+        r = np.where(self.used, r, 0.0)
         e = r @ self.L_full.T
         sp = self.special
         if len(sp):
@@ -215,7 +232,13 @@ class _Batch:
             if len(sp):
                 J[sp] = self.L_special @ Hg[sp]
             self.J = J * self.sqrt_w[:, None, None]
-        self.R, self.p = R, p
+            if self.Gb is not None and self.Jg is None:  # linear in the background: once
+                Gu = np.where(self.used[:, :, None], self.Gb[None], 0.0)
+                Jg = np.broadcast_to(self.L_full @ self.Gb, Gu.shape).copy()
+                if len(sp):
+                    Jg[sp] = self.L_special @ Gu[sp]
+                self.Jg = Jg * self.sqrt_w[:, None, None]
+        self.R, self.p, self.g = R, p, g
         self.evaluations += 1
         self.seconds += time.perf_counter() - t0
 
@@ -228,9 +251,11 @@ def _inverse_factor(R: np.ndarray) -> np.ndarray:
 class GraphBatchTight(Fuser):
     """``graph-batch-tight`` (module docstring). ``GraphBatchTight(config, calibrated=True)
     .fit(train).estimate(rec.stripped(), initial_pose=T0)``; ``calibration=`` and ``array=``
-    inject both calibrations (no fitting), ``evo_noise=`` EVO's per-step noise
-    (:class:`~baselines.calibration.evo_steps.EvoStepNoise`; None: the calibration's pooled
-    sigma)."""
+    inject both calibrations (no fitting), ``evo_noise=`` and ``evo_drift=`` EVO's per-step
+    noise and drift (:class:`~baselines.calibration.evo_steps.EvoStepNoise`,
+    :class:`~baselines.calibration.evo_steps.EvoDrift`; None: the calibration's pooled sigma,
+    no drift). ``fit(train)`` fits what was not injected: with both calibrations injected,
+    EVO's noise and drift alone (through the injected hand-eye and scale)."""
 
     name = "graph-batch-tight"
     causal = False
@@ -251,6 +276,7 @@ class GraphBatchTight(Fuser):
         self.evo_noise = evo_noise
         #: EVO's drift (fitted with :attr:`evo_noise` when ``evo_drift``); None: none modelled
         self.evo_drift = evo_drift
+        self._evo_injected = (evo_noise is not None, evo_drift is not None)
 
     @property
     def calibration(self) -> Calibration | None:
@@ -263,12 +289,13 @@ class GraphBatchTight(Fuser):
     def _fit(self, train: list[Recording]) -> None:
         self._filter.fit(train)
         calib = self.calibration
-        if (self.config.evo_step_noise and self.calibrated and not self._filter._injected
-                and calib is not None):
+        cfg = self.config
+        if not (cfg.evo_step_noise and self.calibrated and calib is not None):
+            return
+        if not self._evo_injected[0]:
             self.evo_noise = fit_evo_step_noise(train, calib.T_BC, calib.evo_scale)
-            if self.config.evo_drift:
-                self.evo_drift = fit_evo_drift(train, calib.T_BC, calib.evo_scale,
-                                               self.evo_noise)
+        if cfg.evo_drift and not self._evo_injected[1] and self.evo_noise is not None:
+            self.evo_drift = fit_evo_drift(train, calib.T_BC, calib.evo_scale, self.evo_noise)
 
     def build(self, recording: Recording, initial_pose: Pose | None, *,
               flip: Collection[int] = (), prior: TightGraph | None = None,
@@ -341,7 +368,9 @@ class GraphBatchTight(Fuser):
                                    else unit)
         fcfg = self.config.filter
         scale = fcfg.hall_noise_scale if cfg.hall_noise_scale is None else cfg.hall_noise_scale
-        model = HallModel(array.with_(magnet=_magnet(fcfg)), scale)
+        shared_bg = cfg.background_unknown
+        model = HallModel((array.without_background() if shared_bg else array)
+                          .with_(magnet=_magnet(fcfg)), scale)
         z = values_z[inp.mag_index] if len(inp.mag_index) else np.zeros((0, array.n_sensors))
         used = _screen(model, fcfg, R0[inp.mag_frame], p0[inp.mag_frame], inp.lever_B,
                        inp.axis_B, z)
@@ -349,12 +378,17 @@ class GraphBatchTight(Fuser):
             used = _same_readings(used, inp.mag_index, prior.used, prior.inputs.mag_index)
         keep = used.sum(axis=1) >= fcfg.min_sensors
         batch = _Batch(model, inp.mag_frame[keep], inp.lever_B[keep], inp.axis_B[keep],
-                       z[keep], used[keep], inp.weight[keep])
+                       z[keep], used[keep], inp.weight[keep],
+                       array.vectors_W if shared_bg else None)
+        if shared_bg:
+            values.insert(G(0), np.zeros(3))
+            graph.add(gtsam.PriorFactorVector(G(0), np.zeros(3), gtsam.noiseModel.Isotropic
+                                              .Sigma(3, cfg.background_sd_T)))
         k = array.n_sensors
         huber = math.sqrt(float(chi2.ppf(cfg.robust_probability, k)))
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber),
                                                gtsam.noiseModel.Unit.Create(k))
-        factors = [_factor(noise, batch, j, int(frame))
+        factors = [_factor(noise, batch, j, int(frame), shared_bg)
                    for j, frame in enumerate(batch.frames.tolist())]
         for fac in factors:
             graph.add(fac)
@@ -586,18 +620,29 @@ def _levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
     return values, it, err0, err
 
 
-def _factor(noise: gtsam.noiseModel.Base, batch: _Batch, j: int, frame: int
-            ) -> gtsam.CustomFactor:
+def _factor(noise: gtsam.noiseModel.Base, batch: _Batch, j: int, frame: int,
+            background: bool = False) -> gtsam.CustomFactor:
     key = X(frame)
+    if not background:
+        def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None
+                  ) -> np.ndarray:
+            e, J = batch.at(j, v.atPose3(key), v, H is not None)
+            if H is not None:
+                H[0] = J
+            return e
 
-    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None
-              ) -> np.ndarray:
-        e, J = batch.at(j, v.atPose3(key), v, H is not None)
+        return gtsam.CustomFactor(noise, [key], error)
+    kg = G(0)
+
+    def error_bg(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None
+                 ) -> np.ndarray:
+        e, J = batch.at(j, v.atPose3(key), v, H is not None, v.atVector(kg))
         if H is not None:
-            H[0] = J
+            assert batch.Jg is not None
+            H[0], H[1] = J, batch.Jg[j]
         return e
 
-    return gtsam.CustomFactor(noise, [key], error)
+    return gtsam.CustomFactor(noise, [key, kg], error_bg)
 
 
 def _screen(model: HallModel, cfg: TightConfig, R: np.ndarray, p: np.ndarray,

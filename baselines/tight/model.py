@@ -78,6 +78,13 @@ class ArrayCalibration:
     #: variance a near-projection (unknown per recording), not the field's size: the bad-sensor
     #: screen leaves them out of a reading's standard deviation (:attr:`HallModel.sd`)
     n_background: int = 0
+    #: the nuisance (K, q_s) and its coefficients' covariance for a fuser that estimates the
+    #: recording's background as one unknown (:meth:`without_background`): the residuals'
+    #: principal components with each training recording's mean taken out and none of the
+    #: background's patterns projected (the coil residual's near-uniform share stays in it);
+    #: None: the columns above less the background's
+    shared_nuisance: np.ndarray | None = None
+    shared_nuisance_cov: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         k = len(self.positions_W)
@@ -94,6 +101,12 @@ class ArrayCalibration:
         if not 0 <= self.n_background <= U.shape[1]:
             raise ValueError(f"ArrayCalibration.n_background must be in [0, {U.shape[1]}], got "
                              f"{self.n_background}")
+        if self.shared_nuisance is not None:
+            Us = np.array(self.shared_nuisance, dtype=np.float64).reshape(k, -1)
+            Cs = np.array(self.shared_nuisance_cov, dtype=np.float64).reshape(Us.shape[1],
+                                                                               Us.shape[1])
+            object.__setattr__(self, "shared_nuisance", Us)
+            object.__setattr__(self, "shared_nuisance_cov", 0.5 * (Cs + Cs.T))
         if not np.all(self.sigma_T > 0):
             raise ValueError("ArrayCalibration.sigma_T must be > 0")
         m = np.array(self.m_B, dtype=np.float64)
@@ -151,6 +164,18 @@ class ArrayCalibration:
         return replace(self, nuisance=np.column_stack([U, B]), nuisance_cov=C,
                        n_background=self.n_background + 3)
 
+    def without_background(self) -> ArrayCalibration:
+        """This array for a fuser that estimates the background itself: its
+        :attr:`shared_nuisance` as the nuisance, or, without one, its nuisance less the
+        background's columns (:attr:`n_background`)."""
+        if self.shared_nuisance is not None:
+            return replace(self, nuisance=self.shared_nuisance,
+                           nuisance_cov=self.shared_nuisance_cov, n_background=0,
+                           shared_nuisance=None, shared_nuisance_cov=None)
+        q = self.nuisance.shape[1] - self.n_background
+        return replace(self, nuisance=self.nuisance[:, :q], nuisance_cov=self.nuisance_cov[:q, :q],
+                       n_background=0)
+
     # --- the array in S -------------------------------------------------------------------
     @property
     def T_WS(self) -> Pose:
@@ -181,6 +206,10 @@ class ArrayCalibration:
                 "offsets_T": self.offsets_T.tolist(), "sigma_T": self.sigma_T.tolist(),
                 "nuisance": self.nuisance.tolist(), "nuisance_cov": self.nuisance_cov.tolist(),
                 "n_background": self.n_background,
+                "shared_nuisance": (None if self.shared_nuisance is None
+                                    else self.shared_nuisance.tolist()),
+                "shared_nuisance_cov": (None if self.shared_nuisance_cov is None
+                                        else self.shared_nuisance_cov.tolist()),
                 "p_BM_m": self.p_BM_m.tolist(), "m_B": self.m_B.tolist(),
                 "magnet": {"moment_Am2": self.magnet.moment_Am2,
                            "kappa_m2": self.magnet.kappa_m2},

@@ -5,7 +5,9 @@ the custom magnetic factor's cost against the built-in ones it replaces.
 The recording is :func:`~evaluation.bench.simulation.bench_recording` with its raw readings
 (3000 frames; 600 when quick). Both modes get the simulator's truth (no fitting time): the
 calibration (``Calibration.from_truth``) and the as-built array at the true array pose with the
-coil residual's true subspace as the nuisance (:func:`truth_array`). Per figure the best of
+coil residual's true subspace as the nuisance (:func:`truth_array`), and the graph EVO's step
+noise and drift fitted on the bench recording itself (what it costs, not how well it does). Per
+figure the best of
 ``repeats`` runs, by wall clock, with the process CPU time in the note (steadier on a shared
 machine). ``python -m evaluation.bench.tight [quick]`` prints the rows.
 """
@@ -81,6 +83,7 @@ def bench_tight(recording: Any = None, *, quick: bool = False, repeats: int = 3
     """Seconds, frames/s and the graph's parts for the four fusers on one recording."""
     import gtsam
 
+    from baselines.calibration.evo_steps import fit_evo_drift, fit_evo_step_noise
     from baselines.calibration.types import Calibration
     from baselines.filters import EKF
     from baselines.graph import GraphBatch
@@ -89,6 +92,8 @@ def bench_tight(recording: Any = None, *, quick: bool = False, repeats: int = 3
     rec = recording if recording is not None else bench_recording(quick, include_hall=True)
     calib = Calibration.from_truth([rec])
     array = truth_array()
+    steps = fit_evo_step_noise([rec], calib.T_BC, calib.evo_scale)
+    drift = fit_evo_drift([rec], calib.T_BC, calib.evo_scale, steps)
     t0 = rec.gt.poses[0]
     test = rec.stripped()
     n = len(rec)
@@ -96,7 +101,8 @@ def bench_tight(recording: Any = None, *, quick: bool = False, repeats: int = 3
     fusers = {"ekf": EKF(calibration=calib),
               "ekf-tight": EKFTight(calibration=calib, array=array),
               "graph-batch": GraphBatch(calibration=calib),
-              "graph-batch-tight": GraphBatchTight(calibration=calib, array=array)}
+              "graph-batch-tight": GraphBatchTight(calibration=calib, array=array,
+                                                   evo_noise=steps, evo_drift=drift)}
     for name, f in fusers.items():
         wall, cpu, est = _best(lambda f=f: f.estimate(test, initial_pose=t0), repeats)
         out[name] = {"seconds": wall, "cpu_seconds": cpu, "frames_per_s": n / wall,
@@ -144,7 +150,8 @@ def bench_rows(quick: bool = False) -> list[BenchRow]:
                  f"{gi['seconds_filter']:.2f} s, "
                  f"LM {gi['seconds_lm']:.2f} s ({gi['lm_iterations']} iterations, "
                  f"{gi['model_evaluations']} batched model evaluations "
-                 f"{gi['seconds_model']:.2f} s); ratio = times slower than graph-batch"),
+                 f"{gi['seconds_model']:.2f} s, EVO's factors with drift "
+                 f"{gi['seconds_drift_model']:.2f} s); ratio = times slower than graph-batch"),
         BenchRow("tight", "custom magnetic factor, linearization per sample (64 readings)",
                  b["custom_factor_us"], "us", "two built-in factors (GPSFactorArm + "
                  "AttitudeFactorPose3)", per_sample, b["custom_factor_us"] / per_sample,
