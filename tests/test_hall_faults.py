@@ -22,22 +22,25 @@ ARRAY_FAULTS = [n for n, f in F.FAULTS.items() if f.sensor == "hall" and not f.s
 #: Translation RMSE ratio (fault / clean, the four smoke test parts pooled) of the tight fusers
 #: with the bad-sensor screen (the array fit of ``_FIT``), measured; a regression may add
 #: MARGIN. Since the clocks are fitted on the readings (``TightConfig.clock_from_readings``) the
-#: clean error is 0.284 mm (ekf-tight) and 0.104 mm (graph-batch-tight with EVO's per-step
-#: noise and drift, session 15; 0.106 before them, 0.116 before its tighter prior at the initial
-#: pose), and the faults' extra error weighs more: dead sensors 0.407 / 0.144 mm, gain drift
-#: 0.402 / 0.341 mm (graph-batch-tight before session 15: 0.168 and 0.337 mm, 1.59x and
-#: 3.20x; before the prior 0.175 and 0.348 mm, 1.51x and 3.01x). After the
+#: clean error is 0.284 mm (ekf-tight) and 0.102 mm (graph-batch-tight with EVO's per-step
+#: noise and drift and the background as one unknown, session 15; 0.106 before them, 0.116
+#: before its tighter prior at the initial pose), and the faults' extra error weighs more: dead
+#: sensors 0.407 / 0.136 mm, gain drift 0.402 / 0.418 mm. The gain drift is the one the shared
+#: background does worse under (0.341 mm, 3.28x, with EVO's models alone; 0.337 mm, 3.20x,
+#: before session 15): a drifting gain changes the readings along the background's patterns
+#: over time, which the per-sample projection followed and one constant field cannot (before
+#: the prior 0.175 and 0.348 mm, 1.51x and 3.01x). After the
 #: onset more than half of the samples' 5-DoF solutions fail the solver's gate
 #: (test_array_faults_values) and the tight fusers drop a sample whose ``mag`` is invalid.
 MEASURED = {
     ("ekf-tight", "hall-dead-sensors"): 1.44, ("ekf-tight", "hall-noisy-sensor"): 1.02,
     ("ekf-tight", "hall-saturated-sensor"): 1.01, ("ekf-tight", "hall-nan-sensor"): 1.03,
     ("ekf-tight", "hall-gain-drift"): 1.42,
-    ("graph-batch-tight", "hall-dead-sensors"): 1.38,
-    ("graph-batch-tight", "hall-noisy-sensor"): 1.04,
-    ("graph-batch-tight", "hall-saturated-sensor"): 1.01,
+    ("graph-batch-tight", "hall-dead-sensors"): 1.33,
+    ("graph-batch-tight", "hall-noisy-sensor"): 1.05,
+    ("graph-batch-tight", "hall-saturated-sensor"): 1.02,
     ("graph-batch-tight", "hall-nan-sensor"): 0.96,
-    ("graph-batch-tight", "hall-gain-drift"): 3.28,
+    ("graph-batch-tight", "hall-gain-drift"): 4.10,
 }
 MARGIN = 0.15
 _FIT = {"array_fit": ArrayFitConfig(max_samples=1500, rounds=2).to_dict()}

@@ -130,3 +130,26 @@ def test_the_clock_fit_holds_a_given_drift_unless_asked_to_fit_it(smoke: Dataset
     free, rep = fit_clocks(train, start, array, drift=True)
     assert all(c.drift != 2e-5 for c in free.values())
     assert all(v["drift_se"] > 0 for v in rep.values())
+
+
+def test_the_shared_background_nuisance_holds_the_coil_residual_whole(smoke_fit, smoke_truth
+                                                                      ) -> None:
+    """The nuisance for a fuser that estimates the background itself
+    (``ArrayCalibration.shared_nuisance``, from the residuals less each recording's mean, no
+    pattern projected) contains the coil residual's whole column space, its near-uniform share
+    too, which the projected nuisance leaves to the background's columns: the per-sample
+    nuisance without those columns misses part of it (measured: principal cosines at least
+    0.997 against 0.585)."""
+    import dataclasses
+
+    _, fit = smoke_fit
+    _, lab = smoke_truth
+    shared = fit.without_background()
+    assert shared.n_background == 0 and shared.nuisance.shape[1] >= 5
+    assert nuisance_cosines(shared, lab).min() > 0.98
+    q = fit.nuisance.shape[1] - fit.n_background
+    coil_only = dataclasses.replace(fit, nuisance=fit.nuisance[:, :q],
+                                    nuisance_cov=fit.nuisance_cov[:q, :q], n_background=0)
+    assert nuisance_cosines(coil_only, lab).min() < 0.9
+    d = fit.to_dict()
+    assert np.asarray(d["shared_nuisance"]).shape == shared.nuisance.shape

@@ -54,10 +54,23 @@ def test_the_custom_factor_jacobian_is_gtsams_tangent(truth_graph) -> None:
                 out.append(tg.batch.at(j, v.atPose3(key), v, False)[0])
             num[:, i] = (out[0] - out[1]) / (2 * eps)
         np.testing.assert_allclose(J, num, rtol=0, atol=1e-5 * np.abs(J).max())
-        # and gtsam sees the same: the factor's linearization (unit noise, Huber weight 1)
+        # and gtsam sees the same: the factor's linearization (unit noise, Huber weight 1),
+        # on the pose and on the recording's background (G(0), a shared unknown)
         tg.batch.p = None
         A = tg.factors[j].linearize(values).jacobian()[0]
-        np.testing.assert_allclose(A, J, rtol=1e-9, atol=1e-12 * np.abs(J).max())
+        np.testing.assert_allclose(A[:, :6], J, rtol=1e-9, atol=1e-12 * np.abs(J).max())
+        kg = tg.factors[j].keys()[1]
+        g0 = values.atVector(kg)
+        num_g = np.empty((J.shape[0], 3))
+        for i in range(3):
+            out = []
+            for s in (1.0, -1.0):
+                v = gtsam.Values(values)
+                v.update(kg, g0 + s * 1e-8 * np.eye(3)[i])
+                tg.batch.p = None
+                out.append(tg.batch.at(j, pose, v, False)[0])
+            num_g[:, i] = (out[0] - out[1]) / 2e-8
+        np.testing.assert_allclose(A[:, 6:], num_g, rtol=0, atol=1e-6 * np.abs(num_g).max())
 
 
 def test_the_python_driven_lm_is_gtsams_lm(truth_graph) -> None:
@@ -167,7 +180,9 @@ def test_evo_spikes_finds_the_wrong_match_and_nothing_on_a_clean_stream(smoke: D
 def test_a_wrong_match_is_taken_out_of_the_tight_graph(smoke: Dataset, truth_graph) -> None:
     """3 mm on one frame's EVO pose: the graph with the spike screen keeps that frame near its
     neighbours; without it (``spike_sigma`` None) the frame follows EVO's spike (a 3 mm step in
-    one 25 Hz frame passes the physical-plausibility test of 4 mm)."""
+    one 25 Hz frame passes the physical-plausibility test of 4 mm). Measured: 0.512 mm at the
+    frame with the screen (0.317 with the background projected per sample, which leaves the
+    recording 0.098 mm RMS off against 0.082), 3.08 mm without."""
     from baselines.calibration.types import NoiseModel
     from fusionlab.sim import PRESETS
 
@@ -185,7 +200,7 @@ def test_a_wrong_match_is_taken_out_of_the_tight_graph(smoke: Dataset, truth_gra
         err[k] = float(np.linalg.norm(est.trajectory.positions_m[j] - rec.gt.positions_m[j]))
         if k is not None:
             assert est.info["n_evo_spikes"] >= 1
-    assert err[20.0] < 0.5e-3 < 1.5e-3 < err[None]
+    assert err[20.0] < 0.65e-3 < 1.5e-3 < err[None]
 
 
 def test_the_graph_weighs_each_clock_verdict_and_reverses_a_wrong_one(smoke: Dataset,
@@ -268,3 +283,21 @@ def test_a_timing_is_weighed_on_the_readings_the_other_kept() -> None:
     np.testing.assert_array_equal(out[3], prior_used[0])
     np.testing.assert_array_equal(_same_readings(used, index, prior_used[:0], prior_index[:0]),
                                   used)
+
+
+def test_the_graph_estimates_the_recordings_background_field(truth_graph) -> None:
+    """A uniform field added to every reading of a recording (``v_k . B``, 3 uT along z and
+    1 uT along x) is the graph's shared unknown ``G(0)``: its estimate moves by what was
+    added, and the trajectory does not follow it."""
+    rec, fuser, _ = truth_graph
+    added = np.array([1e-6, 0.0, 3e-6])
+    hall = rec.streams["hall"]
+    shifted = hall.with_(values=np.asarray(hall.values) + fuser.array.vectors_W @ added)
+    bad = dataclasses.replace(rec, streams={**rec.streams, "hall": shifted})
+    t0 = rec.gt.poses[0]
+    clean = fuser.estimate(rec.stripped(), initial_pose=t0)
+    moved = fuser.estimate(bad.stripped(), initial_pose=t0)
+    dg = np.asarray(moved.info["background_T"]) - np.asarray(clean.info["background_T"])
+    np.testing.assert_allclose(dg, added, rtol=0, atol=0.15e-6)
+    d = moved.trajectory.positions_m - clean.trajectory.positions_m
+    assert float(np.sqrt(np.mean(np.sum(d ** 2, axis=1)))) < 20e-6

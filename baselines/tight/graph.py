@@ -125,7 +125,12 @@ class GraphTightConfig(GraphConfig):
     #: (``G(0)``, 3 numbers, ``background_sd_T`` per component a loose prior), as the bound
     #: has it, in place of the array's per-sample near-projection of its three patterns
     #: (``ArrayCalibration.n_background``): the projection throws away, in every sample, the
-    #: pose information along the patterns that hundreds of samples pin the field down with
+    #: pose information along the patterns that hundreds of samples pin the field down with.
+    #: The readings' nuisance is then the array's :attr:`~baselines.tight.model
+    #: .ArrayCalibration.shared_nuisance` (the coil residual whole). On the validation parts,
+    #: T / R / D against the trained bound on seeds 0 / 1 / 2: 1.203 / 1.163 / 1.526x, 1.024 /
+    #: 1.262 / 1.250x, 1.115 / 1.551 / 1.356x projected; 1.099 / 1.077 / 1.230x, 0.843 / 1.155 /
+    #: 1.015x, 0.882 / 1.450 / 0.888x shared
     background_unknown: bool = True
     background_sd_T: float = 1.0e-5
 
@@ -180,24 +185,24 @@ class _Batch:
             self.L_special[i][np.ix_(u, u)] = _inverse_factor(model.R_z[np.ix_(u, u)])
         self.R: np.ndarray | None = None  # (K, 3, 3) the poses the cache was computed at
         self.p: np.ndarray | None = None
-        self.g: np.ndarray | None = None  # the background it was computed at
         self.Jg: np.ndarray | None = None  # (K, 64, 3) d e / d background
         self.e: np.ndarray | None = None  # (K, 64) whitened residuals
         self.J: np.ndarray | None = None  # (K, 64, 6) in gtsam's Pose3 tangent
         self.evaluations = 0
         self.seconds = 0.0
 
-    def at(self, j: int, pose: gtsam.Pose3, values: gtsam.Values, jacobian: bool,
-           g: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-        """Factor ``j``'s whitened residual (and Jacobian) at ``pose`` (and background ``g``),
-        evaluating every factor at ``values`` first when its cache was computed elsewhere."""
+    def at(self, j: int, pose: gtsam.Pose3, values: gtsam.Values, jacobian: bool
+           ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Factor ``j``'s whitened residual (and Jacobian) at ``pose``, evaluating every
+        factor at ``values`` first when its cache was computed elsewhere."""
         t = pose.translation()
         p = self.p
         # the pose it was computed at: its translation, bit for bit (a Levenberg-Marquardt
-        # step that left a pose's translation exactly as it was and turned it is not a case
-        # a dense linear solve produces; the rotation's conversion would double the cost)
+        # step that left a pose's translation exactly as it was and turned it, or moved the
+        # background alone, is not a case a dense linear solve produces; the rotation's
+        # conversion, or the background's look-up, would double the cost)
         if (p is None or (jacobian and self.J is None) or t[0] != p[j, 0] or t[1] != p[j, 1]
-                or t[2] != p[j, 2] or (g is not None and not np.array_equal(g, self.g))):
+                or t[2] != p[j, 2]):
             self._evaluate(values, jacobian)
         assert self.e is not None
         return self.e[j], (self.J[j] if jacobian and self.J is not None else None)
@@ -213,10 +218,8 @@ class _Batch:
         else:
             h, H = m.predict(R, p, self.levers, self.axes), None
         r = h - self.z
-        g = None
         if self.Gb is not None:
-            g = values.atVector(G(0))
-            r = r + self.Gb @ g
+            r = r + self.Gb @ values.atVector(G(0))
         r = np.where(self.used, r, 0.0)
         e = r @ self.L_full.T
         sp = self.special
@@ -238,7 +241,7 @@ class _Batch:
                 if len(sp):
                     Jg[sp] = self.L_special @ Gu[sp]
                 self.Jg = Jg * self.sqrt_w[:, None, None]
-        self.R, self.p, self.g = R, p, g
+        self.R, self.p = R, p
         self.evaluations += 1
         self.seconds += time.perf_counter() - t0
 
@@ -440,6 +443,8 @@ class GraphBatchTight(Fuser):
         info.update({
             "calibrated": self.calibrated, "n_frames": n, "n_mag_factors": int(tg.keep.sum()),
             "n_evo_spikes": len(tg.spikes), "clock_tests_weighed": weighed,
+            "background_T": (result.atVector(G(0)).tolist() if result.exists(G(0))
+                             else None),
             "evo_step_noise": (None if self._evo_sigmas(recording, tg.inputs) is None
                                else self.evo_noise.to_dict()),
             "clock_verdicts_reversed": reversed_,
@@ -636,7 +641,7 @@ def _factor(noise: gtsam.noiseModel.Base, batch: _Batch, j: int, frame: int,
 
     def error_bg(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None
                  ) -> np.ndarray:
-        e, J = batch.at(j, v.atPose3(key), v, H is not None, v.atVector(kg))
+        e, J = batch.at(j, v.atPose3(key), v, H is not None)
         if H is not None:
             assert batch.Jg is not None
             H[0], H[1] = J, batch.Jg[j]
