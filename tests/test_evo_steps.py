@@ -152,7 +152,7 @@ def _one_factor(rng: np.random.Generator, travel: float = 1.3e-3):
 
 def test_the_drift_factors_jacobian_against_central_differences() -> None:
     df, v, (ka, kb, kc), _ = _one_factor(np.random.default_rng(5))
-    e0, J = df.at(0, v.atPose3(ka), v.atPose3(kb), v.atVector(kc), v, True)
+    e0, J = df.at(0, v.atPose3(ka), v.atPose3(kb), v, True)
     num = np.zeros_like(J)
     h = 1e-7
     for k in range(15):
@@ -165,7 +165,7 @@ def test_the_drift_factors_jacobian_against_central_differences() -> None:
             w.insert(kb, v.atPose3(kb).retract(d[6:12]))
             w.insert(kc, v.atVector(kc) + d[12:15])
             df.key = None  # a turn alone leaves the translations the cache is keyed on
-            out.append(df.at(0, w.atPose3(ka), w.atPose3(kb), w.atVector(kc), w, False)[0])
+            out.append(df.at(0, w.atPose3(ka), w.atPose3(kb), w, False)[0])
         num[:, k] = (out[0] - out[1]) / (2 * h)
     np.testing.assert_allclose(J, num, rtol=0, atol=2e-5 * np.abs(J).max())
 
@@ -174,13 +174,13 @@ def test_with_no_bias_the_drift_factor_is_gtsams_between_factor() -> None:
     """At a zero bias the factor's whitened error is gtsam's ``BetweenFactorPose3``'s with the
     same sigmas, to first order in the error (the translation is compared in the start's
     frame, not through SE(3)'s log)."""
-    from gtsam.symbol_shorthand import B
 
     rng = np.random.default_rng(8)
     for _ in range(5):
         df, v, (ka, kb, kc), (Rm, tm) = _one_factor(rng)
         v.update(kc, np.zeros(3))
-        e, _ = df.at(0, v.atPose3(ka), v.atPose3(kb), v.atVector(B(0)), v, False)
+        df.key = None
+        e, _ = df.at(0, v.atPose3(ka), v.atPose3(kb), v, False)
         between = gtsam.BetweenFactorPose3(ka, kb, gtsam.Pose3(gtsam.Rot3(Rm), tm),
                                            gtsam.noiseModel.Diagonal.Sigmas(
                                                np.array([2e-4] * 3 + [3e-5] * 3)))

@@ -74,14 +74,24 @@ class DriftFactors:
         self.evaluations = 0
         self.seconds = 0.0
 
-    def at(self, j: int, pa: gtsam.Pose3, pb: gtsam.Pose3, beta: np.ndarray,
-           values: gtsam.Values, jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    def at(self, j: int, pa: gtsam.Pose3, pb: gtsam.Pose3, values: gtsam.Values,
+           jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """Factor ``j``'s whitened error (and Jacobian) at poses ``pa``, ``pb``, evaluating
+        every factor at ``values`` first when the cache was computed elsewhere."""
         key = self.key
         ta, tb = pa.translation(), pb.translation()
-        if (key is None or (jacobian and self.J is None)
-                or not (np.array_equal(ta, key[0][j, :3]) and np.array_equal(tb, key[0][j, 3:])
-                        and np.array_equal(beta, key[1][j]))):
-            self._evaluate(values, jacobian)
+        # keyed on both poses' translations, bit for bit, as the magnetic factors are (a
+        # Levenberg-Marquardt step that moves the bias alone is not one a dense solve makes)
+        if key is None or (jacobian and self.J is None):
+            stale = True
+        else:
+            k = key[0][j]
+            stale = (ta[0] != k[0] or ta[1] != k[1] or ta[2] != k[2] or tb[0] != k[3]
+                     or tb[1] != k[4] or tb[2] != k[5])
+        if stale:
+            # with the Jacobian even for an error alone: Levenberg-Marquardt linearizes at
+            # the poses whose error it accepted, and one model pass then serves both
+            self._evaluate(values, True)
         assert self.e is not None
         return self.e[j], (self.J[j] if jacobian and self.J is not None else None)
 
@@ -160,7 +170,7 @@ def _factor(noise: gtsam.noiseModel.Base, df: DriftFactors, j: int, frame: int, 
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None
               ) -> np.ndarray:
-        e, J = df.at(j, v.atPose3(ka), v.atPose3(kb), v.atVector(kc), v, H is not None)
+        e, J = df.at(j, v.atPose3(ka), v.atPose3(kb), v, H is not None)
         if H is not None:
             assert J is not None
             H[0], H[1], H[2] = J[:, 0:6], J[:, 6:12], J[:, 12:15]

@@ -203,7 +203,9 @@ class _Batch:
         # conversion, or the background's look-up, would double the cost)
         if (p is None or (jacobian and self.J is None) or t[0] != p[j, 0] or t[1] != p[j, 1]
                 or t[2] != p[j, 2]):
-            self._evaluate(values, jacobian)
+            # with the Jacobian even for an error alone: Levenberg-Marquardt linearizes at
+            # the poses whose error it accepted, and one model pass then serves both
+            self._evaluate(values, True)
         assert self.e is not None
         return self.e[j], (self.J[j] if jacobian and self.J is not None else None)
 
