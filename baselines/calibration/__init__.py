@@ -10,7 +10,8 @@ What a lab would do with a motion-capture system, in four steps (docs/convention
 3. **Array pose, lever arm, magnet axis and clocks (fine)** (``magnetic``): robust least squares
    of the magnetic samples against the ground truth at the mapped times, alternating between the
    spatial parameters and each recording's clock.
-4. **Noise levels** from the residuals: EVO per-frame increments, magnetic position and axis.
+4. **Noise levels** from the residuals: EVO per-frame increments, magnetic position and axis
+   (and, for ``graph-batch-tight``, EVO's noise per step and its drift: ``evo_steps``).
 
 :func:`calibrate` (``fit``) runs them and caches the result. For a recording without ground
 truth (a test recording never seen in training), :func:`estimate_clock_online` (``online``)
@@ -50,6 +51,13 @@ _WHERE = {
     "HandEyeResult": "hand_eye",
     "calibrate_hand_eye": "hand_eye",
     "evo_noise_levels": "hand_eye",
+    "increment_errors": "hand_eye",
+    "EvoStepNoise": "evo_steps",
+    "StepNoise": "evo_steps",
+    "EvoDrift": "evo_steps",
+    "DriftWalk": "evo_steps",
+    "fit_evo_step_noise": "evo_steps",
+    "fit_evo_drift": "evo_steps",
     "ClockEstimate": "clock",
     "ClockResidual": "clock",
     "estimate_clock_xcorr": "clock",

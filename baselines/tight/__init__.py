@@ -4,8 +4,9 @@ fusion"; docs/architecture.md, section 2).
 One trade per module: ``field`` (the ring's field, dipole plus axial octupole, and its analytic
 gradients), ``model`` (the readings given the body pose: :class:`ArrayCalibration`,
 :class:`HallModel`), ``fit`` (the array calibration on training data, :func:`fit_array`),
-``filter`` (``ekf-tight``: :class:`EKFTight`, :class:`TightStream`), ``graph``
-(``graph-batch-tight``: :class:`GraphBatchTight`, imported with gtsam on first use).
+``filter`` (``ekf-tight``: :class:`EKFTight`, :class:`TightStream`), ``drift`` (EVO's
+increments with their drift, as the graph's factors), ``graph`` (``graph-batch-tight``:
+:class:`GraphBatchTight`, imported with gtsam on first use).
 """
 
 from __future__ import annotations
