@@ -209,3 +209,15 @@ def test_the_tight_graph_keeps_a_turn_the_loose_front_end_refuses() -> None:
         kept[name] = ok[1:]
     assert all(kept["tight"])
     assert not any(kept["loose"])
+
+
+def test_the_tight_graphs_new_options_refuse_bad_values() -> None:
+    from baselines.tight.graph import GraphTightConfig
+    from fusionlab.errors import ConfigError
+
+    for bad in ({"drift_block": 0}, {"drift_block": 2.5}, {"background_sd_T": 0.0},
+                {"background_sd_T": float("inf")}):
+        with pytest.raises(ConfigError, match="drift_block|background_sd_T"):
+            GraphTightConfig(**bad)
+    cfg = GraphTightConfig(drift_block=10, background_sd_T=1e-6)
+    assert cfg.to_dict()["drift_block"] == 10

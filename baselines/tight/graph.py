@@ -149,6 +149,13 @@ class GraphTightConfig(GraphConfig):
             raise ConfigError("GraphTightConfig: clock_hypotheses >= 0 and clock_llr_margin "
                               f"finite and >= 0, got {self.clock_hypotheses!r}, "
                               f"{self.clock_llr_margin!r}")
+        if not (isinstance(self.drift_block, int) and self.drift_block >= 1
+                and math.isfinite(self.background_sd_T) and self.background_sd_T > 0):
+            from fusionlab.errors import ConfigError
+
+            raise ConfigError("GraphTightConfig: drift_block an integer >= 1 and "
+                              "background_sd_T finite and > 0, got "
+                              f"{self.drift_block!r}, {self.background_sd_T!r}")
 
     @classmethod
     def from_any(cls, config: Any) -> GraphTightConfig:  # noqa: D102
