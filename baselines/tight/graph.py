@@ -10,7 +10,11 @@ whose error is its whitened readings' residual ``e_j = L^-1 (h(X(k)) - z_j)``
 screen drops at the start, ``L`` one shared factor for every sample that keeps all of them),
 Huber-robust on ``|e_j|`` at ``sqrt(chi2.ppf(0.999, 64))``. It starts from the ``ekf-tight``
 estimate (as ``graph-batch-selfcal`` starts from ``ekf-selfcal``'s) and Levenberg-Marquardt
-solves it.
+solves it. Beyond ``graph-batch`` (session 15, docs/conventions.md, "The tight graph's EVO
+noise" and "The background as one unknown"): each EVO increment weighed by its own step's
+noise, per camera; EVO's translation drift as unknowns (:mod:`baselines.tight.drift`); and
+the recording's uniform background field as one unknown ``G(0)`` that every magnetic factor
+shares, in place of the array's per-sample projection of its patterns.
 
 **Cost.** A custom factor is a Python callback per factor per linearization, and the model of
 one sample (two field kernels over 64 sensors) costs as much as a thousand built-in factors.
