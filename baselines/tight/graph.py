@@ -107,8 +107,8 @@ class GraphTightConfig(GraphConfig):
     #: each EVO increment's noise from its own step, per camera (sigma = floor + frac |step|,
     #: :mod:`baselines.calibration.evo_steps`, fitted on the training part) in place of the
     #: calibration's one pooled sigma. On the benchmark's validation parts, T against the
-    #: trained bound on seeds 0 / 1 / 2: 1.274 / 1.388 / 1.828x pooled, 1.217 / 1.180 / 1.631x
-    #: per step (R 1.081 / 1.274 / 1.363x -> 1.073 / 1.273 / 1.323x). A calibration given
+    #: trained bound on seeds 0 / 1 / 2: 1.274 / 1.388 / 1.828x pooled, 1.217 / 1.180 / 1.632x
+    #: per step (R 1.081 / 1.274 / 1.363x -> 1.073 / 1.273 / 1.318x). A calibration given
     #: without its fit (``calibration=`` without ``evo_noise=``) keeps the pooled sigma.
     evo_step_noise: bool = True
     #: EVO's translation drift as unknowns (:mod:`baselines.tight.drift`): a bias per metre of
