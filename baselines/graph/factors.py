@@ -52,12 +52,16 @@ class _Factors:
         self.config = config
         self.calib = calib
         self._evo_sig = c.evo_sigmas(nm)
-        evo = _diag6(*self._evo_sig)
-        self.evo = _robust(c.robust, c.robust_k, evo) if c.robust_evo else evo
+        self.evo = self.evo_noise(_diag6(*self._evo_sig))
         self.sig_pos = nm.mag_pos_m * c.mag_pos_sigma_scale
         self.sig_axis = nm.mag_axis_rad * c.mag_axis_sigma_scale
         self._mag: dict[float, tuple[gtsam.noiseModel.Base, gtsam.noiseModel.Base]] = {}
         self._bridge: dict[float, gtsam.noiseModel.Base] = {}
+
+    def evo_noise(self, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+        """An EVO increment's noise model: ``base``, robust when ``robust_evo``."""
+        c = self.config
+        return _robust(c.robust, c.robust_k, base) if c.robust_evo else base
 
     def span(self, fr: _Frame) -> gtsam.BetweenFactorPose3 | None:
         """EVO's increment from the last trusted frame, X(a) -> X(b), across a tracking loss
