@@ -68,7 +68,7 @@ class DriftFactors:
         self.R_m, self.t_m, self.l = R_m, t_m, travel
         self.w = 1.0 / np.concatenate([np.repeat(sigma_r[:, None], 3, 1),
                                        np.repeat(sigma_t[:, None], 3, 1)], axis=1)  # (N, 6)
-        self.key: tuple[np.ndarray, np.ndarray] | None = None
+        self.key: np.ndarray | None = None  # (N, 6) both poses' translations, as evaluated
         self.e: np.ndarray | None = None
         self.J: np.ndarray | None = None  # (N, 6, 15): [X(a), X(b), B(block)]
         self.evaluations = 0
@@ -78,24 +78,19 @@ class DriftFactors:
            jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """Factor ``j``'s whitened error (and Jacobian) at poses ``pa``, ``pb``, evaluating
         every factor at ``values`` first when the cache was computed elsewhere."""
-        key = self.key
         ta, tb = pa.translation(), pb.translation()
         # keyed on both poses' translations, bit for bit, as the magnetic factors are (a
         # Levenberg-Marquardt step that moves the bias alone is not one a dense solve makes)
-        if key is None or (jacobian and self.J is None):
-            stale = True
-        else:
-            k = key[0][j]
-            stale = (ta[0] != k[0] or ta[1] != k[1] or ta[2] != k[2] or tb[0] != k[3]
-                     or tb[1] != k[4] or tb[2] != k[5])
-        if stale:
-            # with the Jacobian even for an error alone: Levenberg-Marquardt linearizes at
-            # the poses whose error it accepted, and one model pass then serves both
-            self._evaluate(values, True)
-        assert self.e is not None
-        return self.e[j], (self.J[j] if jacobian and self.J is not None else None)
+        k = None if self.key is None else self.key[j]
+        if (k is None or ta[0] != k[0] or ta[1] != k[1] or ta[2] != k[2] or tb[0] != k[3]
+                or tb[1] != k[4] or tb[2] != k[5]):
+            self._evaluate(values)
+        assert self.e is not None and self.J is not None
+        return self.e[j], (self.J[j] if jacobian else None)
 
-    def _evaluate(self, values: gtsam.Values, jacobian: bool) -> None:
+    def _evaluate(self, values: gtsam.Values) -> None:
+        """Every factor's error and Jacobian at ``values`` (the Jacobian even for an error
+        alone: Levenberg-Marquardt linearizes where it accepted the error)."""
         t0 = time.perf_counter()
         poses = gtsam.utilities.extractPose3(values)
         biases = gtsam.utilities.extractVectors(values, "b").reshape(-1, 3)
@@ -110,20 +105,16 @@ class DriftFactors:
         et = self.t_m - q - self.l[:, None] * beta
         r = np.concatenate([er, et], axis=1)
         self.e = r * self.w
-        self.J = None
-        if jacobian:
-            n = len(fb)
-            Jinv = np.eye(3)[None] + 0.5 * _skew(er)
-            J = np.zeros((n, 6, 15))
-            J[:, :3, 0:3] = Jinv @ np.swapaxes(self.R_m, 1, 2)
-            J[:, :3, 6:9] = -Jinv @ np.swapaxes(Q, 1, 2)
-            J[:, 3:, 0:3] = -_skew(q)
-            J[:, 3:, 3:6] = np.eye(3)[None]
-            J[:, 3:, 9:12] = -np.swapaxes(Ra, 1, 2) @ Rb
-            J[:, 3:, 12:15] = -self.l[:, None, None] * np.eye(3)[None]
-            self.J = J * self.w[:, :, None]
-        key_p = np.concatenate([pa, pb], axis=1)
-        self.key = (key_p, beta)
+        Jinv = np.eye(3)[None] + 0.5 * _skew(er)
+        J = np.zeros((len(fb), 6, 15))
+        J[:, :3, 0:3] = Jinv @ np.swapaxes(self.R_m, 1, 2)
+        J[:, :3, 6:9] = -Jinv @ np.swapaxes(Q, 1, 2)
+        J[:, 3:, 0:3] = -_skew(q)
+        J[:, 3:, 3:6] = np.eye(3)[None]
+        J[:, 3:, 9:12] = -np.swapaxes(Ra, 1, 2) @ Rb
+        J[:, 3:, 12:15] = -self.l[:, None, None] * np.eye(3)[None]
+        self.J = J * self.w[:, :, None]
+        self.key = np.concatenate([pa, pb], axis=1)
         self.evaluations += 1
         self.seconds += time.perf_counter() - t0
 

@@ -51,7 +51,7 @@ from ..common import prepare
 from ..graph.batch import _odometry_factors
 from ..graph.config import GraphConfig, MagAssociation
 from ..graph.consistency import consistent_frames
-from ..graph.factors import _diag6, _Factors, _pose3, _poses_from_values, _robust
+from ..graph.factors import _diag6, _Factors, _pose3, _poses_from_values
 from ..graph.fuser import _trajectory
 from ..graph.inputs import _first, graph_inputs, with_clock_verdicts
 from .drift import DriftFactors, drift_factors
@@ -196,9 +196,16 @@ class _Batch:
             self.L_special[i][np.ix_(u, u)] = _inverse_factor(model.R_z[np.ix_(u, u)])
         self.R: np.ndarray | None = None  # (K, 3, 3) the poses the cache was computed at
         self.p: np.ndarray | None = None
-        self.Jg: np.ndarray | None = None  # (K, 64, 3) d e / d background
         self.e: np.ndarray | None = None  # (K, 64) whitened residuals
         self.J: np.ndarray | None = None  # (K, 64, 6) in gtsam's Pose3 tangent
+        #: (K, 64, 3) d e / d background: the residual is linear in it, so a constant
+        self.Jg: np.ndarray | None = None
+        if background is not None:
+            Gu = np.where(used[:, :, None], background[None], 0.0)
+            Jg = np.broadcast_to(self.L_full @ background, Gu.shape).copy()
+            if len(self.special):
+                Jg[self.special] = self.L_special @ Gu[self.special]
+            self.Jg = Jg * self.sqrt_w[:, None, None]
         self.evaluations = 0
         self.seconds = 0.0
 
@@ -212,24 +219,20 @@ class _Batch:
         # step that left a pose's translation exactly as it was and turned it, or moved the
         # background alone, is not a case a dense linear solve produces; the rotation's
         # conversion, or the background's look-up, would double the cost)
-        if (p is None or (jacobian and self.J is None) or t[0] != p[j, 0] or t[1] != p[j, 1]
-                or t[2] != p[j, 2]):
-            # with the Jacobian even for an error alone: Levenberg-Marquardt linearizes at
-            # the poses whose error it accepted, and one model pass then serves both
-            self._evaluate(values, True)
-        assert self.e is not None
-        return self.e[j], (self.J[j] if jacobian and self.J is not None else None)
+        if p is None or t[0] != p[j, 0] or t[1] != p[j, 1] or t[2] != p[j, 2]:
+            self._evaluate(values)
+        assert self.e is not None and self.J is not None
+        return self.e[j], (self.J[j] if jacobian else None)
 
-    def _evaluate(self, values: gtsam.Values, jacobian: bool) -> None:
+    def _evaluate(self, values: gtsam.Values) -> None:
+        """Every factor's residual and Jacobian at ``values``: the Jacobian even for an error
+        alone, since Levenberg-Marquardt linearizes at the poses whose error it accepted, and
+        one model pass then serves both."""
         t0 = time.perf_counter()
         a = gtsam.utilities.extractPose3(values)  # (N, 12): R row-major, t, in key order
         R = a[self.frames, :9].reshape(-1, 3, 3)
         p = a[self.frames, 9:12]
-        m = self.model
-        if jacobian:
-            h, H, _ = m.linearize(R, p, self.levers, self.axes)
-        else:
-            h, H = m.predict(R, p, self.levers, self.axes), None
+        h, H, _ = self.model.linearize(R, p, self.levers, self.axes)
         r = h - self.z
         if self.Gb is not None:
             r = r + self.Gb @ values.atVector(G(0))
@@ -239,21 +242,13 @@ class _Batch:
         if len(sp):
             e[sp] = (self.L_special @ r[sp][:, :, None])[:, :, 0]
         self.e = e * self.sqrt_w[:, None]
-        self.J = None
-        if H is not None:
-            H = np.where(self.used[:, :, None], H, 0.0)
-            # gtsam's Pose3 tangent (omega, v): T Exp(xi), dp_W = R v
-            Hg = np.concatenate([H[:, :, :3], H[:, :, 3:] @ R], axis=2)
-            J = self.L_full @ Hg
-            if len(sp):
-                J[sp] = self.L_special @ Hg[sp]
-            self.J = J * self.sqrt_w[:, None, None]
-            if self.Gb is not None and self.Jg is None:  # linear in the background: once
-                Gu = np.where(self.used[:, :, None], self.Gb[None], 0.0)
-                Jg = np.broadcast_to(self.L_full @ self.Gb, Gu.shape).copy()
-                if len(sp):
-                    Jg[sp] = self.L_special @ Gu[sp]
-                self.Jg = Jg * self.sqrt_w[:, None, None]
+        H = np.where(self.used[:, :, None], H, 0.0)
+        # gtsam's Pose3 tangent (omega, v): T Exp(xi), dp_W = R v
+        Hg = np.concatenate([H[:, :, :3], H[:, :, 3:] @ R], axis=2)
+        J = self.L_full @ Hg
+        if len(sp):
+            J[sp] = self.L_special @ Hg[sp]
+        self.J = J * self.sqrt_w[:, None, None]
         self.R, self.p = R, p
         self.evaluations += 1
         self.seconds += time.perf_counter() - t0
@@ -368,20 +363,16 @@ class GraphBatchTight(Fuser):
                 plain.append(fr.i)
                 continue
             if steps is not None and fr.inc_valid and fr.span is None:  # EVO's own increment
-                model = _diag6(steps[0][fr.i], steps[1][fr.i])
-                if cfg.robust_evo:  # as the pooled model is (_Factors.evo)
-                    model = _robust(cfg.robust, cfg.robust_k, model)
-                factor = gtsam.BetweenFactorPose3(X(fr.i - 1), X(fr.i),
-                                                  _pose3(fr.rotvec, fr.trans), model)
+                factor = gtsam.BetweenFactorPose3(
+                    X(fr.i - 1), X(fr.i), _pose3(fr.rotvec, fr.trans),
+                    f.evo_noise(_diag6(steps[0][fr.i], steps[1][fr.i])))
             graph.add(factor)
         drifts = None
-        if drift is not None and steps is not None:
-            unit = gtsam.noiseModel.Unit.Create(6)
+        if drift is not None:  # set only with the per-step sigmas
+            assert steps is not None
             drifts = drift_factors(graph, values, inp, np.array(plain, dtype=np.int64),
                                    steps[0], steps[1], drift, recording.meta.camera,
-                                   cfg.drift_block,
-                                   _robust(cfg.robust, cfg.robust_k, unit) if cfg.robust_evo
-                                   else unit)
+                                   cfg.drift_block, f.evo_noise(gtsam.noiseModel.Unit.Create(6)))
         fcfg = self.config.filter
         scale = fcfg.hall_noise_scale if cfg.hall_noise_scale is None else cfg.hall_noise_scale
         shared_bg = cfg.background_unknown
@@ -458,8 +449,8 @@ class GraphBatchTight(Fuser):
             "n_evo_spikes": len(tg.spikes), "clock_tests_weighed": weighed,
             "background_T": (result.atVector(G(0)).tolist() if result.exists(G(0))
                              else None),
-            "evo_step_noise": (None if self._evo_sigmas(recording, tg.inputs) is None
-                               else self.evo_noise.to_dict()),
+            "evo_step_noise": (self.evo_noise.to_dict() if self.evo_noise is not None
+                               and cfg.evo_step_noise else None),
             "clock_verdicts_reversed": reversed_,
             "n_mag_unusable": int((~tg.keep).sum()),
             "hall_sensors_dropped": int((~tg.used[tg.keep]).sum()),
