@@ -124,14 +124,21 @@ def _fit_component(e: np.ndarray, step: np.ndarray, trim_sigma: float, max_round
                      float(1.0 - keep.mean()) if n else 0.0)
 
 
+Errors = Sequence[tuple[str, Pose, Pose]]  #: what :func:`increment_errors` yields, kept
+
+
 def fit_evo_step_noise(recordings: Sequence[Recording], T_BC: Mapping[str, Pose],
                        scale: Mapping[str, float], *, trim_sigma: float = 5.0,
-                       min_steps: int = 200, max_rounds: int = 6) -> EvoStepNoise:
+                       min_steps: int = 200, max_rounds: int = 6,
+                       errors: Errors | None = None) -> EvoStepNoise:
     """The module's fit on training ``recordings`` (ground truth at the camera frames) through
-    the hand-eye ``T_BC`` and EVO ``scale`` of each camera. Raises ``ValueError`` when no
-    recording has a tracked step."""
+    the hand-eye ``T_BC`` and EVO ``scale`` of each camera (``errors``: their
+    :func:`increment_errors`, when already computed). Raises ``ValueError`` when no recording
+    has a tracked step."""
     by_cam: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]] = {}
-    for cam, err, meas in increment_errors(recordings, T_BC, scale):
+    if errors is None:
+        errors = list(increment_errors(recordings, T_BC, scale))
+    for cam, err, meas in errors:
         by_cam.setdefault(cam, []).append((err.rotation.as_rotvec(), err.translation,
                                            np.linalg.norm(meas.rotation.as_rotvec(), axis=1),
                                            np.linalg.norm(meas.translation, axis=1)))
@@ -246,16 +253,20 @@ def _drift_component(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]], win
 
 def fit_evo_drift(recordings: Sequence[Recording], T_BC: Mapping[str, Pose],
                   scale: Mapping[str, float], steps: EvoStepNoise, *, depth_m: float = 0.03,
-                  window: int = 100, trim_sigma: float = 5.0, min_windows: int = 4) -> EvoDrift:
+                  window: int = 100, trim_sigma: float = 5.0, min_windows: int = 4,
+                  errors: Errors | None = None) -> EvoDrift:
     """EVO's translation drift per camera from the per-frame residuals against the ground
     truth (those of :func:`fit_evo_step_noise`, whose fit ``steps`` gives each step's noise):
     in windows of ``window`` tracked steps, the bias per metre of travel by least squares;
     over the windows, its spread and its walk by moments (:func:`_drift_component`). Steps
     whose residual lies beyond ``trim_sigma`` of the step noise (wrong matches) are left out.
     ``depth_m``: the distance to the wall that turns a rotation into image travel (30 mm: an
-    insufflated stomach's wall lies 20-40 mm from the capsule)."""
+    insufflated stomach's wall lies 20-40 mm from the capsule). ``errors``: as for
+    :func:`fit_evo_step_noise`."""
     by_cam: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
-    for cam, err, meas in increment_errors(recordings, T_BC, scale):
+    if errors is None:
+        errors = list(increment_errors(recordings, T_BC, scale))
+    for cam, err, meas in errors:
         rv, tr = meas.rotation.as_rotvec(), meas.translation
         sr, st = steps.sigmas(cam, rv, tr)
         er, et = err.rotation.as_rotvec(), err.translation

@@ -46,6 +46,7 @@ from fusionlab.options import config_from
 from fusionlab.types import Recording
 
 from ..calibration.evo_steps import EvoDrift, EvoStepNoise, fit_evo_drift, fit_evo_step_noise
+from ..calibration.hand_eye import increment_errors
 from ..calibration.types import Calibration
 from ..common import prepare
 from ..graph.batch import _odometry_factors
@@ -303,10 +304,14 @@ class GraphBatchTight(Fuser):
         cfg = self.config
         if not (cfg.evo_step_noise and self.calibrated and calib is not None):
             return
+        # EVO's per-frame residuals against the ground truth, once for both fits
+        errors = list(increment_errors(train, calib.T_BC, calib.evo_scale))
         if not self._evo_injected[0]:
-            self.evo_noise = fit_evo_step_noise(train, calib.T_BC, calib.evo_scale)
+            self.evo_noise = fit_evo_step_noise(train, calib.T_BC, calib.evo_scale,
+                                                errors=errors)
         if cfg.evo_drift and not self._evo_injected[1] and self.evo_noise is not None:
-            self.evo_drift = fit_evo_drift(train, calib.T_BC, calib.evo_scale, self.evo_noise)
+            self.evo_drift = fit_evo_drift(train, calib.T_BC, calib.evo_scale, self.evo_noise,
+                                           errors=errors)
 
     def build(self, recording: Recording, initial_pose: Pose | None, *,
               flip: Collection[int] = (), prior: TightGraph | None = None,

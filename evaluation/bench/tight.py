@@ -83,7 +83,6 @@ def bench_tight(recording: Any = None, *, quick: bool = False, repeats: int = 3
     """Seconds, frames/s and the graph's parts for the four fusers on one recording."""
     import gtsam
 
-    from baselines.calibration.evo_steps import fit_evo_drift, fit_evo_step_noise
     from baselines.calibration.types import Calibration
     from baselines.filters import EKF
     from baselines.graph import GraphBatch
@@ -92,8 +91,6 @@ def bench_tight(recording: Any = None, *, quick: bool = False, repeats: int = 3
     rec = recording if recording is not None else bench_recording(quick, include_hall=True)
     calib = Calibration.from_truth([rec])
     array = truth_array()
-    steps = fit_evo_step_noise([rec], calib.T_BC, calib.evo_scale)
-    drift = fit_evo_drift([rec], calib.T_BC, calib.evo_scale, steps)
     t0 = rec.gt.poses[0]
     test = rec.stripped()
     n = len(rec)
@@ -101,8 +98,8 @@ def bench_tight(recording: Any = None, *, quick: bool = False, repeats: int = 3
     fusers = {"ekf": EKF(calibration=calib),
               "ekf-tight": EKFTight(calibration=calib, array=array),
               "graph-batch": GraphBatch(calibration=calib),
-              "graph-batch-tight": GraphBatchTight(calibration=calib, array=array,
-                                                   evo_noise=steps, evo_drift=drift)}
+              # its EVO models fitted on the recording (fit() on injected calibrations)
+              "graph-batch-tight": GraphBatchTight(calibration=calib, array=array).fit([rec])}
     for name, f in fusers.items():
         wall, cpu, est = _best(lambda f=f: f.estimate(test, initial_pose=t0), repeats)
         out[name] = {"seconds": wall, "cpu_seconds": cpu, "frames_per_s": n / wall,
