@@ -263,6 +263,13 @@ def test_a_stuck_sensor_is_masked_alike_in_the_batch_and_the_stream() -> None:
     want[16:18, 4] = True
     np.testing.assert_array_equal(got, want)
     assert not stuck_sensors(v, 0).any()
+    # with hindsight (the graph's), each run whole: from its first reading
+    whole = np.zeros(v.shape, bool)
+    whole[10:30, 1] = True
+    whole[12:18, 4] = True
+    np.testing.assert_array_equal(stuck_sensors(v, 5, hindsight=True), whole)
+    np.testing.assert_array_equal(stuck_sensors(v[:13], 5, hindsight=True)[:, 4], False)
+    assert not stuck_sensors(v, 0, hindsight=True).any()
     rows = []
     last, n = None, None
     for z in v:  # the stream's, as TightStream keeps it

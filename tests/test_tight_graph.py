@@ -208,7 +208,7 @@ def test_the_graph_weighs_each_clock_verdict_and_reverses_a_wrong_one(smoke: Dat
     """A 0.5 s magnetic clock jump on a smoke part, which the guard finds: the graph weighs the
     verdict and keeps it; handed the reversed (wrong) verdict, it stays far off with
     ``clock_hypotheses = 0`` and with the default weighs both, reverses it back and ends
-    where the right verdict does."""
+    where the right verdict does (to the solver's tolerance: its start differs)."""
     from baselines.common import MagGuard
     from evaluation import faults as F
     from evaluation.scoring import frame_errors
@@ -238,8 +238,10 @@ def test_the_graph_weighs_each_clock_verdict_and_reverses_a_wrong_one(smoke: Dat
     assert wrong.info["clock_tests_weighed"] == 0
     assert mended.info["clock_verdicts_reversed"] == 1
     assert e_wrong > 5.0 * e_right
-    assert e_mended == pytest.approx(e_right, rel=1e-6)
-    assert mended.info["final_error"] == pytest.approx(right.info["final_error"], rel=1e-6)
+    # to Levenberg-Marquardt's tolerance: the loose smoother's start took the wrong verdict
+    # (measured 0.27666 against 0.27627 mm, final errors 4e-6 apart)
+    assert e_mended == pytest.approx(e_right, rel=5e-3)
+    assert mended.info["final_error"] == pytest.approx(right.info["final_error"], rel=1e-5)
 
 
 def test_the_span_across_a_found_spike_is_evos_own_increment(truth_graph) -> None:
@@ -301,3 +303,66 @@ def test_the_graph_estimates_the_recordings_background_field(truth_graph) -> Non
     np.testing.assert_allclose(dg, added, rtol=0, atol=0.15e-6)
     d = moved.trajectory.positions_m - clean.trajectory.positions_m
     assert float(np.sqrt(np.mean(np.sum(d ** 2, axis=1)))) < 20e-6
+
+
+# --- the start and the screen at the solution ---------------------------------------------------
+def test_either_start_reaches_the_same_minimum(truth_graph) -> None:
+    """The loose smoother's start (``graph-batch``, a millimetre off) and the tight filter's
+    (``ekf-tight``) end at the same minimum of the same graph: the final errors agree to
+    1e-5 and the trajectories to a few micrometres, the loose start's cheaper."""
+    rec, fuser, _ = truth_graph
+    out = {}
+    for start in ("graph-batch", "ekf-tight"):
+        f = GraphBatchTight({"start": start}, calibration=fuser.calibration, array=fuser.array)
+        out[start] = f.estimate(rec.stripped(), initial_pose=rec.gt.poses[0])
+        assert out[start].info["start"] == start
+        s = f._start(rec.stripped(), rec.gt.poses[0]).trajectory.positions_m
+        out[start + " start"] = float(np.sqrt(np.mean(np.sum((s - rec.gt.positions_m) ** 2,
+                                                             axis=1))))
+    a, b = out["graph-batch"], out["ekf-tight"]
+    assert a.info["final_error"] == pytest.approx(b.info["final_error"], rel=1e-5)
+    # a worse start: measured 1.12 against 0.26 mm RMS
+    assert out["graph-batch start"] > 2.0 * out["ekf-tight start"]
+    d = a.trajectory.positions_m - b.trajectory.positions_m
+    assert float(np.sqrt(np.mean(np.sum(d ** 2, axis=1)))) < 5e-6
+    assert a.info["seconds_filter"] < b.info["seconds_filter"]
+
+
+def test_the_readings_are_screened_again_at_the_solution(truth_graph, monkeypatch) -> None:
+    """Two sensors read 40 uT too much over frames 100-200, and the graph starts 20 mm off
+    there: the start's screen, most readings beyond 5 sigma at that start, drops the wrong
+    ones, and the graph solved on them ends 0.38 mm RMS off. Screened again at its solution
+    (``rescreen``), exactly the two bad sensors' readings are dropped and the graph, solved
+    again, ends where the clean recording's does (measured 0.2157 against 0.2169 mm)."""
+    rec, fuser, _ = truth_graph
+    hall = rec.streams["hall"]
+    z = np.array(hall.values, dtype=np.float64)
+    rows = (hall.t > rec.evo.t[100]) & (hall.t <= rec.evo.t[200])
+    z[np.ix_(rows, [10, 45])] += 40e-6
+    bad = dataclasses.replace(rec, streams={**rec.streams, "hall": hall.with_(values=z)})
+    t0 = rec.gt.poses[0]
+    kw = {"calibration": fuser.calibration, "array": fuser.array}
+    clean = GraphBatchTight(**kw).estimate(rec.stripped(), initial_pose=t0)
+    start = GraphBatchTight._start
+
+    def far_start(self, recording, initial_pose):
+        est = start(self, recording, initial_pose)
+        p = np.array(est.trajectory.positions_m)
+        p[100:201, 0] += 0.02
+        return dataclasses.replace(est, trajectory=dataclasses.replace(est.trajectory,
+                                                                       positions_m=p))
+
+    monkeypatch.setattr(GraphBatchTight, "_start", far_start)
+
+    def rms(est) -> float:
+        e = est.trajectory.positions_m - rec.gt.positions_m
+        return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+
+    screened = GraphBatchTight(**kw).estimate(bad.stripped(), initial_pose=t0)
+    once = GraphBatchTight({"rescreen": 0}, **kw).estimate(bad.stripped(), initial_pose=t0)
+    assert clean.info["rescreens"] == 0 and once.info["rescreens"] == 0
+    assert screened.info["rescreens"] >= 1
+    assert screened.info["hall_sensors_dropped"] == 2 * int(rows.sum())
+    assert once.info["hall_sensors_dropped"] > screened.info["hall_sensors_dropped"]
+    assert rms(screened) < 1.05 * rms(clean)
+    assert rms(once) > 1.4 * rms(clean)

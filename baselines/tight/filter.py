@@ -356,10 +356,12 @@ class _TightEngine(_Engine):
 
 
 # --- the readings as data ------------------------------------------------------------------
-def stuck_sensors(values: np.ndarray, run: int) -> np.ndarray:
+def stuck_sensors(values: np.ndarray, run: int, hindsight: bool = False) -> np.ndarray:
     """(n, K) which readings of consecutive rows ``values`` (n, K) belong to a run of at least
     ``run`` bit-identical readings of their sensor, from the reading that completes the run on
-    (causal: a reading is judged by itself and the rows before it); ``run`` 0: none."""
+    (causal: a reading is judged by itself and the rows before it), or with ``hindsight``
+    the whole run, its first ``run - 1`` readings too (a smoother's: the sensor was stuck
+    from the run's first reading); ``run`` 0: none."""
     v = np.asarray(values)
     n = len(v)
     out = np.zeros(v.shape, dtype=bool)
@@ -367,10 +369,16 @@ def stuck_sensors(values: np.ndarray, run: int) -> np.ndarray:
         return out
     same = np.zeros(v.shape, dtype=bool)
     same[1:] = v[1:] == v[:-1]  # NaN is never equal: no run
-    # run length of identical readings ending at each row (1 for a change)
-    idx = np.where(~same, np.arange(n)[:, None], 0)
-    start = np.maximum.accumulate(idx, axis=0)
-    return np.arange(n)[:, None] - start + 1 >= run
+    rows = np.arange(n)[:, None]
+    # the first row of the run of identical readings each row is in
+    start = np.maximum.accumulate(np.where(~same, rows, 0), axis=0)
+    if not hindsight:
+        return rows - start + 1 >= run
+    # and its last row: where the next row starts another run
+    ends = np.ones(v.shape, dtype=bool)
+    ends[:-1] = ~same[1:]
+    end = np.minimum.accumulate(np.where(ends, rows, n - 1)[::-1], axis=0)[::-1]
+    return end - start + 1 >= run
 
 
 def stuck_row(last: np.ndarray | None, count: np.ndarray | None, z: np.ndarray, run: int
@@ -385,13 +393,14 @@ def stuck_row(last: np.ndarray | None, count: np.ndarray | None, z: np.ndarray, 
     return z.copy(), count, stuck
 
 
-def hall_usable(recording: Recording, stuck_run: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def hall_usable(recording: Recording, stuck_run: int = 0, hindsight: bool = False
+                ) -> tuple[np.ndarray, np.ndarray]:
     """``(values, usable)`` of a recording's ``hall`` stream aligned with its ``mag`` samples:
     usable where the reading row is valid, finite and not a bit-identical repeat of the row
     before it (a frozen output); in ``values`` (a copy) the readings of a stuck sensor
-    (:func:`stuck_sensors` with ``stuck_run``, over the valid rows) are NaN, for the
-    bad-sensor screen. A :class:`MethodError` without the stream, or when its clock is not
-    ``mag``'s (docs/conventions.md, "Streams of a recording")."""
+    (:func:`stuck_sensors` with ``stuck_run`` and ``hindsight``, over the valid rows) are NaN,
+    for the bad-sensor screen. A :class:`MethodError` without the stream, or when its clock is
+    not ``mag``'s (docs/conventions.md, "Streams of a recording")."""
     hall = recording.streams.get("hall")
     if hall is None:
         raise MethodError("the tightly coupled fusers need the raw Hall readings ('hall')",
@@ -406,7 +415,7 @@ def hall_usable(recording: Recording, stuck_run: int = 0) -> tuple[np.ndarray, n
     if len(v) > 1:
         ok[1:] &= ~np.all(v[1:] == v[:-1], axis=1)
     rows = np.flatnonzero(valid)
-    stuck = stuck_sensors(v[rows], stuck_run)
+    stuck = stuck_sensors(v[rows], stuck_run, hindsight)
     v[rows] = np.where(stuck, np.nan, v[rows])
     return v, ok
 

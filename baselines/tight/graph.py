@@ -37,7 +37,7 @@ from typing import Any
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import G, X
+from gtsam.symbol_shorthand import B, G, X
 from scipy.stats import chi2
 
 from fusionlab.fuser import Estimate, Fuser
@@ -63,6 +63,8 @@ __all__ = ["GraphTightConfig", "GraphBatchTight", "TightGraph", "evo_spikes"]
 
 #: Levenberg-Marquardt's damping: start, and the largest before giving up on a step
 _LAMBDA0, _LAMBDA_MAX = 1e-5, 1e5
+#: what :attr:`GraphTightConfig.start` may name
+_STARTS = ("graph-batch", "ekf-tight")
 
 
 @dataclass(frozen=True)
@@ -138,6 +140,17 @@ class GraphTightConfig(GraphConfig):
     #: 1.015x, 0.882 / 1.450 / 0.888x shared
     background_unknown: bool = True
     background_sd_T: float = 1.0e-5
+    #: where Levenberg-Marquardt starts: ``"graph-batch"``, the loose smoother on the 5-DoF
+    #: solutions with this graph's options (its :class:`GraphConfig` fields) and calibration,
+    #: or ``"ekf-tight"``, the tight filter (``filter``'s options). The tight graph's minimum
+    #: is the same from either (the bench recording: the final errors 175 825.8 and 175 826.8
+    #: after 3 and 4 iterations); the loose start costs 0.7 s where the filter's costs 2.8 s
+    start: str = "graph-batch"
+    #: the bad-sensor screen taken again at the solution (the readings predicted with its
+    #: background) and the graph solved again from it, at most this many times, until the
+    #: screen keeps what it kept: a start's screen judges every reading by a pose that may be
+    #: a millimetre off (the loose start's), the solution's by one EVO and the readings agree on
+    rescreen: int = 2
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -154,6 +167,13 @@ class GraphTightConfig(GraphConfig):
             raise ConfigError("GraphTightConfig: clock_hypotheses >= 0 and clock_llr_margin "
                               f"finite and >= 0, got {self.clock_hypotheses!r}, "
                               f"{self.clock_llr_margin!r}")
+        if self.start not in _STARTS or not (isinstance(self.rescreen, int)
+                                             and self.rescreen >= 0):
+            from fusionlab.errors import ConfigError
+
+            raise ConfigError(f"GraphTightConfig: start one of {', '.join(_STARTS)} and "
+                              f"rescreen an integer >= 0, got {self.start!r}, "
+                              f"{self.rescreen!r}")
         if not (isinstance(self.drift_block, int) and self.drift_block >= 1
                 and math.isfinite(self.background_sd_T) and self.background_sd_T > 0):
             from fusionlab.errors import ConfigError
@@ -315,13 +335,17 @@ class GraphBatchTight(Fuser):
 
     def build(self, recording: Recording, initial_pose: Pose | None, *,
               flip: Collection[int] = (), prior: TightGraph | None = None,
-              same_readings: bool = False) -> TightGraph:
-        """The graph of a (stripped) recording and its start: the ``ekf-tight`` estimate, the
-        odometry factors of ``graph-batch``, one custom factor per magnetic sample. ``flip``:
-        the guard's clock tests (by index) whose final verdict is taken reversed; ``prior``: a
-        graph of the same recording whose start, EVO spikes, readings and pass over the frames
-        (:func:`~baselines.graph.inputs.with_clock_verdicts`) this one reuses, and with
-        ``same_readings`` the readings each of its samples kept (for errors to compare)."""
+              same_readings: bool = False, at: gtsam.Values | None = None,
+              used: np.ndarray | None = None) -> TightGraph:
+        """The graph of a (stripped) recording and its start (:attr:`GraphTightConfig.start`),
+        the odometry factors of ``graph-batch``, one custom factor per magnetic sample.
+        ``flip``: the guard's clock tests (by index) whose final verdict is taken reversed;
+        ``prior``: a graph of the same recording whose start, EVO spikes, readings and pass
+        over the frames (:func:`~baselines.graph.inputs.with_clock_verdicts`) this one reuses,
+        and with ``same_readings`` the readings each of its samples kept (for errors to
+        compare); ``at``: a solution of ``prior`` (its clock verdicts) the graph starts from
+        and screens the readings at, in place of the start; ``used``: that screen, when it
+        was taken already (:func:`_screen_at`)."""
         t0 = time.perf_counter()
         cfg = self.config
         if prior is not None:
@@ -332,20 +356,26 @@ class GraphBatchTight(Fuser):
                 recording, spikes = evo_spikes(recording,
                                                *cfg.evo_sigmas(self.calibration.noise),
                                                cfg.spike_sigma)
-            start = self._filter._estimate(recording, initial_pose)
-        t_filter = time.perf_counter() - t0
+            start = self._start(recording, initial_pose)
+        t_filter = time.perf_counter() - t0 if prior is None else prior.seconds_filter
         calib = self.calibration
         array = self.array
         assert calib is not None and array is not None
         if cfg.smoother_bridge_speed_m_s is not None:
             cfg = dataclasses.replace(cfg, bridge_speed_m_s=cfg.smoother_bridge_speed_m_s)
         calib = calib.with_(p_BM_m=array.p_BM_m, m_B=array.m_B)
-        if prior is not None:  # the same pass over the frames, other clock verdicts
+        if at is not None:
+            assert prior is not None
+            values_z, inp = prior.readings, prior.inputs
+        elif prior is not None:  # the same pass over the frames, other clock verdicts
             values_z = prior.readings
             inp = with_clock_verdicts(prior.inputs, flip)
         else:
             prep = prepare(recording, calib)
-            values_z, usable = hall_usable(recording, self.config.filter.stuck_sensor_run)
+            # a stuck sensor's whole run masked, its first readings too: the graph has
+            # hindsight
+            values_z, usable = hall_usable(recording, self.config.filter.stuck_sensor_run,
+                                           hindsight=True)
             prep = dataclasses.replace(prep, mag=dataclasses.replace(
                 prep.mag, valid=prep.mag.valid & usable))
             inp = graph_inputs(prep, cfg, hindsight=True, flip=flip)
@@ -356,8 +386,11 @@ class GraphBatchTight(Fuser):
         values = gtsam.Values()
         graph.add(f.prior(initial_pose, _first(inp))[0])
         n = len(inp)
-        R0 = start.trajectory.rotations.as_matrix()
-        p0 = np.asarray(start.trajectory.positions_m)
+        if at is None:
+            R0 = start.trajectory.rotations.as_matrix()
+            p0 = np.asarray(start.trajectory.positions_m)
+        else:
+            R0, p0 = _poses_from_values(at, n)
         for i in range(n):
             values.insert(X(i), gtsam.Pose3(gtsam.Rot3(R0[i]), p0[i]))
         steps = self._evo_sigmas(recording, inp)
@@ -378,14 +411,19 @@ class GraphBatchTight(Fuser):
             drifts = drift_factors(graph, values, inp, np.array(plain, dtype=np.int64),
                                    steps[0], steps[1], drift, recording.meta.camera,
                                    cfg.drift_block, f.evo_noise(gtsam.noiseModel.Unit.Create(6)))
+            if at is not None:  # the biases where the solution has them
+                for j in range(-(-n // cfg.drift_block)):
+                    if at.exists(B(j)):
+                        values.update(B(j), at.atVector(B(j)))
         fcfg = self.config.filter
         scale = fcfg.hall_noise_scale if cfg.hall_noise_scale is None else cfg.hall_noise_scale
         shared_bg = cfg.background_unknown
         model = HallModel((array.without_background() if shared_bg else array)
                           .with_(magnet=_magnet(fcfg)), scale)
         z = values_z[inp.mag_index] if len(inp.mag_index) else np.zeros((0, array.n_sensors))
-        used = _screen(model, fcfg, R0[inp.mag_frame], p0[inp.mag_frame], inp.lever_B,
-                       inp.axis_B, z)
+        if used is None:
+            used = _screen_at(model, fcfg, inp, z, R0, p0,
+                              array.vectors_W if shared_bg else None, at)
         if prior is not None and same_readings:  # the prior's readings: comparable errors
             used = _same_readings(used, inp.mag_index, prior.used, prior.inputs.mag_index)
         keep = used.sum(axis=1) >= fcfg.min_sensors
@@ -393,7 +431,8 @@ class GraphBatchTight(Fuser):
                        z[keep], used[keep], inp.weight[keep],
                        array.vectors_W if shared_bg else None)
         if shared_bg:
-            values.insert(G(0), np.zeros(3))
+            values.insert(G(0), at.atVector(G(0)) if at is not None and at.exists(G(0))
+                          else np.zeros(3))
             graph.add(gtsam.PriorFactorVector(G(0), np.zeros(3), gtsam.noiseModel.Isotropic
                                               .Sigma(3, cfg.background_sd_T)))
         k = array.n_sensors
@@ -407,6 +446,18 @@ class GraphBatchTight(Fuser):
         return TightGraph(graph, values, batch, factors, inp, calib, start, keep, used,
                           t_filter, spikes, recording, tuple(sorted(flip)), values_z, drifts)
 
+    def _start(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
+        """The estimate the graph starts from (:attr:`GraphTightConfig.start`)."""
+        if self.config.start == "ekf-tight":
+            return self._filter._estimate(recording, initial_pose)
+        from ..graph import GraphBatch
+
+        calib, array = self.calibration, self.array
+        assert calib is not None and array is not None
+        loose = {f.name: getattr(self.config, f.name) for f in dataclasses.fields(GraphConfig)}
+        return GraphBatch(loose, calibration=calib.with_(p_BM_m=array.p_BM_m, m_B=array.m_B)
+                          )._estimate(recording, initial_pose)
+
     def _evo_sigmas(self, recording: Recording, inp: Any
                     ) -> tuple[np.ndarray, np.ndarray] | None:
         """Per frame: the 1-sigma (rotation rad, translation m) of EVO's increment into it
@@ -417,13 +468,37 @@ class GraphBatchTight(Fuser):
         k = self.config.evo_sigma_scale
         return k * r, k * t
 
+    def _solve(self, tg: TightGraph, initial_pose: Pose | None
+               ) -> tuple[TightGraph, gtsam.Values, int, float, float, int]:
+        """``tg`` solved, its readings screened again at the solution and solved again from it
+        while the screen changes (at most ``rescreen`` times): ``(the graph solved last, its
+        solution, iterations, the first initial error, the last final error, rescreens)``."""
+        cfg = self.config
+        lm = (len(tg.inputs), int(cfg.lm_max_iterations), float(cfg.lm_relative_tol))
+        result, iterations, initial_error, final_error = _levenberg_marquardt(
+            tg.graph, tg.values, *lm)
+        screens = 0
+        inp = tg.inputs
+        for _ in range(cfg.rescreen):
+            R, p = _poses_from_values(result, len(inp))
+            used = _screen_at(tg.batch.model, self.config.filter, inp,
+                              tg.readings[inp.mag_index], R, p, tg.batch.Gb, result)
+            if np.array_equal(used, tg.used):
+                break
+            tg = self.build(tg.recording, initial_pose, flip=tg.flip, prior=tg, at=result,
+                            used=used)
+            result, it, _, final_error = _levenberg_marquardt(tg.graph, tg.values, *lm)
+            iterations += it
+            screens += 1
+        return tg, result, iterations, initial_error, final_error, screens
+
     def _estimate(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
         tg = self.build(recording, initial_pose)
         cfg = self.config
         n = len(tg.inputs)
         t1 = time.perf_counter()
-        result, iterations, initial_error, final_error = _levenberg_marquardt(
-            tg.graph, tg.values, n, int(cfg.lm_max_iterations), float(cfg.lm_relative_tol))
+        tg, result, iterations, initial_error, final_error, screens = self._solve(
+            tg, initial_pose)
         # each clock test weighed again by the whole graph: its verdict reversed, solved again,
         # kept where the readings and EVO together fit it better (a likelihood ratio)
         weighed = reversed_ = 0
@@ -440,9 +515,10 @@ class GraphBatchTight(Fuser):
             if _error_on(alt, r_alt, both) < _error_on(tg, result, both) - cfg.clock_llr_margin:
                 # the timing taken, with its own screen of the readings
                 tg = self.build(recording, initial_pose, flip=flip, prior=tg)
-                result, it_own, initial_error, final_error = _levenberg_marquardt(
-                    tg.graph, tg.values, *lm)
+                tg, result, it_own, initial_error, final_error, s_own = self._solve(
+                    tg, initial_pose)
                 iterations += it_own
+                screens += s_own
                 reversed_ += 1
         t_lm = time.perf_counter() - t1
         R, p = _poses_from_values(result, n)
@@ -452,6 +528,7 @@ class GraphBatchTight(Fuser):
         info.update({
             "calibrated": self.calibrated, "n_frames": n, "n_mag_factors": int(tg.keep.sum()),
             "n_evo_spikes": len(tg.spikes), "clock_tests_weighed": weighed,
+            "start": cfg.start, "rescreens": screens,
             "background_T": (result.atVector(G(0)).tolist() if result.exists(G(0))
                              else None),
             "evo_step_noise": (self.evo_noise.to_dict() if self.evo_noise is not None
@@ -659,14 +736,30 @@ def _factor(noise: gtsam.noiseModel.Base, batch: _Batch, j: int, frame: int,
     return gtsam.CustomFactor(noise, [key, kg], error_bg)
 
 
+def _screen_at(model: HallModel, cfg: TightConfig, inp: Any, z: np.ndarray, R: np.ndarray,
+               p: np.ndarray, vectors: np.ndarray | None, at: gtsam.Values | None
+               ) -> np.ndarray:
+    """:func:`_screen` of the graph's samples (``inp``, readings ``z``) at frame poses R, p,
+    the readings predicted with the background ``at`` has solved for (``vectors``: the
+    sensitivity vectors it reaches them through; None, or no ``at``: none)."""
+    bg = (vectors @ at.atVector(G(0)) if vectors is not None and at is not None
+          and at.exists(G(0)) else None)
+    return _screen(model, cfg, R[inp.mag_frame], p[inp.mag_frame], inp.lever_B, inp.axis_B,
+                   z, bg)
+
+
 def _screen(model: HallModel, cfg: TightConfig, R: np.ndarray, p: np.ndarray,
-            levers: np.ndarray, axes: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """(K, 64) the readings each factor keeps: the filter's bad-sensor screen at the start
-    (finite, not saturated, within ``sensor_gate_sigma`` of the prediction unless more than
-    ``max_bad_sensor_fraction`` are not), all at once."""
+            levers: np.ndarray, axes: np.ndarray, z: np.ndarray,
+            background: np.ndarray | None = None) -> np.ndarray:
+    """(K, 64) the readings each factor keeps: the filter's bad-sensor screen at poses R, p
+    (finite, not saturated, within ``sensor_gate_sigma`` of the prediction, plus the
+    readings' ``background`` (64,) where given, unless more than ``max_bad_sensor_fraction``
+    are not), all at once."""
     if not len(z):
         return np.zeros(z.shape, bool)
     h = model.predict(R, p, levers, axes)
+    if background is not None:
+        h = h + background
     with np.errstate(invalid="ignore"):
         ok = np.isfinite(z) & (np.abs(z) <= cfg.max_abs_reading_T)
         y = np.where(ok, z - h, 0.0)
