@@ -21,11 +21,13 @@ ARRAY_FAULTS = [n for n, f in F.FAULTS.items() if f.sensor == "hall" and not f.s
 
 #: Translation RMSE ratio (fault / clean, the four smoke test parts pooled) of the tight fusers
 #: with the bad-sensor screen (the array fit of ``_FIT``), measured; a regression may add
-#: MARGIN. Since the clocks are fitted on the readings (``TightConfig.clock_from_readings``) the
-#: clean error is 0.284 mm (ekf-tight) and 0.102 mm (graph-batch-tight with EVO's per-step
-#: noise and drift and the background as one unknown, session 15; 0.106 before them, 0.116
-#: before its tighter prior at the initial pose), and the faults' extra error weighs more: dead
-#: sensors 0.407 / 0.136 mm, gain drift 0.402 / 0.418 mm. The gain drift is the one the shared
+#: MARGIN. The clean error is 0.150 mm (ekf-tight with EVO's per-step process noise, session
+#: 16; 0.284 before it, with the clocks fitted on the readings) and 0.102 mm (graph-batch-tight
+#: with EVO's per-step noise and drift and the background as one unknown, session 15; 0.106
+#: before them, 0.116 before its tighter prior at the initial pose), and the faults' extra
+#: error weighs more: dead sensors 0.240 / 0.133 mm (0.407 / 0.136 before session 16), gain
+#: drift 0.347 / 0.416 mm (0.402 / 0.418): the filter's ratios rose because its clean error
+#: fell, each faulted error fell too. The gain drift is the one the shared
 #: background does worse under (0.341 mm, 3.28x, with EVO's models alone; 0.337 mm, 3.20x,
 #: before session 15): a drifting gain changes the readings along the background's patterns
 #: over time, which the per-sample projection followed and one constant field cannot (before
@@ -33,14 +35,14 @@ ARRAY_FAULTS = [n for n, f in F.FAULTS.items() if f.sensor == "hall" and not f.s
 #: onset more than half of the samples' 5-DoF solutions fail the solver's gate
 #: (test_array_faults_values) and the tight fusers drop a sample whose ``mag`` is invalid.
 MEASURED = {
-    ("ekf-tight", "hall-dead-sensors"): 1.44, ("ekf-tight", "hall-noisy-sensor"): 1.02,
-    ("ekf-tight", "hall-saturated-sensor"): 1.01, ("ekf-tight", "hall-nan-sensor"): 1.03,
-    ("ekf-tight", "hall-gain-drift"): 1.42,
-    ("graph-batch-tight", "hall-dead-sensors"): 1.33,
-    ("graph-batch-tight", "hall-noisy-sensor"): 1.05,
-    ("graph-batch-tight", "hall-saturated-sensor"): 1.02,
-    ("graph-batch-tight", "hall-nan-sensor"): 0.96,
-    ("graph-batch-tight", "hall-gain-drift"): 4.10,
+    ("ekf-tight", "hall-dead-sensors"): 1.61, ("ekf-tight", "hall-noisy-sensor"): 1.01,
+    ("ekf-tight", "hall-saturated-sensor"): 1.03, ("ekf-tight", "hall-nan-sensor"): 1.00,
+    ("ekf-tight", "hall-gain-drift"): 2.32,
+    ("graph-batch-tight", "hall-dead-sensors"): 1.30,
+    ("graph-batch-tight", "hall-noisy-sensor"): 1.06,
+    ("graph-batch-tight", "hall-saturated-sensor"): 1.01,
+    ("graph-batch-tight", "hall-nan-sensor"): 0.97,
+    ("graph-batch-tight", "hall-gain-drift"): 4.08,
 }
 MARGIN = 0.15
 _FIT = {"array_fit": ArrayFitConfig(max_samples=1500, rounds=2).to_dict()}
@@ -228,21 +230,23 @@ def test_tight_fusers_under_array_faults(smoke: Dataset, tight: EKFTight, graph,
 def test_the_bad_sensor_screen_helps_against_dead_sensors(smoke: Dataset, tight: EKFTight
                                                           ) -> None:
     """Three dead sensors (reading 0 T): the screen's two tests, the per-sensor innovation gate
-    (5 sigma) and the stuck-reading run (``stuck_sensor_run`` 5), keep the filter within 1.44x
-    of clean, each alone within 1.44x (the run) and 1.54x (the gate); with neither (a gate at
-    1e9 sigma, no run test) the dead readings pull it to 11.5x (measured)."""
+    (5 sigma) and the stuck-reading run (``stuck_sensor_run`` 5), keep the filter within 1.61x
+    of clean, each alone within 1.62x (the run) and 1.87x (the gate); with neither (a gate at
+    1e9 sigma, no run test) the dead readings pull it to 21.7x (measured; 1.44, 1.44, 1.54 and
+    11.5x before EVO's per-step noise halved the clean error)."""
     def variant(gate: float, run: int) -> EKFTight:
         cfg = dataclasses.replace(tight.config, sensor_gate_sigma=gate, stuck_sensor_run=run)
-        return EKFTight(cfg, calibration=tight.calibration, array=tight.array)
+        return EKFTight(cfg, calibration=tight.calibration, array=tight.array,
+                        evo_noise=tight.evo_noise)
 
     untreated = variant(1e9, 0)
     bad, parts = _faulted(smoke, "hall-dead-sensors")
     clean = _pooled_mm(tight, parts, parts)
     assert _pooled_mm(untreated, parts, parts) == pytest.approx(clean, rel=1e-9)
     treated, plain = _pooled_mm(tight, bad, parts), _pooled_mm(untreated, bad, parts)
-    assert treated < 1.6 * clean
-    assert _pooled_mm(variant(1e9, 5), bad, parts) < 1.6 * clean  # the run test alone
-    assert _pooled_mm(variant(5.0, 0), bad, parts) < 1.7 * clean  # the gate alone
+    assert treated < 1.75 * clean
+    assert _pooled_mm(variant(1e9, 5), bad, parts) < 1.75 * clean  # the run test alone
+    assert _pooled_mm(variant(5.0, 0), bad, parts) < 2.0 * clean  # the gate alone
     assert plain > 4.0 * clean and plain > 3.0 * treated
 
 

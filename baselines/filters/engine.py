@@ -29,7 +29,7 @@ from ..common import GuardConfig, MagGuard
 from ..measurement import MagSample, RawMag, compensate
 from .config import FilterConfig
 from .cores import FilterState, _Core
-from .motion import EvoSpan, Motion, MotionKind, MotionState, advance_motion
+from .motion import EvoSpan, Motion, MotionKind, MotionState, StepNoiseFn, advance_motion
 
 _I3 = np.eye(3)
 _POSE = (np.arange(6), np.arange(6))  #: the diagonal of the pose block of P
@@ -83,6 +83,8 @@ class _Engine:
         se = cfg.evo_noise_scale
         qr, qt = (se * nm.evo_rot_rad) ** 2, (se * nm.evo_trans_m) ** 2
         self.q_evo = np.array([qr, qr, qr, qt, qt, qt])
+        #: an accepted EVO increment's variances from its own step (None: ``q_evo`` per frame)
+        self.step_q: StepNoiseFn | None = None
         self.var_pos = (cfg.mag_pos_noise_scale * nm.mag_pos_m) ** 2
         self.var_axis = (cfg.mag_axis_noise_scale * nm.mag_axis_rad) ** 2
         self.gate = cfg.gate_threshold()
@@ -137,7 +139,7 @@ class _Engine:
         if delayed:
             mags = [m for m in mags if t - m[0] <= self.cfg.max_mag_lag_s]
         self.ms, motion = advance_motion(self.ms, t, R_VB, p_VB, self.cfg, self.q_evo,
-                                         new_map=new_map)
+                                         new_map=new_map, step_q=self.step_q)
         if motion.kind is not MotionKind.NONE:  # the dead-reckoned chain of the motions
             self._dr_p = self._dr_p + self._dr_R @ motion.dp
             self._dr_R = self._dr_R @ motion.dR

@@ -63,7 +63,8 @@ class KalmanFuser(CalibratedFuser):
     def filter_config(self) -> FilterConfig:
         return self.config
 
-    def _engine(self, initial_pose: Pose | None) -> _Engine:
+    def _engine(self, initial_pose: Pose | None, camera: str = "") -> _Engine:
+        """The engine of one recording (or stream) from ``camera``."""
         assert self.calibration is not None
         return _Engine(self._core_cls(self.config), self.config, self.calibration, initial_pose)
 
@@ -84,7 +85,7 @@ class KalmanFuser(CalibratedFuser):
         p_V = np.asarray(prep.evo.poses_V.translation)
         tracked = prep.evo.frame_valid
         batches = self._frame_batches(recording, prep)
-        eng = self._engine(initial_pose)
+        eng = self._engine(initial_pose, recording.meta.camera)
         max_var = self.config.max_valid_pos_sigma_m ** 2
         Rs, ps = np.tile(_I3, (n, 1, 1)), np.zeros((n, 3))
         covs = np.tile(_I6, (n, 1, 1))
@@ -127,8 +128,8 @@ class KalmanFuser(CalibratedFuser):
             camera = recording.meta.camera if camera is None else camera
             clock = clock_for(self.calibration, recording) if clock is None else clock
         _check_camera(self.calibration, camera or "", None)
-        return FilterStream(self._engine(initial_pose), self.calibration, camera=camera or "",
-                            clock=clock or ClockModel())
+        return FilterStream(self._engine(initial_pose, camera or ""), self.calibration,
+                            camera=camera or "", clock=clock or ClockModel())
 
 
 def _check_camera(calib: Calibration, camera: str, recording: str | None) -> None:

@@ -10,6 +10,7 @@ accepted one (baselines/filters/__init__.py describes the filter).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import Enum
 
@@ -20,7 +21,11 @@ from fusionlab.lie import so3_exp, so3_log
 from ..common import gap_continuous
 from .config import FilterConfig
 
-__all__ = ["MotionKind", "EvoSpan", "Motion", "MotionState", "advance_motion"]
+__all__ = ["MotionKind", "EvoSpan", "Motion", "MotionState", "StepNoiseFn", "advance_motion"]
+
+#: An EVO increment's process-noise variances (6,) from its rotation vector (3,), translation
+#: (3,) and the frames it spans
+StepNoiseFn = Callable[[np.ndarray, np.ndarray, int], np.ndarray]
 
 _I3 = np.eye(3)
 
@@ -104,12 +109,15 @@ def _velocity_motion(ms: MotionState, t: float, dt: float, cfg: FilterConfig) ->
 
 def advance_motion(ms: MotionState, t: float, R_VB: np.ndarray | None, p_VB: np.ndarray | None,
                    cfg: FilterConfig, q_evo: np.ndarray, *,
-                   new_map: bool = False) -> tuple[MotionState, Motion]:
+                   new_map: bool = False, step_q: StepNoiseFn | None = None
+                   ) -> tuple[MotionState, Motion]:
     """One camera frame through the EVO front-end: (new front-end state, motion to apply).
 
     ``R_VB, p_VB`` is the frame's body pose in V (None when EVO lost track); ``q_evo`` the
     per-frame EVO process-noise variances (6,); ``new_map``: EVO starts a new map at this frame
-    (after a loss; docs/conventions.md, "EVO maps"): a new segment with no bridge into it.
+    (after a loss; docs/conventions.md, "EVO maps"): a new segment with no bridge into it;
+    ``step_q``: an accepted increment's variances from the increment itself (its rotation
+    vector, translation and the frames it spans), in place of ``q_evo`` per frame.
     """
     i = ms.i
     tracked = R_VB is not None
@@ -175,10 +183,11 @@ def advance_motion(ms: MotionState, t: float, R_VB: np.ndarray | None, p_VB: np.
     vel = ms.vel + a * (rate_v - ms.vel)
     new = MotionState(t, i + 1, R_VB, p_VB, t, i, True, None, None, omega, vel, True, t, 0,
                       rate_w, rate_v)
+    q = q_evo * k if step_q is None else step_q(phi, dp, k)
     if ms.acc_R is None:
-        return new, Motion(dR, dp, phi, q_evo * k, MotionKind.EVO)
+        return new, Motion(dR, dp, phi, q, MotionKind.EVO)
     # after skipped frames: from the current state, acc^-1 dT (acc: what the velocity model did)
     mR = ms.acc_R.T @ dR
     mp = ms.acc_R.T @ (dp - ms.acc_p)
-    return new, Motion(mR, mp, so3_log(mR), q_evo * k, MotionKind.EVO, False,
+    return new, Motion(mR, mp, so3_log(mR), q, MotionKind.EVO, False,
                        EvoSpan(dR, dp, phi, ms.ref_t, k, False))

@@ -63,12 +63,14 @@ from fusionlab.options import config_from
 from fusionlab.types import Recording
 
 from .._filterpy_adapter import GaussianStep, kf_update
+from ..calibration.evo_steps import EvoStepNoise, fit_evo_step_noise
 from ..calibration.types import Calibration, ClockModel
 from ..common import Prepared
 from ..filters.config import FilterConfig
 from ..filters.cores import FilterState, _EkfCore
 from ..filters.engine import _Engine
 from ..filters.fuser import EKF, FilterStream
+from ..filters.motion import StepNoiseFn
 from ..measurement import RawMag, frame_batches
 from .field import RingModel
 from .fit import ArrayFitConfig, fit_array, fit_clocks
@@ -115,12 +117,27 @@ class TightConfig(FilterConfig):
     #: sample: 3 such sensors took ``ekf-tight`` on a smoke test part from 0.127 to 0.435 mm,
     #: and to 0.133 mm with the run test
     stuck_sensor_run: int = 5
+    #: each accepted EVO increment's process noise from its own step, per camera (sigma =
+    #: floor + frac |step|, :mod:`baselines.calibration.evo_steps`, fitted on the training
+    #: part; a k-frame increment k times a frame's variance at its mean step), the
+    #: translation's times ``evo_step_scale``, in place of the calibration's one pooled sigma
+    #: per frame (the relocalization bridges keep it). The scale above 1 stands for what the
+    #: filter does not model, EVO's translation drift, which the graph estimates. On the
+    #: benchmark's validation parts (the array fitted on the training parts), T / R against
+    #: the trained bound on seeds 0 / 1 / 2: pooled 2.254 / 2.838 / 3.681x and 1.895 / 1.642 /
+    #: 3.295x; per step 2.036 / 2.401 / 2.819x and 1.852 / 1.561 / 3.254x; the translation's
+    #: times 1.5, 1.939 / 2.346 / 2.559x and 1.846 / 1.560 / 3.247x (times 2: 1.933 / 2.368 /
+    #: 2.488x, R the same; both times 1.5: R 1.862 / 1.688 / 3.271x). See also
+    #: docs/conventions.md, "The tight graph's EVO noise". A calibration injected without
+    #: ``evo_noise=`` keeps the pooled sigma until ``fit`` fits it
+    evo_step_noise: bool = True
+    evo_step_scale: float = 1.5
 
     def __post_init__(self) -> None:
         super().__post_init__()
         object.__setattr__(self, "array_fit", ArrayFitConfig.from_any(self.array_fit))
         for name in ("hall_noise_scale", "sensor_gate_sigma", "max_abs_reading_T",
-                     "nominal_sigma_T"):
+                     "nominal_sigma_T", "evo_step_scale"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"TightConfig.{name} must be finite and > 0, got {v!r}")
@@ -450,10 +467,17 @@ class EKFTight(EKF):
 
     def __init__(self, config: TightConfig | Mapping[str, Any] | None = None, *,
                  calibrated: bool = True, calibration: Calibration | None = None,
-                 array: ArrayCalibration | None = None) -> None:
+                 array: ArrayCalibration | None = None,
+                 evo_noise: EvoStepNoise | None = None) -> None:
         super().__init__(TightConfig.from_any(config), calibrated=calibrated,
                          calibration=calibration)
         self.array = array
+        #: EVO's per-step noise (fitted on the training part when calibrated and
+        #: ``evo_step_noise``); None: the calibration's pooled sigma
+        self.evo_noise = evo_noise
+        #: whether ``fit`` fits :attr:`evo_noise` when it was not given (``graph-batch-tight``
+        #: fits EVO's models for both)
+        self.fits_evo = evo_noise is None
         if array is None and self.calibration is not None and not self.calibrated:
             self.array = _nominal_array(self.config, self.calibration)
         if self._injected and array is None:
@@ -461,34 +485,46 @@ class EKFTight(EKF):
 
     def _fit(self, train: list[Recording]) -> None:
         super()._fit(train)
-        if self._injected or not self.calibrated:
-            return
-        assert self.calibration is not None
         cfg = self.config
-        self.array = fit_array(train, self.calibration, cfg.array_fit, _magnet(cfg))
-        if cfg.clock_from_readings:
-            clocks, report = fit_clocks(train, self.calibration, self.array)
-            calib = self.calibration
-            self.calibration = calib.with_(clocks={**calib.clocks, **clocks},
-                                           report={**calib.report, "clocks_from_readings": report})
+        if not self._injected and self.calibrated:
+            assert self.calibration is not None
             self.array = fit_array(train, self.calibration, cfg.array_fit, _magnet(cfg))
+            if cfg.clock_from_readings:
+                clocks, report = fit_clocks(train, self.calibration, self.array)
+                calib = self.calibration
+                self.calibration = calib.with_(clocks={**calib.clocks, **clocks},
+                                               report={**calib.report,
+                                                       "clocks_from_readings": report})
+                self.array = fit_array(train, self.calibration, cfg.array_fit, _magnet(cfg))
+        # EVO's per-step noise, also under injected calibrations (through their hand-eye)
+        if self.fits_evo and cfg.evo_step_noise and self.calibrated \
+                and self.calibration is not None:
+            self.evo_noise = fit_evo_step_noise(train, self.calibration.T_BC,
+                                                self.calibration.evo_scale)
 
-    def _engine(self, initial_pose: Pose | None) -> _TightEngine:
+    def _engine(self, initial_pose: Pose | None, camera: str = "") -> _TightEngine:
         assert self.calibration is not None and self.array is not None
-        model = HallModel(self.array.with_(magnet=_magnet(self.config)),
-                          self.config.hall_noise_scale)
+        cfg = self.config
+        model = HallModel(self.array.with_(magnet=_magnet(cfg)), cfg.hall_noise_scale)
         calib = self.calibration.with_(p_BM_m=self.array.p_BM_m, m_B=self.array.m_B)
-        return _TightEngine(_TightCore(self.config, model), self.config, calib, initial_pose)
+        eng = _TightEngine(_TightCore(cfg, model), cfg, calib, initial_pose)
+        if cfg.evo_step_noise and self.evo_noise is not None:
+            eng.step_q = _step_noise(self.evo_noise, camera, cfg.evo_noise_scale,
+                                     cfg.evo_noise_scale * cfg.evo_step_scale)
+        return eng
+
+    def _info(self, eng: _Engine, clock: ClockModel) -> dict[str, Any]:
+        info = super()._info(eng, clock)
+        info.update(getattr(eng, "hall_counters", {}))
+        info["evo_step_noise"] = (self.evo_noise.to_dict() if self.evo_noise is not None
+                                  and self.config.evo_step_noise else None)
+        return info
 
     def _frame_batches(self, recording: Recording, prep: Prepared) -> list[list[RawMag]]:
         values, usable = hall_usable(recording, self.config.stuck_sensor_run)
         mm = dataclasses.replace(prep.mag, valid=prep.mag.valid & usable)
         return frame_batches(mm, recording.frame_times, values)
 
-    def _info(self, eng: _Engine, clock: ClockModel) -> dict[str, Any]:
-        info = super()._info(eng, clock)
-        info.update(getattr(eng, "hall_counters", {}))
-        return info
 
     def stream(self, *, initial_pose: Pose | None = None, recording: Recording | None = None,
                camera: str | None = None, clock: ClockModel | None = None) -> TightStream:
@@ -497,6 +533,22 @@ class EKFTight(EKF):
         assert self.calibration is not None
         return TightStream(s._engine, self.calibration, camera=camera or (
             recording.meta.camera if recording is not None else ""), clock=s.clock)
+
+
+def _step_noise(noise: EvoStepNoise, camera: str, scale_rot: float, scale_trans: float
+                ) -> StepNoiseFn:
+    """An accepted EVO increment's variances from its step (:class:`EvoStepNoise` of
+    ``camera``; its rotation's sigma times ``scale_rot``, its translation's times
+    ``scale_trans``): over ``k`` frames, ``k`` times a frame's at the mean step."""
+    sr2, st2 = scale_rot * scale_rot, scale_trans * scale_trans
+
+    def q(phi: np.ndarray, dp: np.ndarray, k: int) -> np.ndarray:
+        kk = max(int(k), 1)
+        r, t = noise.sigmas(camera, phi[None] / kk, dp[None] / kk)
+        vr, vt = kk * sr2 * float(r[0]) ** 2, kk * st2 * float(t[0]) ** 2
+        return np.array([vr, vr, vr, vt, vt, vt])
+
+    return q
 
 
 def _magnet(cfg: TightConfig) -> RingModel:

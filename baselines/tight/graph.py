@@ -8,13 +8,15 @@ axis factors replaced: sample ``j`` on frame ``k`` is one ``gtsam.CustomFactor``
 whose error is its whitened readings' residual ``e_j = L^-1 (h(X(k)) - z_j)``
 (:mod:`baselines.tight.model`; ``L L^T`` its readings' noise without the sensors the filter's
 screen drops at the start, ``L`` one shared factor for every sample that keeps all of them),
-Huber-robust on ``|e_j|`` at ``sqrt(chi2.ppf(0.999, 64))``. It starts from the ``ekf-tight``
-estimate (as ``graph-batch-selfcal`` starts from ``ekf-selfcal``'s) and Levenberg-Marquardt
-solves it. Beyond ``graph-batch`` (session 15, docs/conventions.md, "The tight graph's EVO
-noise" and "The background as one unknown"): each EVO increment weighed by its own step's
-noise, per camera; EVO's translation drift as unknowns (:mod:`baselines.tight.drift`); and
-the recording's uniform background field as one unknown ``G(0)`` that every magnetic factor
-shares, in place of the array's per-sample projection of its patterns.
+Huber-robust on ``|e_j|`` at ``sqrt(chi2.ppf(0.999, 64))``. It starts from the loose
+``graph-batch`` estimate (or ``ekf-tight``'s: ``GraphTightConfig.start``), Levenberg-Marquardt
+solves it, and the readings are screened again at the solution and the graph solved again while
+that screen changes (``rescreen``). Beyond ``graph-batch`` (session 15, docs/conventions.md,
+"The tight graph's EVO noise" and "The background as one unknown"): each EVO increment
+weighed by its own step's noise, per camera; EVO's translation drift as unknowns
+(:mod:`baselines.tight.drift`); and the recording's uniform background field as one unknown
+``G(0)`` that every magnetic factor shares, in place of the array's per-sample projection of
+its patterns.
 
 **Cost.** A custom factor is a Python callback per factor per linearization, and the model of
 one sample (two field kernels over 64 sensors) costs as much as a thousand built-in factors.
@@ -73,7 +75,7 @@ class GraphTightConfig(GraphConfig):
     sigma multipliers are unused: the readings' noise is the array calibration's),
     ``hall_noise_scale`` on that noise (None: the filter's; 1.0 on the benchmark's *validation*
     parts, the array fitted on the training parts, T RMSE pooled over the 20 parts 0.211 /
-    0.215 / 0.222 / 0.242 mm at 1 / 1.25 / 1.5 / 2; its ``ekf-tight`` start keeps the
+    0.215 / 0.222 / 0.242 mm at 1 / 1.25 / 1.5 / 2; an ``ekf-tight`` start keeps the
     filter's), ``robust_probability`` (the Huber threshold on a sample's whitened residual
     norm: ``sqrt(chi2.ppf(p, 64))``), ``spike_sigma`` (EVO's one-frame wrong matches too small
     for the physical-plausibility test, :func:`evo_spikes`), and ``filter``, the options of the
@@ -300,7 +302,8 @@ class GraphBatchTight(Fuser):
                  ) -> None:
         super().__init__(GraphTightConfig.from_any(config))
         self._filter = EKFTight(self.config.filter, calibrated=calibrated,
-                                calibration=calibration, array=array)
+                                calibration=calibration, array=array, evo_noise=evo_noise)
+        self._filter.fits_evo = False  # the graph fits EVO's models for both (``_fit``)
         self.calibrated = self._filter.calibrated
         self._fitted = self._filter._fitted
         #: EVO's per-step noise (fitted on the training part when calibrated and
@@ -329,6 +332,7 @@ class GraphBatchTight(Fuser):
         if not self._evo_injected[0]:
             self.evo_noise = fit_evo_step_noise(train, calib.T_BC, calib.evo_scale,
                                                 errors=errors)
+            self._filter.evo_noise = self.evo_noise  # the ekf-tight start's
         if cfg.evo_drift and not self._evo_injected[1] and self.evo_noise is not None:
             self.evo_drift = fit_evo_drift(train, calib.T_BC, calib.evo_scale, self.evo_noise,
                                            errors=errors)

@@ -5,8 +5,10 @@ the custom magnetic factor's cost against the built-in ones it replaces.
 The recording is :func:`~evaluation.bench.simulation.bench_recording` with its raw readings
 (3000 frames; 600 when quick). Both modes get the simulator's truth (no fitting time): the
 calibration (``Calibration.from_truth``) and the as-built array at the true array pose with the
-coil residual's true subspace as the nuisance (:func:`truth_array`), and the graph EVO's step
-noise and drift fitted on the bench recording itself (what it costs, not how well it does). Per
+coil residual's true subspace as the nuisance (:func:`truth_array`), and EVO's step noise (both
+tight fusers) and drift (the graph) fitted on the bench recording itself (what they cost, not
+how well they do). The graph starts from the loose ``graph-batch`` (``GraphTightConfig.start``),
+whose time is in its note. Per
 figure the best of
 ``repeats`` runs, by wall clock, with the process CPU time in the note (steadier on a shared
 machine). ``python -m evaluation.bench.tight [quick]`` prints the rows.
@@ -96,7 +98,8 @@ def bench_tight(recording: Any = None, *, quick: bool = False, repeats: int = 3
     n = len(rec)
     out: dict[str, Any] = {"recording": rec.name, "frames": n}
     fusers = {"ekf": EKF(calibration=calib),
-              "ekf-tight": EKFTight(calibration=calib, array=array),
+              # EVO's per-step noise fitted on the recording, as the graph's
+              "ekf-tight": EKFTight(calibration=calib, array=array).fit([rec]),
               "graph-batch": GraphBatch(calibration=calib),
               # its EVO models fitted on the recording (fit() on injected calibrations)
               "graph-batch-tight": GraphBatchTight(calibration=calib, array=array).fit([rec])}
@@ -143,7 +146,7 @@ def bench_rows(quick: bool = False) -> list[BenchRow]:
                  f"{b['n_custom_factors']} custom factors)", gt["seconds"], "s",
                  "graph-batch, this run", g["seconds"], gt["seconds"] / g["seconds"],
                  "<= 5 s per 3000-frame recording",
-                 f"CPU {gt['cpu_seconds']:.2f} s; wall: the ekf-tight start "
+                 f"CPU {gt['cpu_seconds']:.2f} s; wall: the {gi['start']} start "
                  f"{gi['seconds_filter']:.2f} s, "
                  f"LM {gi['seconds_lm']:.2f} s ({gi['lm_iterations']} iterations, "
                  f"{gi['model_evaluations']} batched model evaluations "
