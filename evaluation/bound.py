@@ -146,6 +146,7 @@ __all__ = ["APPROXIMATIONS", "ATTACH_MODES", "BOUND_METRICS", "WEAK_PRIOR_STD", 
            "sample_pose5_jacobian", "calibration_jacobian", "calibration_information",
            "tolerance_information", "nuisance_dim", "nuisance_coupling", "evo_step_jacobians",
            "single_sample_covariance", "build_problem", "frame_covariances",
+           "filtering_covariances", "truncated_inputs",
            "nuisance_frame_covariances", "roll_seen", "simulator_source", "simulated_inputs",
            "training_poses", "approximations", "recording_bound", "comparison_bound"]
 
@@ -213,6 +214,11 @@ class BoundOptions:
     #: the coil residual of each reading: ``"known"`` (a known term), or ``"unknown"``: free
     #: coefficients per sample in its known subspace (the currents are not in the data)
     coil_residual: str = "known"
+    #: None: the smoother's bound (every frame given the whole recording); an integer s: the
+    #: *filtering* bound, the limit of a causal estimator, at every s-th frame and the last
+    #: (each frame given the measurements up to its own instant, :func:`filtering_covariances`;
+    #: NaN at the other frames, so a comparison is on those frames)
+    filtering_stride: int | None = None
 
     def __post_init__(self) -> None:
         for name, allowed in (("attach", ATTACH_MODES), ("calibration", CALIBRATION_MODES),
@@ -220,6 +226,9 @@ class BoundOptions:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got "
                                  f"{getattr(self, name)!r}")
+        fs = self.filtering_stride
+        if fs is not None and not (isinstance(fs, int) and fs >= 1):
+            raise ValueError(f"filtering_stride must be None or an integer >= 1, got {fs!r}")
 
     @property
     def is_default_calibration(self) -> bool:
@@ -231,6 +240,8 @@ class BoundOptions:
                                "attach": self.attach}
         if not self.is_default_calibration:  # the known calibration's record as it always was
             out.update(calibration=self.calibration, coil_residual=self.coil_residual)
+        if self.filtering_stride is not None:  # the smoother's record as it always was
+            out["filtering_stride"] = self.filtering_stride
         return out
 
 
@@ -1128,15 +1139,65 @@ def roll_seen(inp: BoundInputs) -> np.ndarray:
     return seen
 
 
-def frame_covariances(inp: BoundInputs, prior: CalibrationPrior | None = None) -> np.ndarray:
+def frame_covariances(inp: BoundInputs, prior: CalibrationPrior | None = None,
+                      frames: Sequence[int] | None = None) -> np.ndarray:
     """(n, 6, 6) the bound: marginal covariance of each frame's ``[omega, v]`` (GTSAM), with the
     calibration known, or with it a nuisance (``BoundOptions.calibration`` ``"trained"``: its
-    ``prior`` needed; :func:`nuisance_frame_covariances`)."""
+    ``prior`` needed; :func:`nuisance_frame_covariances`); with
+    ``BoundOptions.filtering_stride`` the filtering bound (:func:`filtering_covariances`).
+    ``frames``: only those frames' (len(frames), 6, 6), of the smoother's bound."""
+    if inp.options.filtering_stride is not None:
+        if frames is not None:
+            raise ValueError("the filtering bound is of its own frames")
+        return filtering_covariances(inp, prior, inp.options.filtering_stride)
+    idx = range(len(inp.R)) if frames is None else frames
     if inp.options.calibration == "trained":
         if prior is None:
             raise ValueError("the calibration as a nuisance needs its prior (CalibrationPrior)")
-        return nuisance_frame_covariances(inp, prior)
-    return build_problem(inp).marginal_covariances([_frame_key(i) for i in range(len(inp.R))])
+        return nuisance_frame_covariances(inp, prior, idx)
+    return build_problem(inp).marginal_covariances([_frame_key(int(i)) for i in idx])
+
+
+def truncated_inputs(inp: BoundInputs, k: int) -> BoundInputs:
+    """``inp`` up to frame ``k``'s instant: its frames 0..k, the magnetic samples before it or
+    on it (a sample between ``k`` and ``k + 1`` is later), EVO's measurements into frames up
+    to ``k``, the drift's walk and the outliers up to it. Its bound at frame ``k`` is the
+    filtering bound there: what the measurements up to then can tell of it."""
+    f = np.asarray(inp.sample_frame, dtype=np.int64)
+    alpha = np.zeros(len(f)) if inp.sample_alpha is None else np.asarray(inp.sample_alpha)
+    keep = (f < k) | ((f == k) & (alpha == 0.0))
+    evo = inp.evo
+    if evo is not None:
+        e = np.asarray(evo.b) <= k
+        evo = replace(evo, a=np.asarray(evo.a)[e], b=np.asarray(evo.b)[e],
+                      step=np.asarray(evo.step)[e], scale=np.asarray(evo.scale)[e],
+                      rot_std=np.asarray(evo.rot_std)[e], trans_std=np.asarray(evo.trans_std)[e],
+                      travel=np.asarray(evo.travel)[e],
+                      bias_walk_std=(None if evo.bias_walk_std is None
+                                     else np.asarray(evo.bias_walk_std)[:k + 1]),
+                      outliers=tuple(i for i in evo.outliers if i <= k),
+                      outlier_scale=(None if evo.outlier_scale is None
+                                     else np.asarray(evo.outlier_scale)[:k + 1]))
+    return replace(inp, R=inp.R[:k + 1], p=inp.p[:k + 1], sample_R=inp.sample_R[keep],
+                   sample_p=inp.sample_p[keep], sample_frame=f[keep],
+                   sample_alpha=None if inp.sample_alpha is None else alpha[keep], evo=evo)
+
+
+def filtering_covariances(inp: BoundInputs, prior: CalibrationPrior | None,
+                          stride: int) -> np.ndarray:
+    """(n, 6, 6) the filtering bound, the limit of a causal estimator: at frame ``k`` (every
+    ``stride``-th frame from ``stride`` on, and the last) the marginal covariance of its pose
+    given the measurements up to its own instant (the bound of :func:`truncated_inputs`
+    there, with the same options and prior); NaN at the other frames. Never below the
+    smoother's bound, equal to it at the last frame. One truncated problem per frame bounded:
+    about ``n / (2 stride)`` times the smoother's cost."""
+    n = len(inp.R)
+    out = np.full((n, 6, 6), np.nan)
+    smoother = replace(inp.options, filtering_stride=None)
+    for k in sorted(set(range(stride, n, stride)) | ({n - 1} if n > 1 else set())):
+        sub = truncated_inputs(replace(inp, options=smoother), k)
+        out[k] = frame_covariances(sub, prior, [k])[0]
+    return out
 
 
 def nuisance_coupling(inp: BoundInputs, offsets: Mapping[int, int], n_vars: int
@@ -1191,9 +1252,11 @@ def _scaled_inverse_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return cho_solve(c, B / dsq[:, None]) / dsq[:, None]
 
 
-def nuisance_frame_covariances(inp: BoundInputs, prior: CalibrationPrior) -> np.ndarray:
+def nuisance_frame_covariances(inp: BoundInputs, prior: CalibrationPrior,
+                               frames: Sequence[int] | None = None) -> np.ndarray:
     """(n, 6, 6) the bound with the calibration a nuisance shared by every sample of the part,
-    its ``prior`` information what the training part gave (:class:`CalibrationPrior`).
+    its ``prior`` information what the training part gave (:class:`CalibrationPrior`);
+    ``frames``: only those frames' (len(frames), 6, 6).
 
     Woodbury (the Schur complement of the nuisance): with ``J_xx`` the information of the
     part's variables (:func:`build_problem`: frames, EVO's drift, outlier poses), ``J_xc`` and
@@ -1207,7 +1270,7 @@ def nuisance_frame_covariances(inp: BoundInputs, prior: CalibrationPrior) -> np.
 
     prob = build_problem(inp)
     n = len(inp.R)
-    keys = [_frame_key(i) for i in range(n)]
+    keys = [_frame_key(int(i)) for i in (range(n) if frames is None else frames)]
     cov = prob.marginal_covariances(keys)
     J, offsets = prob.information()
     n_vars = J.shape[0]
@@ -1218,7 +1281,7 @@ def nuisance_frame_covariances(inp: BoundInputs, prior: CalibrationPrior) -> np.
     Z = lu.solve(Jxc / dsq[:, None]) / dsq[:, None]
     S = prior.information + Jcc - Jxc.T @ Z
     S = 0.5 * (S + S.T)
-    rows = [i for i in range(n) if keys[i] in offsets]
+    rows = [i for i in range(len(keys)) if keys[i] in offsets]
     if rows:
         Zf = np.concatenate([Z[offsets[keys[i]]:offsets[keys[i]] + 6] for i in rows])  # (6r, d)
         X = _scaled_inverse_solve(S, Zf.T).T  # (6r, d): S^-1 Z_i^T, frame by frame

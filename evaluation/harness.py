@@ -608,7 +608,7 @@ def _bound(dataset: Dataset, split: str, test: Mapping[str, Recording],
     frames those of the methods' common set; a failure of it is reported, never raised."""
     if not options.bound:
         return {"status": "off", "reason": "not computed (compare --no-bound)"}
-    from .bound import BOUND_METRICS, CALIBRATED_ON_TRAINING, comparison_bound
+    from .bound import BOUND_METRICS, CALIBRATED_ON_TRAINING, BoundOptions, comparison_bound
     from .units import common_masks
 
     # each method's per-frame errors (FrameErrors: the bound's metrics by name), set against
@@ -629,9 +629,15 @@ def _bound(dataset: Dataset, split: str, test: Mapping[str, Recording],
 
     progress(total, total, "the Cramér-Rao bound")
     out = guarded()
+    last = BoundOptions()
     if options.bound_calibration == "trained":
         progress(total, total, "the Cramér-Rao bound, the array calibrated on the training part")
         out["calibration_trained"] = guarded(options=CALIBRATED_ON_TRAINING)
+        last = CALIBRATED_ON_TRAINING
+    if options.bound_filtering_stride is not None:
+        progress(total, total, "the filtering Cramér-Rao bound (a causal method's)")
+        out["filtering"] = guarded(options=replace(
+            last, filtering_stride=options.bound_filtering_stride))
     return out
 
 

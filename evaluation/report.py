@@ -353,6 +353,9 @@ _BOUND_LABELS = (("fused", "**bound: whole test part, calibration known** (CRB, 
                                    "calibration known)"))
 _TRAINED_LABEL = ("**bound: whole test part, array calibrated on the training part** (CRB, "
                   "coil residual unknown)")
+#: the filtering bound's row (``bound.filtering``): a causal method's limit, on its frames
+_FILTERING_LABEL = ("**bound: causal (filtering)**, each bounded frame given the measurements "
+                    "up to it")
 
 
 def _bound_variants(bound: Mapping[str, Any], frames: str
@@ -364,6 +367,10 @@ def _bound_variants(bound: Mapping[str, Any], frames: str
     if tr:
         ok = tr.get("status") == "ok" and tr.get(frames)
         out.insert(1, (_TRAINED_LABEL, tr[frames]["fused"] if ok else None))
+    fb = bound.get("filtering")
+    if fb:
+        ok = fb.get("status") == "ok" and fb.get(frames)
+        out.insert(2 if tr else 1, (_FILTERING_LABEL, fb[frames]["fused"] if ok else None))
     return out
 
 
@@ -446,9 +453,22 @@ def _bound_section(d: Mapping[str, Any]) -> list[str]:
     elif tr:
         lines.append(f"- the array calibrated on the training part: {tr.get('status')}: "
                      f"{tr.get('reason')}")
+    fb = b.get("filtering")
+    if fb and fb.get("status") == "ok":
+        fo = fb.get("options", {})
+        lines.append(
+            "- causal (filtering): the limit of a method that estimates each frame from the "
+            "measurements up to its instant (a filter; a smoother's bound uses the whole part), "
+            f"at every {fo.get('filtering_stride')}th frame and each part's last, with the "
+            + ("array calibrated on the training part" if fo.get("calibration") == "trained"
+               else "calibration known")
+            + f"; computed in {_f(fb.get('time_s'), 3)} s ({_f(fb.get('cpu_s'), 3)} s of CPU)")
+    elif fb:
+        lines.append(f"- causal (filtering): {fb.get('status')}: {fb.get('reason')}")
     lines.append("")
     for label, bd in (("the calibration known", b),
-                      ("the array calibrated on the training part", tr)):
+                      ("the array calibrated on the training part", tr),
+                      ("the causal (filtering) bound, on its frames", fb)):
         if bd and bd.get("status") == "ok" and bd.get("methods"):
             lines += _methods_against_bound(bd["methods"], label)
     return lines

@@ -69,11 +69,21 @@ class CompareOptions:
     #: calibration_trained``; :data:`evaluation.bound.CALIBRATED_ON_TRAINING`), several times
     #: the known one's cost
     bound_calibration: str = "known"
+    #: also the *filtering* bound (``results.json`` ``bound.filtering``: each frame given the
+    #: measurements up to its own instant, the limit of a causal method), at every this-many
+    #: frames and the last, with the calibration of the last bound asked for (trained where
+    #: ``bound_calibration`` is); None: not computed. About ``frames / (2 stride)`` times
+    #: that bound's cost
+    bound_filtering_stride: int | None = None
 
     def __post_init__(self) -> None:
         if self.bound_calibration not in BOUND_CALIBRATIONS:
             raise ConfigError(f"bound_calibration must be {' or '.join(BOUND_CALIBRATIONS)}, "
                               f"got {self.bound_calibration!r}")
+        fs = self.bound_filtering_stride
+        if fs is not None and not (isinstance(fs, int) and fs >= 1):
+            raise ConfigError(f"bound_filtering_stride must be None or an integer >= 1, got "
+                              f"{fs!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.scoring.to_dict(), "deep": self.deep.value}

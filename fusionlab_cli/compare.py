@@ -136,6 +136,12 @@ def compare_command(
              "calibrated on the training part (its Fisher information at the true poses) and "
              "the coil residual unknown per sample (results.json bound.calibration_trained; "
              "about 6x the known bound's CPU time).")] = "known",
+    bound_filtering: Annotated[int | None, typer.Option(
+        "--bound-filtering", metavar="STRIDE",
+        help="Also the filtering bound, the limit of a causal method (each frame given the "
+             "measurements up to it), at every STRIDE-th frame, with the calibration of "
+             "--bound-calibration (results.json bound.filtering; about frames / (2 STRIDE) "
+             "times that bound's cost).")] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Fit and run every method on a split, score them, write the report (Markdown, JSON, PNG)."""
@@ -157,6 +163,8 @@ def compare_command(
     if bound_calibration not in BOUND_CALIBRATIONS:  # before the run, not after it
         raise ConfigError(f"--bound-calibration must be {' or '.join(BOUND_CALIBRATIONS)}, "
                           f"got {bound_calibration!r}")
+    if bound_filtering is not None and bound_filtering < 1:
+        raise ConfigError(f"--bound-filtering must be >= 1, got {bound_filtering}")
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     if seed < 0:
@@ -209,7 +217,8 @@ def compare_command(
 
         sweep = read_offset_sweep(sweep_path)
     options = CompareOptions(deep=DeepPolicy.RETRAIN if retrain else policy, bound=bound,
-                             bound_calibration=bound_calibration)
+                             bound_calibration=bound_calibration,
+                             bound_filtering_stride=bound_filtering)
     with progress_bar("compare", disable=quiet) as bar:
         result = compare(data, names, split, workers=workers, progress=bar, options=options)
         bar(1, 1, "writing the report")
@@ -229,7 +238,8 @@ def compare_command(
                    f"{_fmt(p.frames_per_s, '.0f'):>11}")
     b = result.bound or {}
     for label, bb in (("bound (CRB, all test frames)", b),
-                      ("  calibrated on the training part", b.get("calibration_trained"))):
+                      ("  calibrated on the training part", b.get("calibration_trained")),
+                      ("  causal (filtering), its frames", b.get("filtering"))):
         if not bb:
             continue
         if bb.get("status") == "ok":

@@ -492,6 +492,71 @@ def test_nuisance_bound_equals_the_dense_inverse(kwargs: dict) -> None:
     assert np.abs(got - known).max() / scale > 1e-4
 
 
+# ----------------------------------------------------------------------------------------------
+# the filtering bound: each frame given the measurements up to its instant
+# ----------------------------------------------------------------------------------------------
+def test_truncation_keeps_the_measurements_up_to_the_frames_instant() -> None:
+    """Up to frame k: the samples before it and on it (one between k and k + 1 is later),
+    EVO's measurements into frames up to k, the drift's walk and the outliers up to k."""
+    from evaluation.bound import truncated_inputs
+
+    inp = _case(31, n=8, attach="interpolate", lost=(5,), outlier=6)
+    sub = truncated_inputs(inp, 5)
+    assert len(sub.R) == 6 and len(sub.p) == 6
+    f, a = inp.sample_frame, inp.sample_alpha
+    assert len(sub.sample_frame) == int(((f < 5) | ((f == 5) & (a == 0))).sum()) == 10
+    assert np.all(sub.evo.b <= 5) and len(sub.evo.b) == int((inp.evo.b <= 5).sum())
+    assert sub.evo.outliers == () and len(sub.evo.bias_walk_std) == 6
+    np.testing.assert_array_equal(sub.sample_p, inp.sample_p[:10])
+    whole = _case(31, n=8, attach="nearest", lost=(5,), outlier=6)  # attached whole
+    g = whole.sample_frame
+    assert len(truncated_inputs(whole, 5).sample_frame) == int((g <= 5).sum())
+
+
+@pytest.mark.parametrize("kwargs", [{"attach": "interpolate"},
+                                    {"attach": "interpolate", "lost": (), "outlier": 3},
+                                    {"anchored": False, "attach": "nearest"}])
+def test_the_filtering_bound_is_the_truncated_problems_dense_inverse(kwargs: dict) -> None:
+    """At every bounded frame k the filtering bound is the inverse of the information of the
+    measurements up to k (the dense path, independent of the graph, on the truncated inputs),
+    above the smoother's bound (future measurements only add information) where a later
+    measurement exists, equal to it at the last frame, and NaN at the frames it skips."""
+    from evaluation.bound import truncated_inputs
+
+    inp = _case(32, n=9, **kwargs)
+    smooth = frame_covariances(inp)
+    filt = frame_covariances(replace(inp, options=replace(inp.options, filtering_stride=2)))
+    bounded = [2, 4, 6, 8]
+    assert np.isnan(filt[[0, 1, 3, 5, 7]]).all() and np.isfinite(filt[bounded]).all()
+    for k in bounded:
+        ref = _dense_covariances(truncated_inputs(inp, k))[k]
+        scale = np.abs(ref).max()
+        assert np.abs(filt[k] - ref).max() / scale < 1e-9
+    np.testing.assert_allclose(filt[8], smooth[8], rtol=1e-9,
+                               atol=1e-12 * np.abs(smooth).max())
+    assert _psd_at_least(filt[[2, 4, 6]], smooth[[2, 4, 6]])
+    tr_f, tr_s = (np.einsum("nii->n", c[[2, 4, 6]]) for c in (filt, smooth))
+    assert np.all(tr_f > (1.0 + 1e-3) * tr_s)  # 2-8 % above in these small cases
+
+
+def test_the_filtering_bound_with_the_calibration_a_nuisance() -> None:
+    """The same with the calibration trained: the truncated problem's dense inverse with the
+    training prior, above the smoother's nuisance bound."""
+    from evaluation.bound import truncated_inputs
+
+    inp = _with_coils(_case(33, n=8, attach="interpolate"))
+    prior = _training(inp).prior()
+    filt = frame_covariances(replace(inp, options=replace(inp.options, filtering_stride=3)),
+                             prior)
+    smooth = frame_covariances(inp, prior)
+    for k in (3, 6, 7):
+        ref = _dense_covariances(truncated_inputs(inp, k), prior.information)[k]
+        assert np.abs(filt[k] - ref).max() / np.abs(ref).max() < 1e-9
+    assert _psd_at_least(filt[[3, 6]], smooth[[3, 6]])
+    with pytest.raises(ValueError, match="filtering_stride"):
+        BoundOptions(filtering_stride=0)
+
+
 def test_the_calibration_as_a_nuisance_only_raises_the_bound() -> None:
     inp = _with_coils(_case(24, attach="interpolate"))
     training = _training(inp)

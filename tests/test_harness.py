@@ -233,6 +233,48 @@ def test_the_bound_with_the_array_calibrated_on_the_training_part(
         CompareOptions(bound_calibration="online")
 
 
+def test_the_filtering_bound_beside_the_smoothers(smoke: Dataset, tmp_path: Path) -> None:
+    """Asked for (``bound_filtering_stride``): the causal bound on every stride-th frame,
+    above the smoother's on the same frames, each method set against it on those frames, in
+    the report's rows; the known calibration's bound unchanged."""
+    from evaluation.bound import comparison_bound
+    from evaluation.units import common_masks
+
+    result = compare(smoke, [DeadReckoning()], "paper", workers=1,
+                     options=CompareOptions(bound_filtering_stride=50))
+    b = result.bound
+    fb = b["filtering"]
+    assert fb["status"] == "ok", fb.get("reason")
+    assert fb["options"]["filtering_stride"] == 50 and "calibration" not in fb["options"]
+    ref = comparison_bound(smoke, "paper", result.recordings, common_masks(result))
+    assert b["all"]["fused"] == ref["all"]["fused"]
+    n_parts = len(result.recordings)
+    frames = sum(len(r.gt.t) for r in result.recordings.values())
+    n_f = fb["all"]["fused"]["translation_mm"]["n_frames"]
+    assert n_parts <= n_f <= frames // 50 + n_parts  # its frames only
+    # above the smoother's bound on the same frames (every 50th and each part's last)
+    masks = {}
+    for name, rec in result.recordings.items():
+        m = np.zeros(len(rec.gt.t), bool)
+        m[50::50] = True
+        m[-1] = True
+        masks[name] = m
+    on_its_frames = comparison_bound(smoke, "paper", result.recordings, masks)["common"]
+    for metric in ("translation_mm", "rotation_deg"):
+        assert fb["all"]["fused"][metric]["value"] > on_its_frames["fused"][metric]["value"]
+    # each method against it on those frames
+    (method, rows), = fb["methods"].items()
+    assert rows["translation_mm"]["bound"] > 0 and rows["translation_mm"]["ratio"]["value"] > 0
+    write_report(result, tmp_path / "report")
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "| **bound: causal (filtering)**, each bounded frame given the measurements up to " \
+           "it |" in text
+    assert "### Each method against the bound, the causal (filtering) bound, on its frames" \
+        in text
+    with pytest.raises(ConfigError, match="bound_filtering_stride"):
+        CompareOptions(bound_filtering_stride=0)
+
+
 def test_bad_arguments_raise_config_errors_before_running(smoke: Dataset) -> None:
     with pytest.raises(ConfigError, match="unknown split 'nope'"):
         compare(smoke, [DeadReckoning()], "nope")
