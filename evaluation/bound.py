@@ -109,6 +109,13 @@ preset whose configuration hashes to the dataset's ``config_hash``
 (:func:`fusionlab.sim.simulate.dataset_layout`). Imported recordings (no truth of the lab), a
 sweep's datasets and edited files get "not available" and the reason.
 
+**Causal (filtering)** (``BoundOptions.filtering_stride``; ``fusionlab compare
+--bound-filtering STRIDE`` puts it beside the others as ``bound.filtering``): the bound of frame
+``k`` given only the measurements up to its instant, the limit of a causal estimator (a
+filter), at every STRIDE-th frame: the same bound of the test part truncated at ``k``
+(:func:`truncated_inputs`, :func:`filtering_covariances`). Never below the smoother's bound
+above, equal to it at the part's last frame.
+
 :func:`recording_bound` is one recording; :func:`comparison_bound` is what ``fusionlab compare``
 puts beside the methods (``results.json`` ``bound``; the report's rows "bound"), with the
 single-sample magnetic bound (5-DoF, one sample's readings alone; the precedent
