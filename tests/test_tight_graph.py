@@ -316,7 +316,8 @@ def test_either_start_reaches_the_same_minimum(truth_graph) -> None:
         f = GraphBatchTight({"start": start}, calibration=fuser.calibration, array=fuser.array)
         out[start] = f.estimate(rec.stripped(), initial_pose=rec.gt.poses[0])
         assert out[start].info["start"] == start
-        s = f._start(rec.stripped(), rec.gt.poses[0]).trajectory.positions_m
+        calib = f.calibration.with_(p_BM_m=f.array.p_BM_m, m_B=f.array.m_B)
+        s = f._start(rec.stripped(), rec.gt.poses[0], calib).trajectory.positions_m
         out[start + " start"] = float(np.sqrt(np.mean(np.sum((s - rec.gt.positions_m) ** 2,
                                                              axis=1))))
     a, b = out["graph-batch"], out["ekf-tight"]
@@ -345,8 +346,8 @@ def test_the_readings_are_screened_again_at_the_solution(truth_graph, monkeypatc
     clean = GraphBatchTight(**kw).estimate(rec.stripped(), initial_pose=t0)
     start = GraphBatchTight._start
 
-    def far_start(self, recording, initial_pose):
-        est = start(self, recording, initial_pose)
+    def far_start(self, recording, initial_pose, calib):
+        est = start(self, recording, initial_pose, calib)
         p = np.array(est.trajectory.positions_m)
         p[100:201, 0] += 0.02
         return dataclasses.replace(est, trajectory=dataclasses.replace(est.trajectory,

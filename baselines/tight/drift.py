@@ -122,11 +122,13 @@ class DriftFactors:
 def drift_factors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, inp: object,
                   increments: np.ndarray, sigma_r: np.ndarray, sigma_t: np.ndarray,
                   drift: EvoDrift, camera: str, block: int,
-                  noise: gtsam.noiseModel.Base | None = None) -> DriftFactors:
-    """Add to ``graph`` (and its bias variables, zero, to ``values``) the EVO factors with
-    drift of the frames ``increments`` (EVO's own increment into each, from ``inp``'s
-    ``inc_rotvec`` / ``inc_trans_m``; sigmas per frame), a bias per ``block`` frames, its prior
-    and walk of ``camera``'s ``drift``. ``noise``: the factors' unit noise (robust or not)."""
+                  noise: gtsam.noiseModel.Base | None = None,
+                  start: gtsam.Values | None = None) -> DriftFactors:
+    """Add to ``graph`` (and its bias variables to ``values``: zero, or where ``start`` has
+    them) the EVO factors with drift of the frames ``increments`` (EVO's own increment into
+    each, from ``inp``'s ``inc_rotvec`` / ``inc_trans_m``; sigmas per frame), a bias per
+    ``block`` frames, its prior and walk of ``camera``'s ``drift``. ``noise``: the factors'
+    unit noise (robust or not)."""
     from scipy.spatial.transform import Rotation
 
     fb = np.asarray(increments, dtype=np.int64)
@@ -139,7 +141,8 @@ def drift_factors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, inp: 
     df = DriftFactors(fb, blocks, Rotation.from_rotvec(rv).as_matrix(), tr, travel,
                       np.asarray(sigma_r)[fb], np.asarray(sigma_t)[fb])
     for j in range(nblocks):
-        values.insert(B(j), np.zeros(3))
+        values.insert(B(j), start.atVector(B(j)) if start is not None and start.exists(B(j))
+                      else np.zeros(3))
     w = drift.of(camera)
     graph.add(gtsam.PriorFactorVector(B(0), np.zeros(3),
                                       gtsam.noiseModel.Isotropic.Sigma(3, w.prior)))

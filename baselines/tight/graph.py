@@ -39,7 +39,7 @@ from typing import Any
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, G, X
+from gtsam.symbol_shorthand import G, X
 from scipy.stats import chi2
 
 from fusionlab.fuser import Estimate, Fuser
@@ -352,22 +352,22 @@ class GraphBatchTight(Fuser):
         was taken already (:func:`_screen_at`)."""
         t0 = time.perf_counter()
         cfg = self.config
+        array = self.array
+        assert self.calibration is not None and array is not None
+        # the lever arm and axis of the raw-reading fit
+        calib = self.calibration.with_(p_BM_m=array.p_BM_m, m_B=array.m_B)
         if prior is not None:
             recording, spikes, start = prior.recording, prior.spikes, prior.start
         else:
             spikes: tuple[int, ...] = ()
-            if cfg.spike_sigma is not None and self.calibration is not None:
+            if cfg.spike_sigma is not None:
                 recording, spikes = evo_spikes(recording,
                                                *cfg.evo_sigmas(self.calibration.noise),
                                                cfg.spike_sigma)
-            start = self._start(recording, initial_pose)
+            start = self._start(recording, initial_pose, calib)
         t_filter = time.perf_counter() - t0 if prior is None else prior.seconds_filter
-        calib = self.calibration
-        array = self.array
-        assert calib is not None and array is not None
         if cfg.smoother_bridge_speed_m_s is not None:
             cfg = dataclasses.replace(cfg, bridge_speed_m_s=cfg.smoother_bridge_speed_m_s)
-        calib = calib.with_(p_BM_m=array.p_BM_m, m_B=array.m_B)
         if at is not None:
             assert prior is not None
             values_z, inp = prior.readings, prior.inputs
@@ -414,11 +414,8 @@ class GraphBatchTight(Fuser):
             assert steps is not None
             drifts = drift_factors(graph, values, inp, np.array(plain, dtype=np.int64),
                                    steps[0], steps[1], drift, recording.meta.camera,
-                                   cfg.drift_block, f.evo_noise(gtsam.noiseModel.Unit.Create(6)))
-            if at is not None:  # the biases where the solution has them
-                for j in range(-(-n // cfg.drift_block)):
-                    if at.exists(B(j)):
-                        values.update(B(j), at.atVector(B(j)))
+                                   cfg.drift_block, f.evo_noise(gtsam.noiseModel.Unit.Create(6)),
+                                   start=at)
         fcfg = self.config.filter
         scale = fcfg.hall_noise_scale if cfg.hall_noise_scale is None else cfg.hall_noise_scale
         shared_bg = cfg.background_unknown
@@ -450,17 +447,16 @@ class GraphBatchTight(Fuser):
         return TightGraph(graph, values, batch, factors, inp, calib, start, keep, used,
                           t_filter, spikes, recording, tuple(sorted(flip)), values_z, drifts)
 
-    def _start(self, recording: Recording, initial_pose: Pose | None) -> Estimate:
-        """The estimate the graph starts from (:attr:`GraphTightConfig.start`)."""
+    def _start(self, recording: Recording, initial_pose: Pose | None, calib: Calibration
+               ) -> Estimate:
+        """The estimate the graph starts from (:attr:`GraphTightConfig.start`); ``calib``:
+        the graph's calibration, the loose start's too."""
         if self.config.start == "ekf-tight":
             return self._filter._estimate(recording, initial_pose)
         from ..graph import GraphBatch
 
-        calib, array = self.calibration, self.array
-        assert calib is not None and array is not None
         loose = {f.name: getattr(self.config, f.name) for f in dataclasses.fields(GraphConfig)}
-        return GraphBatch(loose, calibration=calib.with_(p_BM_m=array.p_BM_m, m_B=array.m_B)
-                          )._estimate(recording, initial_pose)
+        return GraphBatch(loose, calibration=calib)._estimate(recording, initial_pose)
 
     def _evo_sigmas(self, recording: Recording, inp: Any
                     ) -> tuple[np.ndarray, np.ndarray] | None:
