@@ -21,7 +21,7 @@ jumps, re-locked online against EVO).
 from __future__ import annotations
 
 import math
-from collections.abc import Collection, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -476,7 +476,10 @@ class GuardConfig:
     ``clock_llr``, after at least ``clock_min_samples``), and held back until one wins (at most
     ``clock_decide_s``, then the likelier one); the test goes on for ``clock_monitor_s`` and may
     still switch. ``sigma_m``: the magnetic position noise of the test (None: the
-    calibration's)."""
+    calibration's). A fuser with a sharper test of its own (:attr:`MagGuard.judge`: the raw
+    readings' misfit under both times, ``ekf-tight``) feeds the same likelihood ratio with it,
+    each sample's term capped at ``clock_llr / clock_min_samples``, so that no fewer than
+    ``clock_min_samples`` samples decide."""
 
     enabled: bool = True
     stuck_lags_s: tuple[float, ...] = (1.0, 2.0, 4.0, 8.0)
@@ -495,6 +498,10 @@ class GuardConfig:
     clock_llr: float = 16.0
     history_s: float = 10.0
     sigma_m: float | None = None
+
+
+#: a fuser's clock test for :class:`MagGuard` (:attr:`MagGuard.judge`)
+ClockJudge = Callable[[tuple[Any, ...], float, float], "tuple[float, float] | None"]
 
 
 class MagGuard:
@@ -534,6 +541,10 @@ class MagGuard:
         self._n = 0
         self.counters = {"stuck_dropped": 0, "clock_held": 0, "clock_jumps": 0,
                          "clock_tests": 0, "clock_reversals": 0}
+        #: a fuser's own clock test (None: the distances to EVO's path): given a sample
+        #: ``(t_cam, p_W, ...)`` and its camera times under "dropout" and under "jump", its two
+        #: costs (a -2 log-likelihood each, up to one constant), or None where it cannot tell
+        self.judge: ClockJudge | None = None
 
     # -- EVO ---------------------------------------------------------------------------------
     def frame(self, t: float, R_VB: np.ndarray | None, p_VB: np.ndarray | None, *,
@@ -702,8 +713,16 @@ class MagGuard:
         assert T is not None
         # times of this sample under "dropout" (the offset before the step) and "jump"
         base_off = self.offset - (T["delta"] if T["jumped"] else 0.0)
-        r = []
-        for off in (base_off, base_off + T["delta"]):
+        if self.judge is not None and T["decided"]:
+            # a fuser's own test decides once: after it, its state has taken the samples at
+            # the decided times, and the two misfits no longer weigh the hypotheses alike
+            if t_base - T["t_gap"] >= cfg.clock_monitor_s:
+                self._test = None
+            return False, []
+        costs = None if self.judge is None else self.judge(
+            item, t_base - base_off, t_base - base_off - T["delta"])
+        r: list[float] = [] if costs is None else [costs[0], costs[1]]
+        for off in (base_off, base_off + T["delta"]) if costs is None else ():
             e = self._evo_at(t_base - off)
             if e is None:
                 r = []
@@ -715,7 +734,11 @@ class MagGuard:
                 break
             d = [np.linalg.norm(p - a) - np.linalg.norm(e - ea) for a, ea in anchors]
             r.append(float(np.mean(np.square(d))))
-        if r:
+        if costs is not None:
+            cap = cfg.clock_llr / max(cfg.clock_min_samples, 1)
+            T["llr"] += min(max(0.5 * (costs[0] - costs[1]), -cap), cap)
+            T["n"] += 1
+        elif r:
             T["llr"] += (r[0] - r[1]) / (2.0 * 2.0 * self.sigma ** 2)
             T["n"] += 1
         elapsed = t_base - T["t_gap"]

@@ -13,6 +13,7 @@ import pytest
 from baselines._filterpy_adapter import kf_update
 from baselines.calibration.streams import _GtInterp
 from baselines.calibration.types import Calibration
+from baselines.common import GuardConfig
 from baselines.filters import EKF
 from baselines.filters.cores import FilterState, _EkfCore
 from baselines.measurement import MagSample
@@ -377,3 +378,104 @@ def test_evos_step_noise_makes_the_filter_better(smoke: Dataset, smoke_tight: EK
         injected.append(_rmse(b, part))
     assert np.mean(step) < 0.8 * np.mean(flat)
     np.testing.assert_allclose(injected, flat, rtol=1e-12)
+
+
+# --- EVO's drift as filter states ---------------------------------------------------------------
+def test_the_drift_predict_is_the_linearized_motion() -> None:
+    """With EVO's drift (``beta``, 3 states after the pose), an EVO increment moves the body by
+    its translation less ``l beta``: the predicted nominal moves by the transition ``F``'s
+    columns for a small error injected in each state (rotation, position, drift), the drift's
+    exactly (it enters linearly), and a velocity-model motion leaves the drift alone."""
+    from baselines.calibration.evo_steps import DriftWalk
+    from baselines.filters.motion import Motion, MotionKind
+
+    walk, depth = DriftWalk(3e-3, 2e-3), 0.03
+    core = _TightCore(TightConfig(), HallModel(_ideal(Pose.identity(), np.zeros(3),
+                                                      np.array([0.0, 0.0, 1.0])), 1.0),
+                      (walk, depth))
+    rng = np.random.default_rng(7)
+    R0 = so3_exp(rng.normal(size=3))
+    P0 = np.diag(rng.uniform(1e-8, 1e-6, 9))
+    fs = FilterState(R0, rng.normal(size=3) * 0.05, P0, cal=np.array([2e-3, -1e-3, 4e-3]))
+    phi, dp = np.array([0.01, -0.02, 0.005]), np.array([4e-4, -2e-4, 1e-4])
+    m = Motion(so3_exp(phi), dp, phi, np.full(6, 1e-9), MotionKind.EVO)
+    l = float(np.linalg.norm(dp) + depth * np.linalg.norm(phi))
+    out = core.predict(fs, m)
+    np.testing.assert_allclose(out.p, fs.p + R0 @ (dp - l * fs.cal), atol=1e-15)
+    np.testing.assert_array_equal(out.cal, fs.cal)
+    # F from the covariance it propagates: P' = F P F^T + Q with P = e_i e_i^T eps
+    eps = 1e-8
+    for i in range(9):
+        dx = np.zeros(9)
+        dx[i] = 1e-6
+        moved = core.predict(core.inject(fs, dx, P0), m)
+        Pi = np.zeros((9, 9))
+        Pi[i, i] = eps
+        Fi = np.sqrt(np.diag(core.predict(FilterState(R0, fs.p, Pi, cal=fs.cal), m).P)[3:6]
+                     - np.concatenate([m.q, np.full(3, l * walk.walk ** 2)])[3:6])
+        got = np.abs(moved.p - out.p) / 1e-6
+        np.testing.assert_allclose(got, Fi / math.sqrt(eps), rtol=2e-3, atol=1e-9)
+    # the walk per metre of travel, and no motion of the drift without EVO
+    P = core.predict(FilterState(R0, fs.p, np.zeros((9, 9)), cal=fs.cal), m).P
+    np.testing.assert_allclose(np.diag(P)[6:], l * walk.walk ** 2, rtol=1e-12)
+    vel = core.predict(fs, Motion(so3_exp(phi), dp, phi, np.full(6, 1e-9), MotionKind.VELOCITY))
+    np.testing.assert_allclose(vel.p, fs.p + R0 @ dp, atol=1e-15)
+    np.testing.assert_array_equal(np.diag(vel.P)[6:], np.diag(P0)[6:])
+
+
+def test_no_drift_is_the_filter_without_its_states(smoke: Dataset, smoke_tight: EKFTight
+                                                   ) -> None:
+    """Drift states whose prior and walk are negligible carry nothing: the filter with them
+    equals the filter without them (the raw update's zero columns, the reset's identity on
+    them), and its info gives their final estimate."""
+    from baselines.calibration.evo_steps import DriftWalk, EvoDrift
+
+    none = EvoDrift({}, DriftWalk(1e-12, 1e-12), 0.03)
+    kw = {"calibration": smoke_tight.calibration, "array": smoke_tight.array,
+          "evo_noise": smoke_tight.evo_noise}
+    with_states = EKFTight(smoke_tight.config, evo_drift=none, **kw)
+    without = EKFTight(dataclasses.replace(smoke_tight.config, evo_drift=False), **kw)
+    part = smoke.parts("paper", "test")[0]
+    a = with_states.estimate(part.stripped(), initial_pose=part.gt.poses[0])
+    b = without.estimate(part.stripped(), initial_pose=part.gt.poses[0])
+    assert b.info["evo_drift"] is None and len(a.info["evo_drift"]["final_bias"]) == 3
+    assert np.abs(a.info["evo_drift"]["final_bias"]).max() < 1e-9
+    np.testing.assert_array_equal(a.valid, b.valid)
+    np.testing.assert_allclose(a.trajectory.positions_m, b.trajectory.positions_m, atol=1e-9)
+
+
+# --- the clock test on the raw readings ---------------------------------------------------------
+def _dropped(part: Recording, t0: float, t1: float) -> Recording:
+    """``part`` with its magnetic samples (and their readings) in ``[t0, t1)`` lost: a gap in
+    the timestamps that is a dropout, not a jump."""
+    keep = ~((part.mag.t >= t0) & (part.mag.t < t1))
+    streams = dict(part.streams)
+    for name in ("mag", "hall", "mag_quality"):
+        if name in streams:
+            streams[name] = streams[name].select(keep)
+    return dataclasses.replace(part, streams=streams)
+
+
+@pytest.mark.parametrize("case", ["jump", "dropout"])
+def test_the_clock_test_is_judged_by_the_readings(smoke: Dataset, smoke_tight: EKFTight,
+                                                  case: str) -> None:
+    """A step in the magnetic timestamps: the raw readings' misfit at the pose of each
+    hypothesis decides it (the guard's likelihood ratio, ``clock_from_misfit``), the right
+    verdict on a 0.5 s clock jump and on a 0.3 s dropout, after the fewest samples the guard
+    allows; the estimate within a little of the clean part's."""
+    part = smoke.parts("paper", "test")[0]
+    t0 = part.gt.poses[0]
+    if case == "jump":
+        bad = F.FAULTS["mag-clock-jump"].inject(part, np.random.default_rng(3)).recording
+    else:
+        mid = float(part.mag.t[len(part.mag.t) // 2])
+        bad = _dropped(part, mid, mid + 0.3)
+    est = smoke_tight.estimate(bad.stripped(), initial_pose=t0)
+    assert est.info["clock_tests"] == 1
+    assert est.info["clock_jumps"] == (1 if case == "jump" else 0)
+    assert est.info["clock_reversals"] == 0
+    # decided after the guard's fewest samples (GuardConfig.clock_min_samples, 5): the
+    # distances to EVO's path hold them for up to clock_decide_s (1 s, 50 samples)
+    assert est.info["clock_held"] <= GuardConfig().clock_min_samples
+    clean = _rmse(smoke_tight.estimate(part.stripped(), initial_pose=t0), part)
+    assert _rmse(est, part) < 1.3 * clean + 0.05e-3

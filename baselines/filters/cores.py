@@ -32,7 +32,8 @@ _I6 = np.eye(6)
 class FilterState:
     """Nominal pose ``T_WB = (R, p)``, error covariance ``P`` (order ``[dtheta_B, dp_W]``, then
     whatever a core appends) and the gating memory (consecutive rejected innovations); ``cal``
-    is the nominal calibration of a self-calibrating core (:mod:`baselines.filters.selfcal`),
+    is the nominal of the states a core appends: a self-calibrating core's calibration
+    (:mod:`baselines.filters.selfcal`), ``ekf-tight``'s EVO drift (:mod:`baselines.tight.filter`);
     None for the plain filters."""
 
     R: np.ndarray
@@ -175,14 +176,15 @@ _RESET_JACOBIAN_MIN_RAD = 1e-3
 
 def _inject(fs: FilterState, dx: np.ndarray, P: np.ndarray) -> FilterState:
     """Reset: ``R <- R Exp(dth)``, ``p <- p + dp``, ``P <- G P G^T`` with
-    ``G = blockdiag(I - [dth/2]x, I)`` (for |dth| >= 1e-3 rad); P symmetrized."""
+    ``G = blockdiag(I - [dth/2]x, I)`` (for |dth| >= 1e-3 rad; the identity on any states a
+    core appends after the pose, whose nominal the core moves itself); P symmetrized."""
     dth = dx[:3]
     t2 = float(dth @ dth)
     R = fs.R
     if t2 > 0.0:
         R = R @ so3_exp(dth)
         if t2 >= _RESET_JACOBIAN_MIN_RAD ** 2:
-            G = _I6.copy()
+            G = _I6.copy() if len(P) == 6 else np.eye(len(P))
             G[:3, :3] -= 0.5 * hat(dth)
             P = G @ P @ G.T
-    return FilterState(R, fs.p + dx[3:], 0.5 * (P + P.T), fs.n_rejected, fs.rejected, fs.cal)
+    return FilterState(R, fs.p + dx[3:6], 0.5 * (P + P.T), fs.n_rejected, fs.rejected, fs.cal)

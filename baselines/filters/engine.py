@@ -230,28 +230,38 @@ class _Engine:
         correction of the current state moves the prediction of every later sample too):
         lever ``t_Dinv + R_Dinv p_BM``, axis ``R_Dinv m_B``, and the process noise accumulated
         since then added to the sample's noise."""
-        past = self.past
         for item in mags:
             t_s = item[0]
-            if t - t_s > self.cfg.max_delay_s or not past or t_s < past[0][0]:
+            since = None if t - t_s > self.cfg.max_delay_s else self._since(t_s)
+            if since is None:
                 self.counters.mag_dropped_late += 1
                 continue
-            k = next((j for j in range(len(past) - 1, -1, -1) if past[j][0] <= t_s), 0)
-            ta, Ra, pa, qa, _ = past[k]
-            if k + 1 < len(past):
-                tb, Rb, pb, qb, _ = past[k + 1]
-                a = (t_s - ta) / (tb - ta) if tb > ta else 0.0
-                R_s = Ra @ so3_exp(a * so3_log(Ra.T @ Rb))
-                p_s, q_s = pa + a * (pb - pa), qa + a * (qb - qa)
-            else:
-                R_s, p_s, q_s = Ra, pa, qa
-            R_D = self._dr_R.T @ R_s
-            t_D = self._dr_R.T @ (p_s - self._dr_p)
-            dq = np.maximum(self._qsum - q_s, 0.0)
+            R_D, t_D, dq = since
             s = self._delayed_sample(fs, item, R_D, t_D, (float(dq[3]), float(dq[0])))
             self.counters.mag_delayed += 1
             fs = self._measure(fs, s)
         return fs
+
+    def _since(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The body's pose at ``t_s`` (a past frame's time or between two) seen from the
+        current state, ``(R_D, t_D)``, through the dead-reckoned chain interpolated between the
+        two past frames around it, and the process noise accumulated since; None before the
+        oldest frame kept."""
+        past = self.past
+        if not past or t_s < past[0][0]:
+            return None
+        k = next((j for j in range(len(past) - 1, -1, -1) if past[j][0] <= t_s), 0)
+        ta, Ra, pa, qa, _ = past[k]
+        if k + 1 < len(past):
+            tb, Rb, pb, qb, _ = past[k + 1]
+            a = (t_s - ta) / (tb - ta) if tb > ta else 0.0
+            R_s = Ra @ so3_exp(a * so3_log(Ra.T @ Rb))
+            p_s, q_s = pa + a * (pb - pa), qa + a * (qb - qa)
+        else:
+            R_s, p_s, q_s = Ra, pa, qa
+        R_D = self._dr_R.T @ R_s
+        t_D = self._dr_R.T @ (p_s - self._dr_p)
+        return R_D, t_D, np.maximum(self._qsum - q_s, 0.0)
 
     def _delayed_sample(self, fs: FilterState, item: RawMag, R_D: np.ndarray,
                         t_D: np.ndarray, extra: tuple[float, float]) -> MagSample:

@@ -39,6 +39,21 @@ The samples of one frame are linearized together (their information in stacked p
 applied jointly when each surely passes its gate (``|L^-1 y|^2`` bounds its NIS): their
 information, which adds at one state, compressed once. Else one by one (as ``ekf``'s).
 
+**EVO's drift** (``evo_drift``): three more error states after the pose, ``beta`` (body
+frame, nominal in ``FilterState.cal``), the tight graph's model of EVO's translation drift
+(:mod:`baselines.tight.drift`): an accepted increment ``(dR, dp)`` moves the body by
+``dp - l beta``, ``l`` its image travel (``|dp| + depth |phi|``), and ``beta`` walks by
+``l walk^2``; its prior and walk are the camera's fit on the training part. No reading sees it
+(zero columns of the update), the reset leaves it alone; only the odometry's agreement with
+the readings over time does.
+
+**The clock test** (``clock_from_misfit``): where the magnetic timestamps step (a dropout, or
+the clock jumping, :class:`~baselines.common.GuardConfig`), the guard weighs the two
+hypotheses by the readings themselves (:meth:`_TightEngine.judge`): each sample's likelihood
+with the body at its time under each (:meth:`_TightCore.misfits`), from the filter's state,
+until it decides; a verdict so made is not monitored after (the state has then taken the
+samples at the decided times).
+
 Modes: calibrated (``calibrate`` on the training part, then :func:`baselines.tight.fit.fit_array`
 with its clocks; the lever arm and axis are the raw-reading fit's) and uncalibrated (the design
 array at the nominal ``T_WS``, no nuisance, ``nominal_sigma_T`` per reading, raw clocks).
@@ -58,19 +73,26 @@ from scipy.stats import chi2
 from fusionlab.errors import ConfigError, MethodError
 from fusionlab.fuser import Measurement, sample_time
 from fusionlab.geometry import Pose
-from fusionlab.lie import tangent_basis
+from fusionlab.lie import hat, so3_exp, tangent_basis
 from fusionlab.options import config_from
 from fusionlab.types import Recording
 
-from .._filterpy_adapter import GaussianStep, kf_update
-from ..calibration.evo_steps import EvoStepNoise, fit_evo_step_noise
+from .._filterpy_adapter import GaussianStep, kf_predict, kf_update
+from ..calibration.evo_steps import (
+    DriftWalk,
+    EvoDrift,
+    EvoStepNoise,
+    fit_evo_drift,
+    fit_evo_step_noise,
+)
+from ..calibration.hand_eye import increment_errors
 from ..calibration.types import Calibration, ClockModel
 from ..common import Prepared
 from ..filters.config import FilterConfig
-from ..filters.cores import FilterState, _EkfCore
+from ..filters.cores import FilterState, _EkfCore, _inject
 from ..filters.engine import _Engine
 from ..filters.fuser import EKF, FilterStream
-from ..filters.motion import StepNoiseFn
+from ..filters.motion import Motion, MotionKind, StepNoiseFn
 from ..measurement import RawMag, frame_batches
 from .field import RingModel
 from .fit import ArrayFitConfig, fit_array, fit_clocks
@@ -121,8 +143,10 @@ class TightConfig(FilterConfig):
     #: floor + frac |step|, :mod:`baselines.calibration.evo_steps`, fitted on the training
     #: part; a k-frame increment k times a frame's variance at its mean step), the
     #: translation's times ``evo_step_scale``, in place of the calibration's one pooled sigma
-    #: per frame (the relocalization bridges keep it). The scale above 1 stands for what the
-    #: filter does not model, EVO's translation drift, which the graph estimates. On the
+    #: per frame (the relocalization bridges keep it). The scale above 1 stood for what the
+    #: filter did not model before ``evo_drift``, EVO's translation drift; with the drift
+    #: states 1 / 1.25 / 1.5 gave T 1.924 / 1.916 / 1.917x, 2.273 / 2.307 / 2.337x, 2.478 /
+    #: 2.447 / 2.432x (seeds 0 / 1 / 2, trained bound): the same, 1.5 kept. On the
     #: benchmark's validation parts (the array fitted on the training parts), T / R against
     #: the trained bound on seeds 0 / 1 / 2: pooled 2.254 / 2.838 / 3.681x and 1.895 / 1.642 /
     #: 3.295x; per step 2.036 / 2.401 / 2.819x and 1.852 / 1.561 / 3.254x; the translation's
@@ -132,6 +156,23 @@ class TightConfig(FilterConfig):
     #: ``evo_noise=`` keeps the pooled sigma until ``fit`` fits it
     evo_step_noise: bool = True
     evo_step_scale: float = 1.5
+    #: EVO's translation drift as three more states (module docstring, "EVO's drift"): the
+    #: bias per metre of image travel of the tight graph's model
+    #: (:mod:`baselines.tight.drift`, its spread and walk per camera fitted on the training
+    #: part, :func:`~baselines.calibration.evo_steps.fit_evo_drift`), each accepted
+    #: increment's translation less its travel times the bias; needs ``evo_step_noise``. On
+    #: the benchmark's validation parts (as ``evo_step_noise``'s), T against the trained
+    #: bound on seeds 0 / 1 / 2 1.939 / 2.346 / 2.559x without, 1.917 / 2.337 / 2.432x with;
+    #: against the causal bound (every 100th frame) 1.248 / 3.817 / 1.819x and 1.261 / 3.872 /
+    #: 1.589x (seed 1's is one part's clock test, ``clock_from_misfit``)
+    evo_drift: bool = True
+    #: the guard's clock test (a step in the magnetic timestamps: a dropout, or the clock
+    #: jumping) judged by the raw readings' misfit under both times, in place of the 5-DoF
+    #: solutions' distances to EVO's path (:class:`~baselines.common.GuardConfig`). Those
+    #: distances carry EVO's scale and drift errors: on the benchmark's validation part
+    #: ``s1-cam3`` (development seed 1) a 0.26 s dropout was taken for a jump, the samples
+    #: placed 0.24 s early, 3.3 mm of error at the part's end
+    clock_from_misfit: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -225,26 +266,51 @@ def _compress(A: np.ndarray, b: np.ndarray, c: float) -> _Block:
 class _TightCore(_EkfCore):
     """``ekf``'s core (its predict) with the raw-reading update."""
 
-    def __init__(self, cfg: TightConfig, model: HallModel) -> None:
+    def __init__(self, cfg: TightConfig, model: HallModel,
+                 drift: tuple[DriftWalk, float] | None = None) -> None:
         super().__init__(cfg)
         self.tcfg = cfg
         self.hall = model
         self.k = model.array.n_sensors
         self._last: tuple[FilterState, Any, _HallStep] | None = None
+        #: EVO's drift (its walk, the depth that turns a turn into image travel); None: the
+        #: 6 pose states alone
+        self.drift = drift
+
+    def predict(self, fs: FilterState, m: Motion) -> FilterState:
+        """``ekf``'s predict; with EVO's drift (the 3 states after the pose, nominal
+        ``fs.cal``, in the body frame), an accepted increment moves the body by its
+        translation less ``l beta`` (``l`` its image travel), the bias walks by
+        ``l walk^2``: ``dp' = dp - [R dp_c]x R dtheta - l R dbeta``."""
+        if self.drift is None:
+            return super().predict(fs, m)
+        walk, depth = self.drift
+        beta = fs.cal
+        R = fs.R
+        l = 0.0
+        if m.kind is MotionKind.EVO:
+            l = math.sqrt(float(m.dp @ m.dp)) + depth * math.sqrt(float(m.phi @ m.phi))
+        dp = m.dp - l * beta
+        F = np.eye(9)
+        F[:3, :3] = m.dR.T
+        F[3:6, :3] = -hat(R @ dp) @ R
+        F[3:6, 6:] = -l * R
+        q = np.concatenate([m.q, np.full(3, l * walk.walk ** 2)])
+        P = kf_predict(fs.P, F, np.diag(q))
+        return FilterState(R @ m.dR, fs.p + R @ dp, P, fs.n_rejected, fs.rejected, beta)
+
+    def inject(self, fs: FilterState, dx: np.ndarray, P: np.ndarray) -> FilterState:
+        out = _inject(fs, dx, P)
+        if self.drift is None:
+            return out
+        return FilterState(out.R, out.p, out.P, out.n_rejected, out.rejected,
+                           fs.cal + dx[6:9])
 
     def infos(self, fs: FilterState, samples: Sequence[HallSample]) -> list[_Info | None]:
         """Each sample's information at ``fs`` (None: too few usable readings); the samples
         that keep every reading in one stacked evaluation."""
         cfg = self.tcfg
-        levers = np.array([s.lever for s in samples])
-        axes = np.array([s.axis for s in samples])
-        h, H, G = self.hall.linearize(fs.R, fs.p, levers, axes)
-        Z = np.array([s.z for s in samples])
-        P = fs.P[:6, :6]
-        with np.errstate(invalid="ignore"):
-            ok = np.isfinite(Z) & (np.abs(Z) <= cfg.max_abs_reading_T)
-        Y = np.where(ok, Z - h, 0.0)
-        pred = self.hall.sd ** 2 + np.einsum("nkj,jl,nkl->nk", H, P, H)
+        H, G, Y, ok, pred = self._residuals(fs, samples)
         far = ok & (Y * Y > cfg.sensor_gate_sigma ** 2 * pred)
         screened = far.sum(axis=1) <= cfg.max_bad_sensor_fraction * self.k
         used = np.where(screened[:, None], ok & ~far, ok)
@@ -265,6 +331,49 @@ class _TightCore(_EkfCore):
             out[j] = _Info(A, b, c, int(n_used[j]), self.k - int(n_used[j]))
         return out
 
+    def _residuals(self, fs: FilterState, samples: Sequence[HallSample]
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The samples' readings at ``fs``: ``H``, ``G`` (:meth:`HallModel.linearize`), the
+        residuals ``Y`` (0 where a reading is unusable), which are usable (finite, within
+        ``max_abs_reading_T``) and each reading's predicted variance ``R_kk + (H P H^T)_kk``."""
+        levers = np.array([s.lever for s in samples])
+        axes = np.array([s.axis for s in samples])
+        h, H, G = self.hall.linearize(fs.R, fs.p, levers, axes)
+        Z = np.array([s.z for s in samples])
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(Z) & (np.abs(Z) <= self.tcfg.max_abs_reading_T)
+        Y = np.where(ok, Z - h, 0.0)
+        P = fs.P[:6, :6]
+        pred = self.hall.sd ** 2 + np.einsum("nkj,jl,nkl->nk", H, P, H)
+        return H, G, Y, ok, pred
+
+    def misfits(self, fs: FilterState, samples: Sequence[HallSample]) -> list[float]:
+        """What the clock test weighs (:meth:`_TightEngine.judge`): the same readings placed
+        at each of ``samples``' poses, each's ``-2 log`` likelihood up to one constant,
+        ``y^T S^-1 y + log det S`` with ``S = H P H^T + R'``, ``R' = R_z + G V G^T`` (the
+        state's uncertainty discounts a pose error, which moves every reading at once; ``V``
+        the sample's extra pose variance, the motion's noise between its time and the state's),
+        ``log det S = log det R_z + log det(I + V G^T R_z^-1 G) + log det(I + P H^T R'^-1 H)``
+        less the first, common to all, on the readings usable at all of them (a reading more
+        than ``sensor_gate_sigma`` predicted sigma off at every pose is a bad sensor's,
+        whatever the time)."""
+        H, G, Y, ok, pred = self._residuals(fs, samples)
+        far = Y * Y > self.tcfg.sensor_gate_sigma ** 2 * pred
+        use = ok.all(axis=0) & ~(ok & far).all(axis=0)
+        P = fs.P[:6, :6]
+        out = []
+        for j, s in enumerate(samples):
+            y, Gj = np.where(use, Y[j], 0.0), np.where(use[:, None], G[j], 0.0)
+            A, b, c = self.hall.information(y, np.where(use[:, None], H[j], 0.0), G[j], ~use,
+                                            *s.extra_var)
+            M = np.eye(6) + P @ A
+            nis = c - float(b @ np.linalg.solve(M, P @ b))
+            GWG = self.hall.information(y, Gj, None, ~use)[0]
+            V = np.repeat(np.asarray(s.extra_var, dtype=np.float64), 3)
+            out.append(nis + float(np.linalg.slogdet(M)[1])
+                       + float(np.linalg.slogdet(np.eye(6) + V[:, None] * GWG)[1]))
+        return out
+
     def step(self, fs: FilterState, infos: Sequence[_Info]) -> _HallStep:
         """The joint Joseph update of ``fs`` by the samples' summed information (independent
         readings at one state add), compressed to one 6-dim block."""
@@ -275,7 +384,11 @@ class _TightCore(_EkfCore):
             b = sum(i.b for i in infos)
             c = sum(i.c for i in infos)
         blk = _compress(A, b, c)
-        st = kf_update(fs.P, blk.y6, blk.H6, np.ones(len(blk.y6)))
+        H = blk.H6
+        if len(fs.P) > 6:  # the drift states: no reading sees them
+            H = np.zeros((6, len(fs.P)))
+            H[:, :6] = blk.H6
+        st = kf_update(fs.P, blk.y6, H, np.ones(len(blk.y6)))
         return _HallStep(st.dx, st.P, st.y, st.S, st.nis + blk.perp,
                          sum(i.used for i in infos), tuple(infos), blk)
 
@@ -287,7 +400,7 @@ class _TightCore(_EkfCore):
             return self._last[2]
         infos = self.infos(fs, samples)
         if any(i is None for i in infos):
-            step = _HallStep(np.zeros(6), fs.P, np.zeros(0), None, math.inf, 0, ())
+            step = _HallStep(np.zeros(len(fs.P)), fs.P, np.zeros(0), None, math.inf, 0, ())
         else:
             step = self.step(fs, infos)  # type: ignore[arg-type]
         if len(samples) == 1:
@@ -306,6 +419,62 @@ class _TightEngine(_Engine):
         self._gates: dict[int, float] = {}
         #: readings dropped by the bad-sensor screen; samples with too few usable readings
         self.hall_counters = {"hall_sensors_dropped": 0, "hall_unusable": 0}
+        #: the time of the last frame whose motion was not an accepted EVO increment
+        self._t_blind = -math.inf
+        if cfg.clock_from_misfit:
+            self.guard.judge = self.judge
+
+    def frame(self, t: float, R_VB: np.ndarray | None, p_VB: np.ndarray | None,
+              mags: Sequence[RawMag], *, new_map: bool = False) -> FilterState | None:
+        fs = super().frame(t, R_VB, p_VB, mags, new_map=new_map)
+        if self.ms.t_last_evo != t:
+            self._t_blind = t
+        return fs
+
+    def judge(self, item: RawMag, t_dropout: float, t_jump: float
+              ) -> tuple[float, float] | None:
+        """The guard's clock test on the raw readings (:attr:`baselines.common.MagGuard
+        .judge`): the sample's misfit (:meth:`_TightCore.misfit`) at the body's pose at each
+        time, seen from the current state as a delayed sample's (the dead-reckoned chain
+        between past frames; after the last frame, the last accepted twist carried on). None
+        (the guard's own test then) before the filter starts, before its oldest frame kept,
+        and where EVO did not carry the body over any frame since the earlier time: there the
+        motion between the two times is the velocity model's guess, and the hypothesis whose
+        pose lies before the guess began wins by its sharper prior, whatever the readings
+        (the benchmark's validation part ``s3-cam4``, seed 0: a dropout within a tracking
+        loss taken for a jump, 3.1 mm after the loss)."""
+        fs = self.fs
+        if fs is None or not self.past or self._t_blind > min(t_dropout, t_jump):
+            return None
+        samples = []
+        for t_s in (t_dropout, t_jump):
+            dt = t_s - self.past[-1][0]
+            if dt > 0.0:  # after the last frame: the twist carried on
+                R_D, t_D, extra = so3_exp(self.ms.omega * dt), self.ms.vel * dt, (0.0, 0.0)
+            else:
+                since = self._since(t_s)
+                if since is None:
+                    return None
+                R_D, t_D, dq = since
+                extra = (float(dq[3]), float(dq[0]))
+            samples.append(self._delayed_sample(fs, item, R_D, t_D, extra))
+        a, b = self.core.misfits(fs, samples)
+        return a, b
+
+    def _augment(self, fs: FilterState) -> FilterState:
+        """A start with EVO's drift states: zero, the fitted spread as their prior."""
+        if self.core.drift is None:
+            return fs
+        P = np.zeros((9, 9))
+        P[:6, :6] = fs.P
+        P[6:, 6:] = self.core.drift[0].prior ** 2 * np.eye(3)
+        return FilterState(fs.R, fs.p, P, cal=np.zeros(3))
+
+    def _init_pose(self, pose: Pose) -> FilterState:
+        return self._augment(super()._init_pose(pose))
+
+    def _init_mag(self, s: Any) -> FilterState:
+        return self._augment(super()._init_mag(s))
 
     def _make_sample(self, item: RawMag, lever: np.ndarray, axis: np.ndarray,
                      extra: tuple[float, float]) -> HallSample:
@@ -468,7 +637,8 @@ class EKFTight(EKF):
     def __init__(self, config: TightConfig | Mapping[str, Any] | None = None, *,
                  calibrated: bool = True, calibration: Calibration | None = None,
                  array: ArrayCalibration | None = None,
-                 evo_noise: EvoStepNoise | None = None) -> None:
+                 evo_noise: EvoStepNoise | None = None,
+                 evo_drift: EvoDrift | None = None) -> None:
         super().__init__(TightConfig.from_any(config), calibrated=calibrated,
                          calibration=calibration)
         self.array = array
@@ -478,6 +648,8 @@ class EKFTight(EKF):
         #: whether ``fit`` fits :attr:`evo_noise` when it was not given (``graph-batch-tight``
         #: fits EVO's models for both)
         self.fits_evo = evo_noise is None
+        #: EVO's drift (fitted with :attr:`evo_noise` when ``evo_drift``); None: not modelled
+        self.evo_drift = evo_drift
         if array is None and self.calibration is not None and not self.calibrated:
             self.array = _nominal_array(self.config, self.calibration)
         if self._injected and array is None:
@@ -499,16 +671,26 @@ class EKFTight(EKF):
         # EVO's per-step noise, also under injected calibrations (through their hand-eye)
         if self.fits_evo and cfg.evo_step_noise and self.calibrated \
                 and self.calibration is not None:
-            self.evo_noise = fit_evo_step_noise(train, self.calibration.T_BC,
-                                                self.calibration.evo_scale)
+            calib = self.calibration
+            errors = list(increment_errors(train, calib.T_BC, calib.evo_scale))
+            self.evo_noise = fit_evo_step_noise(train, calib.T_BC, calib.evo_scale,
+                                                errors=errors)
+            if cfg.evo_drift:
+                self.evo_drift = fit_evo_drift(train, calib.T_BC, calib.evo_scale,
+                                               self.evo_noise, errors=errors)
 
     def _engine(self, initial_pose: Pose | None, camera: str = "") -> _TightEngine:
         assert self.calibration is not None and self.array is not None
         cfg = self.config
         model = HallModel(self.array.with_(magnet=_magnet(cfg)), cfg.hall_noise_scale)
         calib = self.calibration.with_(p_BM_m=self.array.p_BM_m, m_B=self.array.m_B)
-        eng = _TightEngine(_TightCore(cfg, model), cfg, calib, initial_pose)
-        if cfg.evo_step_noise and self.evo_noise is not None:
+        steps = cfg.evo_step_noise and self.evo_noise is not None
+        drift = None
+        if steps and cfg.evo_drift and self.evo_drift is not None:
+            drift = (self.evo_drift.of(camera), self.evo_drift.depth_m)
+        eng = _TightEngine(_TightCore(cfg, model, drift), cfg, calib, initial_pose)
+        if steps:
+            assert self.evo_noise is not None
             eng.step_q = _step_noise(self.evo_noise, camera, cfg.evo_noise_scale,
                                      cfg.evo_noise_scale * cfg.evo_step_scale)
         return eng
@@ -518,6 +700,13 @@ class EKFTight(EKF):
         info.update(getattr(eng, "hall_counters", {}))
         info["evo_step_noise"] = (self.evo_noise.to_dict() if self.evo_noise is not None
                                   and self.config.evo_step_noise else None)
+        core = eng.core
+        info["evo_drift"] = None
+        if isinstance(core, _TightCore) and core.drift is not None:
+            beta = eng.fs.cal if eng.fs is not None else None
+            info["evo_drift"] = {**core.drift[0].to_dict(), "depth_m": core.drift[1],
+                                 "final_bias": None if beta is None
+                                 else [float(v) for v in beta]}
         return info
 
     def _frame_batches(self, recording: Recording, prep: Prepared) -> list[list[RawMag]]:

@@ -302,7 +302,8 @@ class GraphBatchTight(Fuser):
                  ) -> None:
         super().__init__(GraphTightConfig.from_any(config))
         self._filter = EKFTight(self.config.filter, calibrated=calibrated,
-                                calibration=calibration, array=array, evo_noise=evo_noise)
+                                calibration=calibration, array=array, evo_noise=evo_noise,
+                                evo_drift=evo_drift)
         self._filter.fits_evo = False  # the graph fits EVO's models for both (``_fit``)
         self.calibrated = self._filter.calibrated
         self._fitted = self._filter._fitted
@@ -336,6 +337,7 @@ class GraphBatchTight(Fuser):
         if cfg.evo_drift and not self._evo_injected[1] and self.evo_noise is not None:
             self.evo_drift = fit_evo_drift(train, calib.T_BC, calib.evo_scale, self.evo_noise,
                                            errors=errors)
+        self._filter.evo_drift = self.evo_drift  # the ekf-tight start's
 
     def build(self, recording: Recording, initial_pose: Pose | None, *,
               flip: Collection[int] = (), prior: TightGraph | None = None,
