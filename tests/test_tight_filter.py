@@ -358,9 +358,9 @@ def test_the_step_noise_is_a_frames_variance_per_frame_spanned() -> None:
 
 def test_evos_step_noise_makes_the_filter_better(smoke: Dataset, smoke_tight: EKFTight) -> None:
     """Fitted on the training part, EVO's per-step noise (the translation's times
-    ``evo_step_scale``) in place of the pooled sigma: on the smoke test parts 0.142 against
-    0.222 mm (measured); the fit is in the info, and a calibration injected without it keeps
-    the pooled sigma."""
+    ``evo_step_scale``) in place of the pooled sigma: on the smoke test parts 0.137 against
+    0.222 mm (measured, with EVO's drift states; 0.142 without them); the fit is in the
+    info, and a calibration injected without it keeps the pooled sigma."""
     assert smoke_tight.evo_noise is not None
     pooled = EKFTight(dataclasses.replace(smoke_tight.config, evo_step_noise=False),
                       calibration=smoke_tight.calibration, array=smoke_tight.array)

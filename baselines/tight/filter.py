@@ -171,7 +171,11 @@ class TightConfig(FilterConfig):
     #: solutions' distances to EVO's path (:class:`~baselines.common.GuardConfig`). Those
     #: distances carry EVO's scale and drift errors: on the benchmark's validation part
     #: ``s1-cam3`` (development seed 1) a 0.26 s dropout was taken for a jump, the samples
-    #: placed 0.24 s early, 3.3 mm of error at the part's end
+    #: placed 0.24 s early, 3.3 mm of error at the part's end (0.89 mm over the part; 0.14 mm
+    #: judged by the readings). Validation parts with the drift states, T against the trained
+    #: bound seeds 0 / 1 1.917 / 2.337x by the distances, 1.916 / 1.617x by the readings;
+    #: against the causal bound 1.261 / 3.872x and 1.254 / 1.385x (seed 2 has no step in
+    #: its validation parts' timestamps)
     clock_from_misfit: bool = True
 
     def __post_init__(self) -> None:
