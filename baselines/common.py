@@ -713,13 +713,15 @@ class MagGuard:
         assert T is not None
         # times of this sample under "dropout" (the offset before the step) and "jump"
         base_off = self.offset - (T["delta"] if T["jumped"] else 0.0)
-        if self.judge is not None and T["decided"]:
+        if T["decided"] and T.get("judged"):
             # a fuser's own test decides once: after it, its state has taken the samples at
             # the decided times, and the two misfits no longer weigh the hypotheses alike
             if t_base - T["t_gap"] >= cfg.clock_monitor_s:
                 self._test = None
             return False, []
-        costs = None if self.judge is None else self.judge(
+        # the fuser's own test while the verdict is open; a verdict the guard's test made
+        # (the judge could not tell) is monitored by the guard's test alone
+        costs = None if self.judge is None or T["decided"] else self.judge(
             item, t_base - base_off, t_base - base_off - T["delta"])
         r: list[float] = [] if costs is None else [costs[0], costs[1]]
         for off in (base_off, base_off + T["delta"]) if costs is None else ():
@@ -735,6 +737,7 @@ class MagGuard:
             d = [np.linalg.norm(p - a) - np.linalg.norm(e - ea) for a, ea in anchors]
             r.append(float(np.mean(np.square(d))))
         if costs is not None:
+            T["judged"] = True
             cap = cfg.clock_llr / max(cfg.clock_min_samples, 1)
             T["llr"] += min(max(0.5 * (costs[0] - costs[1]), -cap), cap)
             T["n"] += 1

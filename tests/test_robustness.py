@@ -243,16 +243,19 @@ def test_ekf_replays_evo_dropouts_without_relocalization(
                                    e.trajectory.positions_m, atol=1e-9)
 
 
-def _clock_test_run(jump_s: float, fake_s: float) -> tuple[object, np.ndarray, np.ndarray]:
+def _clock_test_run(jump_s: float, fake_s: float, judge: object = None
+                    ) -> tuple[object, np.ndarray, np.ndarray]:
     """A capsule moving at 10 mm/s (EVO exact), magnetic samples at 50 Hz with 0.2 mm noise and
     a 0.3 s step in their timestamps at 4 s: with ``jump_s`` 0 a dropout (14 samples lost),
     else the clock jumping by ``jump_s`` (nothing lost). For ``fake_s`` s after the step the
     positions are those of ``0.28`` s earlier (a solver error that looks like a jump). Returns
-    the guard, the causal correction of each sample it let through and the time stamps."""
+    the guard, the causal correction of each sample it let through and the time stamps.
+    ``judge``: the guard's :attr:`~baselines.common.MagGuard.judge`."""
     from baselines.common import MagGuard
 
     rng = np.random.default_rng(3)
     guard = MagGuard(P_BM, 1e-3)
+    guard.judge = judge
     v = np.array([0.01, 0.0, 0.0])
     stream = []  # (time stamp, position), released at the first frame at or after the stamp
     for k in range(int(12 * 50)):
@@ -262,7 +265,7 @@ def _clock_test_run(jump_s: float, fake_s: float) -> tuple[object, np.ndarray, n
         t_stamp = t_true + (jump_s if t_true > 4.0 + 1e-9 else 0.0)
         t_seen = t_true - (0.28 if 4.0 < t_true < 4.3 + fake_s else 0.0)
         stream.append((round(t_stamp, 9), v * t_seen + P_BM + rng.normal(0.0, 2e-4, 3),
-                       len(stream)))
+                       len(stream), t_true))
     used: list[float] = []
     q = 0
     for i in range(int(12 * RATE_HZ)):
@@ -294,3 +297,44 @@ def test_a_reversed_clock_verdict_is_applied_to_every_sample_in_hindsight() -> N
     after = bases >= 4.0 + 0.3 - 1e-9
     np.testing.assert_allclose(off[after], 0.3, atol=1e-3)  # the step less one period ~ 0.3
     np.testing.assert_array_equal(off[~after], 0.0)
+
+
+def test_a_fusers_own_clock_test_decides_once_and_falls_back_where_it_cannot_tell() -> None:
+    """``MagGuard.judge``: the fuser's costs of a held sample under "dropout" and "jump" feed
+    the guard's likelihood ratio, each sample's term capped at ``clock_llr /
+    clock_min_samples``, so the fewest samples decide (4 held, the 5th decides); once
+    decided, no monitor reverses it; a solver error that fools the distances to EVO's path
+    (a verdict the monitor reverses, above) does not fool a judge that sees through it; where
+    the judge returns None the guard's own test decides as without one."""
+    from baselines.common import GuardConfig
+
+    v = np.array([0.01, 0.0, 0.0])
+    seen: list[tuple[float, float]] = []
+
+    def truth(item, t_dropout, t_jump):
+        """What raw readings would say: the sample's true position (not the solver's, which
+        the 0.28 s error moves) against the pose at each time, sigma 0.2 mm."""
+        seen.append((t_dropout, t_jump))
+        p = v * item[3] + P_BM
+        return tuple(float(np.sum((p - v * t - P_BM) ** 2)) / 4e-8 for t in (t_dropout, t_jump))
+
+    min_n = GuardConfig().clock_min_samples
+    for jump_s in (0.0, 0.3):
+        seen.clear()
+        guard, used, bases = _clock_test_run(jump_s, 0.0, truth)
+        assert guard.counters["clock_jumps"] == (1 if jump_s else 0)
+        assert guard.counters["clock_held"] == min_n - 1
+        assert guard.counters["clock_reversals"] == 0
+        assert len(seen) == min_n  # judged until decided, never after
+    # a dropout whose samples look 0.28 s early for 0.6 s: the judge that sees through the
+    # solver's error decides "dropout" at once, and nothing is moved or reversed
+    guard, used, _ = _clock_test_run(0.0, 0.6, truth)
+    assert guard.counters["clock_jumps"] == 0 and guard.counters["clock_reversals"] == 0
+    assert np.all(np.abs(used) < 1e-9)
+    plain, used_p, _ = _clock_test_run(0.0, 0.6)
+    assert plain.counters["clock_reversals"] == 1 and np.sum(used_p > 0.1) >= 20
+    # a judge that cannot tell: the guard's own test, as without one
+    blind, used_b, _ = _clock_test_run(0.0, 0.6, lambda *a: None)
+    plain, used_p, _ = _clock_test_run(0.0, 0.6)
+    assert blind.counters == plain.counters
+    np.testing.assert_array_equal(used_b, used_p)
