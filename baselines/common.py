@@ -479,7 +479,9 @@ class GuardConfig:
     calibration's). A fuser with a sharper test of its own (:attr:`MagGuard.judge`: the raw
     readings' misfit under both times, ``ekf-tight``) feeds the same likelihood ratio with it,
     each sample's term capped at ``clock_llr / clock_min_samples``, so that no fewer than
-    ``clock_min_samples`` samples decide."""
+    ``clock_min_samples`` samples decide, and no monitor follows a verdict it made (the
+    fuser's state has then taken the samples at the decided times); a sample it cannot judge
+    is weighed by the distances, and a verdict they made is monitored by them."""
 
     enabled: bool = True
     stuck_lags_s: tuple[float, ...] = (1.0, 2.0, 4.0, 8.0)

@@ -52,7 +52,8 @@ the clock jumping, :class:`~baselines.common.GuardConfig`), the guard weighs the
 hypotheses by the readings themselves (:meth:`_TightEngine.judge`): each sample's likelihood
 with the body at its time under each (:meth:`_TightCore.misfits`), from the filter's state,
 until it decides; a verdict so made is not monitored after (the state has then taken the
-samples at the decided times).
+samples at the decided times). Where it cannot tell (the filter not started, or EVO not
+carrying the body between the two times) the guard's own test weighs the sample.
 
 Modes: calibrated (``calibrate`` on the training part, then :func:`baselines.tight.fit.fit_array`
 with its clocks; the lever arm and axis are the raw-reading fit's) and uncalibrated (the design
