@@ -191,11 +191,19 @@ def _rmse(est, rec: Recording) -> float:
     return float(np.sqrt(np.mean(np.sum(e[est.valid] ** 2, axis=1))))
 
 
-def test_streaming_equals_batch(smoke: Dataset, smoke_tight: EKFTight) -> None:
+@pytest.mark.parametrize("case", ["clean", "dropout"])
+def test_streaming_equals_batch(smoke: Dataset, smoke_tight: EKFTight, case: str) -> None:
+    """The stream gives the batch's poses, EVO's drift states and (with a 0.3 s dropout) the
+    readings' clock test included."""
     part = smoke.parts("paper", "test")[1]
+    if case == "dropout":
+        mid = float(part.mag.t[len(part.mag.t) // 2])
+        part = _dropped(part, mid, mid + 0.3)
     rec = part.stripped()
     t0 = part.gt.poses[0]
     batch = smoke_tight.estimate(rec, initial_pose=t0)
+    assert batch.info["evo_drift"] is not None
+    assert batch.info["clock_tests"] == (1 if case == "dropout" else 0)
     stream = smoke_tight.stream(initial_pose=t0, recording=rec)
     clock = stream.clock
     poses = []
