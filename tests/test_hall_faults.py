@@ -21,13 +21,16 @@ ARRAY_FAULTS = [n for n, f in F.FAULTS.items() if f.sensor == "hall" and not f.s
 
 #: Translation RMSE ratio (fault / clean, the four smoke test parts pooled) of the tight fusers
 #: with the bad-sensor screen (the array fit of ``_FIT``), measured; a regression may add
-#: MARGIN. The clean error is 0.150 mm (ekf-tight with EVO's per-step process noise, session
-#: 16; 0.284 before it, with the clocks fitted on the readings) and 0.102 mm (graph-batch-tight
+#: MARGIN. The clean error is 0.142 mm (ekf-tight with EVO's drift states and the readings'
+#: clock test, session 17; 0.150 with EVO's per-step process noise, session 16; 0.284 before
+#: it, with the clocks fitted on the readings) and 0.102 mm (graph-batch-tight
 #: with EVO's per-step noise and drift and the background as one unknown, session 15; 0.106
 #: before them, 0.116 before its tighter prior at the initial pose), and the faults' extra
-#: error weighs more: dead sensors 0.240 / 0.133 mm (0.407 / 0.136 before session 16), gain
-#: drift 0.347 / 0.416 mm (0.402 / 0.418): the filter's ratios rose because its clean error
-#: fell, each faulted error fell too. The gain drift is the one the shared
+#: error weighs more: dead sensors 0.203 / 0.133 mm (0.240 in session 16, 0.407 / 0.136
+#: before it), gain drift 0.362 / 0.416 mm (0.347 in session 16, 0.402 / 0.418 before it):
+#: the filter's ratios rose because its clean error fell, and in session 17 the gain drift's
+#: error rose a little too (the drift states follow the odometry, not the gains). The gain
+#: drift is the one the shared
 #: background does worse under (0.341 mm, 3.28x, with EVO's models alone; 0.337 mm, 3.20x,
 #: before session 15): a drifting gain changes the readings along the background's patterns
 #: over time, which the per-sample projection followed and one constant field cannot (before
@@ -35,9 +38,9 @@ ARRAY_FAULTS = [n for n, f in F.FAULTS.items() if f.sensor == "hall" and not f.s
 #: onset more than half of the samples' 5-DoF solutions fail the solver's gate
 #: (test_array_faults_values) and the tight fusers drop a sample whose ``mag`` is invalid.
 MEASURED = {
-    ("ekf-tight", "hall-dead-sensors"): 1.61, ("ekf-tight", "hall-noisy-sensor"): 1.01,
-    ("ekf-tight", "hall-saturated-sensor"): 1.03, ("ekf-tight", "hall-nan-sensor"): 1.00,
-    ("ekf-tight", "hall-gain-drift"): 2.32,
+    ("ekf-tight", "hall-dead-sensors"): 1.43, ("ekf-tight", "hall-noisy-sensor"): 1.00,
+    ("ekf-tight", "hall-saturated-sensor"): 1.03, ("ekf-tight", "hall-nan-sensor"): 0.99,
+    ("ekf-tight", "hall-gain-drift"): 2.55,
     ("graph-batch-tight", "hall-dead-sensors"): 1.30,
     ("graph-batch-tight", "hall-noisy-sensor"): 1.06,
     ("graph-batch-tight", "hall-saturated-sensor"): 1.01,
@@ -230,14 +233,15 @@ def test_tight_fusers_under_array_faults(smoke: Dataset, tight: EKFTight, graph,
 def test_the_bad_sensor_screen_helps_against_dead_sensors(smoke: Dataset, tight: EKFTight
                                                           ) -> None:
     """Three dead sensors (reading 0 T): the screen's two tests, the per-sensor innovation gate
-    (5 sigma) and the stuck-reading run (``stuck_sensor_run`` 5), keep the filter within 1.61x
-    of clean, each alone within 1.62x (the run) and 1.87x (the gate); with neither (a gate at
-    1e9 sigma, no run test) the dead readings pull it to 21.7x (measured; 1.44, 1.44, 1.54 and
-    11.5x before EVO's per-step noise halved the clean error)."""
+    (5 sigma) and the stuck-reading run (``stuck_sensor_run`` 5), keep the filter within 1.43x
+    of clean, each alone within 1.43x (the run) and 1.79x (the gate); with neither (a gate at
+    1e9 sigma, no run test) the dead readings pull it to 22.8x (measured, session 17; 1.61,
+    1.62, 1.87 and 21.7x in session 16; 1.44, 1.44, 1.54 and 11.5x before EVO's per-step noise
+    halved the clean error)."""
     def variant(gate: float, run: int) -> EKFTight:
         cfg = dataclasses.replace(tight.config, sensor_gate_sigma=gate, stuck_sensor_run=run)
         return EKFTight(cfg, calibration=tight.calibration, array=tight.array,
-                        evo_noise=tight.evo_noise)
+                        evo_noise=tight.evo_noise, evo_drift=tight.evo_drift)
 
     untreated = variant(1e9, 0)
     bad, parts = _faulted(smoke, "hall-dead-sensors")
