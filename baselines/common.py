@@ -704,7 +704,8 @@ class MagGuard:
                    if used and t_gap - self.cfg.clock_anchor_s <= ts <= t_gap]
         self.counters["clock_tests"] += 1
         self._test = {"delta": step - period, "t_gap": t_base, "anchors": anchors,
-                      "llr": 0.0, "n": 0, "decided": False, "jumped": False, "held": []}
+                      "llr": 0.0, "n": 0, "decided": False, "jumped": False, "held": [],
+                      "judged": False}
         self._tests.append(self._test)
         return out
 
@@ -715,7 +716,7 @@ class MagGuard:
         assert T is not None
         # times of this sample under "dropout" (the offset before the step) and "jump"
         base_off = self.offset - (T["delta"] if T["jumped"] else 0.0)
-        if T["decided"] and T.get("judged"):
+        if T["decided"] and T["judged"]:
             # a fuser's own test decides once: after it, its state has taken the samples at
             # the decided times, and the two misfits no longer weigh the hypotheses alike
             if t_base - T["t_gap"] >= cfg.clock_monitor_s:
@@ -725,19 +726,8 @@ class MagGuard:
         # (the judge could not tell) is monitored by the guard's test alone
         costs = None if self.judge is None or T["decided"] else self.judge(
             item, t_base - base_off, t_base - base_off - T["delta"])
-        r: list[float] = [] if costs is None else [costs[0], costs[1]]
-        for off in (base_off, base_off + T["delta"]) if costs is None else ():
-            e = self._evo_at(t_base - off)
-            if e is None:
-                r = []
-                break
-            anchors = [(a, self._evo_at(ta)) for ta, a in T["anchors"]]
-            anchors = [(a, ea) for a, ea in anchors if ea is not None]
-            if len(anchors) < 5:
-                r = []
-                break
-            d = [np.linalg.norm(p - a) - np.linalg.norm(e - ea) for a, ea in anchors]
-            r.append(float(np.mean(np.square(d))))
+        r = list(costs) if costs is not None else self._distance_misfits(T, t_base, p,
+                                                                          base_off)
         if costs is not None:
             T["judged"] = True
             cap = cfg.clock_llr / max(cfg.clock_min_samples, 1)
@@ -769,6 +759,24 @@ class MagGuard:
         if elapsed >= cfg.clock_monitor_s:
             self._test = None
         return False, []
+
+    def _distance_misfits(self, T: dict[str, Any], t_base: float, p: np.ndarray,
+                          base_off: float) -> list[float]:
+        """The guard's own test of one sample: under "dropout" (offset ``base_off``) and
+        "jump", the mean square difference between its distances to the anchors and EVO's
+        over the same times; empty where EVO or fewer than 5 anchors cannot say."""
+        r = []
+        for off in (base_off, base_off + T["delta"]):
+            e = self._evo_at(t_base - off)
+            if e is None:
+                return []
+            anchors = [(a, self._evo_at(ta)) for ta, a in T["anchors"]]
+            anchors = [(a, ea) for a, ea in anchors if ea is not None]
+            if len(anchors) < 5:
+                return []
+            d = [np.linalg.norm(p - a) - np.linalg.norm(e - ea) for a, ea in anchors]
+            r.append(float(np.mean(np.square(d))))
+        return r
 
     def hindsight_offsets(self, t_base: np.ndarray, flip: Collection[int] = ()) -> np.ndarray:
         """(n,) the clock correction of samples at camera-clock times ``t_base`` (uncorrected)

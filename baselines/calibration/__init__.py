@@ -58,6 +58,7 @@ _WHERE = {
     "DriftWalk": "evo_steps",
     "fit_evo_step_noise": "evo_steps",
     "fit_evo_drift": "evo_steps",
+    "fit_evo_models": "evo_steps",
     "ClockEstimate": "clock",
     "ClockResidual": "clock",
     "estimate_clock_xcorr": "clock",

@@ -33,7 +33,7 @@ from .hand_eye import increment_errors
 from .robust import _MAD_TO_SIGMA
 
 __all__ = ["StepNoise", "EvoStepNoise", "fit_evo_step_noise", "DriftWalk", "EvoDrift",
-           "fit_evo_drift", "image_travel"]
+           "fit_evo_drift", "fit_evo_models", "image_travel"]
 
 
 @dataclass(frozen=True)
@@ -280,3 +280,16 @@ def fit_evo_drift(recordings: Sequence[Recording], T_BC: Mapping[str, Pose],
     trans = {cam: _drift_component(parts, window) for cam, parts in sorted(by_cam.items())
              if sum(len(p[0]) // window for p in parts) >= min_windows}
     return EvoDrift(trans, pooled, depth_m, {"window": window, "trim_sigma": trim_sigma})
+
+
+def fit_evo_models(recordings: Sequence[Recording], T_BC: Mapping[str, Pose],
+                   scale: Mapping[str, float], *, steps: EvoStepNoise | None = None,
+                   drift: bool = True) -> tuple[EvoStepNoise, EvoDrift | None]:
+    """EVO's per-step noise (:func:`fit_evo_step_noise`; ``steps`` when already given) and,
+    with ``drift``, its drift (:func:`fit_evo_drift`, at that noise), from one pass of the
+    per-frame residuals against the ground truth shared by both fits."""
+    errors = list(increment_errors(recordings, T_BC, scale))
+    if steps is None:
+        steps = fit_evo_step_noise(recordings, T_BC, scale, errors=errors)
+    return steps, (fit_evo_drift(recordings, T_BC, scale, steps, errors=errors) if drift
+                   else None)

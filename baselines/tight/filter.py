@@ -79,14 +79,7 @@ from fusionlab.options import config_from
 from fusionlab.types import Recording
 
 from .._filterpy_adapter import GaussianStep, kf_predict, kf_update
-from ..calibration.evo_steps import (
-    DriftWalk,
-    EvoDrift,
-    EvoStepNoise,
-    fit_evo_drift,
-    fit_evo_step_noise,
-)
-from ..calibration.hand_eye import increment_errors
+from ..calibration.evo_steps import DriftWalk, EvoDrift, EvoStepNoise, fit_evo_models
 from ..calibration.types import Calibration, ClockModel
 from ..common import Prepared
 from ..filters.config import FilterConfig
@@ -677,12 +670,10 @@ class EKFTight(EKF):
         if self.fits_evo and cfg.evo_step_noise and self.calibrated \
                 and self.calibration is not None:
             calib = self.calibration
-            errors = list(increment_errors(train, calib.T_BC, calib.evo_scale))
-            self.evo_noise = fit_evo_step_noise(train, calib.T_BC, calib.evo_scale,
-                                                errors=errors)
+            self.evo_noise, drift = fit_evo_models(train, calib.T_BC, calib.evo_scale,
+                                                   drift=cfg.evo_drift)
             if cfg.evo_drift:
-                self.evo_drift = fit_evo_drift(train, calib.T_BC, calib.evo_scale,
-                                               self.evo_noise, errors=errors)
+                self.evo_drift = drift
 
     def _engine(self, initial_pose: Pose | None, camera: str = "") -> _TightEngine:
         assert self.calibration is not None and self.array is not None

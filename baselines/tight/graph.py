@@ -47,8 +47,7 @@ from fusionlab.geometry import Pose
 from fusionlab.options import config_from
 from fusionlab.types import Recording
 
-from ..calibration.evo_steps import EvoDrift, EvoStepNoise, fit_evo_drift, fit_evo_step_noise
-from ..calibration.hand_eye import increment_errors
+from ..calibration.evo_steps import EvoDrift, EvoStepNoise, fit_evo_models
 from ..calibration.types import Calibration
 from ..common import prepare
 from ..graph.batch import _odometry_factors
@@ -328,16 +327,15 @@ class GraphBatchTight(Fuser):
         cfg = self.config
         if not (cfg.evo_step_noise and self.calibrated and calib is not None):
             return
-        # EVO's per-frame residuals against the ground truth, once for both fits
-        errors = list(increment_errors(train, calib.T_BC, calib.evo_scale))
-        if not self._evo_injected[0]:
-            self.evo_noise = fit_evo_step_noise(train, calib.T_BC, calib.evo_scale,
-                                                errors=errors)
-            self._filter.evo_noise = self.evo_noise  # the ekf-tight start's
-        if cfg.evo_drift and not self._evo_injected[1] and self.evo_noise is not None:
-            self.evo_drift = fit_evo_drift(train, calib.T_BC, calib.evo_scale, self.evo_noise,
-                                           errors=errors)
-        self._filter.evo_drift = self.evo_drift  # the ekf-tight start's
+        fit_drift = cfg.evo_drift and not self._evo_injected[1]
+        if not self._evo_injected[0] or fit_drift:
+            self.evo_noise, drift = fit_evo_models(
+                train, calib.T_BC, calib.evo_scale,
+                steps=self.evo_noise if self._evo_injected[0] else None, drift=fit_drift)
+            if fit_drift:
+                self.evo_drift = drift
+        # the ekf-tight start's
+        self._filter.evo_noise, self._filter.evo_drift = self.evo_noise, self.evo_drift
 
     def build(self, recording: Recording, initial_pose: Pose | None, *,
               flip: Collection[int] = (), prior: TightGraph | None = None,
