@@ -560,6 +560,54 @@ def test_streaming_equals_batch(smoke_setup, cls: type[F.KalmanFuser]) -> None:
     assert stream.counters["mag_rejected"] == batch.info["mag_rejected"] >= 1
 
 
+@pytest.mark.parametrize("cls", FILTERS, ids=["ekf", "ukf"])
+def test_delayed_samples_inside_a_bridged_loss_are_replayed_at_their_own_times(
+        smoke_setup, cls: type[F.KalmanFuser]) -> None:
+    """The magnetic samples of a tracking loss delivered late, all at the frame where EVO
+    comes back (each older than ``max_mag_lag_s`` there: delayed samples): the bridge's replay
+    applies each at its own time, so from that frame on the filter is the one that got them on
+    time, to 1e-9. Before, the replay re-filtered the loss without them and every later delayed
+    sample from inside it was seen through the velocity model's motion instead of EVO's."""
+    ds, calib = smoke_setup
+    rec = evo_losses(ds["s1-cam3"].slice_frames(0, 300), [4.0], 1.0)
+    test = rec.stripped()
+    # the guard off: a second without samples, then a burst, opens its clock test, which holds
+    # the next samples back (a legitimate difference, not the one tested here)
+    fuser = cls({"mag_guard": False}, calibration=calib)
+    T0 = rec.gt.poses[0]
+    ms = list(F.recording_measurements(test, clock_for(calib, test)))
+    evo = test.evo
+    lost = np.flatnonzero(~evo.valid)
+    t_ref = float(evo.t[lost[0] - 1])  # the last frame EVO tracked, the replay's start
+    t_back = float(evo.t[lost[-1] + 1])  # the first frame EVO tracks again
+    clock = clock_for(calib, test)
+    lag = fuser.config.max_mag_lag_s
+
+    def held(m: Measurement) -> bool:
+        t_cam = float(clock.mag_to_cam(m.t))
+        return m.stream == "mag" and t_ref < t_cam <= t_back - lag - 0.02
+
+    late = [m for m in ms if held(m)]
+    assert len(late) >= 40
+    rest = [m for m in ms if not held(m)]
+    k = next(i for i, m in enumerate(rest) if m.stream == "evo" and abs(m.t - t_back) < 1e-9)
+    runs = {}
+    for name, order in (("on time", ms), ("late", [*rest[:k], *late, *rest[k:]])):
+        stream = fuser.stream(initial_pose=T0, recording=test)
+        poses = [p for m in order if (p := stream.push(m)) is not None]
+        runs[name] = (np.array([x.translation for x in poses]), stream.counters)
+    (p_on, c_on), (p_late, c_late) = runs["on time"], runs["late"]
+    assert c_late["mag_delayed"] >= 40 and c_on["mag_delayed"] == 0
+    assert c_late["bridges"] == c_on["bridges"] == 1
+    i_back = int(lost[-1] + 1)
+    np.testing.assert_allclose(p_late[i_back:], p_on[i_back:], rtol=0, atol=1e-9)
+    # inside the loss the late run had no sample: it dead-reckoned, and was worse there
+    inside = slice(int(lost[0]), i_back)
+    err = {n: np.linalg.norm(p[inside] - rec.gt.positions_m[inside], axis=1).max()
+           for n, p in (("on", p_on), ("late", p_late))}
+    assert err["late"] > err["on"]
+
+
 def test_stream_rejects_frames_out_of_order(smoke_setup) -> None:
     ds, calib = smoke_setup
     with pytest.raises(MethodError):  # calibrated: the camera must be known

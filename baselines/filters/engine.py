@@ -100,7 +100,8 @@ class _Engine:
         self._bridge_noise = np.diag([self.var_axis] * 3 + [self.var_pos] * 3)
         self.snap: FilterState | None = None  #: state at the last accepted EVO frame
         self.snap_t = 0.0
-        self.hist: list[tuple[float, list[RawMag]]] = []
+        #: per frame since the snapshot: its time, its samples and its delayed samples
+        self.hist: list[tuple[float, list[RawMag], list[RawMag]]] = []
         self.initial_pose = initial_pose
         self.counters = _Counters()
         self.guard = MagGuard(self.p_BM, nm.mag_pos_m, GuardConfig(enabled=cfg.mag_guard))
@@ -112,6 +113,7 @@ class _Engine:
         self._dr_R, self._dr_p = _I3.copy(), np.zeros(3)
         self._snap_dr = (_I3.copy(), np.zeros(3))
         self._qsum = np.zeros(6)
+        self._snap_q = self._replay_q = self._qsum  #: the noise at the snapshot; after a replay
         self._t_now = 0.0
         self._rej_t0: float | None = None
         self._cos_axis = math.cos(cfg.max_axis_residual_rad)
@@ -154,8 +156,9 @@ class _Engine:
                   and (not span.bridge or self.cfg.bridge_losses)
                   and t - self.snap_t <= self.cfg.max_bridge_s
                   and abs(span.t_ref - self.snap_t) < 1e-12)
+        replayed = False
         if replay and not span.bridge:
-            fs = self._replay(span, t, mags)
+            fs, replayed = self._replay(span, t, mags, delayed), True
             c.replays += 1
             if motion.kind is MotionKind.VELOCITY:  # a dropout: the chain follows EVO's span
                 sR, sp = self._snap_dr
@@ -164,16 +167,17 @@ class _Engine:
             fs = self._causal(motion, t, t_prev, mags)
             if replay and span.bridge:
                 if self._bridge_consistent(fs, span):
-                    fs = self._replay(span, t, mags)
+                    fs, replayed = self._replay(span, t, mags, delayed), True
                     c.bridges += 1
                     sR, sp = self._snap_dr  # the motion since the snapshot is EVO's span now
                     self._dr_R, self._dr_p = sR @ span.dR, sp + sR @ span.dp
                 else:
                     c.bridges_rejected += 1
-        if fs is not None and delayed:
-            fs = self._delayed(fs, t, delayed)
-        elif delayed:
-            c.mag_dropped_late += len(delayed)
+        if delayed and not replayed:  # a replay applied them at their own times
+            if fs is not None:
+                fs = self._delayed(fs, t, delayed)
+            else:
+                c.mag_dropped_late += len(delayed)
         if fs is not None:  # once per frame: P symmetric positive-definite, repaired if not
             fs = self._ensure_pd(fs)
         # the state at the last accepted EVO frame, and what came after it, for a replay
@@ -181,11 +185,13 @@ class _Engine:
             self.snap, self.snap_t, self.hist = fs, t, []
             self._snap_dr = (self._dr_R, self._dr_p)
         elif self.snap is not None:
-            self.hist.append((t, list(mags)))
+            self.hist.append((t, list(mags), list(delayed)))
             if t - self.snap_t > self.cfg.max_bridge_s:
                 self.snap, self.hist = None, []
         self.fs = fs
-        self._qsum = self._qsum + motion.q
+        self._qsum = self._replay_q if replayed else self._qsum + motion.q
+        if fs is not None and self.snap is fs and self.snap_t == t:
+            self._snap_q = self._qsum
         if fs is not None:
             self.past.append((t, self._dr_R, self._dr_p, self._qsum, fs))
             keep = max(self.cfg.max_delay_s, self.cfg.stuck_takeback_s) + 0.1
@@ -219,20 +225,22 @@ class _Engine:
         if self.snap is not None and self.snap_t >= t_on:
             self.snap, self.hist = None, []  # the saved state used stuck samples
         else:  # a replay (bridge) from the saved state goes on without the stuck samples
-            self.hist = [(tj, [m for m in ms if m[0] < t_on]) for tj, ms in self.hist]
+            self.hist = [(tj, [m for m in ms if m[0] < t_on], [m for m in ls if m[0] < t_on])
+                         for tj, ms, ls in self.hist]
         self.counters.mag_taken_back += 1
 
-    def _delayed(self, fs: FilterState, t: float,
-                 mags: Sequence[RawMag]) -> FilterState:
+    def _delayed(self, fs: FilterState, t: float, mags: Sequence[RawMag],
+                 ref: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> FilterState:
         """Samples older than ``max_mag_lag_s``: the pose at the sample's time is ``T_s =
         T_now Dinv``, ``Dinv`` the inverse of the motion the filter applied since then (its
         dead-reckoned chain, interpolated between two past frames; no updates in it, so a
         correction of the current state moves the prediction of every later sample too):
         lever ``t_Dinv + R_Dinv p_BM``, axis ``R_Dinv m_B``, and the process noise accumulated
-        since then added to the sample's noise."""
+        since then added to the sample's noise. ``ref``: ``fs`` is an earlier state, at
+        ``t``, whose chain and noise these are (:meth:`_since`)."""
         for item in mags:
             t_s = item[0]
-            since = None if t - t_s > self.cfg.max_delay_s else self._since(t_s)
+            since = None if t - t_s > self.cfg.max_delay_s else self._since(t_s, ref)
             if since is None:
                 self.counters.mag_dropped_late += 1
                 continue
@@ -242,14 +250,18 @@ class _Engine:
             fs = self._measure(fs, s)
         return fs
 
-    def _since(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    def _since(self, t_s: float,
+               ref: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The body's pose at ``t_s`` (a past frame's time or between two) seen from the
         current state, ``(R_D, t_D)``, through the dead-reckoned chain interpolated between the
         two past frames around it, and the process noise accumulated since; None before the
-        oldest frame kept."""
+        oldest frame kept. ``ref``: the chain and noise ``(R, p, q)`` of an earlier state to
+        see it from instead (a replay's saved state)."""
         past = self.past
         if not past or t_s < past[0][0]:
             return None
+        dr_R, dr_p, qsum = (self._dr_R, self._dr_p, self._qsum) if ref is None else ref
         k = next((j for j in range(len(past) - 1, -1, -1) if past[j][0] <= t_s), 0)
         ta, Ra, pa, qa, _ = past[k]
         if k + 1 < len(past):
@@ -259,9 +271,9 @@ class _Engine:
             p_s, q_s = pa + a * (pb - pa), qa + a * (qb - qa)
         else:
             R_s, p_s, q_s = Ra, pa, qa
-        R_D = self._dr_R.T @ R_s
-        t_D = self._dr_R.T @ (p_s - self._dr_p)
-        return R_D, t_D, np.maximum(self._qsum - q_s, 0.0)
+        R_D = dr_R.T @ R_s
+        t_D = dr_R.T @ (p_s - dr_p)
+        return R_D, t_D, np.maximum(qsum - q_s, 0.0)
 
     def _delayed_sample(self, fs: FilterState, item: RawMag, R_D: np.ndarray,
                         t_D: np.ndarray, extra: tuple[float, float]) -> MagSample:
@@ -331,20 +343,37 @@ class _Engine:
             va += self.cfg.loss_rot_sigma_rad_sqrt_s ** 2 * v
         return vp, va
 
-    def _replay(self, span: EvoSpan, t: float,
-                mags: Sequence[RawMag]) -> FilterState:
+    def _replay(self, span: EvoSpan, t: float, mags: Sequence[RawMag],
+                late: Sequence[RawMag] = ()) -> FilterState:
         """Re-filter from the saved state at ``span.t_ref`` to t, the motion being ``span``
         split at the frame times with a constant body twist (the pieces compose to it exactly:
-        piece j = ``(Exp(dtau phi), Exp(-tau_prev phi) dtau dp)``)."""
+        piece j = ``(Exp(dtau phi), Exp(-tau_prev phi) dtau dp)``).
+
+        The delayed samples that arrived since the saved state (``late`` at this frame) are
+        applied at their own times: one from before it through the motion since (as
+        :meth:`_delayed` does, seen from the saved state), one inside the span with the piece
+        it falls in. The past frames' dead-reckoned chain, noise and states (:attr:`past`)
+        inside the span become the replay's, so that a later delayed sample from inside it is
+        seen through EVO's span and not through the motion it replaced; :attr:`_replay_q` is
+        the noise accumulated at t."""
         assert self.snap is not None
         fs = self.snap
         t_a, T = span.t_ref, t - span.t_ref
         reloc = self.reloc if span.bridge else 0.0
         bridge = (t_a, t) if span.bridge else None
+        R_c, p_c = self._snap_dr
+        q_c = self._snap_q
+        at = {e[0]: i for i, e in enumerate(self.past) if e[0] > t_a}
+        late_all = sorted((m for *_, ls in self.hist for m in ls), key=lambda m: m[0])
+        late_all += sorted(late, key=lambda m: m[0])
         saved, self.counters = self.counters, _Counters()  # replayed samples are not recounted
         try:
+            before = [m for m in late_all if m[0] <= t_a]
+            inside = [m for m in late_all if m[0] > t_a]
+            if before:
+                fs = self._delayed(fs, t_a, before, (R_c, p_c, q_c))
             tau_prev, t_prev = 0.0, t_a
-            for t_j, mags_j in [*self.hist, (t, mags)]:
+            for t_j, mags_j, _ in [*self.hist, (t, mags, ())]:
                 self._t_now = t_j
                 tau = (t_j - t_a) / T
                 dtau = tau - tau_prev
@@ -352,12 +381,23 @@ class _Engine:
                 piece = Motion(so3_exp(dtau * span.phi), dp, dtau * span.phi,
                                self.q_evo + reloc * dtau, MotionKind.EVO)
                 fs = self.core.predict(fs, piece)
-                samples = self._samples(piece, t_j, t_j - t_prev, mags_j, bridge, fs)
+                mine = [m for m in inside if t_prev < m[0] <= t_j]
+                samples = self._samples(piece, t_j, t_j - t_prev, [*mags_j, *mine], bridge, fs)
                 if samples:
                     fs = self._update(fs, samples)
+                p_c, R_c, q_c = p_c + R_c @ piece.dp, R_c @ piece.dR, q_c + piece.q
+                if t_j in at:
+                    self.past[at[t_j]] = (t_j, R_c, p_c, q_c, fs)
                 tau_prev, t_prev = tau, t_j
         finally:
             self.counters = saved
+        self._replay_q = q_c
+        # this frame's delayed samples are counted as :meth:`_delayed` counts them
+        old = sum(1 for m in late if m[0] <= t_a and (t_a - m[0] > self.cfg.max_delay_s
+                                                       or not self.past
+                                                       or m[0] < self.past[0][0]))
+        self.counters.mag_dropped_late += old
+        self.counters.mag_delayed += len(late) - old
         return fs
 
     def _bridge_consistent(self, fs: FilterState | None, span: EvoSpan) -> bool:

@@ -434,9 +434,10 @@ class _SelfCalEngine(_Engine):
     def _t_now(self, t: float | None) -> None:
         self.core.t_now = t
 
-    def _replay(self, span: EvoSpan, t: float, mags: Sequence[RawMag]) -> FilterState:
+    def _replay(self, span: EvoSpan, t: float, mags: Sequence[RawMag],
+                late: Sequence[RawMag] = ()) -> FilterState:
         self.core.t_last = span.t_ref
-        return super()._replay(span, t, mags)
+        return super()._replay(span, t, mags, late)
 
     @property
     def offset(self) -> float:
