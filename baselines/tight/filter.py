@@ -106,7 +106,9 @@ class TightConfig(FilterConfig):
     calibration fitted on the training parts, T RMSE pooled over the 20 parts 1.428 / 1.429 /
     1.395 / 1.402 mm at 1 / 1.25 / 1.5 / 2 with the background in the nuisance (before it:
     1.417 / 1.418 / 1.383 / 1.389; one part, lost by EVO and the guard's clock test for 2 s,
-    is 6 mm for every fuser); ``graph-batch-tight`` chooses its own
+    is 6 mm for every fuser); re-checked in session 18 against the causal bound on the
+    validation parts of seeds 0 / 1 / 2, 1.5 has the lowest summed T ratio (docs/conventions.md,
+    "Choices"); ``graph-batch-tight`` chooses its own
     (:class:`~baselines.tight.graph.GraphTightConfig`); ``sensor_gate_sigma``
     4, 5 and 8 gave the same (no bad sensor in clean data). ``sensor_gate_sigma``,
     ``max_bad_sensor_fraction``, ``min_sensors``, ``max_abs_reading_T``: the bad-sensor screen
