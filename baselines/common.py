@@ -506,6 +506,35 @@ class GuardConfig:
 ClockJudge = Callable[[tuple[Any, ...], float, float], "tuple[float, float] | None"]
 
 
+class _Window:
+    """The guard's received samples' corrected times and positions as arrays, mirroring its
+    history (appended at the end, dropped from the front), so that its windows are masks, not
+    Python loops. The times are not assumed monotonic: a clock verdict moves them."""
+
+    def __init__(self, capacity: int = 512) -> None:
+        self._t = np.empty(capacity)
+        self._p = np.empty((capacity, 3))
+        self._a = self._b = 0  # the live rows [a, b)
+
+    def append(self, t: float, p: np.ndarray) -> None:
+        if self._b == len(self._t):  # full: keep the live rows, at least double the room
+            n = self._b - self._a
+            cap = max(len(self._t), 2 * n)
+            t2, p2 = np.empty(cap), np.empty((cap, 3))
+            t2[:n], p2[:n] = self._t[self._a:self._b], self._p[self._a:self._b]
+            self._t, self._p, self._a, self._b = t2, p2, 0, n
+        self._t[self._b] = t
+        self._p[self._b] = p
+        self._b += 1
+
+    def popleft(self) -> None:
+        self._a += 1
+
+    def newest_first(self) -> tuple[np.ndarray, np.ndarray]:
+        """The live times and positions, newest first (views)."""
+        return self._t[self._a:self._b][::-1], self._p[self._a:self._b][::-1]
+
+
 class MagGuard:
     """Screens magnetic samples against EVO, causally, one camera frame at a time.
 
@@ -529,6 +558,7 @@ class MagGuard:
         self._evo_seg: deque[int] = deque()
         self._track = EvoTrack()
         self._mag: deque[tuple[float, float, np.ndarray, bool]] = deque()  # t_base, t, p, used
+        self._win = _Window()  #: ``_mag``'s corrected times and positions as arrays
         self._periods: deque[float] = deque(maxlen=25)
         self._t_last: float | None = None
         self.offset = 0.0  #: correction subtracted from the camera-clock times (s)
@@ -620,8 +650,10 @@ class MagGuard:
                 used = False
                 self.counters["stuck_dropped"] += 1
         self._mag.append((t_base, t, p, used))
+        self._win.append(t, p)
         while self._mag and self._mag[0][1] < t - cfg.history_s:
             self._mag.popleft()
+            self._win.popleft()
         if used:
             out.append((t, *item[1:]))
         return out
@@ -630,8 +662,9 @@ class MagGuard:
     def _mean_p(self, t: float) -> np.ndarray | None:
         """Mean position of the received samples within average_s before t (corrected times)."""
         h = self.cfg.average_s
-        pts = [p for _, ts, p, _ in reversed(self._mag) if t - h - 1e-9 <= ts <= t + 1e-9]
-        return np.mean(pts, axis=0) if pts else None
+        ts, ps = self._win.newest_first()
+        pts = ps[(t - h - 1e-9 <= ts) & (ts <= t + 1e-9)]
+        return np.mean(pts, axis=0) if len(pts) else None
 
     def _check_stuck(self, t: float, p: np.ndarray) -> None:
         cfg = self.cfg
@@ -639,8 +672,8 @@ class MagGuard:
         e_now = self._evo_at(t - h / 2)
         if e_now is None:
             return
-        recent = [q for _, ts, q, _ in reversed(self._mag) if t - h <= ts]
-        m_now = np.mean(recent + [p], axis=0)
+        ts, ps = self._win.newest_first()
+        m_now = np.mean(np.concatenate([ps[t - h <= ts], p[None, :]]), axis=0)
         for lag in cfg.stuck_lags_s:
             e_then = self._evo_at(t - lag - h / 2)
             if e_then is None:

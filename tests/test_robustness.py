@@ -338,3 +338,27 @@ def test_a_fusers_own_clock_test_decides_once_and_falls_back_where_it_cannot_tel
     plain, used_p, _ = _clock_test_run(0.0, 0.6)
     assert blind.counters == plain.counters
     np.testing.assert_array_equal(used_b, used_p)
+
+
+def test_the_guards_window_arrays_mirror_its_history_through_growth_and_moved_clocks() -> None:
+    """``baselines.common._Window`` (the stuck check's windows as masks) holds exactly the
+    history's rows, newest first, while rows are appended past its capacity and dropped from
+    the front, with times that go back (a clock verdict moves them)."""
+    from collections import deque
+
+    from baselines.common import _Window
+
+    rng = np.random.default_rng(5)
+    w, ref = _Window(capacity=8), deque()
+    t = 0.0
+    for i in range(400):
+        t += 0.02 if i % 97 else -0.5  # a jump back now and then
+        p = rng.normal(size=3)
+        w.append(t, p)
+        ref.append((t, p))
+        while len(ref) > 30 or (ref and rng.random() < 0.3):
+            ref.popleft()
+            w.popleft()
+        ts, ps = w.newest_first()
+        assert ts.tolist() == [r[0] for r in reversed(ref)]
+        assert np.array_equal(ps, np.array([r[1] for r in reversed(ref)]).reshape(-1, 3))
