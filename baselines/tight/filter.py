@@ -124,6 +124,12 @@ class TightConfig(FilterConfig):
     nominal_sigma_T: float = NOMINAL_HALL_SIGMA_T
     array_fit: Any = None
     octupole: bool = True
+    #: the recording's uniform background field as three more states, a random constant
+    #: shared by every sample (``background_sd_T`` per component its prior), the readings'
+    #: patterns of it (``v_k . B``) out of the nuisance (``ArrayCalibration
+    #: .without_background``): the tight graph's ``background_unknown``, in a filter
+    background_unknown: bool = False
+    background_sd_T: float = 1.0e-5
     #: each training recording's clock offset re-fitted on its raw readings, then the array
     #: again with those clocks (:func:`~baselines.tight.fit.fit_clocks`)
     clock_from_readings: bool = True
@@ -178,7 +184,7 @@ class TightConfig(FilterConfig):
         super().__post_init__()
         object.__setattr__(self, "array_fit", ArrayFitConfig.from_any(self.array_fit))
         for name in ("hall_noise_scale", "sensor_gate_sigma", "max_abs_reading_T",
-                     "nominal_sigma_T", "evo_step_scale"):
+                     "nominal_sigma_T", "evo_step_scale", "background_sd_T"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"TightConfig.{name} must be finite and > 0, got {v!r}")
@@ -267,7 +273,8 @@ class _TightCore(_EkfCore):
     """``ekf``'s core (its predict) with the raw-reading update."""
 
     def __init__(self, cfg: TightConfig, model: HallModel,
-                 drift: tuple[DriftWalk, float] | None = None) -> None:
+                 drift: tuple[DriftWalk, float] | None = None,
+                 background: np.ndarray | None = None) -> None:
         super().__init__(cfg)
         self.tcfg = cfg
         self.hall = model
@@ -276,35 +283,52 @@ class _TightCore(_EkfCore):
         #: EVO's drift (its walk, the depth that turns a turn into image travel); None: the
         #: 6 pose states alone
         self.drift = drift
+        #: (K, 3) the readings' patterns of a uniform field when the background is a state
+        #: (after the pose and the drift); None: it is not
+        self.bg = None if background is None else np.ascontiguousarray(background)
+        #: the states the readings see (the pose's, then the background's), and where the
+        #: background's nominal lies in ``FilterState.cal``
+        self.i_bg = 3 if drift is not None else 0
+        self.seen = np.r_[0:6, 6 + self.i_bg:9 + self.i_bg] if self.bg is not None \
+            else np.arange(6)
+        self.n_states = 6 + (3 if drift is not None else 0) + (3 if self.bg is not None else 0)
+
+    def background(self, fs: FilterState) -> np.ndarray | None:
+        """The state's background field (T, W), None when it is not a state."""
+        return None if self.bg is None else fs.cal[self.i_bg:self.i_bg + 3]
 
     def predict(self, fs: FilterState, m: Motion) -> FilterState:
         """``ekf``'s predict; with EVO's drift (the 3 states after the pose, nominal
         ``fs.cal``, in the body frame), an accepted increment moves the body by its
         translation less ``l beta`` (``l`` its image travel), the bias walks by
         ``l walk^2``: ``dp' = dp - [R dp_c]x R dtheta - l R dbeta``."""
-        if self.drift is None:
+        if self.n_states == 6:
             return super().predict(fs, m)
-        walk, depth = self.drift
-        beta = fs.cal
         R = fs.R
-        l = 0.0
-        if m.kind is MotionKind.EVO:
-            l = math.sqrt(float(m.dp @ m.dp)) + depth * math.sqrt(float(m.phi @ m.phi))
-        dp = m.dp - l * beta
-        F = np.eye(9)
+        dp = m.dp
+        F = np.eye(self.n_states)
+        q = np.zeros(self.n_states)
+        q[:6] = m.q
+        if self.drift is not None:
+            walk, depth = self.drift
+            beta = fs.cal[:3]
+            l = 0.0
+            if m.kind is MotionKind.EVO:
+                l = math.sqrt(float(m.dp @ m.dp)) + depth * math.sqrt(float(m.phi @ m.phi))
+            dp = m.dp - l * beta
+            F[3:6, 6:9] = -l * R
+            q[6:9] = l * walk.walk ** 2
         F[:3, :3] = m.dR.T
         F[3:6, :3] = -hat(R @ dp) @ R
-        F[3:6, 6:] = -l * R
-        q = np.concatenate([m.q, np.full(3, l * walk.walk ** 2)])
-        P = kf_predict(fs.P, F, np.diag(q))
-        return FilterState(R @ m.dR, fs.p + R @ dp, P, fs.n_rejected, fs.rejected, beta)
+        P = kf_predict(fs.P, F, np.diag(q))  # the background: a constant
+        return FilterState(R @ m.dR, fs.p + R @ dp, P, fs.n_rejected, fs.rejected, fs.cal)
 
     def inject(self, fs: FilterState, dx: np.ndarray, P: np.ndarray) -> FilterState:
         out = _inject(fs, dx, P)
-        if self.drift is None:
+        if self.n_states == 6:
             return out
         return FilterState(out.R, out.p, out.P, out.n_rejected, out.rejected,
-                           fs.cal + dx[6:9])
+                           fs.cal + dx[6:])
 
     def infos(self, fs: FilterState, samples: Sequence[HallSample]) -> list[_Info | None]:
         """Each sample's information at ``fs`` (None: too few usable readings); the samples
@@ -333,19 +357,29 @@ class _TightCore(_EkfCore):
 
     def _residuals(self, fs: FilterState, samples: Sequence[HallSample]
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The samples' readings at ``fs``: ``H``, ``G`` (:meth:`HallModel.linearize`), the
+        """The samples' readings at ``fs``: ``H``, ``G`` (:meth:`HallModel.linearize`; ``H``
+        with the background's columns when it is a state: the states :attr:`seen`), the
         residuals ``Y`` (0 where a reading is unusable), which are usable (finite, within
         ``max_abs_reading_T``) and each reading's predicted variance ``R_kk + (H P H^T)_kk``."""
         levers = np.array([s.lever for s in samples])
         axes = np.array([s.axis for s in samples])
         h, H, G = self.hall.linearize(fs.R, fs.p, levers, axes)
+        if self.bg is not None:
+            h += self.bg @ self.background(fs)
+            H = np.concatenate([H, np.broadcast_to(self.bg, (len(H), *self.bg.shape))], axis=2)
         Z = np.array([s.z for s in samples])
         with np.errstate(invalid="ignore"):
             ok = np.isfinite(Z) & (np.abs(Z) <= self.tcfg.max_abs_reading_T)
         Y = np.where(ok, Z - h, 0.0)
-        P = fs.P[:6, :6]
+        P = self._seen_P(fs)
         pred = self.hall.sd ** 2 + np.einsum("nkj,jl,nkl->nk", H, P, H)
         return H, G, Y, ok, pred
+
+    def _seen_P(self, fs: FilterState) -> np.ndarray:
+        """The covariance of the states the readings see."""
+        if self.bg is None:
+            return fs.P[:6, :6]
+        return fs.P[np.ix_(self.seen, self.seen)]
 
     def misfits(self, fs: FilterState, samples: Sequence[HallSample]) -> list[float]:
         """What the clock test weighs (:meth:`_TightEngine.judge`): the same readings placed
@@ -360,13 +394,13 @@ class _TightCore(_EkfCore):
         H, G, Y, ok, pred = self._residuals(fs, samples)
         far = Y * Y > self.tcfg.sensor_gate_sigma ** 2 * pred
         use = ok.all(axis=0) & ~(ok & far).all(axis=0)
-        P = fs.P[:6, :6]
+        P = self._seen_P(fs)
         out = []
         for j, s in enumerate(samples):
             y, Gj = np.where(use, Y[j], 0.0), np.where(use[:, None], G[j], 0.0)
             A, b, c = self.hall.information(y, np.where(use[:, None], H[j], 0.0), G[j], ~use,
                                             *s.extra_var)
-            M = np.eye(6) + P @ A
+            M = np.eye(len(P)) + P @ A
             nis = c - float(b @ np.linalg.solve(M, P @ b))
             GWG = self.hall.information(y, Gj, None, ~use)[0]
             V = np.repeat(np.asarray(s.extra_var, dtype=np.float64), 3)
@@ -376,7 +410,7 @@ class _TightCore(_EkfCore):
 
     def step(self, fs: FilterState, infos: Sequence[_Info]) -> _HallStep:
         """The joint Joseph update of ``fs`` by the samples' summed information (independent
-        readings at one state add), compressed to one 6-dim block."""
+        readings at one state add), compressed to one block of the states they see."""
         if len(infos) == 1:
             A, b, c = infos[0].A, infos[0].b, infos[0].c
         else:
@@ -385,9 +419,9 @@ class _TightCore(_EkfCore):
             c = sum(i.c for i in infos)
         blk = _compress(A, b, c)
         H = blk.H6
-        if len(fs.P) > 6:  # the drift states: no reading sees them
-            H = np.zeros((6, len(fs.P)))
-            H[:, :6] = blk.H6
+        if len(fs.P) > len(self.seen):  # the drift states: no reading sees them
+            H = np.zeros((len(blk.y6), len(fs.P)))
+            H[:, self.seen] = blk.H6
         st = kf_update(fs.P, blk.y6, H, np.ones(len(blk.y6)))
         return _HallStep(st.dx, st.P, st.y, st.S, st.nis + blk.perp,
                          sum(i.used for i in infos), tuple(infos), blk)
@@ -462,13 +496,20 @@ class _TightEngine(_Engine):
         return a, b
 
     def _augment(self, fs: FilterState) -> FilterState:
-        """A start with EVO's drift states: zero, the fitted spread as their prior."""
-        if self.core.drift is None:
+        """A start with the states a core appends: EVO's drift (zero, the fitted spread as its
+        prior), the background (zero, ``background_sd_T``)."""
+        core = self.core
+        n = core.n_states
+        if n == 6:
             return fs
-        P = np.zeros((9, 9))
+        P = np.zeros((n, n))
         P[:6, :6] = fs.P
-        P[6:, 6:] = self.core.drift[0].prior ** 2 * np.eye(3)
-        return FilterState(fs.R, fs.p, P, cal=np.zeros(3))
+        if core.drift is not None:
+            P[6:9, 6:9] = core.drift[0].prior ** 2 * np.eye(3)
+        if core.bg is not None:
+            j = 6 + core.i_bg
+            P[j:j + 3, j:j + 3] = core.tcfg.background_sd_T ** 2 * np.eye(3)
+        return FilterState(fs.R, fs.p, P, cal=np.zeros(n - 6))
 
     def _init_pose(self, pose: Pose) -> FilterState:
         return self._augment(super()._init_pose(pose))
@@ -505,7 +546,8 @@ class _TightEngine(_Engine):
         b = getattr(step, "block", None)
         if b is None:
             return np.full(5, np.inf)
-        dx = np.linalg.lstsq(b.H6, b.y6, rcond=1e-9)[0]  # minimum norm: no roll
+        # minimum norm: no roll; the background (a state) held at its nominal
+        dx = np.linalg.lstsq(b.H6[:, :6], b.y6, rcond=1e-9)[0]
         R = fs.R
         th = R @ dx[:3]
         a = R @ s.axis
@@ -680,13 +722,16 @@ class EKFTight(EKF):
     def _engine(self, initial_pose: Pose | None, camera: str = "") -> _TightEngine:
         assert self.calibration is not None and self.array is not None
         cfg = self.config
-        model = HallModel(self.array.with_(magnet=_magnet(cfg)), cfg.hall_noise_scale)
+        array = self.array.without_background() if cfg.background_unknown else self.array
+        model = HallModel(array.with_(magnet=_magnet(cfg)), cfg.hall_noise_scale)
         calib = self.calibration.with_(p_BM_m=self.array.p_BM_m, m_B=self.array.m_B)
         steps = cfg.evo_step_noise and self.evo_noise is not None
         drift = None
         if steps and cfg.evo_drift and self.evo_drift is not None:
             drift = (self.evo_drift.of(camera), self.evo_drift.depth_m)
-        eng = _TightEngine(_TightCore(cfg, model, drift), cfg, calib, initial_pose)
+        eng = _TightEngine(_TightCore(cfg, model, drift,
+                                      array.vectors_W if cfg.background_unknown else None),
+                           cfg, calib, initial_pose)
         if steps:
             assert self.evo_noise is not None
             eng.step_q = _step_noise(self.evo_noise, camera, cfg.evo_noise_scale,
@@ -700,8 +745,11 @@ class EKFTight(EKF):
                                   and self.config.evo_step_noise else None)
         core = eng.core
         info["evo_drift"] = None
+        info["background_T"] = None
+        if isinstance(core, _TightCore) and core.bg is not None and eng.fs is not None:
+            info["background_T"] = [float(v) for v in core.background(eng.fs)]
         if isinstance(core, _TightCore) and core.drift is not None:
-            beta = eng.fs.cal if eng.fs is not None else None
+            beta = eng.fs.cal[:3] if eng.fs is not None else None
             info["evo_drift"] = {**core.drift[0].to_dict(), "depth_m": core.drift[1],
                                  "final_bias": None if beta is None
                                  else [float(v) for v in beta]}

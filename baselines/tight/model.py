@@ -321,8 +321,9 @@ class HallModel:
                           vp: np.ndarray, va: np.ndarray
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`information` of n samples with every sensor used, stacked: ``y`` (n, K),
-        ``H`` and ``G`` (n, K, 6), ``vp`` and ``va`` (n,); ``(A (n, 6, 6), b (n, 6), c (n,))``
-        in a few stacked products (a frame's samples cost about what one does)."""
+        ``H`` (n, K, m: the pose's 6 columns, and those of any state a fuser adds) and ``G``
+        (n, K, 6), ``vp`` and ``va`` (n,); ``(A (n, m, m), b (n, m), c (n,))`` in a few
+        stacked products (a frame's samples cost about what one does)."""
         extra = (vp > 0.0) | (va > 0.0)
         if G is None or not extra.any():
             X = np.concatenate([y[:, :, None], H], axis=2)  # (n, K, 7)
@@ -331,14 +332,15 @@ class HallModel:
             if not extra.all():  # a zero variance is no correction
                 G = np.where(extra[:, None, None], G, 0.0)
             # one product gives X^T W X, X^T W G and G^T W G
-            XG = np.concatenate([y[:, :, None], H, G], axis=2)  # (n, K, 13)
+            m = 1 + H.shape[2]
+            XG = np.concatenate([y[:, :, None], H, G], axis=2)  # (n, K, m + 6)
             Q = XG.transpose(0, 2, 1) @ (self.precision @ XG)
-            info = Q[:, :7, :7] - self._woodbury(Q[:, :7, 7:], Q[:, 7:, 7:], vp, va)
+            info = Q[:, :m, :m] - self._woodbury(Q[:, :m, m:], Q[:, m:, m:], vp, va)
         return info[:, 1:, 1:], info[:, 1:, 0], info[:, 0, 0]
 
     @staticmethod
     def _woodbury(T: np.ndarray, GWG: np.ndarray, vp: np.ndarray, va: np.ndarray) -> np.ndarray:
-        """``T (V^-1 + G^T W G)^-1 T^T`` (n, 7, 7), ``T = X^T W G`` (n, 7, 6), ``V = diag(vp
+        """``T (V^-1 + G^T W G)^-1 T^T`` (n, m, m), ``T = X^T W G`` (n, m, 6), ``V = diag(vp
         I3, va I3)``: what the extra pose variance takes off ``X^T W X`` (``(R + G V G^T)^-1 =
         W - W G (V^-1 + G^T W G)^-1 G^T W``)."""
         S = GWG.copy()
