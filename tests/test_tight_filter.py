@@ -255,6 +255,40 @@ def test_the_background_field_is_projected_not_averaged(smoke: Dataset, smoke_ti
     assert without_m > 2.0 * with_m
 
 
+def test_the_background_as_states_is_estimated_and_a_negligible_one_changes_nothing(
+        smoke: Dataset, smoke_tight: EKFTight, ideal_case) -> None:
+    """``background_unknown``: the uniform field as three filter states. A constant field added
+    to every reading moves their final estimate by that field and the error little; with a
+    negligible prior, on an array without background patterns, the states carry nothing and
+    the filter is the one without them."""
+    kw = {"calibration": smoke_tight.calibration, "array": smoke_tight.array,
+          "evo_noise": smoke_tight.evo_noise, "evo_drift": smoke_tight.evo_drift}
+    states = EKFTight(dataclasses.replace(smoke_tight.config, background_unknown=True), **kw)
+    b = np.array([2.0, -2.0, 2.0]) * 1e-6
+    moved, ratios = [], []
+    for part in smoke.parts("paper", "test")[:2]:
+        t0 = part.gt.poses[0]
+        clean = states.estimate(part.stripped(), initial_pose=t0)
+        bg = states.estimate(_with_background(part, smoke_tight.array.vectors_W, b).stripped(),
+                             initial_pose=t0)
+        moved.append(np.subtract(bg.info["background_T"], clean.info["background_T"]))
+        ratios.append(_rmse(bg, part) / _rmse(clean, part))
+    # measured: the estimate moved by b to 0.05 uT, the error 1.00-1.01x
+    np.testing.assert_allclose(moved, [b, b], rtol=0, atol=0.3e-6)
+    assert max(ratios) < 1.1
+    rec, calib, array = ideal_case
+    assert array.n_background == 0 and array.shared_nuisance is None
+    t0 = rec.gt.poses[0]
+    plain = EKFTight(_DIPOLE_WHITE, calibration=calib, array=array)
+    none = EKFTight({**_DIPOLE_WHITE, "background_unknown": True, "background_sd_T": 1e-15},
+                    calibration=calib, array=array)
+    a = none.estimate(rec.stripped(), initial_pose=t0)
+    c = plain.estimate(rec.stripped(), initial_pose=t0)
+    assert c.info["background_T"] is None and np.abs(a.info["background_T"]).max() < 1e-12
+    np.testing.assert_array_equal(a.valid, c.valid)
+    np.testing.assert_allclose(a.trajectory.positions_m, c.trajectory.positions_m, atol=1e-9)
+
+
 def _hall_faults(rec: Recording, rng: np.random.Generator) -> Recording:
     """Sensor faults of the readings: 3 dead sensors (stuck at 0 T), 2 stuck at a rail (+30 mT),
     spikes of 200 uT on 5 % of the readings of 4 others, a 1 s run of samples saturated

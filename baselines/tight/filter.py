@@ -256,16 +256,25 @@ class _HallStep(GaussianStep):
     block: _Block | None = None
 
 
-def _compress(A: np.ndarray, b: np.ndarray, c: float) -> _Block:
+def _compress(A: np.ndarray, b: np.ndarray, c: float, scale: np.ndarray | None = None
+              ) -> _Block:
     """The 6-dim measurement ``(y6, H6)`` with unit noise that carries the information
     ``(A = H^T W H, b = H^T W y)`` of the readings: ``A = V diag(w) V^T``, ``H6 = diag(sqrt w)
     V^T``, ``y6 = diag(1 / sqrt w) V^T b`` (directions with no information, such as the roll
-    about the magnet's axis, get a zero row); ``|y|_W^2 - |y6|^2`` is what lies outside."""
+    about the magnet's axis, get a zero row); ``|y|_W^2 - |y6|^2`` is what lies outside.
+    ``scale``: each state's typical size (the decomposition is of ``D A D``, ``D = diag(scale)``,
+    so that states in other units, a field in tesla beside a pose in metres and radians, do
+    not set which directions count as informative)."""
+    if scale is not None:
+        A = scale[:, None] * A * scale[None, :]
+        b = scale * b
     w, V = np.linalg.eigh(0.5 * (A + A.T))
     keep = w > 1e-12 * max(float(w[-1]), 1e-300)
     sw = np.sqrt(np.where(keep, w, 0.0))
     H6 = sw[:, None] * V.T
     y6 = np.where(keep, (V.T @ b) / np.where(keep, sw, 1.0), 0.0)
+    if scale is not None:
+        H6 = H6 / scale[None, :]
     return _Block(y6, H6, max(c - float(y6 @ y6), 0.0))
 
 
@@ -292,6 +301,9 @@ class _TightCore(_EkfCore):
         self.seen = np.r_[0:6, 6 + self.i_bg:9 + self.i_bg] if self.bg is not None \
             else np.arange(6)
         self.n_states = 6 + (3 if drift is not None else 0) + (3 if self.bg is not None else 0)
+        #: the seen states' typical sizes for the compression (the background's its prior sd)
+        self.scale = None if self.bg is None else np.r_[np.ones(6),
+                                                         np.full(3, cfg.background_sd_T)]
 
     def background(self, fs: FilterState) -> np.ndarray | None:
         """The state's background field (T, W), None when it is not a state."""
@@ -417,7 +429,7 @@ class _TightCore(_EkfCore):
             A = sum(i.A for i in infos)
             b = sum(i.b for i in infos)
             c = sum(i.c for i in infos)
-        blk = _compress(A, b, c)
+        blk = _compress(A, b, c, self.scale)
         H = blk.H6
         if len(fs.P) > len(self.seen):  # the drift states: no reading sees them
             H = np.zeros((len(blk.y6), len(fs.P)))
