@@ -74,6 +74,8 @@ class FilterConfig:
         measurements: applied through the filter's own past pose at their time (the motion
         since then compensated as a lever arm), up to ``max_delay_s`` (2 s: a magnetic clock
         test holds samples back for at most 1 s, after a 0.5 s jump); older ones are dropped.
+        A replay (a bridged loss, skipped outlier frames) applies the delayed samples that
+        arrived since its saved state again, each at its own time.
     recovery_min_s:
         The recovery also needs the rejected run to last this long (1 s: longer than a burst of
         a solver locked on a wrong solution; the filter, while EVO tracks, cannot become wrong
