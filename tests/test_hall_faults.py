@@ -38,9 +38,9 @@ ARRAY_FAULTS = [n for n, f in F.FAULTS.items() if f.sensor == "hall" and not f.s
 #: onset more than half of the samples' 5-DoF solutions fail the solver's gate
 #: (test_array_faults_values) and the tight fusers drop a sample whose ``mag`` is invalid.
 MEASURED = {
-    ("ekf-tight", "hall-dead-sensors"): 1.43, ("ekf-tight", "hall-noisy-sensor"): 1.00,
+    ("ekf-tight", "hall-dead-sensors"): 1.39, ("ekf-tight", "hall-noisy-sensor"): 1.01,
     ("ekf-tight", "hall-saturated-sensor"): 1.03, ("ekf-tight", "hall-nan-sensor"): 0.99,
-    ("ekf-tight", "hall-gain-drift"): 2.55,
+    ("ekf-tight", "hall-gain-drift"): 2.75,
     ("graph-batch-tight", "hall-dead-sensors"): 1.30,
     ("graph-batch-tight", "hall-noisy-sensor"): 1.06,
     ("graph-batch-tight", "hall-saturated-sensor"): 1.01,
@@ -233,9 +233,10 @@ def test_tight_fusers_under_array_faults(smoke: Dataset, tight: EKFTight, graph,
 def test_the_bad_sensor_screen_helps_against_dead_sensors(smoke: Dataset, tight: EKFTight
                                                           ) -> None:
     """Three dead sensors (reading 0 T): the screen's two tests, the per-sensor innovation gate
-    (5 sigma) and the stuck-reading run (``stuck_sensor_run`` 5), keep the filter within 1.43x
-    of clean, each alone within 1.43x (the run) and 1.79x (the gate); with neither (a gate at
-    1e9 sigma, no run test) the dead readings pull it to 22.8x (measured, session 17; 1.61,
+    (5 sigma) and the stuck-reading run (``stuck_sensor_run`` 5), keep the filter within 1.39x
+    of clean, each alone within 1.39x (the run) and 1.63x (the gate); with neither (a gate at
+    1e9 sigma, no run test) the dead readings pull it to 25.9x (measured, session 18, with the
+    background as states; session 17: 1.43, 1.43, 1.79 and 22.8x; session 16: 1.61,
     1.62, 1.87 and 21.7x in session 16; 1.44, 1.44, 1.54 and 11.5x before EVO's per-step noise
     halved the clean error)."""
     def variant(gate: float, run: int) -> EKFTight:

@@ -127,8 +127,12 @@ class TightConfig(FilterConfig):
     #: the recording's uniform background field as three more states, a random constant
     #: shared by every sample (``background_sd_T`` per component its prior), the readings'
     #: patterns of it (``v_k . B``) out of the nuisance (``ArrayCalibration
-    #: .without_background``): the tight graph's ``background_unknown``, in a filter
-    background_unknown: bool = False
+    #: .without_background``): the tight graph's ``background_unknown``, in a filter. Chosen
+    #: on the validation parts of seeds 0 / 1 / 2 (session 18, ``tools/tight-val --method
+    #: ekf-tight --filtering 100``), T against the causal bound 1.253 / 1.385 / 1.589x
+    #: projected, 1.208 / 1.263 / 1.376x as states (``background_sd_T`` 3 uT: the same to
+    #: 0.003x); R and D lower on every seed too
+    background_unknown: bool = True
     background_sd_T: float = 1.0e-5
     #: each training recording's clock offset re-fitted on its raw readings, then the array
     #: again with those clocks (:func:`~baselines.tight.fit.fit_clocks`)
@@ -259,16 +263,32 @@ class _HallStep(GaussianStep):
 def _compress(A: np.ndarray, b: np.ndarray, c: float, scale: np.ndarray | None = None
               ) -> _Block:
     """The 6-dim measurement ``(y6, H6)`` with unit noise that carries the information
-    ``(A = H^T W H, b = H^T W y)`` of the readings: ``A = V diag(w) V^T``, ``H6 = diag(sqrt w)
-    V^T``, ``y6 = diag(1 / sqrt w) V^T b`` (directions with no information, such as the roll
-    about the magnet's axis, get a zero row); ``|y|_W^2 - |y6|^2`` is what lies outside.
+    ``(A = H^T W H, b = H^T W y)`` of the readings, ``H6^T H6 = A``, ``H6^T y6 = b`` (the Kalman
+    step, its NIS and the least squares of the evidence are the same for any such factor):
+    ``H6 = L^T``, ``y6 = L^-1 b`` from the Cholesky factor where every direction is seen
+    (its diagonal within 1e-6 of its largest: the eigenvalues within 1e-12), else ``A = V
+    diag(w) V^T``, ``H6 = diag(sqrt w) V^T``, ``y6 = diag(1 / sqrt w) V^T b`` (directions with
+    no information, such as the roll about a pure dipole's axis, get a zero row);
+    ``|y|_W^2 - |y6|^2`` is what lies outside.
     ``scale``: each state's typical size (the decomposition is of ``D A D``, ``D = diag(scale)``,
     so that states in other units, a field in tesla beside a pose in metres and radians, do
     not set which directions count as informative)."""
     if scale is not None:
         A = scale[:, None] * A * scale[None, :]
         b = scale * b
-    w, V = np.linalg.eigh(0.5 * (A + A.T))
+    A = 0.5 * (A + A.T)
+    try:  # well conditioned (every direction seen): the Cholesky factor, A = L L^T
+        L = np.linalg.cholesky(A)
+        d = np.diagonal(L)
+        if d.min() > 1e-6 * d.max():
+            H6 = np.ascontiguousarray(L.T)
+            y6 = np.linalg.solve(L, b)
+            if scale is not None:
+                H6 = H6 / scale[None, :]
+            return _Block(y6, H6, max(c - float(y6 @ y6), 0.0))
+    except np.linalg.LinAlgError:
+        pass
+    w, V = np.linalg.eigh(A)
     keep = w > 1e-12 * max(float(w[-1]), 1e-300)
     sw = np.sqrt(np.where(keep, w, 0.0))
     H6 = sw[:, None] * V.T
@@ -356,36 +376,48 @@ class _TightCore(_EkfCore):
         out: list[_Info | None] = [None] * len(samples)
         full = np.flatnonzero(n_used == self.k)
         if len(full):
-            A, b, c = self.hall.information_batch(Y[full], H[full], G[full], vp[full], va[full])
+            A, b, c = self.hall.information_batch(Y[full], self._seen_H(H[full]), G[full],
+                                                  vp[full], va[full])
             for i, j in enumerate(full):
                 out[j] = _Info(A[i], b[i], float(c[i]), self.k, 0)
         for j in np.flatnonzero((n_used < self.k) & (n_used >= cfg.min_sensors)):
             u = used[j]
             A, b, c = self.hall.information(np.where(u, Y[j], 0.0),
-                                            np.where(u[:, None], H[j], 0.0), G[j], ~u,
-                                            vp[j], va[j])
+                                            np.where(u[:, None], self._seen_H(H[j]), 0.0),
+                                            G[j], ~u, vp[j], va[j])
             out[j] = _Info(A, b, c, int(n_used[j]), self.k - int(n_used[j]))
         return out
 
     def _residuals(self, fs: FilterState, samples: Sequence[HallSample]
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The samples' readings at ``fs``: ``H``, ``G`` (:meth:`HallModel.linearize`; ``H``
-        with the background's columns when it is a state: the states :attr:`seen`), the
-        residuals ``Y`` (0 where a reading is unusable), which are usable (finite, within
-        ``max_abs_reading_T``) and each reading's predicted variance ``R_kk + (H P H^T)_kk``."""
+        """The samples' readings at ``fs``: ``H`` (the pose's columns; the background's, when
+        it is a state, are :attr:`bg` for every sample, appended by :meth:`_seen_H`), ``G``
+        (:meth:`HallModel.linearize`), the residuals ``Y`` (0 where a reading is unusable),
+        which are usable (finite, within ``max_abs_reading_T``) and each reading's predicted
+        variance ``R_kk + (H P H^T)_kk`` over the states it sees."""
         levers = np.array([s.lever for s in samples])
         axes = np.array([s.axis for s in samples])
         h, H, G = self.hall.linearize(fs.R, fs.p, levers, axes)
-        if self.bg is not None:
-            h += self.bg @ self.background(fs)
-            H = np.concatenate([H, np.broadcast_to(self.bg, (len(H), *self.bg.shape))], axis=2)
         Z = np.array([s.z for s in samples])
         with np.errstate(invalid="ignore"):
             ok = np.isfinite(Z) & (np.abs(Z) <= self.tcfg.max_abs_reading_T)
+        P = fs.P
+        if self.bg is None:
+            pred = self.hall.sd ** 2 + np.einsum("nkj,jl,nkl->nk", H, P[:6, :6], H)
+        else:  # [H, Bg] P_seen [H, Bg]^T's diagonal, Bg's share once for every sample
+            Bg, j = self.bg, 6 + self.i_bg
+            h += Bg @ self.background(fs)
+            Pg = P[j:j + 3, j:j + 3]
+            T = H @ P[:6, :6] + 2.0 * (Bg @ P[j:j + 3, :6])
+            pred = (self.hall.sd ** 2 + ((Bg @ Pg) * Bg).sum(axis=1)) + (T * H).sum(axis=2)
         Y = np.where(ok, Z - h, 0.0)
-        P = self._seen_P(fs)
-        pred = self.hall.sd ** 2 + np.einsum("nkj,jl,nkl->nk", H, P, H)
         return H, G, Y, ok, pred
+
+    def _seen_H(self, H: np.ndarray) -> np.ndarray:
+        """One sample's (K, 6) or n samples' (n, K, 6) pose columns with the background's."""
+        if self.bg is None:
+            return H
+        return np.concatenate([H, np.broadcast_to(self.bg, (*H.shape[:-1], 3))], axis=-1)
 
     def _seen_P(self, fs: FilterState) -> np.ndarray:
         """The covariance of the states the readings see."""
@@ -410,8 +442,8 @@ class _TightCore(_EkfCore):
         out = []
         for j, s in enumerate(samples):
             y, Gj = np.where(use, Y[j], 0.0), np.where(use[:, None], G[j], 0.0)
-            A, b, c = self.hall.information(y, np.where(use[:, None], H[j], 0.0), G[j], ~use,
-                                            *s.extra_var)
+            A, b, c = self.hall.information(y, np.where(use[:, None], self._seen_H(H[j]), 0.0),
+                                            G[j], ~use, *s.extra_var)
             M = np.eye(len(P)) + P @ A
             nis = c - float(b @ np.linalg.solve(M, P @ b))
             GWG = self.hall.information(y, Gj, None, ~use)[0]
