@@ -47,6 +47,14 @@ frame, nominal in ``FilterState.cal``), the tight graph's model of EVO's transla
 (zero columns of the update), the reset leaves it alone; only the odometry's agreement with
 the readings over time does.
 
+**The background** (``background_unknown``): the recording's uniform field ``B`` (W) as three
+more states after the pose (and the drift), a random constant with ``background_sd_T`` per
+component its prior, as the tight graph estimates it: the readings are ``h + V B`` (``V`` the
+sensors' sensitivity vectors), and the array's nuisance loses the three patterns of ``B``
+(:meth:`~baselines.tight.model.ArrayCalibration.without_background`: its shared nuisance, the
+coil residual whole), which otherwise project the pose information along them out of every
+sample. The compression decomposes the seen states' information scaled by their sizes.
+
 **The clock test** (``clock_from_misfit``): where the magnetic timestamps step (a dropout, or
 the clock jumping, :class:`~baselines.common.GuardConfig`), the guard weighs the two
 hypotheses by the readings themselves (:meth:`_TightEngine.judge`): each sample's likelihood
