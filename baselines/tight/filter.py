@@ -274,7 +274,7 @@ def _compress(A: np.ndarray, b: np.ndarray, c: float, scale: np.ndarray | None =
     ``(A = H^T W H, b = H^T W y)`` of the readings, ``H6^T H6 = A``, ``H6^T y6 = b`` (the Kalman
     step, its NIS and the least squares of the evidence are the same for any such factor):
     ``H6 = L^T``, ``y6 = L^-1 b`` from the Cholesky factor where every direction is seen
-    (its diagonal within 1e-6 of its largest: the eigenvalues within 1e-12), else ``A = V
+    (its smallest diagonal entry above 1e-6 of its largest), else ``A = V
     diag(w) V^T``, ``H6 = diag(sqrt w) V^T``, ``y6 = diag(1 / sqrt w) V^T b`` (directions with
     no information, such as the roll about a pure dipole's axis, get a zero row);
     ``|y|_W^2 - |y6|^2`` is what lies outside.
