@@ -26,8 +26,9 @@ The update of one sample at the nominal pose (error state ``[dtheta_B, dp_W]``):
    through the field (``vp G_p G_p^T + va G_u G_u^T``).
 4. **Compression**: the sample's information ``A = H^T W H``, ``b = H^T W y`` (``W`` the
    inverse of that noise, :meth:`~baselines.tight.model.HallModel.information`) is carried by
-   the 6 numbers ``y6`` with ``H6`` and unit noise, ``A = H6^T H6``, ``b = H6^T y6`` (from
-   ``A``'s eigendecomposition; the rest of the readings is orthogonal to every state direction);
+   the 6 numbers ``y6`` (9 with the background's states) with ``H6`` and unit noise, ``A =
+   H6^T H6``, ``b = H6^T y6`` (from ``A``'s Cholesky factor or eigendecomposition,
+   :func:`_compress`; the rest of the readings is orthogonal to every state direction);
    the Kalman step is filterpy's Joseph update on them
    (:func:`baselines._filterpy_adapter.kf_update`), and the NIS is that of all the used readings,
    ``y6^T S6^-1 y6 + |L^-1 y|^2 - |y6|^2``, gated at ``chi2.ppf(gate_probability, used)``.
@@ -270,7 +271,8 @@ class _HallStep(GaussianStep):
 
 def _compress(A: np.ndarray, b: np.ndarray, c: float, scale: np.ndarray | None = None
               ) -> _Block:
-    """The 6-dim measurement ``(y6, H6)`` with unit noise that carries the information
+    """The measurement ``(y6, H6)`` with unit noise, one row per state the readings see (the
+    pose's 6, and the background's 3 when it is a state), that carries the information
     ``(A = H^T W H, b = H^T W y)`` of the readings, ``H6^T H6 = A``, ``H6^T y6 = b`` (the Kalman
     step, its NIS and the least squares of the evidence are the same for any such factor):
     ``H6 = L^T``, ``y6 = L^-1 b`` from the Cholesky factor where every direction is seen
