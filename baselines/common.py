@@ -798,14 +798,14 @@ class MagGuard:
         """The guard's own test of one sample: under "dropout" (offset ``base_off``) and
         "jump", the mean square difference between its distances to the anchors and EVO's
         over the same times; empty where EVO or fewer than 5 anchors cannot say."""
+        anchors = [(a, self._evo_at(ta)) for ta, a in T["anchors"]]
+        anchors = [(a, ea) for a, ea in anchors if ea is not None]
+        if len(anchors) < 5:
+            return []
         r = []
         for off in (base_off, base_off + T["delta"]):
             e = self._evo_at(t_base - off)
             if e is None:
-                return []
-            anchors = [(a, self._evo_at(ta)) for ta, a in T["anchors"]]
-            anchors = [(a, ea) for a, ea in anchors if ea is not None]
-            if len(anchors) < 5:
                 return []
             d = [np.linalg.norm(p - a) - np.linalg.norm(e - ea) for a, ea in anchors]
             r.append(float(np.mean(np.square(d))))

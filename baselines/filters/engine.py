@@ -180,18 +180,16 @@ class _Engine:
                 c.mag_dropped_late += len(delayed)
         if fs is not None:  # once per frame: P symmetric positive-definite, repaired if not
             fs = self._ensure_pd(fs)
+        self._qsum = self._replay_q if replayed else self._qsum + motion.q
         # the state at the last accepted EVO frame, and what came after it, for a replay
         if fs is not None and self.ms.ref_i == self.ms.i - 1:
             self.snap, self.snap_t, self.hist = fs, t, []
-            self._snap_dr = (self._dr_R, self._dr_p)
+            self._snap_dr, self._snap_q = (self._dr_R, self._dr_p), self._qsum
         elif self.snap is not None:
             self.hist.append((t, list(mags), list(delayed)))
             if t - self.snap_t > self.cfg.max_bridge_s:
                 self.snap, self.hist = None, []
         self.fs = fs
-        self._qsum = self._replay_q if replayed else self._qsum + motion.q
-        if fs is not None and self.snap is fs and self.snap_t == t:
-            self._snap_q = self._qsum
         if fs is not None:
             self.past.append((t, self._dr_R, self._dr_p, self._qsum, fs))
             keep = max(self.cfg.max_delay_s, self.cfg.stuck_takeback_s) + 0.1
@@ -240,7 +238,7 @@ class _Engine:
         ``t``, whose chain and noise these are (:meth:`_since`)."""
         for item in mags:
             t_s = item[0]
-            since = None if t - t_s > self.cfg.max_delay_s else self._since(t_s, ref)
+            since = None if self._too_late(t, t_s) else self._since(t_s, ref)
             if since is None:
                 self.counters.mag_dropped_late += 1
                 continue
@@ -249,6 +247,12 @@ class _Engine:
             self.counters.mag_delayed += 1
             fs = self._measure(fs, s)
         return fs
+
+    def _too_late(self, t: float, t_s: float) -> bool:
+        """A sample of time ``t_s`` is too old to apply at ``t``: beyond ``max_delay_s``, or
+        before the oldest frame kept."""
+        return (t - t_s > self.cfg.max_delay_s or not self.past
+                or t_s < self.past[0][0])
 
     def _since(self, t_s: float,
                ref: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -393,9 +397,7 @@ class _Engine:
             self.counters = saved
         self._replay_q = q_c
         # this frame's delayed samples are counted as :meth:`_delayed` counts them
-        old = sum(1 for m in late if m[0] <= t_a and (t_a - m[0] > self.cfg.max_delay_s
-                                                       or not self.past
-                                                       or m[0] < self.past[0][0]))
+        old = sum(1 for m in late if m[0] <= t_a and self._too_late(t_a, m[0]))
         self.counters.mag_dropped_late += old
         self.counters.mag_delayed += len(late) - old
         return fs

@@ -290,19 +290,18 @@ def _compress(A: np.ndarray, b: np.ndarray, c: float, scale: np.ndarray | None =
     try:  # well conditioned (every direction seen): the Cholesky factor, A = L L^T
         L = np.linalg.cholesky(A)
         d = np.diagonal(L)
-        if d.min() > 1e-6 * d.max():
-            H6 = np.ascontiguousarray(L.T)
-            y6 = np.linalg.solve(L, b)
-            if scale is not None:
-                H6 = H6 / scale[None, :]
-            return _Block(y6, H6, max(c - float(y6 @ y6), 0.0))
+        seen = bool(d.min() > 1e-6 * d.max())
     except np.linalg.LinAlgError:
-        pass
-    w, V = np.linalg.eigh(A)
-    keep = w > 1e-12 * max(float(w[-1]), 1e-300)
-    sw = np.sqrt(np.where(keep, w, 0.0))
-    H6 = sw[:, None] * V.T
-    y6 = np.where(keep, (V.T @ b) / np.where(keep, sw, 1.0), 0.0)
+        seen = False
+    if seen:
+        H6 = np.ascontiguousarray(L.T)
+        y6 = np.linalg.solve(L, b)
+    else:
+        w, V = np.linalg.eigh(A)
+        keep = w > 1e-12 * max(float(w[-1]), 1e-300)
+        sw = np.sqrt(np.where(keep, w, 0.0))
+        H6 = sw[:, None] * V.T
+        y6 = np.where(keep, (V.T @ b) / np.where(keep, sw, 1.0), 0.0)
     if scale is not None:
         H6 = H6 / scale[None, :]
     return _Block(y6, H6, max(c - float(y6 @ y6), 0.0))

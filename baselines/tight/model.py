@@ -326,7 +326,7 @@ class HallModel:
         stacked products (a frame's samples cost about what one does)."""
         extra = (vp > 0.0) | (va > 0.0)
         if G is None or not extra.any():
-            X = np.concatenate([y[:, :, None], H], axis=2)  # (n, K, 7)
+            X = np.concatenate([y[:, :, None], H], axis=2)  # (n, K, 1 + m)
             info = X.transpose(0, 2, 1) @ (self.precision @ X)
         else:
             if not extra.all():  # a zero variance is no correction
